@@ -1,0 +1,1 @@
+"""torch → ONNX export of the SCAN inference graph (needs the ``export`` extra)."""

@@ -1,0 +1,70 @@
+"""``scan-export``: a trained checkpoint (or a random initialisation) → one ONNX file."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+import click
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path), help="Training checkpoint (scan-train's checkpoint.pt).")
+@click.option("--random-init", is_flag=True, help="Export a randomly initialised model (for tests and benchmarks).")
+@click.option("--config", "preset", type=click.Choice(["paper", "small"]), default="paper", show_default=True,
+              help="Config preset for --random-init.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of --random-init.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="ONNX file to write.")
+@click.option("--verify", is_flag=True, help="Fail unless torch and onnxruntime agree within the parity tolerances.")
+@click.option("--verify-scan", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
+              help="A real .bin scan to include in --verify (repeatable).")
+@click.option("-v", "--verbose", is_flag=True)
+def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, output: Path, verify: bool,
+         verify_scan: tuple[Path, ...], verbose: bool) -> None:
+    """Export the SCAN inference graph (backbone, attention, the three inference heads) to ONNX."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    import torch
+
+    from scan.export.onnx_export import export_onnx, load_checkpoint, verify_parity
+    from scan.model import ScanModel
+    from scan.runtime.config import ScanConfig
+    from scan.runtime.io import ScanFileError, read_bin
+
+    if (checkpoint is None) == (not random_init):
+        raise click.UsageError("give exactly one of --checkpoint CKPT or --random-init")
+    t0 = time.perf_counter()
+    if checkpoint is not None:
+        try:
+            model, sha = load_checkpoint(checkpoint)
+        except (OSError, ValueError) as e:
+            raise click.ClickException(str(e)) from e
+    else:
+        torch.manual_seed(seed)
+        model, sha = ScanModel(ScanConfig.preset(preset)).eval(), None
+    click.echo(f"exporting {'checkpoint ' + str(checkpoint) if checkpoint else 'random init (' + preset + ')'} → {output}")
+    try:
+        export_onnx(model, output, checkpoint_sha256=sha)
+    except Exception as e:
+        raise click.ClickException(f"export failed: {type(e).__name__}: {e}") from e
+    click.echo(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.0f} s")
+    if verify:
+        from scan.synth import generate_scan
+
+        scans = [generate_scan(seed=9000 + i).points for i in range(3)]
+        for p in verify_scan:
+            try:
+                scans.append(read_bin(p))
+            except ScanFileError as e:
+                raise click.ClickException(str(e)) from e
+        report = verify_parity(model, output, scans)
+        click.echo("parity: " + report.describe())
+        if not report.ok:
+            output.unlink(missing_ok=True)
+            click.echo(f"error: torch and onnxruntime disagree beyond the tolerances; removed {output}", err=True)
+            sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,274 @@
+"""torch → ONNX export of the SCAN inference graph, its metadata, and parity verification."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+
+import scan
+from scan.model import ScanModel
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import CONTRACT_VERSION, input_names, input_specs, output_names
+from scan.runtime.labels import class_tables
+from scan.runtime.metadata import METADATA_KEY
+from scan.runtime.preprocess import preprocess
+
+log = logging.getLogger(__name__)
+
+OPSET = 18
+#: Parity tolerances (absolute) between torch and onnxruntime.
+TOL_LOGITS = 1e-4
+TOL_OFFSETS = 1e-4
+TOL_HEATMAP = 1e-5
+MIN_ARGMAX_AGREEMENT = 0.9999
+MIN_PANOPTIC_AGREEMENT = 0.999
+
+
+class _Positional(torch.nn.Module):
+    """The model with the contract's tensors as positional inputs and a tuple of outputs (for export)."""
+
+    def __init__(self, model: ScanModel) -> None:
+        super().__init__()
+        self.model = model
+        self.names = input_names(model.config)
+        self.outputs = output_names(model.config)
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(dict(zip(self.names, tensors)))
+        return tuple(out[n] for n in self.outputs)
+
+
+def example_feeds(config: ScanConfig, seed: int = 0) -> dict[str, np.ndarray]:
+    """Valid-shaped contract arrays whose every dynamic size is >= 2 and distinct, for tracing.
+
+    torch.export specialises dimensions whose example size is 0 or 1, and may tie dimensions that
+    happen to be equal, so real scans (with empty buckets) make poor tracing examples. Values are
+    in-range row indices; their geometry is meaningless, which tracing does not need.
+    """
+    rng = np.random.default_rng(seed)
+    specs = input_specs(config)
+    n_scales = len(config.scales)
+    # Row counts are large and distinct so that tables (small, distinct sizes from 2 up) fit in them.
+    sizes: dict[str, int] = {"N": 60001, "MB": 10001}
+    sizes.update({f"M{k}": 40001 - 10000 * k for k in range(n_scales)})
+    next_size = [2]
+
+    def size(sym: str) -> int:
+        if sym not in sizes:
+            sizes[sym] = next_size[0]
+            next_size[0] += 1
+        return sizes[sym]
+
+    feeds: dict[str, np.ndarray] = {}
+    for spec in specs:
+        shape = tuple(size(d) if isinstance(d, str) else d for d in spec.shape)
+        name = spec.name
+        if spec.dtype == "float32":
+            feeds[name] = rng.standard_normal(shape).astype(np.float32)
+            continue
+        if name.startswith("p2v_"):
+            hi = sizes[f"M{name.split('_')[1]}"]
+        elif name.startswith("pool_pts"):
+            hi = sizes["N"]
+        elif name.startswith("pool_bev"):
+            hi = sizes[f"M{n_scales - 1}"]
+        elif name.startswith("pool_"):
+            hi = sizes[f"M{int(name.split('_')[1]) - 1}"]
+        elif name.endswith("_order"):
+            hi = 1
+        elif "_pairs_" in name:
+            prefix = name.split("_pairs_")[0]
+            hi = sizes["MB"] if prefix == "conv_bev" else sizes[f"M{prefix.split('_')[1]}"]
+        else:  # conv bucket: rows of the concatenated pair products
+            prefix = name.split("_bucket_")[0]
+            hi = sum(sizes[f"P{prefix}_{o}"] for o in range(26 if prefix != "conv_bev" else 8))
+        feeds[name] = rng.integers(0, hi, size=shape, dtype=np.int64)
+    # Pool orders and conv buckets must be consistent with the row counts they produce.
+    for prefix, dest in [("pool_pts", "M0")] + [(f"pool_{k}", f"M{k}") for k in range(1, n_scales)] + [("pool_bev", "MB")]:
+        total = sum(feeds[n].shape[0] for n in feeds if n.startswith(prefix + "_") and not n.endswith("order"))
+        feeds[f"{prefix}_order"] = rng.integers(0, total, size=sizes[dest], dtype=np.int64)
+    for k, m in [(f"conv_{k}", sizes[f"M{k}"]) for k in range(n_scales)] + [("conv_bev", sizes["MB"])]:
+        rows = sum(feeds[n].shape[0] for n in feeds if n.startswith(k + "_bucket_"))
+        if rows > m:
+            raise AssertionError("example sizes: buckets hold more rows than voxels")
+    return feeds
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_checkpoint(path: str | os.PathLike) -> tuple[ScanModel, str]:
+    """Load a training checkpoint (a dict with ``model`` or ``state_dict`` and ``config``).
+
+    Returns (model in eval mode, the file's SHA-256). Raises ValueError naming the file when it is
+    not a SCAN checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises many kinds for corrupt files
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or "config" not in ckpt or not ({"model", "state_dict"} & set(ckpt)):
+        raise ValueError(f"{path}: not a SCAN checkpoint (expected a dict with 'model' and 'config')")
+    config = ScanConfig.from_dict(ckpt["config"])
+    model = ScanModel(config)
+    state = ckpt.get("model", ckpt.get("state_dict"))
+    state = {k.removeprefix("module."): v for k, v in state.items()}
+    model.load_state_dict(state)
+    return model.eval(), file_sha256(path)
+
+
+def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON metadata written into the model file."""
+    return {
+        "contract_version": CONTRACT_VERSION,
+        "config": config.to_dict(),
+        "class_tables": class_tables(),
+        "postprocess": {"top_k": config.top_k, "score_threshold": config.score_threshold,
+                        "nms_kernel": config.nms_kernel},
+        "inputs": input_names(config),
+        "outputs": output_names(config),
+        "package": {"name": "scan-lps", "version": scan.__version__},
+        "torch_version": torch.__version__,
+        "onnx_opset": OPSET,
+        "checkpoint_sha256": checkpoint_sha256,
+        **(extra or {}),
+    }
+
+
+def export_onnx(model: ScanModel, out: str | os.PathLike, *, checkpoint_sha256: str | None = None,
+                extra_metadata: dict[str, Any] | None = None) -> Path:
+    """Export ``model``'s inference graph to one self-contained ONNX file at ``out`` (atomically).
+
+    The graph is the backbone, attention and the three inference heads (the training-only
+    multi-scale supervision head is not traced in eval mode). Every point, voxel, pair and bucket
+    count is dynamic. Raises RuntimeError when the result breaks a rule of the contract (non-standard
+    domain, ScatterND with a reduction, checker failure).
+    """
+    out = Path(out)
+    model = model.eval()
+    config = model.config
+    wrapper = _Positional(model).eval()
+    ex = example_feeds(config)
+    names = input_names(config)
+    args = tuple(torch.from_numpy(ex[n]) for n in names)
+    dims = tuple({i: torch.export.Dim.AUTO for i, d in enumerate(s.shape) if isinstance(d, str)}
+                 for s in input_specs(config))
+    log.info("tracing the SCAN graph (%d inputs)", len(names))
+    with torch.no_grad():
+        program = torch.onnx.export(wrapper, args, None, dynamo=True, dynamic_shapes=(dims,),
+                                    input_names=names, output_names=output_names(config),
+                                    opset_version=OPSET, verbose=False)
+    proto = program.model_proto
+    meta = build_metadata(config, checkpoint_sha256=checkpoint_sha256, extra=extra_metadata)
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, json.dumps(meta, sort_keys=True)
+    check_graph_rules(proto)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    try:
+        onnx.save_model(proto, tmp, save_as_external_data=False)
+        onnx.checker.check_model(tmp, full_check=True)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    log.info("wrote %s (%.1f MB)", out, out.stat().st_size / 1e6)
+    return out
+
+
+def check_graph_rules(proto: onnx.ModelProto) -> None:
+    """Standard ONNX domain only, no ScatterND/ScatterElements with a reduction, opset >= 18."""
+    opset = {o.domain: o.version for o in proto.opset_import}
+    if opset.get("", 0) < 18:
+        raise RuntimeError(f"exported opset {opset.get('')} < 18")
+    for node in proto.graph.node:
+        if node.domain not in ("", "ai.onnx"):
+            raise RuntimeError(f"node {node.name} uses non-standard domain {node.domain!r}")
+        if node.op_type in ("ScatterND", "ScatterElements"):
+            red = [a for a in node.attribute if a.name == "reduction"]
+            if red and red[0].s not in (b"", b"none"):
+                raise RuntimeError(f"node {node.name}: {node.op_type} with reduction {red[0].s!r} is forbidden")
+    if proto.functions:
+        raise RuntimeError("exported graph has local functions; inline them")
+
+
+@dataclass(frozen=True)
+class ParityReport:
+    """Worst differences between torch and onnxruntime over the verified scans."""
+
+    scans: int
+    max_abs_logits: float
+    max_abs_offsets: float
+    max_abs_heatmap: float
+    argmax_agreement: float
+    panoptic_agreement: float
+
+    @property
+    def ok(self) -> bool:
+        return (self.max_abs_logits <= TOL_LOGITS and self.max_abs_offsets <= TOL_OFFSETS
+                and self.max_abs_heatmap <= TOL_HEATMAP and self.argmax_agreement >= MIN_ARGMAX_AGREEMENT
+                and self.panoptic_agreement >= MIN_PANOPTIC_AGREEMENT)
+
+    def describe(self) -> str:
+        return (f"{self.scans} scans: max |Δ| logits {self.max_abs_logits:.2e} (tol {TOL_LOGITS:g}), "
+                f"offsets {self.max_abs_offsets:.2e} (tol {TOL_OFFSETS:g}), heatmap "
+                f"{self.max_abs_heatmap:.2e} (tol {TOL_HEATMAP:g}); semantic argmax agreement "
+                f"{self.argmax_agreement:.6f} (min {MIN_ARGMAX_AGREEMENT}), panoptic label agreement "
+                f"{self.panoptic_agreement:.6f} (min {MIN_PANOPTIC_AGREEMENT})")
+
+
+def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np.ndarray], *,
+                  threads: int = 2) -> ParityReport:
+    """Run torch and onnxruntime on ``scans`` (float32[N, 4] each) and measure their agreement.
+
+    Compares the graph outputs, the semantic argmax, and the final packed panoptic labels (both
+    sides' outputs post-processed by the same numpy code).
+    """
+    from scan.runtime.predictor import Predictor, labels_from_outputs
+
+    predictor = Predictor(onnx_path, threads=threads)
+    config = predictor.config
+    model = model.eval()
+    worst = dict(logits=0.0, offsets=0.0, heatmap=0.0)
+    agree = tot = pan_agree = 0
+    for points in scans:
+        prep = preprocess(points, config)
+        if prep.in_range.shape[0] == 0:
+            continue
+        ort_out = predictor.run_graph(prep.feeds)
+        with torch.no_grad():
+            t_out = model({k: torch.from_numpy(v) for k, v in prep.feeds.items()})
+        t_out = {k: v.numpy() for k, v in t_out.items()}
+        worst["logits"] = max(worst["logits"], float(np.abs(ort_out["semantic_logits"] - t_out["semantic_logits"]).max()))
+        worst["offsets"] = max(worst["offsets"], float(np.abs(ort_out["offsets"] - t_out["offsets"]).max()))
+        if ort_out["heatmap"].size:
+            worst["heatmap"] = max(worst["heatmap"], float(np.abs(ort_out["heatmap"] - t_out["heatmap"]).max()))
+        agree += int((ort_out["semantic_logits"].argmax(1) == t_out["semantic_logits"].argmax(1)).sum())
+        tot += prep.in_range.shape[0]
+        la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
+        lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
+        pan_agree += int((la == lb)[prep.in_range].sum())
+    return ParityReport(scans=len(scans), max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
+                        max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),
+                        panoptic_agreement=pan_agree / max(tot, 1))

@@ -1,0 +1,1 @@
+"""Shipped models and their model cards (package data)."""

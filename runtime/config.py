@@ -1,0 +1,155 @@
+"""The one model configuration: a frozen dataclass shared by pre-processing, model, export and runtime.
+
+It lives in ``scan.runtime`` (numpy only) because the runtime rebuilds it from an exported model's
+metadata; ``scan.ScanConfig`` is the same class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """Settings of the SCAN network, its voxel grids and its post-processing.
+
+    The defaults are the paper's (AAAI 2022, "Implementation Details"); ``ScanConfig.small()`` is a
+    narrower preset for CPU training and tests.
+    """
+
+    #: Voxelisation space, metres: x, y in [-48, 48], z in [-3, 1.5].
+    range_min: tuple[float, float, float] = (-48.0, -48.0, -3.0)
+    range_max: tuple[float, float, float] = (48.0, 48.0, 1.5)
+    #: Base voxel size s, metres.
+    voxel_size: tuple[float, float, float] = (0.2, 0.2, 0.1)
+    #: Scale of each block b1..b4 in units of s (paper: s, 2s, 4s, 4s).
+    block_scales: tuple[int, int, int, int] = (1, 2, 4, 4)
+    #: Feature channels C of every block.
+    channels: int = 64
+    #: Input features per point: x, y, z, intensity (normalised) and the offset to its s-voxel centre.
+    point_in_features: int = 7
+    #: Submanifold 3x3x3 layers per block. The paper says "SSC layers"; two is the usual choice.
+    ssc_per_block: int = 2
+    #: Attention (GKA / FAVOR+): 8 heads x 16 channels, depth 2, non-causal.
+    attn_heads: int = 8
+    attn_dim_head: int = 16
+    attn_depth: int = 2
+    #: Random features per head; performer-pytorch's default is dim_head * ln(dim_head) ≈ 44.
+    attn_nb_features: int = 44
+    #: Feed-forward expansion in each attention layer (performer-pytorch default 4).
+    attn_ff_mult: int = 4
+    #: In training, orthogonal random features are redrawn every this many forward passes.
+    attn_redraw_interval: int = 1000
+    #: Submanifold 3x3 layers of the BEV sparse centroid head before its 1x1 output.
+    bev_ssc_layers: int = 2
+    #: Submanifold layers of each multi-scale sparse supervision head (training only).
+    mss_ssc_layers: int = 1
+    #: Semantic classes predicted (SemanticKITTI: 19; nuScenes: 16).
+    num_classes: int = 19
+    #: Learning ids (1-based) that are things.
+    thing_classes: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    #: Post-processing defaults (paper: top K = 100, threshold 0.1).
+    top_k: int = 100
+    score_threshold: float = 0.1
+    nms_kernel: int = 3
+    #: Points that may pool into one s-voxel. Max-pooling tables are padded to powers of two up to this;
+    #: a real sensor puts at most a few hundred points into 0.2 x 0.2 x 0.1 m, so this never binds on
+    #: real scans, and it bounds the work an adversarial file can ask for.
+    max_points_per_voxel: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.channels < 4 or self.channels % 2:
+            raise ValueError("channels must be an even number >= 4")
+        if len(self.block_scales) != 4 or self.block_scales[0] != 1:
+            raise ValueError("block_scales must be four scales starting at 1")
+        for a, b in zip(self.block_scales, self.block_scales[1:]):
+            if b not in (a, 2 * a):
+                raise ValueError("each block scale must equal or double the previous one")
+        if self.block_scales[2] != self.block_scales[3]:
+            raise ValueError("blocks b3 and b4 share one scale (the attention aligns b2 to it)")
+        if any(mx <= mn for mn, mx in zip(self.range_min, self.range_max)):
+            raise ValueError("range_max must exceed range_min on every axis")
+        if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
+            raise ValueError("nms_kernel must be an odd number >= 1")
+        if self.max_points_per_voxel < 1 or self.max_points_per_voxel & (self.max_points_per_voxel - 1):
+            raise ValueError("max_points_per_voxel must be a power of two")
+
+    # ----- derived geometry -------------------------------------------------------------------
+    @property
+    def scales(self) -> tuple[int, ...]:
+        """Distinct voxel scales used by the backbone, in units of s (paper: 1, 2, 4)."""
+        return tuple(sorted(set(self.block_scales)))
+
+    @property
+    def attn_inner(self) -> int:
+        """Attention inner width, heads x dim_head (paper: 128)."""
+        return self.attn_heads * self.attn_dim_head
+
+    def grid_shape(self, scale: int) -> tuple[int, int, int]:
+        """Voxel grid size (x, y, z) at ``scale`` times s; the last cell may overhang the range."""
+        return tuple(
+            int(math.ceil(round((mx - mn) / (vs * scale), 6)))
+            for mn, mx, vs in zip(self.range_min, self.range_max, self.voxel_size)
+        )  # type: ignore[return-value]
+
+    @property
+    def bev_scale(self) -> int:
+        """BEV grid scale in units of s: that of the attention (b4)."""
+        return self.block_scales[3]
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        """BEV grid (w, h) (paper: 120 x 120)."""
+        g = self.grid_shape(self.bev_scale)
+        return g[0], g[1]
+
+    @property
+    def bev_cell(self) -> tuple[float, float]:
+        """BEV cell size in metres (paper: 0.8 x 0.8)."""
+        return self.voxel_size[0] * self.bev_scale, self.voxel_size[1] * self.bev_scale
+
+    # ----- presets and (de)serialisation ------------------------------------------------------
+    @classmethod
+    def paper(cls) -> "ScanConfig":
+        """The paper's configuration (C = 64, 8 x 16 attention, depth 2)."""
+        return cls()
+
+    @classmethod
+    def small(cls) -> "ScanConfig":
+        """A narrower preset for CPU training and fast tests (C = 32, 4 x 8 attention, depth 1)."""
+        return cls(channels=32, attn_heads=4, attn_dim_head=8, attn_depth=1, attn_nb_features=16,
+                   attn_ff_mult=2, ssc_per_block=1, bev_ssc_layers=1)
+
+    @classmethod
+    def preset(cls, name: str) -> "ScanConfig":
+        """``"paper"`` or ``"small"``."""
+        if name == "paper":
+            return cls.paper()
+        if name == "small":
+            return cls.small()
+        raise ValueError(f"unknown config preset {name!r} (use 'paper' or 'small')")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (tuples become lists)."""
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ScanConfig":
+        """Inverse of ``to_dict``. Unknown keys are an error naming them."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"unknown ScanConfig fields: {unknown}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        return cls(**kw)
+
+    def replace(self, **changes: Any) -> "ScanConfig":
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+__all__ = ["ScanConfig"]

@@ -1,0 +1,149 @@
+"""The graph contract: the named arrays between pre-processing, the graph and post-processing.
+
+Written once here and used by all three sides: ``runtime/preprocess.py`` produces exactly
+``input_specs(config)``, the torch model consumes them by name, the exporter declares them as the
+ONNX graph's inputs (in this order), and the ``Predictor`` checks the model file against them.
+
+Index tables are int64 and always index rows that exist (no -1 sentinels), so the graph needs no
+masking: every table below is a plain ``Gather`` index.
+
+Symbols in the shapes: ``N`` in-range points, ``M{k}`` voxels at scale index ``k`` (scale
+``config.scales[k]`` times s), ``MB`` occupied BEV cells, ``P{k}_{o}`` neighbour pairs of kernel
+offset ``o``, ``T…`` bucket sizes.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ScanConfig
+
+#: Bumped whenever a name, dtype, shape or meaning below changes.
+CONTRACT_VERSION = 1
+
+#: The 27 offsets of a 3x3x3 kernel, in the order of a dense ``conv3d`` weight flattened over
+#: (x, y, z) = (D, H, W); index 13 is the centre.
+OFFSETS_3D: tuple[tuple[int, int, int], ...] = tuple(itertools.product((-1, 0, 1), repeat=3))
+CENTRE_3D = 13
+#: The 9 offsets of a 3x3 kernel over (x, y) = (H, W); index 4 is the centre.
+OFFSETS_2D: tuple[tuple[int, int], ...] = tuple(itertools.product((-1, 0, 1), repeat=2))
+CENTRE_2D = 4
+NEIGHBOURS_3D = [o for i, o in enumerate(OFFSETS_3D) if i != CENTRE_3D]  # 26
+NEIGHBOURS_2D = [o for i, o in enumerate(OFFSETS_2D) if i != CENTRE_2D]  # 8
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One named array of the contract: dtype and symbolic shape (ints are fixed sizes)."""
+
+    name: str
+    dtype: str
+    shape: tuple[str | int, ...]
+    doc: str
+
+
+def pool_bucket_count(max_children: int) -> int:
+    """Number of power-of-two buckets (capacities 1, 2, 4, …) that hold ``max_children`` sources."""
+    return int(max_children - 1).bit_length() + 1
+
+
+def chain_pool_children(config: ScanConfig, k: int) -> int:
+    """Most children one voxel at scale index ``k`` can have at scale index ``k - 1``."""
+    f = config.scales[k] // config.scales[k - 1]
+    return f ** 3
+
+
+def bev_pool_children(config: ScanConfig) -> int:
+    """Most voxels of the last scale that flatten into one BEV cell (the grid's z size)."""
+    return config.grid_shape(config.scales[-1])[2]
+
+
+def pool_specs(prefix: str, buckets: int, dest: str, src: str) -> list[TensorSpec]:
+    """The tables of one max-pooling map from ``src`` rows to ``dest`` rows."""
+    specs = [
+        TensorSpec(f"{prefix}_{b}", "int64", (f"T{prefix}_{b}", 2 ** b),
+                   f"rows of {src} pooled into each destination of capacity-{2 ** b} bucket {b}, "
+                   "padded by repeating a row of the same destination")
+        for b in range(buckets)
+    ]
+    specs.append(TensorSpec(f"{prefix}_order", "int64", (dest,),
+                            f"for each {dest} row, its row in the concatenation of the buckets"))
+    return specs
+
+
+def conv_specs(prefix: str, offsets: int, vox: str) -> list[TensorSpec]:
+    """Kernel-map tables of one submanifold convolution grid (``offsets`` non-centre offsets)."""
+    specs = [
+        TensorSpec(f"{prefix}_pairs_{o}", "int64", (f"P{prefix}_{o}",),
+                   f"input row of each pair of neighbour offset {o}, pairs sorted by output row")
+        for o in range(offsets)
+    ]
+    specs += [
+        TensorSpec(f"{prefix}_bucket_{j}", "int64", (f"T{prefix}_{j}", j),
+                   f"for the {vox} rows with exactly {j} neighbours (contiguous, after those with "
+                   f"fewer), their rows in the concatenated pair products")
+        for j in range(1, offsets + 1)
+    ]
+    return specs
+
+
+def input_specs(config: ScanConfig) -> list[TensorSpec]:
+    """The graph inputs, in ONNX input order."""
+    n_scales = len(config.scales)
+    specs = [
+        TensorSpec("point_features", "float32", ("N", config.point_in_features),
+                   "normalised x, y, z, intensity and offset to the s-voxel centre (in voxels)"),
+    ]
+    specs += [TensorSpec(f"p2v_{k}", "int64", ("N",), f"voxel row of each point at scale index {k}")
+              for k in range(n_scales)]
+    specs += pool_specs("pool_pts", pool_bucket_count(config.max_points_per_voxel), "M0", "points")
+    for k in range(1, n_scales):
+        specs += pool_specs(f"pool_{k}", pool_bucket_count(chain_pool_children(config, k)),
+                            f"M{k}", f"voxels at scale index {k - 1}")
+    specs += pool_specs("pool_bev", pool_bucket_count(bev_pool_children(config)), "MB",
+                        f"voxels at scale index {n_scales - 1}")
+    for k in range(n_scales):
+        specs += conv_specs(f"conv_{k}", len(NEIGHBOURS_3D), f"M{k}")
+    specs += conv_specs("conv_bev", len(NEIGHBOURS_2D), "MB")
+    specs.append(TensorSpec("attn_coords", "float32", (f"M{n_scales - 1}", 3),
+                            "integer voxel coordinates (x, y, z) at the attention scale"))
+    return specs
+
+
+def output_specs(config: ScanConfig) -> list[TensorSpec]:
+    """The graph outputs, in ONNX output order."""
+    return [
+        TensorSpec("semantic_logits", "float32", ("N", config.num_classes),
+                   "per-point class logits; logit k is learning id k + 1"),
+        TensorSpec("offsets", "float32", ("N", 2), "per-point (x, y) offset to its centroid, metres"),
+        TensorSpec("heatmap", "float32", ("MB",), "centroid score of each occupied BEV cell, in [0, 1]"),
+    ]
+
+
+def input_names(config: ScanConfig) -> list[str]:
+    """Names of ``input_specs(config)``."""
+    return [s.name for s in input_specs(config)]
+
+
+def output_names(config: ScanConfig) -> list[str]:
+    """Names of ``output_specs(config)``."""
+    return [s.name for s in output_specs(config)]
+
+
+def check_feeds(feeds: dict[str, np.ndarray], config: ScanConfig) -> None:
+    """Raise ValueError naming the first array whose name, dtype or fixed sizes break the contract."""
+    specs = input_specs(config)
+    missing = [s.name for s in specs if s.name not in feeds]
+    extra = sorted(set(feeds) - {s.name for s in specs})
+    if missing or extra:
+        raise ValueError(f"feeds differ from contract v{CONTRACT_VERSION}: missing {missing}, extra {extra}")
+    for s in specs:
+        a = feeds[s.name]
+        if str(a.dtype) != s.dtype or a.ndim != len(s.shape):
+            raise ValueError(f"{s.name}: expected {s.dtype}{list(s.shape)}, got {a.dtype}{list(a.shape)}")
+        for d, want in zip(a.shape, s.shape):
+            if isinstance(want, int) and d != want:
+                raise ValueError(f"{s.name}: expected {s.dtype}{list(s.shape)}, got {a.dtype}{list(a.shape)}")

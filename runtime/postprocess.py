@@ -1,0 +1,482 @@
+"""SCAN panoptic post-processing (paper, "Panoptic Inference"), numpy only.
+
+The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
+centroid score per occupied BEV cell. This module turns them into panoptic labels:
+
+1. ``find_centroids``: sparse 3 x 3 max-pool NMS on the BEV heatmap; a cell survives when its score
+   is unchanged by the pooling (it equals the maximum over the occupied cells of its window) and
+   exceeds the threshold; the top K survivors by score are the centroids.
+2. ``postprocess``: semantic class = argmax of the logits; thing points are shifted by their
+   offsets and assigned to the nearest centroid; centroids that get no point are dropped and the
+   others renumbered 1..K' in decreasing-score order; each instance takes the majority semantic
+   class of its points; stuff points (and thing points when there is no centroid) get instance 0.
+3. ``assemble_labels``: the packed SemanticKITTI ``.label`` words of the whole scan (points
+   outside the range get 0).
+
+Everything is vectorised and deterministic: equal scores are ordered by cell index, equal distances
+go to the lower centroid index, equal votes to the lower learning id.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ScanConfig
+
+__all__ = [
+    "MAX_INSTANCE_ID",
+    "PanopticOutput",
+    "find_centroids",
+    "postprocess",
+    "assemble_labels",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Largest instance id the official SemanticKITTI evaluator accepts (ids must lie below 32768).
+MAX_INSTANCE_ID = 32767
+
+# Point/centroid pairs per block of the brute-force distance computation: 2^16 float32 (256 KiB)
+# stays in L2 cache, which is what makes the blocked loop fast; it also bounds the memory.
+_BLOCK_PAIRS = 1 << 16
+# Below this many pairs the brute force is cheaper than building the candidate grid.
+_GRID_MIN_PAIRS = 1 << 17
+# Grid cells per centroid of the candidate grid (more cells: fewer candidates per cell, more setup).
+_GRID_CELLS_PER_CENTROID = 8
+_GRID_MAX_SIDE = 128
+# Cell x centroid pairs of the grid set-up (float64 tables of 8 MiB each at most).
+_GRID_MAX_PAIRS = 1 << 20
+# More candidates in some cell than this (or than K / 2) and the slot loop loses to the brute force.
+_GRID_MAX_WIDTH = 32
+# Beyond this many metres a float32 squared distance might overflow; the brute force takes over.
+_GRID_MAX_COORD = 1e15
+
+
+@dataclass(frozen=True)
+class PanopticOutput:
+    """Panoptic prediction for the N in-range points of one scan.
+
+    semantic: int64[N], learning ids 1..C (after the majority vote inside each instance).
+    instance: int32[N], 1..K' for points of a thing instance, 0 for stuff and unassigned points.
+    centroids: float32[K', 2], metres (x, y) of the kept centroids; instance id k + 1 is row k.
+    scores: float32[K'], their heatmap scores, decreasing.
+    """
+
+    semantic: np.ndarray
+    instance: np.ndarray
+    centroids: np.ndarray
+    scores: np.ndarray
+
+
+# ----- argument checks --------------------------------------------------------------------------
+
+
+def _resolve_top_k(top_k: int | None, config: ScanConfig) -> int:
+    k = config.top_k if top_k is None else top_k
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral):
+        raise ValueError(f"top_k must be an integer, got {k!r}")
+    if not 0 <= int(k) <= MAX_INSTANCE_ID:
+        raise ValueError(
+            f"top_k must lie in 0..{MAX_INSTANCE_ID} (instance ids must stay below 32768 for the "
+            f"SemanticKITTI evaluator), got {k}")
+    return int(k)
+
+
+def _resolve_threshold(threshold: float | None, config: ScanConfig) -> float:
+    t = config.score_threshold if threshold is None else threshold
+    if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(float(t)):
+        raise ValueError(f"threshold must be a finite number, got {t!r}")
+    return float(t)
+
+
+def _resolve_kernel(kernel: int | None, config: ScanConfig) -> int:
+    k = config.nms_kernel if kernel is None else kernel
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1 or k % 2 == 0:
+        raise ValueError(f"kernel must be an odd integer >= 1, got {k!r}")
+    return int(k)
+
+
+def _float_array(name: str, a: np.ndarray, ndim: int) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {a.shape}")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"{name} must be a float array, got dtype {a.dtype}")
+    return np.asarray(a, dtype=np.float32)
+
+
+def _check_heatmap(heatmap: np.ndarray, bev_coords: np.ndarray,
+                   config: ScanConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Validated float32[M] scores and int64[M] linear cell indices ix * H + iy."""
+    heat = _float_array("heatmap", heatmap, 1)
+    coords = np.asarray(bev_coords)
+    if coords.ndim != 2 or coords.shape[1] != 2 or coords.shape[0] != heat.shape[0]:
+        raise ValueError(
+            f"bev_coords must have shape (M, 2) with M = len(heatmap) = {heat.shape[0]}, "
+            f"got {coords.shape}")
+    if coords.size and not np.issubdtype(coords.dtype, np.integer):
+        raise ValueError(f"bev_coords must be integer cell indices, got dtype {coords.dtype}")
+    coords = coords.astype(np.int64, copy=False)
+    w, h = config.bev_shape
+    if coords.size:
+        lo, hi = coords.min(axis=0), coords.max(axis=0)
+        if lo.min() < 0 or hi[0] >= w or hi[1] >= h:
+            raise ValueError(
+                f"bev_coords must lie on the {w} x {h} BEV grid (0 <= ix < {w}, 0 <= iy < {h}); "
+                f"got ix in [{lo[0]}, {hi[0]}], iy in [{lo[1]}, {hi[1]}]")
+    if not np.isfinite(heat).all():
+        bad = int(np.count_nonzero(~np.isfinite(heat)))
+        raise ValueError(f"heatmap has {bad} non-finite value(s) among its {heat.shape[0]} cells")
+    lin = coords[:, 0] * h + coords[:, 1]
+    if lin.size:
+        dup = np.bincount(lin, minlength=w * h)
+        if dup.max() > 1:
+            cell = int(np.argmax(dup))
+            raise ValueError(
+                f"bev_coords lists cell (ix={cell // h}, iy={cell % h}) {int(dup.max())} times; "
+                f"each occupied BEV cell must appear once")
+    return heat, lin
+
+
+# ----- centroids ----------------------------------------------------------------------------------
+
+
+def _window_max(grid: np.ndarray, kernel: int) -> np.ndarray:
+    """Max over the kernel x kernel window of every cell of a dense float32[W, H] grid.
+
+    Absent cells hold -inf, so they never win; a window max is separable (rows, then columns).
+    """
+    r = kernel // 2
+    if r == 0:
+        return grid
+    w, h = grid.shape
+    out = grid
+    for axis, n in ((0, w), (1, h)):
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (r, r)
+        p = np.pad(out, pad, constant_values=-np.inf)
+        sl = [slice(None), slice(None)]
+        sl[axis] = slice(0, n)
+        acc = p[tuple(sl)].copy()
+        for d in range(1, 2 * r + 1):
+            sl[axis] = slice(d, d + n)
+            np.maximum(acc, p[tuple(sl)], out=acc)
+        out = acc
+    return out
+
+
+def _cell_centres(lin: np.ndarray, config: ScanConfig) -> np.ndarray:
+    """float32[K, 2] metres: centres of the BEV cells with linear index ix * H + iy."""
+    h = config.bev_shape[1]
+    ix = lin // h
+    iy = lin - ix * h
+    cx = config.range_min[0] + (ix + 0.5) * config.bev_cell[0]
+    cy = config.range_min[1] + (iy + 0.5) * config.bev_cell[1]
+    return np.stack([cx, cy], axis=1).astype(np.float32)
+
+
+def _find_centroid_cells(heat: np.ndarray, lin: np.ndarray, config: ScanConfig, top_k: int,
+                         threshold: float, kernel: int) -> np.ndarray:
+    """int64[K] indices into ``heat`` of the kept centroid cells, best first."""
+    w, h = config.bev_shape
+    if heat.size == 0 or top_k == 0:
+        return np.zeros(0, dtype=np.int64)
+    grid = np.full(w * h, -np.inf, dtype=np.float32)
+    grid[lin] = heat
+    pooled = _window_max(grid.reshape(w, h), kernel).reshape(-1)[lin]
+    # pooled >= heat always; equality is "unchanged by the pooling" (plateaus keep every cell).
+    keep = np.flatnonzero((heat >= pooled) & (heat > np.float32(threshold)))
+    # lexsort: last key is primary; -score is exact in float32, cell index breaks ties.
+    order = keep[np.lexsort((lin[keep], -heat[keep]))]
+    return order[:top_k]
+
+
+def find_centroids(heatmap: np.ndarray, bev_coords: np.ndarray, config: ScanConfig, *,
+                   top_k: int | None = None, threshold: float | None = None,
+                   kernel: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids from the sparse BEV heatmap by max-pool NMS, threshold and top K.
+
+    heatmap: float32[M], score of each occupied BEV cell (sigmoid applied; any finite value works).
+    bev_coords: int64[M, 2], the (ix, iy) cell of each score on the ``config.bev_shape`` grid; each
+        cell at most once.
+    top_k, threshold, kernel: override ``config.top_k`` (0..32767), ``config.score_threshold`` and
+        ``config.nms_kernel`` (odd).
+
+    A cell is kept when its score equals the maximum over the occupied cells of the kernel x kernel
+    window centred on it (unoccupied cells are absent, not zeros) and is strictly greater than the
+    threshold (both compared in float32, so a score of 0.1 does not exceed a threshold of 0.1).
+    Equal scores inside one window (a plateau) are all kept: each is unchanged by the pooling.
+
+    Returns (centroids float32[K, 2] metres, the cell centres
+    ``range_min[:2] + (idx + 0.5) * bev_cell``; scores float32[K]), K <= top_k, sorted by decreasing
+    score, equal scores by increasing cell index ix * H + iy (that is, by (ix, iy)).
+    """
+    top_k = _resolve_top_k(top_k, config)
+    threshold = _resolve_threshold(threshold, config)
+    kernel = _resolve_kernel(kernel, config)
+    heat, lin = _check_heatmap(heatmap, bev_coords, config)
+    sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
+    return _cell_centres(lin[sel], config), heat[sel].copy()
+
+
+# ----- nearest centroid ---------------------------------------------------------------------------
+
+
+def _nearest_brute(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """int64[P]: index of the nearest of the K centroids c (float32[K, 2], metres) for each point
+    (qx, qy) (float32[P] each, metres).
+
+    Squared distances are computed in float32 as (qx - cx)^2 + (qy - cy)^2; argmin takes the first
+    (lowest) index on ties. Blocked so that each block's P x K matrix stays in cache.
+    """
+    out = np.empty(qx.shape[0], dtype=np.int64)
+    cx, cy = c[:, 0], c[:, 1]
+    step = max(1, _BLOCK_PAIRS // max(1, c.shape[0]))
+    for s in range(0, qx.shape[0], step):
+        d = qx[s:s + step, None] - cx
+        d *= d
+        e = qy[s:s + step, None] - cy
+        e *= e
+        d += e
+        out[s:s + step] = d.argmin(axis=1)
+    return out
+
+
+def _candidate_grid(qx: np.ndarray, qy: np.ndarray,
+                    c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Cut the points' bounding box into square cells and list each cell's candidate centroids.
+
+    A centroid is a candidate of a cell when its smallest possible squared distance to the
+    (slightly enlarged) cell is at most the smallest largest squared distance of any centroid to
+    it, with a relative margin far above float32 rounding (< 1e-6): every centroid that can be the
+    float32 nearest of a point of the cell, ties included, is then a candidate.
+
+    Returns (cell int64[P] of each point, counts int64[G] candidates per cell, table int64[L, G]
+    with the candidates of cell g in ascending order in table[:counts[g], g], padded with K), or
+    None when some cell has too many candidates (the grid would not save work) or the coordinates
+    are so large that float32 squares might overflow.
+    """
+    k = c.shape[0]
+    lo_x, lo_y = float(qx.min()), float(qy.min())
+    ext_x, ext_y = float(qx.max()) - lo_x, float(qy.max()) - lo_y
+    reach = max(abs(lo_x), abs(lo_y), abs(lo_x + ext_x), abs(lo_y + ext_y))
+    if reach + float(np.abs(c).max()) > _GRID_MAX_COORD:
+        return None  # float32 squares could overflow, which the error margins do not cover
+    side = min(_GRID_MAX_SIDE, math.sqrt(_GRID_CELLS_PER_CENTROID * k), math.sqrt(_GRID_MAX_PAIRS / k))
+    side = max(1, int(side))
+    size = max(ext_x, ext_y) / side
+    if not size > 0.0:
+        size = 1.0  # all points at one spot: one cell
+    gx = max(1, min(_GRID_MAX_SIDE, int(math.ceil(ext_x / size))))
+    gy = max(1, min(_GRID_MAX_SIDE, int(math.ceil(ext_y / size))))
+    inv = np.float32(1.0 / size)
+    # float32 and truncation (q - lo >= 0) are cheaper than float64 floor; a point pushed into a
+    # neighbouring cell by rounding lies within eps of it, and the boxes are enlarged by eps.
+    ix = ((qx - np.float32(lo_x)) * inv).astype(np.int64)
+    np.minimum(ix, gx - 1, out=ix)
+    iy = ((qy - np.float32(lo_y)) * inv).astype(np.int64)
+    np.minimum(iy, gy - 1, out=iy)
+    cell = ix * gy + iy
+
+    eps = 1e-4 * (1.0 + reach + size)
+    c64 = c.astype(np.float64)
+
+    def axis_bounds(lo: float, g: int, cc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = lo + np.arange(g)[:, None] * size - eps - cc  # float64[g, K]: box start - centroid
+        b = a + (size + 2 * eps)                          # box end - centroid
+        return np.maximum(np.maximum(a, -b), 0.0) ** 2, np.maximum(-a, b) ** 2
+
+    nx, fx = axis_bounds(lo_x, gx, c64[:, 0])
+    ny, fy = axis_bounds(lo_y, gy, c64[:, 1])
+    near = (nx[:, None, :] + ny[None, :, :]).reshape(gx * gy, k)
+    far = (fx[:, None, :] + fy[None, :, :]).reshape(gx * gy, k)
+    bound = far.min(axis=1, keepdims=True) * (1.0 + 1e-5) + 1e-12
+    is_cand = near <= bound
+    counts = is_cand.sum(axis=1)
+    width = int(counts.max())
+    if width * 2 > k or width > _GRID_MAX_WIDTH:
+        return None
+    rows, cols = np.nonzero(is_cand)  # row-major: indices ascend within each cell
+    start = np.cumsum(counts) - counts
+    table = np.full((width, gx * gy), k, dtype=np.int64)
+    table[np.arange(rows.shape[0]) - start[rows], rows] = cols
+    return cell, counts, table
+
+
+def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """int64[P]: the nearest centroid (lowest index on ties) of each shifted point, exactly the one
+    ``_nearest_brute`` picks, found faster by skipping centroids that cannot win.
+
+    qx, qy: float32[P], metres; c: float32[K, 2], metres, K >= 1; all finite.
+
+    Points of a single-candidate cell (see ``_candidate_grid``) need no distance at all; the others
+    scan their cell's candidates slot by slot with a running minimum, in the brute force's float32
+    arithmetic, keeping the first (lowest-index) candidate on ties.
+    """
+    p, k = qx.shape[0], c.shape[0]
+    if k == 1:
+        return np.zeros(p, dtype=np.int64)
+    if p * k < _GRID_MIN_PAIRS:
+        return _nearest_brute(qx, qy, c)
+    grid = _candidate_grid(qx, qy, c)
+    if grid is None:
+        return _nearest_brute(qx, qy, c)  # centroids placed so that little can be pruned
+    cell, counts, table = grid
+    out = table[0][cell]
+    multi = np.flatnonzero(counts[cell] > 1)
+    if multi.size == 0:
+        return out
+    cxp = np.append(c[:, 0], np.float32(np.inf))
+    cyp = np.append(c[:, 1], np.float32(np.inf))
+    tx, ty = cxp[table], cyp[table]
+    cm, px, py = cell[multi], qx[multi], qy[multi]
+    best = np.full(multi.shape[0], np.inf, dtype=np.float32)
+    slot = np.zeros(multi.shape[0], dtype=np.int64)
+    d = np.empty_like(best)
+    e = np.empty_like(best)
+    for j in range(table.shape[0]):
+        np.subtract(px, tx[j][cm], out=d)
+        d *= d
+        np.subtract(py, ty[j][cm], out=e)
+        e *= e
+        d += e
+        np.putmask(slot, d < best, j)
+        np.minimum(best, d, out=best)
+    out[multi] = table.reshape(-1)[slot * table.shape[1] + cm]
+    return out
+
+
+# ----- panoptic labels ----------------------------------------------------------------------------
+
+
+def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np.ndarray,
+                heatmap: np.ndarray, bev_coords: np.ndarray, config: ScanConfig, *,
+                top_k: int | None = None, threshold: float | None = None,
+                kernel: int | None = None) -> PanopticOutput:
+    """Panoptic labels of the N in-range points from the graph outputs.
+
+    points_xyz: float32[N, 3], metres. semantic_logits: float32[N, C], C = config.num_classes,
+    logit k for learning id k + 1. offsets: float32[N, 2], metres, predicted (x, y) vector from each
+    point to its instance centroid. heatmap: float32[M] scores of the occupied BEV cells;
+    bev_coords: int64[M, 2] their (ix, iy) cells (see ``find_centroids``, which also takes
+    ``top_k``, ``threshold`` and ``kernel``).
+
+    semantic = argmax + 1 (lowest id on equal logits). Thing points (semantic in
+    ``config.thing_classes``) are shifted by their offsets and assigned to the nearest centroid in
+    (x, y), computed in float32 (lower centroid index on ties). Centroids with no point are dropped
+    and the rest renumbered 1..K' in decreasing-score order. Every point of an instance takes the
+    most frequent semantic class of its points (lower learning id on ties). Stuff points, and all
+    points when no centroid is found, get instance 0; a thing point without instance keeps its
+    class. Instance ids stay below 32768 since top_k <= 32767.
+
+    Raises ValueError, giving the shapes, when the shapes disagree or C != config.num_classes, and
+    on NaN or infinite logits, heatmap scores, or positions and offsets of thing points.
+    """
+    top_k = _resolve_top_k(top_k, config)
+    threshold = _resolve_threshold(threshold, config)
+    kernel = _resolve_kernel(kernel, config)
+    xyz = _float_array("points_xyz", points_xyz, 2)
+    n = xyz.shape[0]
+    if xyz.shape[1] != 3:
+        raise ValueError(f"points_xyz must have shape (N, 3), got {xyz.shape}")
+    logits = _float_array("semantic_logits", semantic_logits, 2)
+    c = config.num_classes
+    if logits.shape != (n, c):
+        raise ValueError(
+            f"semantic_logits must have shape (N, C) = ({n}, {c}) (N from points_xyz, "
+            f"C = config.num_classes), got {logits.shape}")
+    offs = _float_array("offsets", offsets, 2)
+    if offs.shape != (n, 2):
+        raise ValueError(f"offsets must have shape (N, 2) = ({n}, 2), got {offs.shape}")
+    things = np.asarray(config.thing_classes, dtype=np.int64)
+    if things.size and (things.min() < 1 or things.max() > c):
+        raise ValueError(f"config.thing_classes {tuple(config.thing_classes)} must lie in 1..{c}")
+    heat, lin = _check_heatmap(heatmap, bev_coords, config)
+
+    if not np.isfinite(logits).all():
+        bad = int(np.count_nonzero(~np.isfinite(logits)))
+        raise ValueError(f"semantic_logits contain {bad} NaN or infinite value(s)")
+    semantic = np.argmax(logits, axis=1).astype(np.int64, copy=False) + 1
+    thing_lut = np.zeros(c + 1, dtype=bool)
+    thing_lut[things] = True
+    thing_idx = np.flatnonzero(thing_lut[semantic])
+
+    sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
+    instance = np.zeros(n, dtype=np.int32)
+    empty = PanopticOutput(semantic=semantic, instance=instance,
+                           centroids=np.zeros((0, 2), dtype=np.float32),
+                           scores=np.zeros(0, dtype=np.float32))
+    if sel.size == 0 or thing_idx.size == 0:
+        return empty
+    centroids = _cell_centres(lin[sel], config)
+    scores = heat[sel]
+
+    pts = np.take(xyz, thing_idx, axis=0)  # take: faster than fancy indexing of rows
+    off = np.take(offs, thing_idx, axis=0)
+    qx = pts[:, 0] + off[:, 0]
+    qy = pts[:, 1] + off[:, 1]
+    if not (np.isfinite(qx).all() and np.isfinite(qy).all()):
+        raise ValueError("points_xyz or offsets contain NaN or infinite values at thing points")
+    assign = _nearest_centroid(qx, qy, centroids)
+    k = sel.shape[0]
+    sizes = np.bincount(assign, minlength=k)
+    kept = sizes > 0
+    new_id = np.cumsum(kept).astype(np.int32)  # consecutive ids, in score order, for kept rows
+    instance[thing_idx] = new_id[assign]
+
+    votes = np.bincount(assign * (c + 1) + semantic[thing_idx], minlength=k * (c + 1))
+    majority = votes.reshape(k, c + 1).argmax(axis=1)  # first maximum: the lower learning id
+    semantic[thing_idx] = majority[assign]
+    logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept",
+                 n, thing_idx.size, int(kept.sum()), k)
+    return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[kept],
+                          scores=scores[kept])
+
+
+def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray,
+                    instance: np.ndarray) -> np.ndarray:
+    """The SemanticKITTI ``.label`` words of a whole scan.
+
+    num_points: points in the scan. in_range: int64[N], indices (distinct, in 0..num_points-1) of the
+    in-range points in the scan, in the order of ``semantic_raw`` and ``instance``.
+    semantic_raw: integer[N], RAW SemanticKITTI ids in 0..65535: map the learning ids of
+    ``PanopticOutput.semantic`` first with ``scan.runtime.labels.map_learning_to_raw``.
+    instance: integer[N] in 0..32767 (``PanopticOutput.instance``).
+
+    Returns uint32[num_points]: ``instance << 16 | semantic_raw`` at the in-range points, 0 elsewhere.
+    """
+    if isinstance(num_points, bool) or not isinstance(num_points, numbers.Integral) or num_points < 0:
+        raise ValueError(f"num_points must be a non-negative integer, got {num_points!r}")
+    num_points = int(num_points)
+    arrays = {}
+    for name, a in (("in_range", in_range), ("semantic_raw", semantic_raw), ("instance", instance)):
+        a = np.asarray(a)
+        if a.ndim != 1:
+            raise ValueError(f"{name} must be one-dimensional, got shape {a.shape}")
+        if a.size and not np.issubdtype(a.dtype, np.integer):
+            hint = " (a boolean mask? pass np.flatnonzero(mask))" if a.dtype == bool else ""
+            raise ValueError(f"{name} must be an integer array, got dtype {a.dtype}{hint}")
+        arrays[name] = a.astype(np.int64, copy=False)
+    idx, sem, inst = arrays["in_range"], arrays["semantic_raw"], arrays["instance"]
+    if not idx.shape == sem.shape == inst.shape:
+        raise ValueError(f"in_range, semantic_raw and instance must have equal lengths, got "
+                         f"{idx.shape[0]}, {sem.shape[0]} and {inst.shape[0]}")
+    if idx.size:
+        if idx.min() < 0 or idx.max() >= num_points:
+            raise ValueError(f"in_range indices must lie in 0..{num_points - 1}, got "
+                             f"[{idx.min()}, {idx.max()}]")
+        if np.bincount(idx, minlength=num_points).max() > 1:
+            raise ValueError("in_range lists a point more than once")
+        if sem.min() < 0 or sem.max() > 0xFFFF:
+            raise ValueError(f"semantic_raw must lie in 0..65535, got [{sem.min()}, {sem.max()}]")
+        if inst.min() < 0 or inst.max() > MAX_INSTANCE_ID:
+            raise ValueError(f"instance ids must lie in 0..{MAX_INSTANCE_ID} (the SemanticKITTI "
+                             f"evaluator needs them below 32768), got [{inst.min()}, {inst.max()}]")
+    labels = np.zeros(num_points, dtype=np.uint32)
+    labels[idx] = (inst.astype(np.uint32) << np.uint32(16)) | sem.astype(np.uint32)
+    return labels

@@ -1,0 +1,130 @@
+"""``scan-eval``: official-exact SemanticKITTI panoptic evaluation of a folder of predictions.
+
+Never imports torch (works in the lean runtime install).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from scan.evaluate import KITTI_MIN_POINTS, NUSCENES_MIN_POINTS, evaluate_kitti
+from scan.runtime.io import ScanFileError, atomic_write_bytes
+from scan.runtime.labels import KITTI_SPLITS
+
+
+class _LazyProgress:
+    """A click progress bar opened on the first ``(done, total)`` call, once the total is known."""
+
+    def __init__(self, stack: contextlib.ExitStack) -> None:
+        self._stack = stack
+        self._bar: Any = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self._bar is None:
+            self._bar = self._stack.enter_context(
+                click.progressbar(length=total, label="Evaluating scans", file=sys.stderr)
+            )
+        self._bar.update(1)
+
+
+def _pct(value: float) -> str:
+    return f"{100.0 * value:6.2f}"
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The summary and the per-class table of an ``evaluate_kitti`` result, figures in percent."""
+    lines = [
+        f"scans: {result['num_scans']}   split: {result.get('split', '-')}   "
+        f"sequences: {' '.join(result.get('sequences', [])) or '-'}   min points: {result['min_points']}",
+        "",
+        f"{'(%)':<22}{'PQ':>7}{'PQ†':>7}{'SQ':>7}{'RQ':>7}{'mIoU':>7}",
+        f"{'all classes':<22}{_pct(result['pq'])} {_pct(result['pq_dagger'])} {_pct(result['sq'])} "
+        f"{_pct(result['rq'])} {_pct(result['miou'])}",
+        f"{'things':<22}{_pct(result['pq_things'])} {'':>6} {_pct(result['sq_things'])} {_pct(result['rq_things'])}",
+        f"{'stuff':<22}{_pct(result['pq_stuff'])} {'':>6} {_pct(result['sq_stuff'])} {_pct(result['rq_stuff'])}",
+        f"{'present (' + str(len(result['present_classes'])) + ' classes)':<22}{_pct(result['pq_present'])} "
+        f"{'':>6} {_pct(result['sq_present'])} {_pct(result['rq_present'])} {_pct(result['miou_present'])}",
+        "",
+        f"{'class':<16}{'PQ':>7}{'SQ':>7}{'RQ':>7}{'IoU':>7}{'TP':>8}{'FP':>8}{'FN':>8}  present",
+    ]
+    for name, c in result["per_class"].items():
+        lines.append(
+            f"{name:<16}{_pct(c['pq'])} {_pct(c['sq'])} {_pct(c['rq'])} {_pct(c['iou'])}"
+            f"{c['tp']:>8}{c['fp']:>8}{c['fn']:>8}  {'yes' if c['present'] else 'no'}"
+        )
+    return "\n".join(lines)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--dataset", "dataset", required=True, type=click.Path(path_type=Path),
+    help="SemanticKITTI root holding sequences/XX/velodyne/NNNNNN.bin and labels/NNNNNN.label "
+    "(every listed scan needs its label).",
+)
+@click.option(
+    "--predictions", "predictions", required=True, type=click.Path(path_type=Path),
+    help="Prediction root holding sequences/XX/predictions/NNNNNN.label (raw ids) for every labelled frame.",
+)
+@click.option(
+    "--split", type=click.Choice(sorted(KITTI_SPLITS)), default="valid", show_default=True,
+    help="Split to evaluate (test has no public labels).",
+)
+@click.option(
+    "--sequences", multiple=True, metavar="XX",
+    help="Evaluate only these sequences of the split (repeat the option or separate by commas: "
+    "--sequences 08 --sequences 09, --sequences 08,09).",
+)
+@click.option(
+    "--min-points", type=click.IntRange(min=0), default=KITTI_MIN_POINTS, show_default=True,
+    help=f"Smallest unmatched segment counted as FP/FN: {KITTI_MIN_POINTS} for SemanticKITTI "
+    f"(nuScenes uses {NUSCENES_MIN_POINTS}).",
+)
+@click.option(
+    "--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+    help="Also write the full result (fractions in [0, 1]) to this JSON file (atomically).",
+)
+def main(
+    dataset: Path,
+    predictions: Path,
+    split: str,
+    sequences: tuple[str, ...],
+    min_points: int,
+    json_path: Path | None,
+) -> None:
+    """Evaluate panoptic predictions exactly as the official SemanticKITTI evaluator does.
+
+    Prints PQ, PQ†, SQ, RQ (over all, things, stuff and the classes present), mIoU and a
+    per-class table; metrics are accumulated over the whole split.
+    """
+    for name, path in (("--dataset", dataset), ("--predictions", predictions)):
+        if not path.is_dir():
+            raise click.BadParameter(f"{path}: no such folder", param_hint=name)
+    try:
+        with contextlib.ExitStack() as stack:
+            result = evaluate_kitti(
+                dataset,
+                predictions,
+                split,
+                min_points=min_points,
+                sequences=[s for value in sequences for s in value.replace(",", " ").split()] or None,
+                progress=_LazyProgress(stack),
+            )
+    except (ScanFileError, FileNotFoundError, ValueError) as e:
+        raise click.ClickException(str(e)) from e
+    click.echo(format_table(result))
+    if json_path is not None:
+        try:
+            atomic_write_bytes(json_path, (json.dumps(result, indent=2) + "\n").encode("utf-8"))
+        except OSError as e:
+            raise click.ClickException(f"{json_path}: cannot write the JSON result ({e})") from e
+        click.echo(f"wrote {json_path}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

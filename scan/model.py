@@ -1,0 +1,395 @@
+"""The SCAN network in torch (paper: "Approach" and "Network Details").
+
+The model only gathers, multiplies and reduces over the index tables that ``scan.runtime.preprocess``
+prepared (the graph contract), so the same module exports to a plain ONNX graph. ``forward`` takes
+the contract's tensors by name and returns named tensors; losses and post-processing live elsewhere.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import (
+    CENTRE_2D,
+    CENTRE_3D,
+    NEIGHBOURS_2D,
+    NEIGHBOURS_3D,
+    bev_pool_children,
+    chain_pool_children,
+    pool_bucket_count,
+)
+
+Feeds = dict[str, Tensor]
+
+
+# --------------------------------------------------------------------------------------------
+# Sparse primitives
+# --------------------------------------------------------------------------------------------
+def take_rows(x: Tensor, index: Tensor) -> Tensor:
+    """Rows of ``x`` [S, C] at an int64 index of any shape → [*index.shape, C].
+
+    ``index_select`` on the flattened index exports to one ONNX ``Gather`` (plain ``x[index]`` with a
+    2-D index lowers to the slower GatherND).
+    """
+    return torch.index_select(x, 0, index.reshape(-1)).reshape(*index.shape, x.shape[-1])
+
+
+def segment_max(x: Tensor, tables: list[Tensor], order: Tensor) -> Tensor:
+    """Max-pool rows of ``x`` [S, C] into destinations with power-of-two bucket tables.
+
+    tables[b]: int64[T_b, 2**b] source rows of each destination in bucket b (padded by repetition);
+    order: int64[M] row of each destination in the concatenated bucket outputs. Returns [M, C].
+    """
+    pooled = torch.cat([take_rows(x, t).amax(dim=1) for t in tables], dim=0)
+    return take_rows(pooled, order)
+
+
+class SubMConv(nn.Module):
+    """Submanifold sparse convolution (Graham et al. 2018) as gathers and matrix products.
+
+    ``y[v] = x[v] W_centre + sum over existing neighbours u = v + d of x[u] W_d``. The products of
+    each offset are computed for its existing pairs only (Gather → MatMul); each voxel's products
+    are summed by a Gather + ReduceSum over its neighbour-count bucket (voxels come sorted by count,
+    so the buckets are contiguous blocks of rows and no scatter is needed).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, *, dims: int = 3, bias: bool = False) -> None:
+        super().__init__()
+        k = 27 if dims == 3 else 9
+        self.centre = CENTRE_3D if dims == 3 else CENTRE_2D
+        self.weight = nn.Parameter(torch.empty(k, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        # Kaiming-uniform over the whole kernel's fan-in, as a dense conv would use.
+        bound = 1.0 / math.sqrt(in_channels * k)
+        nn.init.uniform_(self.weight, -bound * math.sqrt(3.0), bound * math.sqrt(3.0))
+
+    def neighbour_weights(self) -> list[Tensor]:
+        """The non-centre weight matrices, in the contract's offset order."""
+        return [self.weight[i] for i in range(self.weight.shape[0]) if i != self.centre]
+
+    def forward(self, x: Tensor, pairs: list[Tensor], buckets: list[Tensor]) -> Tensor:
+        """x: float32[M, Cin] → float32[M, Cout]; pairs/buckets: the contract's ``conv_*`` tables."""
+        y = x @ self.weight[self.centre]
+        products = torch.cat([take_rows(x, p) @ w for p, w in zip(pairs, self.neighbour_weights())], dim=0)
+        summed = torch.cat([take_rows(products, t).sum(dim=1) for t in buckets], dim=0)
+        # Voxels without neighbours come first and get no neighbour term.
+        lonely = y.shape[0] - summed.shape[0]
+        y = y + torch.cat([summed.new_zeros(lonely, summed.shape[1]), summed], dim=0)
+        if self.bias is not None:
+            y = y + self.bias
+        return y
+
+
+class SSC(nn.Module):
+    """Submanifold convolution → BatchNorm → ReLU."""
+
+    def __init__(self, in_channels: int, out_channels: int, *, dims: int = 3) -> None:
+        super().__init__()
+        self.conv = SubMConv(in_channels, out_channels, dims=dims)
+        self.norm = nn.BatchNorm1d(out_channels)
+
+    def forward(self, x: Tensor, pairs: list[Tensor], buckets: list[Tensor]) -> Tensor:
+        return F.relu(self.norm(self.conv(x, pairs, buckets)))
+
+
+def mlp(in_channels: int, out_channels: int) -> nn.Sequential:
+    """Linear → BatchNorm → ReLU on point or voxel rows."""
+    return nn.Sequential(nn.Linear(in_channels, out_channels, bias=False),
+                         nn.BatchNorm1d(out_channels), nn.ReLU())
+
+
+# --------------------------------------------------------------------------------------------
+# Backbone
+# --------------------------------------------------------------------------------------------
+class DualBlock(nn.Module):
+    """One backbone block: point features in, point and sparse voxel features out.
+
+    Voxelises the point features by max pooling at the block's scale, encodes them with SSC layers,
+    and projects back to the points with an MLP over [point feature, its voxel's feature]. The MLP's
+    first layer is split (``W [f; v] = W_p f + W_v v``) so the voxel half is multiplied on the
+    voxels before the gather: the same function, without an [N, 2C] concatenation.
+    """
+
+    def __init__(self, in_channels: int, channels: int, n_ssc: int) -> None:
+        super().__init__()
+        self.point_in = mlp(in_channels, channels)
+        self.ssc = nn.ModuleList(SSC(channels, channels) for _ in range(n_ssc))
+        self.out_point = nn.Linear(channels, channels, bias=False)
+        self.out_voxel = nn.Linear(channels, channels, bias=True)
+        self.out_norm = nn.BatchNorm1d(channels)
+
+    def forward(self, points: Tensor, pool: "PoolFn", pairs: list[Tensor], buckets: list[Tensor],
+                p2v: Tensor) -> tuple[Tensor, Tensor]:
+        """points: [N, Cin] → (point features [N, C], voxel features [M, C] in the contract's order)."""
+        f = self.point_in(points)
+        v = pool(f)
+        for layer in self.ssc:
+            v = layer(v, pairs, buckets)
+        p = F.relu(self.out_norm(self.out_point(f) + take_rows(self.out_voxel(v), p2v)))
+        return p, v
+
+
+class PoolFn:
+    """Points → voxels at one scale index: the points → s max pool, then the chain of 2x pools."""
+
+    def __init__(self, feeds: Feeds, config: ScanConfig, scale_index: int) -> None:
+        self.steps: list[tuple[list[Tensor], Tensor]] = []
+        nb = pool_bucket_count(config.max_points_per_voxel)
+        self.steps.append(([feeds[f"pool_pts_{b}"] for b in range(nb)], feeds["pool_pts_order"]))
+        for k in range(1, scale_index + 1):
+            nb = pool_bucket_count(chain_pool_children(config, k))
+            self.steps.append(([feeds[f"pool_{k}_{b}"] for b in range(nb)], feeds[f"pool_{k}_order"]))
+
+    def __call__(self, x: Tensor) -> Tensor:
+        for tables, order in self.steps:
+            x = segment_max(x, tables, order)
+        return x
+
+
+# --------------------------------------------------------------------------------------------
+# Cross-scale global attention (GKA / FAVOR+)
+# --------------------------------------------------------------------------------------------
+def position_encoding(coords: Tensor, channels: int) -> Tensor:
+    """The paper's 3D sinusoidal position encoding: float32[M, 3] voxel coordinates → [M, channels].
+
+    ``PE_2i = sin(x / 10000^(2i/d))``, ``PE_2i+1 = cos(…)`` with ``d = channels / 3``; the first block
+    of channels encodes x, the middle y, the rest z. ``channels / 3`` is rarely an even integer (64 →
+    21.3), so x and y take ``2 * round(channels / 6)`` channels each and z the rest; the exponent keeps
+    the paper's ``d = channels / 3``.
+    """
+    d_model = channels / 3.0
+    nxy = 2 * int(round(channels / 6.0))
+    parts = []
+    for axis, n in ((0, nxy), (1, nxy), (2, channels - 2 * nxy)):
+        i = torch.arange(0, n, 2, dtype=torch.float32, device=coords.device)
+        freq = torch.pow(10000.0, -i / d_model)  # 1 / 10000^(2i/d)
+        ang = coords[:, axis : axis + 1] * freq  # [M, n/2]
+        pe = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(1)  # flatten, not reshape(M, -1): M may be 0
+        parts.append(pe[:, :n])
+    return torch.cat(parts, dim=1)
+
+
+def orthogonal_gaussian(nb_rows: int, nb_columns: int, generator: torch.Generator | None = None) -> Tensor:
+    """Orthogonal random features (Choromanski et al. 2020): [nb_rows, nb_columns].
+
+    Blocks of orthonormal rows from QR of Gaussian matrices, each row rescaled by the norm of an
+    independent Gaussian vector so marginals match an i.i.d. Gaussian matrix.
+    """
+    blocks = []
+    for _ in range(math.ceil(nb_rows / nb_columns)):
+        g = torch.randn(nb_columns, nb_columns, generator=generator)
+        q, _ = torch.linalg.qr(g)
+        blocks.append(q.T)
+    m = torch.cat(blocks, dim=0)[:nb_rows]
+    norms = torch.randn(nb_rows, nb_columns, generator=generator).norm(dim=1)
+    return norms[:, None] * m
+
+
+def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = 1e-4) -> Tensor:
+    """Positive random features of the softmax kernel (FAVOR+): [H, M, D] → [H, M, F].
+
+    ``phi(x) = exp(w·x / d^¼ - |x|² / (2 √d) - max) / √F``; the max (per row for queries, per head for
+    keys) only stabilises the exponent and cancels in the attention normalisation.
+    """
+    d = data.shape[-1]
+    normalizer = d ** -0.25
+    ratio = projection.shape[0] ** -0.5
+    dash = torch.matmul(data * normalizer, projection.T)
+    diag = (data * data).sum(dim=-1, keepdim=True) * (normalizer * normalizer / 2.0)
+    if is_query:
+        stab = dash.amax(dim=-1, keepdim=True)
+    else:
+        # One extra -inf row keeps the reduction defined for an empty scan (Mk = 0); it never wins.
+        stab = F.pad(dash.amax(dim=-1, keepdim=True), (0, 0, 0, 1), value=float("-inf")).amax(dim=-2, keepdim=True)
+    return ratio * (torch.exp(dash - diag - stab) + eps)
+
+
+def linear_attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+    """Non-causal linear attention on features: q [H, Mq, F], k [H, Mk, F], v [H, Mk, D] → [H, Mq, D]."""
+    k_sum = k.sum(dim=-2)  # [H, F]
+    denom = torch.einsum("hnf,hf->hn", q, k_sum)
+    context = torch.einsum("hnf,hnd->hfd", k, v)
+    return torch.einsum("hnf,hfd->hnd", q, context) / denom.unsqueeze(-1)
+
+
+class FavorCrossAttention(nn.Module):
+    """Generalized Kernelizable Attention (Performer FAVOR+) from a context onto queries."""
+
+    def __init__(self, dim: int, heads: int, dim_head: int, nb_features: int, redraw_interval: int,
+                 seed: int = 0) -> None:
+        super().__init__()
+        inner = heads * dim_head
+        self.heads, self.dim_head = heads, dim_head
+        self.to_q = nn.Linear(dim, inner, bias=False)
+        self.to_k = nn.Linear(dim, inner, bias=False)
+        self.to_v = nn.Linear(dim, inner, bias=False)
+        self.to_out = nn.Linear(inner, dim)
+        self.redraw_interval = redraw_interval
+        self._generator = torch.Generator().manual_seed(seed)
+        # A buffer: fixed in eval mode, saved in the state dict, exported as a constant.
+        self.register_buffer("projection", orthogonal_gaussian(nb_features, dim_head, self._generator))
+        self._calls = 0
+
+    def redraw(self) -> None:
+        """Draw fresh orthogonal random features (training only)."""
+        self.projection.copy_(orthogonal_gaussian(self.projection.shape[0], self.dim_head, self._generator))
+
+    def forward(self, x: Tensor, context: Tensor, pe_x: Tensor, pe_context: Tensor) -> Tensor:
+        """x: [Mq, dim] queries, context: [Mk, dim]; PE added to query and key inputs. → [Mq, dim]."""
+        if self.training and self.redraw_interval > 0:
+            self._calls += 1
+            if self._calls % self.redraw_interval == 0:
+                self.redraw()
+        h, d = self.heads, self.dim_head
+        q = self.to_q(x + pe_x).reshape(-1, h, d).transpose(0, 1)
+        k = self.to_k(context + pe_context).reshape(-1, h, d).transpose(0, 1)
+        v = self.to_v(context).reshape(-1, h, d).transpose(0, 1)
+        q = softmax_kernel(q, self.projection, is_query=True)
+        k = softmax_kernel(k, self.projection, is_query=False)
+        out = linear_attention(q, k, v)  # [H, Mq, D]
+        return self.to_out(out.transpose(0, 1).reshape(-1, h * d))
+
+
+class AttentionLayer(nn.Module):
+    """Pre-norm Performer layer: cross-attention then feed-forward, each residual."""
+
+    def __init__(self, config: ScanConfig, seed: int) -> None:
+        super().__init__()
+        c = config.channels
+        self.norm_q = nn.LayerNorm(c)
+        self.norm_ctx = nn.LayerNorm(c)
+        self.attn = FavorCrossAttention(c, config.attn_heads, config.attn_dim_head,
+                                        config.attn_nb_features, config.attn_redraw_interval, seed)
+        self.norm_ff = nn.LayerNorm(c)
+        self.ff = nn.Sequential(nn.Linear(c, c * config.attn_ff_mult), nn.GELU(),
+                                nn.Linear(c * config.attn_ff_mult, c))
+
+    def forward(self, x: Tensor, context: Tensor, pe: Tensor) -> Tensor:
+        x = x + self.attn(self.norm_q(x), self.norm_ctx(context), pe, pe)
+        return x + self.ff(self.norm_ff(x))
+
+
+class CrossScaleAttention(nn.Module):
+    """Cross-scale global attention of depth ``attn_depth``: queries of block b_n, context aligned from b_{n-1}.
+
+    Used twice with the same weights (paper: the b2→b3 and A1→b4 stages share weights).
+    """
+
+    def __init__(self, config: ScanConfig) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(AttentionLayer(config, seed=1000 + i) for i in range(config.attn_depth))
+
+    def forward(self, query: Tensor, context: Tensor, pe: Tensor) -> Tensor:
+        x = query
+        for layer in self.layers:
+            x = layer(x, context, pe)
+        return x
+
+
+# --------------------------------------------------------------------------------------------
+# The network
+# --------------------------------------------------------------------------------------------
+class ScanModel(nn.Module):
+    """SCAN: backbone of four dual blocks, cross-scale attention, BEV sparse centroid head, point heads.
+
+    ``forward(feeds)`` takes the contract's tensors by name (``scan.runtime.contract.input_names``)
+    and returns ``semantic_logits`` [N, num_classes], ``offsets`` [N, 2] (metres) and ``heatmap``
+    [MB] (sigmoid scores); in training mode also ``voxel_logits_b2..b4`` [Mk, num_classes] of the
+    multi-scale sparse supervision head, which is not built into the exported graph.
+    """
+
+    def __init__(self, config: ScanConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config.channels
+        self.block_scale_index = [config.scales.index(s) for s in config.block_scales]
+        ins = [config.point_in_features, c, c, c]
+        self.blocks = nn.ModuleList(DualBlock(i, c, config.ssc_per_block) for i in ins)
+        self.attention = CrossScaleAttention(config)
+        self.bev_ssc = nn.ModuleList(SSC(c, c, dims=2) for _ in range(config.bev_ssc_layers))
+        self.bev_out = nn.Linear(c, 1)
+        # CenterNet's prior: initial scores ≈ 0.1 keep the focal loss stable at the start.
+        nn.init.constant_(self.bev_out.bias, -2.19)
+        # Point heads on [P_b2, P_b3, P_b4, P_A]; the first layer split per input (see DualBlock).
+        self.fuse_points = nn.ModuleList(nn.Linear(c, c, bias=False) for _ in range(3))
+        self.fuse_attention = nn.Linear(c, c, bias=True)
+        self.fuse_norm = nn.BatchNorm1d(c)
+        self.semantic_head = nn.Sequential(mlp(c, c), nn.Linear(c, config.num_classes))
+        self.offset_head = nn.Sequential(mlp(c, c), nn.Linear(c, 2))
+        # Multi-scale sparse supervision on b2..b4 (training only).
+        self.mss_ssc = nn.ModuleList(
+            nn.ModuleList(SSC(c, c) for _ in range(config.mss_ssc_layers)) for _ in range(3))
+        self.mss_out = nn.ModuleList(nn.Linear(c, config.num_classes) for _ in range(3))
+
+    def _conv_maps(self, feeds: Feeds, prefix: str, n_offsets: int) -> tuple[list[Tensor], list[Tensor]]:
+        pairs = [feeds[f"{prefix}_pairs_{o}"] for o in range(n_offsets)]
+        buckets = [feeds[f"{prefix}_bucket_{j}"] for j in range(1, n_offsets + 1)]
+        return pairs, buckets
+
+    def forward(self, feeds: Feeds) -> dict[str, Tensor]:
+        cfg = self.config
+        n3 = len(NEIGHBOURS_3D)
+        x = feeds["point_features"]
+        point_feats: list[Tensor] = []
+        voxel_feats: list[Tensor] = []
+        for block, k in zip(self.blocks, self.block_scale_index):
+            pairs, buckets = self._conv_maps(feeds, f"conv_{k}", n3)
+            x, v = block(x, PoolFn(feeds, cfg, k), pairs, buckets, feeds[f"p2v_{k}"])
+            point_feats.append(x)
+            voxel_feats.append(v)
+
+        # Cross-scale attention. Sparse alignment of b2 to 4s is a max pool whose destinations the
+        # pre-processing already put in b3's voxel order, so the paper's Rearrange is built in.
+        last = len(cfg.scales) - 1
+        k2 = self.block_scale_index[1]
+        aligned = voxel_feats[1]
+        for k in range(k2 + 1, last + 1):
+            nb = pool_bucket_count(chain_pool_children(cfg, k))
+            aligned = segment_max(aligned, [feeds[f"pool_{k}_{b}"] for b in range(nb)], feeds[f"pool_{k}_order"])
+        pe = position_encoding(feeds["attn_coords"], cfg.channels)
+        a1 = self.attention(voxel_feats[2], aligned, pe)
+        attn = self.attention(voxel_feats[3], a1, pe)
+
+        # BEV sparse centroid distribution: flatten z (max over each column), SSC on the BEV grid.
+        nb = pool_bucket_count(bev_pool_children(cfg))
+        bev = segment_max(attn, [feeds[f"pool_bev_{b}"] for b in range(nb)], feeds["pool_bev_order"])
+        pairs, buckets = self._conv_maps(feeds, "conv_bev", len(NEIGHBOURS_2D))
+        for layer in self.bev_ssc:
+            bev = layer(bev, pairs, buckets)
+        heatmap = torch.sigmoid(self.bev_out(bev)).reshape(-1)
+
+        # Point heads on the concatenated point features of b2, b3, b4 and the attention.
+        fused = take_rows(self.fuse_attention(attn), feeds[f"p2v_{last}"])
+        for lin, p in zip(self.fuse_points, point_feats[1:]):
+            fused = fused + lin(p)
+        fused = F.relu(self.fuse_norm(fused))
+        out = {
+            "semantic_logits": self.semantic_head(fused),
+            "offsets": self.offset_head(fused),
+            "heatmap": heatmap,
+        }
+        if self.training:
+            for i, (layers, head) in enumerate(zip(self.mss_ssc, self.mss_out)):
+                k = self.block_scale_index[i + 1]
+                pairs, buckets = self._conv_maps(feeds, f"conv_{k}", n3)
+                v = voxel_feats[i + 1]
+                for layer in layers:
+                    v = layer(v, pairs, buckets)
+                out[f"voxel_logits_b{i + 2}"] = head(v)
+        return out
+
+
+def feeds_to_torch(feeds: dict, device: torch.device | str = "cpu") -> Feeds:
+    """Contract arrays (numpy) → torch tensors on ``device`` (no copy on CPU where possible)."""
+    return {k: torch.from_numpy(v).to(device) for k, v in feeds.items()}
+
+
+def parameter_count(model: nn.Module, *, inference_only: bool = False) -> int:
+    """Number of parameters; ``inference_only`` leaves out the training-only MSS head."""
+    return sum(p.numel() for n, p in model.named_parameters()
+               if not (inference_only and n.startswith("mss_")))
