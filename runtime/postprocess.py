@@ -267,7 +267,8 @@ def _candidate_grid(qx: np.ndarray, qy: np.ndarray,
     reach = max(abs(lo_x), abs(lo_y), abs(lo_x + ext_x), abs(lo_y + ext_y))
     if reach + float(np.abs(c).max()) > _GRID_MAX_COORD:
         return None  # float32 squares could overflow, which the error margins do not cover
-    side = min(_GRID_MAX_SIDE, math.sqrt(_GRID_CELLS_PER_CENTROID * k), math.sqrt(_GRID_MAX_PAIRS / k))
+    side = min(_GRID_MAX_SIDE, math.sqrt(_GRID_CELLS_PER_CENTROID * k),
+               math.sqrt(_GRID_MAX_PAIRS / k))
     side = max(1, int(side))
     size = max(ext_x, ext_y) / side
     if not size > 0.0:
@@ -442,15 +443,17 @@ def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndar
                     instance: np.ndarray) -> np.ndarray:
     """The SemanticKITTI ``.label`` words of a whole scan.
 
-    num_points: points in the scan. in_range: int64[N], indices (distinct, in 0..num_points-1) of the
-    in-range points in the scan, in the order of ``semantic_raw`` and ``instance``.
+    num_points: points in the scan. in_range: int64[N], indices (distinct, in 0..num_points-1)
+    of the in-range points in the scan, in the order of ``semantic_raw`` and ``instance``.
     semantic_raw: integer[N], RAW SemanticKITTI ids in 0..65535: map the learning ids of
     ``PanopticOutput.semantic`` first with ``scan.runtime.labels.map_learning_to_raw``.
     instance: integer[N] in 0..32767 (``PanopticOutput.instance``).
 
-    Returns uint32[num_points]: ``instance << 16 | semantic_raw`` at the in-range points, 0 elsewhere.
+    Returns uint32[num_points]: ``instance << 16 | semantic_raw`` at the in-range points, 0
+    elsewhere (points outside the range).
     """
-    if isinstance(num_points, bool) or not isinstance(num_points, numbers.Integral) or num_points < 0:
+    if (isinstance(num_points, bool) or not isinstance(num_points, numbers.Integral)
+            or num_points < 0):
         raise ValueError(f"num_points must be a non-negative integer, got {num_points!r}")
     num_points = int(num_points)
     arrays = {}

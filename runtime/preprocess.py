@@ -16,6 +16,7 @@ scans of a training batch never see each other's voxels.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,30 +103,53 @@ def unique_voxels(coords: np.ndarray, grid: tuple[int, int, int]) -> tuple[np.nd
     return coords[first], inverse.reshape(-1).astype(np.int64)
 
 
+#: Largest padded grid (cells) looked up densely; larger batches fall back to sorted search.
+DENSE_LOOKUP_MAX_CELLS = 64 * 1024 * 1024
+_scratch = threading.local()
+
+
+def _lookup_buffer(cells: int) -> np.ndarray:
+    """A per-thread int32 scratch grid of ``cells`` entries, all -1 (callers restore that after use).
+
+    Reused across scans: allocating and faulting in ~40 MB per scan costs more than the lookups.
+    """
+    buf = getattr(_scratch, "grid", None)
+    if buf is None or buf.shape[0] < cells:
+        buf = np.full(cells, -1, np.int32)
+        _scratch.grid = buf
+    return buf
+
+
 def neighbour_table(coords: np.ndarray, grid: tuple[int, int, int],
                     offsets: list[tuple[int, ...]]) -> np.ndarray:
     """Row of each voxel's neighbour at every offset, or -1: int64[M, len(offsets)].
 
-    coords: int64[M, 4] (batch, x, y, z) sorted by key. Offsets are (dx, dy, dz) (or (dx, dy) for a
-    BEV grid whose z is 0 and GZ = 1).
+    coords: int64[M, 4] (batch, x, y, z), unique. Offsets are (dx, dy, dz) (or (dx, dy) for a BEV
+    grid whose z is 0 and GZ = 1). Keys on a grid padded by one cell on every side make each
+    offset a constant key difference with no bounds test (padding cells are never occupied, and the
+    x padding also separates the scans of a batch).
     """
-    keys = voxel_keys(coords, grid)
     m = coords.shape[0]
-    table = np.full((m, len(offsets)), -1, np.int64)
     if m == 0:
-        return table
-    g = np.asarray(grid, np.int64)
-    for j, off in enumerate(offsets):
-        d = np.zeros(3, np.int64)
-        d[: len(off)] = off
-        nb = coords[:, 1:] + d
-        inside = ((nb >= 0) & (nb < g)).all(axis=1)
-        nk = ((coords[:, 0] * g[0] + nb[:, 0]) * g[1] + nb[:, 1]) * g[2] + nb[:, 2]
-        pos = np.searchsorted(keys, nk)
-        pos_c = np.minimum(pos, m - 1)
-        hit = inside & (keys[pos_c] == nk)
-        table[hit, j] = pos_c[hit]
-    return table
+        return np.full((0, len(offsets)), -1, np.int64)
+    gx, gy, gz = (g + 2 for g in grid)
+    pk = ((coords[:, 0] * gx + coords[:, 1] + 1) * gy + coords[:, 2] + 1) * gz + coords[:, 3] + 1
+    d = np.zeros((len(offsets), 3), np.int64)
+    d[:, : len(offsets[0])] = offsets
+    delta = (d[:, 0] * gy + d[:, 1]) * gz + d[:, 2]
+    nk = pk[:, None] + delta[None, :]
+    cells = int(coords[:, 0].max() + 1) * gx * gy * gz
+    if cells <= DENSE_LOOKUP_MAX_CELLS:
+        lut = _lookup_buffer(cells)
+        lut[pk] = np.arange(m, dtype=np.int32)
+        try:
+            return lut[nk].astype(np.int64)
+        finally:
+            lut[pk] = -1
+    order = np.argsort(pk, kind="stable")
+    sk = pk[order]
+    pos = np.minimum(np.searchsorted(sk, nk), m - 1)
+    return np.where(sk[pos] == nk, order[pos], -1).astype(np.int64)
 
 
 def count_order(table: np.ndarray) -> np.ndarray:
@@ -142,16 +166,18 @@ def conv_tables(table: np.ndarray, prefix: str) -> dict[str, np.ndarray]:
     concatenation over o of the pair products).
     """
     m, k = table.shape
-    valid = table >= 0
+    by_offset = np.ascontiguousarray(table.T)  # column scans below run on contiguous rows
+    valid_t = by_offset >= 0
     out: dict[str, np.ndarray] = {}
-    prod_row = np.full((m, k), -1, np.int64)
+    prod_row_t = np.full((k, m), -1, np.int64)
     start = 0
     for o in range(k):
-        rows = np.flatnonzero(valid[:, o])
-        out[f"{prefix}_pairs_{o}"] = table[rows, o].astype(np.int64)
-        prod_row[rows, o] = start + np.arange(rows.shape[0], dtype=np.int64)
+        rows = np.flatnonzero(valid_t[o])
+        out[f"{prefix}_pairs_{o}"] = by_offset[o, rows]
+        prod_row_t[o, rows] = np.arange(start, start + rows.shape[0], dtype=np.int64)
         start += rows.shape[0]
-    counts = valid.sum(axis=1)
+    prod_row = prod_row_t.T
+    counts = valid_t.sum(axis=0)
     bounds = np.searchsorted(counts, np.arange(k + 2))  # rows are sorted by count
     for j in range(1, k + 1):
         lo, hi = bounds[j], bounds[j + 1]
@@ -223,14 +249,18 @@ def hash_query(target_keys: np.ndarray, source_keys: np.ndarray) -> np.ndarray:
     return e.astype(np.int64)
 
 
-def _reorder(coords: np.ndarray, inverse: np.ndarray, table: np.ndarray,
-             order: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply a new voxel order: (coords, inverse map of the sources, neighbour table) in new order."""
+def _reorder(coords: np.ndarray, inverse: np.ndarray, grid: tuple[int, int, int],
+             offsets: list[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Put voxels in neighbour-count order: (coords, inverse map of the sources, neighbour table).
+
+    The table is looked up again on the reordered voxels: that is cheaper than remapping an [M, K]
+    table through the permutation.
+    """
+    order = count_order(neighbour_table(coords, grid, offsets))
     rank = np.empty_like(order)
     rank[order] = np.arange(order.shape[0], dtype=np.int64)
-    t = table[order]
-    t = np.where(t >= 0, rank[np.maximum(t, 0)], -1)
-    return coords[order], rank[inverse], t
+    coords = coords[order]
+    return coords, rank[inverse], neighbour_table(coords, grid, offsets)
 
 
 def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None) -> Prepared:
@@ -268,9 +298,7 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
             coords, inverse = unique_voxels(fine, grid)
         else:
             coords, inverse = sparse_align(prev_coords, sc // scales[k - 1], grid)
-        table = neighbour_table(coords, grid, NEIGHBOURS_3D)
-        order = count_order(table)
-        coords, inverse, table = _reorder(coords, inverse, table, order)
+        coords, inverse, table = _reorder(coords, inverse, grid, NEIGHBOURS_3D)
         feeds.update(conv_tables(table, f"conv_{k}"))
         if k == 0:
             feeds.update(pool_tables(inverse, coords.shape[0], pool_bucket_count(config.max_points_per_voxel),
@@ -292,9 +320,7 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
     flat[:, 3] = 0
     bev_grid = (gl[0], gl[1], 1)
     bev, bev_inverse = unique_voxels(flat, bev_grid)
-    btable = neighbour_table(bev, bev_grid, NEIGHBOURS_2D)
-    border = count_order(btable)
-    bev, bev_inverse, btable = _reorder(bev, bev_inverse, btable, border)
+    bev, bev_inverse, btable = _reorder(bev, bev_inverse, bev_grid, NEIGHBOURS_2D)
     feeds.update(conv_tables(btable, "conv_bev"))
     feeds.update(pool_tables(bev_inverse, bev.shape[0], pool_bucket_count(bev_pool_children(config)), "pool_bev"))
     feeds["attn_coords"] = last[:, 1:].astype(np.float32)

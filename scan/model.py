@@ -169,7 +169,8 @@ def position_encoding(coords: Tensor, channels: int) -> Tensor:
         i = torch.arange(0, n, 2, dtype=torch.float32, device=coords.device)
         freq = torch.pow(10000.0, -i / d_model)  # 1 / 10000^(2i/d)
         ang = coords[:, axis : axis + 1] * freq  # [M, n/2]
-        pe = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(1)  # flatten, not reshape(M, -1): M may be 0
+        # flatten, not reshape(M, -1): the latter is ambiguous when M = 0 (an empty scan).
+        pe = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(1)
         parts.append(pe[:, :n])
     return torch.cat(parts, dim=1)
 
@@ -183,7 +184,10 @@ def orthogonal_gaussian(nb_rows: int, nb_columns: int, generator: torch.Generato
     blocks = []
     for _ in range(math.ceil(nb_rows / nb_columns)):
         g = torch.randn(nb_columns, nb_columns, generator=generator)
-        q, _ = torch.linalg.qr(g)
+        q, r = torch.linalg.qr(g)
+        # QR leaves each column's sign tied to the data (LAPACK: diag(R) sign); without this fix the
+        # rows are not isotropic and FAVOR+ is biased (its error stops shrinking with more features).
+        q = q * torch.where(torch.diagonal(r) < 0, -1.0, 1.0)
         blocks.append(q.T)
     m = torch.cat(blocks, dim=0)[:nb_rows]
     norms = torch.randn(nb_rows, nb_columns, generator=generator).norm(dim=1)
@@ -205,7 +209,8 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
         stab = dash.amax(dim=-1, keepdim=True)
     else:
         # One extra -inf row keeps the reduction defined for an empty scan (Mk = 0); it never wins.
-        stab = F.pad(dash.amax(dim=-1, keepdim=True), (0, 0, 0, 1), value=float("-inf")).amax(dim=-2, keepdim=True)
+        row_max = F.pad(dash.amax(dim=-1, keepdim=True), (0, 0, 0, 1), value=float("-inf"))
+        stab = row_max.amax(dim=-2, keepdim=True)
     return ratio * (torch.exp(dash - diag - stab) + eps)
 
 

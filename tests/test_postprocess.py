@@ -208,7 +208,7 @@ def _f32(*a):
     return [np.ascontiguousarray(x, dtype=np.float32) for x in a]
 
 
-LAYOUTS = ["uniform", "clustered", "lattice", "one-spot", "ring", "line", "far-away"]
+LAYOUTS = ["uniform", "clustered", "lattice", "one-spot", "ring", "line", "bisector", "far-away"]
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -234,6 +234,12 @@ def test_nearest_centroid_equals_full_matrix(layout):
     elif layout == "line":  # a degenerate bounding box (zero height)
         c = rng.uniform(-20, 20, (k, 2))
         q = np.stack([rng.uniform(-30, 30, p), np.full(p, 3.0)], axis=1)
+    elif layout == "bisector":  # a tiny cloud across the bisector of two distant centroids: its
+        # cells are far smaller than their distances, so the candidate bounds are nearly equal
+        t = rng.uniform(0, 2 * np.pi, k - 2)
+        far = rng.uniform(300, 400, (k - 2, 1)) * np.stack([np.cos(t), np.sin(t)], axis=1)
+        c = np.concatenate([[[-100.0, 0.0], [100.0, 0.0]], far])
+        q = rng.uniform(-0.05, 0.05, (p, 2))
     else:  # far-away: beyond the grid's coordinate limit, the brute force takes over
         c = rng.uniform(-48, 48, (k, 2))
         q = rng.uniform(-1, 1, (p, 2)) * 1e17

@@ -1,0 +1,549 @@
+"""Tests of the numpy pre-processing (scan.runtime.preprocess) against brute-force Python oracles.
+
+Every oracle here is written with Python loops, ``math.floor`` and dictionaries keyed by coordinate
+tuples; none of them calls the hashing, sorting or table-building code under test. The max pools are
+run through ``scan.model.segment_max`` (the model's consumer of the pool tables) so that what is
+checked is the value the network sees.
+
+Synthetic points sit at least a tenth of an s-voxel away from every voxel face, so ``math.floor`` in
+float64 and the float32 pre-processing can never disagree about which voxel a point falls in.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scan.model import segment_max
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import (
+    NEIGHBOURS_2D,
+    NEIGHBOURS_3D,
+    bev_pool_children,
+    chain_pool_children,
+    check_feeds,
+    input_specs,
+    pool_bucket_count,
+)
+from scan.runtime.preprocess import hash_query, preprocess, sparse_align, voxel_keys
+
+SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti-sample"
+
+#: A 4.8 x 4.8 x 2.4 m box: grids 24^3 at s, 12^3 at 2s, 6^3 at 4s, BEV 6 x 6.
+BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
+
+Coord = tuple[int, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic scans and brute-force helpers
+# ---------------------------------------------------------------------------------------------
+def points_in_cells(cells: np.ndarray, config: ScanConfig, rng: np.random.Generator) -> np.ndarray:
+    """One point per s-cell of ``cells`` int[n, 3], at least 0.1 voxel from the cell's faces: float32[n, 4]."""
+    lo = np.asarray(config.range_min)
+    vs = np.asarray(config.voxel_size)
+    u = rng.uniform(0.1, 0.9, size=(len(cells), 3))
+    xyz = lo + (np.asarray(cells, np.float64) + u) * vs
+    return np.concatenate([xyz, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
+
+
+def random_box_scan(rng: np.random.Generator, n: int, extent: tuple[int, int, int] = (12, 12, 12),
+                    config: ScanConfig = BOX) -> np.ndarray:
+    """``n`` points in random s-cells of the box [0, extent) (s-cell units): float32[n, 4]."""
+    cells = rng.integers(0, extent, size=(n, 3))
+    return points_in_cells(cells, config, rng)
+
+
+def scale_cell(p: np.ndarray, config: ScanConfig, scale: int) -> tuple[int, int, int]:
+    """The voxel (x, y, z) at ``scale`` times s that contains the point ``p`` (metres), by ``math.floor``."""
+    return tuple(math.floor((float(p[a]) - config.range_min[a]) / (config.voxel_size[a] * scale))
+                 for a in range(3))  # type: ignore[return-value]
+
+
+def rows_by_coord(coords: np.ndarray) -> dict[Coord, int]:
+    """{coordinate tuple: row} of an int array [M, D], checking the rows are unique."""
+    d = {tuple(int(v) for v in row): i for i, row in enumerate(coords)}
+    assert len(d) == len(coords), "duplicate voxel rows"
+    return d
+
+
+def pool(feats: np.ndarray, feeds: dict[str, np.ndarray], prefix: str) -> np.ndarray:
+    """``segment_max`` of float64 rows over the ``{prefix}_*`` pool tables of ``feeds``."""
+    nb = sum(1 for name in feeds if name.startswith(prefix + "_") and name[len(prefix) + 1:].isdigit())
+    tables = [torch.from_numpy(feeds[f"{prefix}_{b}"]) for b in range(nb)]
+    return segment_max(torch.from_numpy(feats), tables, torch.from_numpy(feeds[f"{prefix}_order"])).numpy()
+
+
+def decode_kernel_map(feeds: dict[str, np.ndarray], prefix: str, n_offsets: int,
+                      m: int) -> set[tuple[int, int, int]]:
+    """The (output row, offset index, input row) triples that the ``conv_*`` tables encode.
+
+    Product rows are the pairs of offset 0, then offset 1, …; bucket j lists, for each voxel with j
+    neighbours (rows after the neighbourless ones, in order), its product rows.
+    """
+    owner: list[tuple[int, int]] = []
+    for o in range(n_offsets):
+        owner += [(o, int(i)) for i in feeds[f"{prefix}_pairs_{o}"]]
+    triples = set()
+    row = m - sum(feeds[f"{prefix}_bucket_{j}"].shape[0] for j in range(1, n_offsets + 1))
+    seen = 0
+    for j in range(1, n_offsets + 1):
+        for entry in feeds[f"{prefix}_bucket_{j}"]:
+            for p in entry:
+                o, src = owner[int(p)]
+                triples.add((row, o, src))
+                seen += 1
+            row += 1
+    assert seen == len(owner), "every product belongs to exactly one output voxel"
+    return triples
+
+
+def brute_kernel_map(coords: np.ndarray, offsets: list[tuple[int, ...]]) -> set[tuple[int, int, int]]:
+    """(output row, offset index, input row) for every pair of occupied voxels one offset apart."""
+    rows = rows_by_coord(coords)
+    triples = set()
+    for c, r in rows.items():
+        for o, off in enumerate(offsets):
+            nb = (c[0],) + tuple(c[1 + a] + off[a] for a in range(len(off))) + c[1 + len(off):]
+            if nb in rows:
+                triples.add((r, o, rows[nb]))
+    return triples
+
+
+def neighbour_counts(feeds: dict[str, np.ndarray], prefix: str, n_offsets: int, m: int) -> np.ndarray:
+    """Neighbour count of each voxel row, read off the bucket sizes (rows come sorted by count)."""
+    sizes = [feeds[f"{prefix}_bucket_{j}"].shape[0] for j in range(1, n_offsets + 1)]
+    return np.repeat(np.arange(n_offsets + 1), [m - sum(sizes)] + sizes)
+
+
+# ---------------------------------------------------------------------------------------------
+# hash_query, sparse_align
+# ---------------------------------------------------------------------------------------------
+def test_hash_query_matches_dict() -> None:
+    rng = np.random.default_rng(0)
+    source = rng.choice(10**9, size=500, replace=False).astype(np.int64)
+    target = rng.permutation(source)[:300]
+    e = hash_query(target, source)
+    where = {int(k): i for i, k in enumerate(source)}
+    assert e.dtype == np.int64
+    assert e.tolist() == [where[int(k)] for k in target]
+    assert hash_query(np.zeros(0, np.int64), source).shape == (0,)
+    assert hash_query(np.zeros(0, np.int64), np.zeros(0, np.int64)).shape == (0,)
+
+
+def test_hash_query_missing_key_raises() -> None:
+    source = np.array([5, 1, 9], np.int64)
+    with pytest.raises(ValueError, match="missing"):
+        hash_query(np.array([1, 7], np.int64), source)
+    with pytest.raises(ValueError, match="missing"):
+        hash_query(np.array([10], np.int64), source)  # beyond the largest key
+    with pytest.raises(ValueError, match="empty"):
+        hash_query(np.array([1], np.int64), np.zeros(0, np.int64))
+
+
+def test_sparse_align_matches_dict() -> None:
+    rng = np.random.default_rng(1)
+    raw = {(int(rng.integers(0, 2)),) + tuple(int(v) for v in rng.integers(0, 12, 3)) for _ in range(400)}
+    coords = np.array(sorted(raw), np.int64)[rng.permutation(len(raw))]
+    grid = (6, 6, 6)
+    coarse, parent = sparse_align(coords, 2, grid)
+    expected = {(c[0], c[1] // 2, c[2] // 2, c[3] // 2) for c in raw}
+    assert coarse.dtype == np.int64 and parent.dtype == np.int64
+    assert set(rows_by_coord(coarse)) == expected
+    keys = [((c[0] * 6 + c[1]) * 6 + c[2]) * 6 + c[3] for c in coarse.tolist()]
+    assert keys == sorted(keys)
+    for i, c in enumerate(coords.tolist()):
+        assert tuple(coarse[parent[i]].tolist()) == (c[0], c[1] // 2, c[2] // 2, c[3] // 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Voxelisation and max pooling vs dictionaries
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def box_scan() -> tuple[np.ndarray, object]:
+    rng = np.random.default_rng(2)
+    block = np.array(list(itertools.product(range(14, 17), repeat=3)))  # a full 3x3x3 block of s-voxels
+    pts = np.concatenate([random_box_scan(rng, 1500), random_box_scan(rng, 200, (24, 24, 24)),
+                          points_in_cells(block, BOX, rng)])
+    return pts, preprocess(pts, BOX)
+
+
+def test_voxels_per_scale_match_points(box_scan) -> None:
+    pts, prep = box_scan
+    assert prep.in_range.tolist() == list(range(len(pts)))
+    for k, sc in enumerate(BOX.scales):
+        expected = {(0,) + scale_cell(p, BOX, sc) for p in pts}
+        coords = prep.voxel_coords[k]
+        assert set(rows_by_coord(coords)) == expected
+        got = coords[prep.feeds[f"p2v_{k}"]]
+        assert [tuple(r) for r in got.tolist()] == [(0,) + scale_cell(p, BOX, sc) for p in pts]
+    assert np.array_equal(prep.feeds["attn_coords"], prep.voxel_coords[-1][:, 1:].astype(np.float32))
+
+
+def test_point_features_match_formula(box_scan) -> None:
+    pts, prep = box_scan
+    f = prep.feeds["point_features"]
+    assert f.shape == (len(pts), BOX.point_in_features) and f.dtype == np.float32
+    for i in range(0, len(pts), 97):
+        p = pts[i].astype(np.float64)
+        for a in range(3):
+            lo, hi, vs = BOX.range_min[a], BOX.range_max[a], BOX.voxel_size[a]
+            assert f[i, a] == pytest.approx((p[a] - (lo + hi) / 2) / ((hi - lo) / 2), abs=1e-6)
+            rel = (p[a] - lo) / vs
+            assert f[i, 4 + a] == pytest.approx(rel - math.floor(rel) - 0.5, abs=1e-4)
+        assert f[i, 3] == pytest.approx(p[3], abs=1e-7)
+
+
+def test_points_to_voxel_max_pool_matches_dict(box_scan) -> None:
+    pts, prep = box_scan
+    feats = np.random.default_rng(3).normal(size=(len(pts), 5))
+    best: dict[Coord, np.ndarray] = {}
+    for p, f in zip(pts, feats):
+        key = (0,) + scale_cell(p, BOX, 1)
+        best[key] = np.maximum(best[key], f) if key in best else f
+    got = pool(feats, prep.feeds, "pool_pts")
+    rows = rows_by_coord(prep.voxel_coords[0])
+    assert got.shape == (len(rows), 5) and set(rows) == set(best)
+    for key, want in best.items():
+        assert np.array_equal(got[rows[key]], want)
+
+
+def test_alignment_2s_to_4s_matches_dict(box_scan) -> None:
+    """SA: the 4s voxel's feature is the max over its 2s children; rows matched with hash_query."""
+    pts, prep = box_scan
+    assert BOX.scales == (1, 2, 4)
+    children: dict[Coord, set[Coord]] = defaultdict(set)
+    for p in pts:
+        children[(0,) + scale_cell(p, BOX, 4)].add((0,) + scale_cell(p, BOX, 2))
+    c2 = prep.voxel_coords[1]
+    feats2 = np.random.default_rng(4).normal(size=(len(c2), 6))
+    feat_of = {tuple(c): f for c, f in zip(c2.tolist(), feats2)}
+    order4 = sorted(children)  # the oracle's own row order
+    want = np.stack([np.max([feat_of[ch] for ch in children[v]], axis=0) for v in order4])
+
+    got = pool(feats2, prep.feeds, "pool_2")
+    grid4 = BOX.grid_shape(4)
+    e = hash_query(voxel_keys(np.array(order4, np.int64), grid4), voxel_keys(prep.voxel_coords[2], grid4))
+    assert got.shape[0] == len(order4)
+    assert np.array_equal(got[e], want)
+
+
+def test_bev_flattening_matches_dict(box_scan) -> None:
+    pts, prep = box_scan
+    c4 = prep.voxel_coords[2]
+    feats = np.random.default_rng(5).normal(size=(len(c4), 3))
+    best: dict[Coord, np.ndarray] = {}
+    for (b, x, y, _z), f in zip(c4.tolist(), feats):
+        best[(b, x, y)] = np.maximum(best[(b, x, y)], f) if (b, x, y) in best else f
+    assert set(rows_by_coord(prep.bev_coords)) == set(best)
+    assert set(best) == {(0,) + scale_cell(p, BOX, 4)[:2] for p in pts}
+    got = pool(feats, prep.feeds, "pool_bev")
+    for row, key in enumerate(prep.bev_coords.tolist()):
+        assert np.array_equal(got[row], best[tuple(key)])
+
+
+def pool_destinations(prep) -> dict[str, tuple[list[int], int]]:
+    """For every pool prefix: (destination row of each source row, number of destinations), by dict."""
+    out = {"pool_pts": (prep.feeds["p2v_0"].tolist(), len(prep.voxel_coords[0]))}
+    for k in range(1, len(BOX.scales)):
+        f = BOX.scales[k] // BOX.scales[k - 1]
+        rows = rows_by_coord(prep.voxel_coords[k])
+        out[f"pool_{k}"] = ([rows[(b, x // f, y // f, z // f)] for b, x, y, z in prep.voxel_coords[k - 1].tolist()],
+                            len(rows))
+    rows = rows_by_coord(prep.bev_coords)
+    out["pool_bev"] = ([rows[(b, x, y)] for b, x, y, _ in prep.voxel_coords[-1].tolist()], len(rows))
+    return out
+
+
+def test_pool_tables_rows_hold_exactly_one_destination(box_scan) -> None:
+    """Each table row lists all sources of one destination, padded only by repeating them."""
+    _, prep = box_scan
+    buckets = {"pool_pts": pool_bucket_count(BOX.max_points_per_voxel),
+               "pool_bev": pool_bucket_count(bev_pool_children(BOX))}
+    for k in range(1, len(BOX.scales)):
+        buckets[f"pool_{k}"] = pool_bucket_count(chain_pool_children(BOX, k))
+    padded_rows = 0
+    for prefix, (dest, n_dest) in pool_destinations(prep).items():
+        sources: dict[int, set[int]] = defaultdict(set)
+        for s, d in enumerate(dest):
+            sources[d].add(s)
+        order = prep.feeds[f"{prefix}_order"].tolist()
+        assert sorted(order) == list(range(n_dest))
+        dest_at = {pos: d for d, pos in enumerate(order)}
+        pos = 0
+        for b in range(buckets[prefix]):
+            table = prep.feeds[f"{prefix}_{b}"]
+            assert table.shape[1] == 2 ** b
+            for entry in table.tolist():
+                d = dest_at[pos]
+                assert {dest[s] for s in entry} == {d}, f"{prefix}_{b}: a row mixes destinations"
+                assert set(entry) == sources[d], f"{prefix}_{b}: a row misses sources"
+                assert 2 ** (b - 1) < len(sources[d]) <= 2 ** b or (b == 0 and len(sources[d]) == 1)
+                padded_rows += len(set(entry)) < len(entry)
+                pos += 1
+        assert pos == n_dest
+    assert padded_rows > 0  # the scan does exercise padding
+
+
+def test_max_points_per_voxel_caps_to_first_points() -> None:
+    """With more points than the cap in one s-voxel, its feature is the max over exactly ``cap`` of them.
+
+    Which ones is documented behaviour of ``pool_tables``: the first ``cap`` points of the voxel in
+    input order (the later ones are left out of the max), so only such over-full voxels make the
+    result depend on the order of the points.
+    """
+    cap = 4
+    config = BOX.replace(max_points_per_voxel=cap)
+    rng = np.random.default_rng(6)
+    full = points_in_cells(np.tile([[3, 3, 3]], (10, 1)), config, rng)
+    others = points_in_cells(np.array([[0, 0, 0], [0, 0, 0], [7, 1, 2], [7, 1, 2], [7, 1, 2]]), config, rng)
+    pts = np.concatenate([others[:2], full[:5], others[2:], full[5:]])
+    prep = preprocess(pts, config)
+    check_feeds(prep.feeds, config)
+    assert [prep.feeds[f"pool_pts_{b}"].shape[1] for b in range(3)] == [1, 2, 4]
+    assert "pool_pts_3" not in prep.feeds
+
+    members = [i for i, p in enumerate(pts) if scale_cell(p, config, 1) == (3, 3, 3)]
+    assert len(members) == 10
+    feats = np.zeros((len(pts), 1))
+    feats[members, 0] = np.arange(10.0)  # the largest values sit on the points beyond the cap
+    got = pool(feats, prep.feeds, "pool_pts")
+    row = rows_by_coord(prep.voxel_coords[0])[(0, 3, 3, 3)]
+    entry = prep.feeds["pool_pts_2"][prep.feeds["pool_pts_order"][row] - sum(
+        prep.feeds[f"pool_pts_{b}"].shape[0] for b in range(2))]
+    assert sorted(entry.tolist()) == members[:cap]  # exactly 4 distinct points of that voxel
+    assert got[row, 0] == max(feats[members[:cap], 0]) == 3.0
+    # The voxels under the cap are unaffected.
+    assert got[rows_by_coord(prep.voxel_coords[0])[(0, 7, 1, 2)], 0] == 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernel maps
+# ---------------------------------------------------------------------------------------------
+def test_kernel_maps_match_brute_force(box_scan) -> None:
+    _, prep = box_scan
+    for k in range(len(BOX.scales)):
+        coords = prep.voxel_coords[k]
+        want = brute_kernel_map(coords, NEIGHBOURS_3D)
+        assert decode_kernel_map(prep.feeds, f"conv_{k}", 26, len(coords)) == want
+        # Rows come sorted by neighbour count, and each bucket holds the voxels of its count.
+        per_row = Counter(r for r, _, _ in want)
+        want_counts = [per_row[r] for r in range(len(coords))]
+        assert want_counts == sorted(want_counts)
+        assert neighbour_counts(prep.feeds, f"conv_{k}", 26, len(coords)).tolist() == want_counts
+        if k == 0:
+            assert want_counts[0] == 0 and want_counts[-1] == 26  # both ends are exercised
+    bev = prep.bev_coords
+    bev4 = np.concatenate([bev, np.zeros((len(bev), 1), np.int64)], axis=1)
+    want = brute_kernel_map(bev4, NEIGHBOURS_2D)
+    assert decode_kernel_map(prep.feeds, "conv_bev", 8, len(bev)) == want
+
+
+def test_feeds_follow_the_contract(box_scan) -> None:
+    _, prep = box_scan
+    check_feeds(prep.feeds, BOX)
+    assert list(prep.feeds) == [s.name for s in input_specs(BOX)]
+    m = [len(c) for c in prep.voxel_coords]
+    n = len(prep.in_range)
+    # Every index table is a plain Gather index: non-negative (no -1 sentinel) and below its source size.
+    bound = {"pool_pts": n, "p2v": None, "pool_bev": m[-1], "conv_bev_pairs": len(prep.bev_coords)}
+    for k in range(len(BOX.scales)):
+        bound[f"pool_{k}"] = m[k - 1] if k else None
+        bound[f"conv_{k}_pairs"] = m[k]
+        bound[f"conv_{k}_bucket"] = sum(prep.feeds[f"conv_{k}_pairs_{o}"].size for o in range(26))
+    bound["conv_bev_bucket"] = sum(prep.feeds[f"conv_bev_pairs_{o}"].size for o in range(8))
+    for name, a in prep.feeds.items():
+        assert a.flags["C_CONTIGUOUS"], name
+        if a.dtype != np.int64 or a.size == 0:
+            continue
+        assert a.min() >= 0, name
+        if name.startswith("p2v_"):
+            assert a.max() < m[int(name[4:])], name
+        elif name.endswith("_order"):
+            assert sorted(a.tolist()) == list(range(len(a))), name
+        else:
+            prefix = name.rsplit("_", 1)[0]
+            assert a.max() < bound[prefix], name
+
+
+# ---------------------------------------------------------------------------------------------
+# Order invariance, batches
+# ---------------------------------------------------------------------------------------------
+def test_preprocess_is_invariant_to_point_order() -> None:
+    rng = np.random.default_rng(7)
+    pts = random_box_scan(rng, 800, (24, 24, 24))
+    outside = np.array([[-1.0, 1, 1, 0.5], [1, 1, 2.4, 0.5], [np.nan, 1, 1, 0.5]], np.float32)
+    pts = np.concatenate([pts[:300], outside, pts[300:]])
+    perm = rng.permutation(len(pts))
+    a, b = preprocess(pts, BOX), preprocess(pts[perm], BOX)
+
+    # The voxel order is a function of the voxel set alone, so the voxel tables agree exactly.
+    for k in range(len(BOX.scales)):
+        assert np.array_equal(a.voxel_coords[k], b.voxel_coords[k])
+        for name in a.feeds:
+            if name.startswith(f"conv_{k}_"):
+                assert np.array_equal(a.feeds[name], b.feeds[name]), name
+    assert np.array_equal(a.bev_coords, b.bev_coords)
+
+    assert sorted(perm[b.in_range].tolist()) == a.in_range.tolist()
+    row_a = {int(i): r for r, i in enumerate(a.in_range)}
+    to_a = np.array([row_a[int(perm[i])] for i in b.in_range])
+    assert np.array_equal(b.feeds["point_features"], a.feeds["point_features"][to_a])
+    for k in range(len(BOX.scales)):
+        va = a.voxel_coords[k][a.feeds[f"p2v_{k}"]]
+        vb = b.voxel_coords[k][b.feeds[f"p2v_{k}"]]
+        assert np.array_equal(vb, va[to_a])
+
+
+def test_batch_of_two_scans_equals_each_alone() -> None:
+    """Two overlapping scans in one batch: same voxels, neighbours and point maps as alone."""
+    rng = np.random.default_rng(8)
+    sa = random_box_scan(rng, 600)
+    sb = random_box_scan(rng, 500)
+    both = np.concatenate([sa, sb])
+    batch = np.repeat([0, 1], [len(sa), len(sb)])
+    pab, pa, pb = preprocess(both, BOX, batch=batch), preprocess(sa, BOX), preprocess(sb, BOX)
+    check_feeds(pab.feeds, BOX)
+    assert pab.batch.tolist() == batch.tolist()
+
+    for k in range(len(BOX.scales)):
+        coords = pab.voxel_coords[k]
+        counts = neighbour_counts(pab.feeds, f"conv_{k}", 26, len(coords))
+        got = {tuple(c): n for c, n in zip(coords.tolist(), counts)}
+        for b, single in ((0, pa), (1, pb)):
+            sc = single.voxel_coords[k]
+            sn = neighbour_counts(single.feeds, f"conv_{k}", 26, len(sc))
+            alone = {(b,) + tuple(c[1:]): n for c, n in zip(sc.tolist(), sn)}
+            assert {c: n for c, n in got.items() if c[0] == b} == alone
+        # A neighbour never crosses scans (and all same-scan neighbours are there).
+        triples = decode_kernel_map(pab.feeds, f"conv_{k}", 26, len(coords))
+        assert all(coords[r, 0] == coords[s, 0] for r, _, s in triples)
+        assert triples == brute_kernel_map(coords, NEIGHBOURS_3D)
+        # Per point: the same voxel as when the scan is alone.
+        per_point = coords[pab.feeds[f"p2v_{k}"]]
+        for b, single, sl in ((0, pa, slice(0, len(sa))), (1, pb, slice(len(sa), None))):
+            alone = single.voxel_coords[k][single.feeds[f"p2v_{k}"]]
+            assert np.array_equal(per_point[sl, 1:], alone[:, 1:])
+            assert np.all(per_point[sl, 0] == b)
+    bev_a = {(0,) + tuple(c[1:]) for c in pa.bev_coords.tolist()}
+    bev_b = {(1,) + tuple(c[1:]) for c in pb.bev_coords.tolist()}
+    assert set(rows_by_coord(pab.bev_coords)) == bev_a | bev_b
+    assert np.array_equal(pab.feeds["point_features"], np.concatenate(
+        [pa.feeds["point_features"], pb.feeds["point_features"]]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Edge cases
+# ---------------------------------------------------------------------------------------------
+def test_crop_drops_out_of_range_and_non_finite_points() -> None:
+    cfg = ScanConfig.paper()
+    pts = np.array([
+        [0, 0, 0, 0.5],            # kept
+        [-48, -48, -3, 0.0],       # kept: the lower bound is inside
+        [48, 0, 0, 0.5],           # dropped: the upper bound is outside
+        [0, 47.99, 1.49, 1.0],     # kept
+        [0, 0, 1.5, 0.5],          # dropped (z upper bound)
+        [0, -48.01, 0, 0.5],       # dropped
+        [np.nan, 0, 0, 0.5],       # dropped
+        [0, np.inf, 0, 0.5],       # dropped
+        [0, 0, 0, np.nan],         # dropped: non-finite intensity
+        [0, 0, -np.inf, 0.5],      # dropped
+        [10, -20, -2.9, 2.0],      # kept (intensity is clipped, not a reason to drop)
+    ], np.float32)
+    prep = preprocess(pts, cfg)
+    want = [i for i, p in enumerate(pts.tolist())
+            if all(math.isfinite(v) for v in p[:4])
+            and all(cfg.range_min[a] <= p[a] < cfg.range_max[a] for a in range(3))]
+    assert want == [0, 1, 3, 10]
+    assert prep.in_range.tolist() == want and prep.in_range.dtype == np.int64
+    assert np.array_equal(prep.points_xyz, pts[want, :3])
+    assert prep.feeds["point_features"][:, 3].tolist() == [0.5, 0.0, 1.0, 1.0]
+    assert prep.voxel_coords[0].min() >= 0
+    assert np.all(prep.voxel_coords[0][:, 1:] < np.asarray(cfg.grid_shape(1)))
+
+
+@pytest.mark.parametrize("pts", [
+    np.zeros((0, 4), np.float32),
+    np.array([[60, 0, 0, 0.5], [0, 0, -5, 0.5], [np.nan, np.nan, np.nan, np.nan]], np.float32),
+], ids=["empty", "all-outside"])
+def test_empty_feeds_are_valid(pts: np.ndarray) -> None:
+    cfg = ScanConfig.paper()
+    prep = preprocess(pts, cfg)
+    check_feeds(prep.feeds, cfg)
+    for spec in input_specs(cfg):
+        assert prep.feeds[spec.name].shape[0] == 0, spec.name
+    assert prep.in_range.shape == (0,) and prep.points_xyz.shape == (0, 3)
+    assert [c.shape for c in prep.voxel_coords] == [(0, 4)] * 3 and prep.bev_coords.shape == (0, 3)
+
+
+def test_one_point_scan() -> None:
+    cfg = ScanConfig.paper()
+    pts = np.array([[1.05, -2.05, 0.05, 0.3]], np.float32)
+    prep = preprocess(pts, cfg)
+    check_feeds(prep.feeds, cfg)
+    for k, sc in enumerate(cfg.scales):
+        assert prep.voxel_coords[k].tolist() == [[0, *scale_cell(pts[0], cfg, sc)]]
+        assert prep.feeds[f"p2v_{k}"].tolist() == [0]
+        assert all(prep.feeds[f"conv_{k}_pairs_{o}"].size == 0 for o in range(26))
+        assert all(prep.feeds[f"conv_{k}_bucket_{j}"].shape == (0, j) for j in range(1, 27))
+    assert prep.feeds["pool_pts_0"].tolist() == [[0]] and prep.feeds["pool_pts_order"].tolist() == [0]
+    assert prep.bev_coords.tolist() == [[0, *scale_cell(pts[0], cfg, 4)[:2]]]
+    assert prep.feeds["attn_coords"].tolist() == [list(map(float, scale_cell(pts[0], cfg, 4)))]
+
+
+def test_extra_columns_are_ignored() -> None:
+    rng = np.random.default_rng(9)
+    pts = random_box_scan(rng, 300)
+    ring = np.concatenate([pts, rng.integers(0, 32, (len(pts), 1)).astype(np.float32)], axis=1)
+    a, b = preprocess(pts, BOX), preprocess(ring, BOX)
+    assert all(np.array_equal(a.feeds[n], b.feeds[n]) for n in a.feeds)
+
+
+@pytest.mark.parametrize("shape", [(10, 3), (8,), (2, 3, 4), (0, 2)])
+def test_bad_point_shapes_raise(shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match=r"points: .*" + re.escape(str(list(shape)))):
+        preprocess(np.zeros(shape, np.float32), ScanConfig.small())
+
+
+def test_bad_dtype_and_batch_raise() -> None:
+    with pytest.raises(ValueError, match="dtype"):
+        preprocess(np.full((3, 4), "a"), ScanConfig.small())
+    pts = np.zeros((5, 4), np.float32)
+    with pytest.raises(ValueError, match=r"batch: .*\[4\]"):
+        preprocess(pts, ScanConfig.small(), batch=np.zeros(4, np.int64))
+    with pytest.raises(ValueError, match="batch"):
+        preprocess(pts, ScanConfig.small(), batch=np.array([0, 0, -1, 0, 0]))
+
+
+# ---------------------------------------------------------------------------------------------
+# The real sample (slow: a full SemanticKITTI scan)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_real_scan_kernel_maps_and_pools() -> None:
+    path = SAMPLE / "sequences" / "00" / "velodyne" / "000000.bin"
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    pts = np.fromfile(path, np.float32).reshape(-1, 4)
+    cfg = ScanConfig.paper()
+    prep = preprocess(pts, cfg)
+    check_feeds(prep.feeds, cfg)
+    for k in range(len(cfg.scales)):
+        coords = prep.voxel_coords[k]
+        assert decode_kernel_map(prep.feeds, f"conv_{k}", 26, len(coords)) == \
+            brute_kernel_map(coords, NEIGHBOURS_3D)
+    feats = np.random.default_rng(10).normal(size=(len(prep.in_range), 2))
+    best: dict[Coord, np.ndarray] = {}
+    for c, f in zip(prep.voxel_coords[0][prep.feeds["p2v_0"]].tolist(), feats):
+        key = tuple(c)
+        best[key] = np.maximum(best[key], f) if key in best else f
+    got = pool(feats, prep.feeds, "pool_pts")
+    for row, c in enumerate(prep.voxel_coords[0].tolist()):
+        assert np.array_equal(got[row], best[tuple(c)])
+
