@@ -3,9 +3,10 @@
 The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
 centroid score per occupied BEV cell. This module turns them into panoptic labels:
 
-1. ``find_centroids``: sparse 3 x 3 max-pool NMS on the BEV heatmap; a cell survives when its score
-   is unchanged by the pooling (it equals the maximum over the occupied cells of its window) and
-   exceeds the threshold; the top K survivors by score are the centroids.
+1. ``find_centroids``: sparse kernel x kernel (3 x 3) max-pool NMS on the BEV heatmap; a cell
+   survives when its score is unchanged by the pooling (it equals the maximum over the occupied
+   cells of its window) and exceeds the threshold; the top K survivors by score are the
+   centroids.
 2. ``postprocess``: semantic class = argmax of the logits; thing points are shifted by their
    offsets and assigned to the nearest centroid; centroids that get no point are dropped and the
    others renumbered 1..K' in decreasing-score order; each instance takes the majority semantic
@@ -77,6 +78,7 @@ class PanopticOutput:
 
 
 def _resolve_top_k(top_k: int | None, config: ScanConfig) -> int:
+    """top_k, or config.top_k when None; an integer in 0..32767 (0: no centroid)."""
     k = config.top_k if top_k is None else top_k
     if isinstance(k, bool) or not isinstance(k, numbers.Integral):
         raise ValueError(f"top_k must be an integer, got {k!r}")
@@ -88,6 +90,7 @@ def _resolve_top_k(top_k: int | None, config: ScanConfig) -> int:
 
 
 def _resolve_threshold(threshold: float | None, config: ScanConfig) -> float:
+    """threshold, or config.score_threshold when None; a finite number."""
     t = config.score_threshold if threshold is None else threshold
     if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(float(t)):
         raise ValueError(f"threshold must be a finite number, got {t!r}")
@@ -95,6 +98,7 @@ def _resolve_threshold(threshold: float | None, config: ScanConfig) -> float:
 
 
 def _resolve_kernel(kernel: int | None, config: ScanConfig) -> int:
+    """kernel, or config.nms_kernel when None; an odd integer >= 1."""
     k = config.nms_kernel if kernel is None else kernel
     if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1 or k % 2 == 0:
         raise ValueError(f"kernel must be an odd integer >= 1, got {k!r}")
@@ -102,6 +106,7 @@ def _resolve_kernel(kernel: int | None, config: ScanConfig) -> int:
 
 
 def _float_array(name: str, a: np.ndarray, ndim: int) -> np.ndarray:
+    """``a`` as float32 (no copy when it already is), checked to have ``ndim`` dimensions."""
     a = np.asarray(a)
     if a.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {a.shape}")

@@ -242,7 +242,10 @@ class FavorCrossAttention(nn.Module):
 
     def redraw(self) -> None:
         """Draw fresh orthogonal random features (training only)."""
-        self.projection.copy_(orthogonal_gaussian(self.projection.shape[0], self.dim_head, self._generator))
+        # Replaced, not copied into: the shared attention runs twice per forward, and an in-place
+        # update between the two uses corrupts the tensor autograd saved from the first one.
+        self.projection = orthogonal_gaussian(self.projection.shape[0], self.dim_head,
+                                              self._generator).to(self.projection.device)
 
     def forward(self, x: Tensor, context: Tensor, pe_x: Tensor, pe_context: Tensor) -> Tensor:
         """x: [Mq, dim] queries, context: [Mk, dim]; PE added to query and key inputs. → [Mq, dim]."""

@@ -22,6 +22,19 @@ and azimuth columns its bounding volume covers, with a depth buffer. Porous prim
 glass, chain-link fences) let a ray through with a probability drawn from a hash of (ray, primitive),
 so both casters agree exactly.
 
+The sensor model: 64 beams from +2.0 to -24.9 degrees (32 at ~1/3 degree, 32 at ~1/2 degree),
+2048 azimuth columns of which a few are lost per turn, 80 m range, 2 cm range noise, 5-9 % random
+dropout, no return from the sky or past 80 m, none where the ego vehicle's roof blocks the lowest
+beams; the vehicle pitches and rolls by a fraction of a degree. Intensity is the material's
+reflectivity (with per-point variation) times ``0.55 + 0.45 cos(incidence)``, plus noise. The
+ground plane undulates by a few centimetres (more on terrain); returns are moved along their ray
+onto it, so every point stays on its beam.
+
+A scan holds every one of the 19 classes: one of each thing class is placed near the sensor first,
+and after casting, a class with too few returns gets one more object (or ground patch) where a
+trial cast shows it is visible. A few points are unlabeled (0: litter bins, benches, cabinets) or
+outliers (1: multipath returns below the road, dust).
+
 Everything random comes from one ``np.random.default_rng(seed)``: a seed gives the same scan,
 bit for bit, on every run.
 """
@@ -378,9 +391,13 @@ class RangeImageCaster:
     Each primitive is tested only against the beams whose elevation and the columns whose azimuth
     its bounding volume can cover, which makes a 64 x 2048 scan of ~1,000 primitives cheap.
     ``ranges``/``ids`` (float64/int64 [H, W]) hold the nearest hit so far; ray id = row * W + col.
+    ``dirs`` are the beam directions in the sensor frame, ``wdirs`` the same rays in the scene
+    frame (``wdirs = world_from_sensor @ dirs``; the sensor may be tilted by a few degrees at most,
+    the culling widens its bounds by the tilt angle).
     """
 
-    def __init__(self, elevations_deg: np.ndarray, azimuth0: float, n_azimuth: int) -> None:
+    def __init__(self, elevations_deg: np.ndarray, azimuth0: float, n_azimuth: int,
+                 world_from_sensor: np.ndarray | None = None) -> None:
         self.el = np.radians(np.asarray(elevations_deg, dtype=np.float64))
         if np.any(np.diff(self.el) >= 0):
             raise ValueError("elevations must be strictly descending")
@@ -389,9 +406,17 @@ class RangeImageCaster:
         self.step = 2 * math.pi / self.w
         az = self.az0 + self.step * np.arange(self.w)
         self.dirs = beam_directions(elevations_deg, az)
-        self.dx = np.ascontiguousarray(self.dirs[..., 0])
-        self.dy = np.ascontiguousarray(self.dirs[..., 1])
-        self.dz = np.ascontiguousarray(self.dirs[..., 2])
+        rot = np.eye(3) if world_from_sensor is None else np.asarray(world_from_sensor, dtype=np.float64)
+        self.tilt = float(math.acos(min(1.0, max(-1.0, rot[2, 2]))))
+        if self.tilt > math.radians(5):
+            raise ValueError(f"sensor tilt {math.degrees(self.tilt):.1f} deg is over the 5 deg supported")
+        self.rot = rot
+        self.wdirs = self.dirs @ rot.T
+        self.dx = np.ascontiguousarray(self.wdirs[..., 0])
+        self.dy = np.ascontiguousarray(self.wdirs[..., 1])
+        self.dz = np.ascontiguousarray(self.wdirs[..., 2])
+        # A tilt moves a ray's azimuth by at most ~tilt * tan(|elevation|) (< 0.6 tilt here).
+        self._col_margin = 1 + math.ceil(self.tilt * 0.6 / self.step)
         h = self.el.shape[0]
         self.ray_ids = np.arange(h * self.w, dtype=np.int64).reshape(h, self.w)
         self.ranges = np.full((h, self.w), np.inf)
@@ -431,14 +456,15 @@ class RangeImageCaster:
         if dmin > MAX_RANGE:
             return None
         e = [math.atan2(z, dd) for z in (z0, z1) for dd in (dmin, dmax)]
-        rows = np.nonzero((self.el >= min(e) - 1e-7) & (self.el <= max(e) + 1e-7))[0]
+        m = self.tilt + 1e-7
+        rows = np.nonzero((self.el >= min(e) - m) & (self.el <= max(e) + m))[0]
         if rows.size == 0:
             return None
         rs = slice(int(rows[0]), int(rows[-1]) + 1)
         if az is None:
             return rs, slice(0, self.w)
-        j0 = math.floor((az[0] - self.az0) / self.step) - 1
-        j1 = math.ceil((az[1] - self.az0) / self.step) + 1
+        j0 = math.floor((az[0] - self.az0) / self.step) - self._col_margin
+        j1 = math.ceil((az[1] - self.az0) / self.step) + self._col_margin
         if j1 - j0 + 1 >= self.w:
             return rs, slice(0, self.w)
         a, b = j0 % self.w, j1 % self.w
@@ -820,7 +846,9 @@ def _tree(rng, big: bool = True) -> _Model:
 
 
 def _bush(rng) -> _Model:
-    rx, ry, rz = _u(rng, 0.4, 1.6), _u(rng, 0.4, 1.4), _u(rng, 0.4, 1.1)
+    big = rng.random() < 0.3
+    rx, ry = _u(rng, 0.4, 1.6) * (1.6 if big else 1.0), _u(rng, 0.4, 1.4) * (1.4 if big else 1.0)
+    rz = _u(rng, 0.4, 1.1) * (1.3 if big else 1.0)
     return _Model((_el(0, 0, rz * 0.65, rx, ry, rz, VEGETATION, _u(rng, 0.28, 0.5), 0.1,
                        _u(rng, 0.05, 0.25)),), rx, ry, False)
 
@@ -834,8 +862,9 @@ def _lamp(rng) -> _Model:
              _bx(arm, 0, h - 0.2, h - 0.04, 0.3, 0.15, POLE, refl)]
     if rng.random() < 0.25:  # a sign on the lamp post
         z = _u(rng, 2.2, 3.0)
-        parts.append(_bx(0.12, 0, z, z + _u(rng, 0.5, 0.8), 0.015, _u(rng, 0.28, 0.42), TRAFFIC_SIGN,
-                         _u(rng, 0.75, 0.98), yaw=math.pi / 2))
+        hh, hw = _u(rng, 0.5, 0.8), _u(rng, 0.28, 0.42)
+        parts.append(_bx(0.0, 0.14, z, z + hh, hw, 0.01, TRAFFIC_SIGN, _u(rng, 0.75, 0.98)))
+        parts.append(_bx(0.0, 0.12, z, z + hh, hw, 0.01, TRAFFIC_SIGN, _u(rng, 0.2, 0.4)))
     return _Model(tuple(parts), r + 0.05, r + 0.05, False)
 
 
@@ -844,12 +873,15 @@ def _sign(rng) -> _Model:
     parts = [_cy(0, 0, 0.0, h, r, POLE, _u(rng, 0.2, 0.4))]
     z = h
     for _ in range(1 if rng.random() < 0.6 else 2):
-        refl = _u(rng, 0.75, 0.99)
+        # Retroreflective face towards +x, a plain metal back behind it.
+        refl, back = _u(rng, 0.75, 0.99), _u(rng, 0.2, 0.4)
         half = _u(rng, 0.28, 0.45)
         if rng.random() < 0.5:
-            parts.append(_el(0.05, 0, z - half, 0.015, half, half, TRAFFIC_SIGN, refl))
+            parts.append(_el(0.065, 0, z - half, 0.012, half, half, TRAFFIC_SIGN, refl))
+            parts.append(_el(0.045, 0, z - half, 0.012, half, half, TRAFFIC_SIGN, back))
         else:
-            parts.append(_bx(0.05, 0, z - 2 * half, z, 0.015, half, TRAFFIC_SIGN, refl))
+            parts.append(_bx(0.065, 0, z - 2 * half, z, 0.01, half, TRAFFIC_SIGN, refl))
+            parts.append(_bx(0.045, 0, z - 2 * half, z, 0.01, half, TRAFFIC_SIGN, back))
         z -= 2 * half + 0.08
     return _Model(tuple(parts), 0.1, 0.1, False)
 
@@ -988,8 +1020,8 @@ def _compose_road(w: _World) -> None:
     vl = max(v for v, _ in w.lanes) + lane / 2 + (_u(rng, 0.3, 1.6) if rng.random() < 0.5 else 0.0)
     w.road = (vr, vl)
     S = w.S
-    road_refl = w.road_refl = _u(rng, 0.14, 0.3)
-    w.terrain_refl = _u(rng, 0.38, 0.55)
+    road_refl = w.road_refl = _u(rng, 0.22, 0.38)
+    w.terrain_refl = _u(rng, 0.48, 0.65)
     # Cross street.
     if rng.random() < 0.35:
         sx = float(rng.choice([-1, 1])) * _u(rng, 10.0, 40.0)
@@ -1019,7 +1051,7 @@ def _compose_road(w: _World) -> None:
     if median is not None:
         sem = OTHER_GROUND if rng.random() < 0.6 else TERRAIN
         for a, b in w.intervals:
-            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, 0.3, 0.45), 0.05)
+            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, 0.38, 0.55), 0.05)
         if sem == TERRAIN and median[1] - median[0] > 1.6:
             for a, b in w.intervals:
                 s = a + _u(rng, 0, 10)
@@ -1033,7 +1065,7 @@ def _compose_sides(w: _World) -> None:
     kinds = [str(rng.choice(["buildings", "gardens", "open"], p=[0.5, 0.3, 0.2])) for _ in range(2)]
     if "open" == kinds[0] == kinds[1]:
         kinds[int(rng.integers(0, 2))] = "buildings"
-    parking = [rng.random() < 0.65, rng.random() < 0.65]
+    parking = [rng.random() < 0.55, rng.random() < 0.55]
     parking_sem = [PARKING if rng.random() < 0.75 else ROAD for _ in range(2)]
     if not any(parking[i] and parking_sem[i] == PARKING for i in range(2)):
         i = 0 if rng.random() < 0.7 else 1
@@ -1064,9 +1096,9 @@ def _compose_sides(w: _World) -> None:
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
-    refl_sw = _u(rng, 0.28, 0.42)
-    refl_pk = _u(rng, 0.22, 0.4)
-    refl_t = _u(rng, 0.38, 0.55)
+    refl_sw = _u(rng, 0.4, 0.56)
+    refl_pk = w.road_refl + _u(rng, 0.08, 0.16)  # paving stones: brighter than asphalt
+    refl_t = _u(rng, 0.48, 0.65)
     for sd in w.sides:
         for a, b in w.intervals:
             if sd.parking:
@@ -1150,7 +1182,7 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
     rng = w.rng
     setback = 0.0 if rng.random() < 0.5 else _u(rng, 1.5, 8.0)
     if setback > 0 and rng.random() < 0.4:
-        w.rect(a, b, sd.front, sd.out(sd.front, setback), OTHER_GROUND, _u(rng, 0.28, 0.45), TERRAIN)
+        w.rect(a, b, sd.front, sd.out(sd.front, setback), OTHER_GROUND, _u(rng, 0.35, 0.55), TERRAIN)
     s = a + _u(rng, 0, 6)
     while s < b - 5:
         L = min(_u(rng, 8, 30), b - s)
@@ -1170,7 +1202,9 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
     if setback > 1.5:
         if rng.random() < 0.4:
             _fence(w, a, b, sd.out(sd.front, 0.2), _u(rng, 0.6, 1.4))
-        for _ in range(int(rng.poisson(setback * (b - a) / 40))):
+        if rng.random() < 0.3:
+            _hedge(w, a, b, sd.out(sd.front, setback - 0.6))
+        for _ in range(int(rng.poisson(setback * (b - a) / 15))):
             m = _bush(rng) if rng.random() < 0.7 else _tree(rng, big=False)
             w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, 0.8, setback - 0.5)), 0.0)
 
@@ -1183,12 +1217,14 @@ def _gardens(w: _World, sd: _Side, a: float, b: float) -> None:
         L = min(_u(rng, 8, 25), b - s)
         if rng.random() < 0.65:
             _fence(w, s, s + L - 3.2, line)
+            if rng.random() < 0.4:
+                _hedge(w, s, s + L - 3.2, sd.out(line, 0.8))
         else:
             _hedge(w, s, s + L - 3.2, sd.out(line, 0.4))
         # Driveway through the gap, to the house.
         setback = _u(rng, 4, 12)
         w.rect(s + L - 3.1, s + L - 0.1, sd.front, sd.out(sd.front, setback), OTHER_GROUND,
-               _u(rng, 0.28, 0.45), TERRAIN)
+               _u(rng, 0.35, 0.55), TERRAIN)
         if rng.random() < 0.3:
             w.place(_car(rng), s + L - 1.6, sd.out(sd.front, _u(rng, 3.0, setback - 0.5)), math.pi / 2)
         hl = _u(rng, 4, 7)
@@ -1196,8 +1232,8 @@ def _gardens(w: _World, sd: _Side, a: float, b: float) -> None:
         if L > 9:
             _building(w, sc - hl, sc + hl, sd.out(sd.front, setback), sd.sgn, _u(rng, 8, 12), _u(rng, 5, 10),
                       _u(rng, 0.2, 0.5))
-        for _ in range(int(rng.poisson(3.0))):
-            m = _tree(rng, big=rng.random() < 0.5) if rng.random() < 0.5 else _bush(rng)
+        for _ in range(int(rng.poisson(5.0))):
+            m = _tree(rng, big=rng.random() < 0.5) if rng.random() < 0.4 else _bush(rng)
             w.place(m, _u(rng, s, s + L - 3.5), sd.out(sd.front, _u(rng, 1.0, setback - 0.5)), 0.0)
         s += L
 
@@ -1208,11 +1244,11 @@ def _open(w: _World, sd: _Side, a: float, b: float) -> None:
         _fence(w, a, b, sd.out(sd.front, _u(rng, 0.5, 3.0)))
     for _ in range(int(rng.poisson((b - a) / 6))):
         w.place(_tree(rng), _u(rng, a, b), sd.out(sd.front, _u(rng, 1, 25)), 0.0)
-    for _ in range(int(rng.poisson((b - a) / 6))):
+    for _ in range(int(rng.poisson((b - a) / 3))):
         w.place(_bush(rng), _u(rng, a, b), sd.out(sd.front, _u(rng, 1, 20)), 0.0)
     for _ in range(int(rng.poisson(2))):  # terrain mounds, embankments
         rx, ry = _u(rng, 3, 10), _u(rng, 2, 5)
-        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 1.5), TERRAIN, _u(rng, 0.38, 0.55), 0.08),), rx, ry,
+        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 1.5), TERRAIN, _u(rng, 0.48, 0.65), 0.08),), rx, ry,
                    False)
         w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, ry + 1, 25)), _u(rng, -0.3, 0.3), margin=0.0,
                 force=True, z=GROUND_Z)
@@ -1250,8 +1286,8 @@ def _furniture(w: _World) -> None:
             if sd.grass:
                 s = a + _u(rng, 0, 8)
                 while s < b:
-                    w.place(_tree(rng), s, sum(sd.grass) / 2, 0.0)
-                    s += _u(rng, 7, 16)
+                    w.place(_tree(rng) if rng.random() < 0.7 else _bush(rng), s, sum(sd.grass) / 2, 0.0)
+                    s += _u(rng, 5, 14)
             elif rng.random() < 0.6:
                 s = a + _u(rng, 0, 8)
                 while s < b:
@@ -1286,13 +1322,14 @@ def _parked(w: _World) -> None:
             continue
         vc = sum(sd.parking) / 2
         face = 0.0 if sd.sgn < 0 else math.pi
+        empty = _u(rng, 0.2, 0.8)  # how full the street is varies a lot
         for a, b in w.intervals:
             s = a + _u(rng, 0, 6)
             while s < b:
-                r = rng.random()
-                if r < 0.3:
+                if rng.random() < empty:
                     s += _u(rng, 3, 16)
                     continue
+                r = _u(rng, 0.3, 1.0)
                 if r < 0.92:
                     m = _car(rng)
                 elif r < 0.95:
@@ -1303,6 +1340,9 @@ def _parked(w: _World) -> None:
                     m = _motorcycle(rng)
                 yaw = face + (math.pi if rng.random() < 0.1 else 0.0) + float(rng.normal(0, 0.025))
                 sc = s + m.half_length
+                if m.half_length > 2.8 and abs(sc) < 10 + m.half_length:
+                    m = _car(rng)  # no wall of a parked truck right beside the sensor
+                    sc = s + m.half_length
                 if sc + m.half_length > b:
                     break
                 w.place(m, sc, vc + _u(rng, -0.15, 0.15), yaw, margin=0.0)
@@ -1418,7 +1458,7 @@ def _compose(rng: np.random.Generator) -> _World:
     _traffic(w)
     _pedestrians(w)
     # The ego vehicle's roof: swallows the lowest beams close to the car.
-    w.b.add(BOX, (-0.3, 0.0, -0.5), (0.9, 0.75, 0.12), 0.0, 0.0, SEM_ABSORB, 0, 0.0, 0.0)
+    w.b.add(BOX, (-0.3, 0.0, -0.54), (0.7, 0.78, 0.12), 0.0, 0.0, SEM_ABSORB, 0, 0.0, 0.0)
     w.b.add(PLANE, (0.0, 0.0, GROUND_Z), (0.0, 0.0, 0.0), 0.0, 0.0, SEM_GROUND, 0, 0.0, 0.02)
     return w
 
@@ -1432,12 +1472,10 @@ _MIN_RAYS = 25
 def _try_fallback(w: _World, caster: RangeImageCaster, cls: int) -> bool:
     """Add one visible object of class ``cls`` near the sensor; False if no spot works."""
     rng = w.rng
-    for attempt in range(40):
-        s = float(rng.choice([-1, 1])) * _u(rng, 4.0, 18.0 + attempt)
+    for attempt in range(60):
+        s = float(rng.choice([-1, 1])) * _u(rng, 4.0, 15.0 + attempt)
         sd = w.sides[int(rng.integers(0, 2))]
-        road_spot = w.lanes[int(rng.integers(0, len(w.lanes)))][0] + float(rng.normal(0, 0.3))
-        if abs(road_spot) < 1.5 and abs(s) < 8:
-            continue
+        road_spot = _u(rng, w.road[0] + 0.6, w.road[1] - 0.6)
         if cls in THING_MODELS:
             m = THING_MODELS[cls](rng)
             if cls in (PERSON, BICYCLE, MOTORCYCLE) and attempt < 25:
@@ -1488,7 +1526,7 @@ def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -
     hit = np.isin(caster.ids, plane) & (caster.ranges < 35)
     if not hit.any():
         return False
-    pts = caster.dirs[hit] * caster.ranges[hit][:, None]
+    pts = caster.wdirs[hit] * caster.ranges[hit][:, None]
     lay = w.layout()
     sem, _ = lay.classify(pts[:, 0], pts[:, 1])
     for canvas in (TERRAIN, OTHER_GROUND, PARKING, ROAD):
@@ -1507,12 +1545,20 @@ def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -
             pv = -s_ * pts[:, 0] + c * pts[:, 1]
             inside = (np.abs(ps - ss) <= hs) & (np.abs(pv - vv) <= hv) & (sem == canvas)
             if inside.sum() >= _MIN_RAYS:
-                w.rect(ss - hs, ss + hs, vv - hv, vv + hv, cls, _u(rng, 0.25, 0.45), canvas)
+                w.rect(ss - hs, ss + hs, vv - hv, vv + hv, cls, _u(rng, 0.35, 0.55), canvas)
                 return True
     return False
 
 
 # ------------------------------------------------------------------------------------ the scan
+
+
+def compose_scene(seed: int) -> Scene:
+    """The street scene of ``generate_scan(seed)``, before the objects that scan may add to make
+    every class visible (those depend on the ray casting). Ground-plane points are labelled by
+    ``scene.layout``."""
+    w = _compose(np.random.default_rng(seed))
+    return w.b.freeze(w.salt, w.layout())
 
 
 def generate_scan(seed: int) -> SynthScan:
@@ -1523,8 +1569,14 @@ def generate_scan(seed: int) -> SynthScan:
     """
     rng = np.random.default_rng(seed)
     w = _compose(rng)
-    caster = RangeImageCaster(HDL64_ELEVATIONS_DEG, float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / N_AZIMUTH)),
-                              N_AZIMUTH)
+    # The vehicle pitches and rolls a little (and roads slope): the sensor is tilted against the scene.
+    pitch = float(np.clip(rng.normal(0.0, math.radians(0.5)), -math.radians(1.5), math.radians(1.5)))
+    roll = float(np.clip(rng.normal(0.0, math.radians(0.4)), -math.radians(1.2), math.radians(1.2)))
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    world_from_sensor = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array(
+        [[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    az0 = float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / N_AZIMUTH))
+    caster = RangeImageCaster(HDL64_ELEVATIONS_DEG, az0, N_AZIMUTH, world_from_sensor)
     scene = w.b.freeze(w.salt, None)
     caster.add(scene, range(scene.n))
 
@@ -1554,10 +1606,22 @@ def _class_ray_counts(caster: RangeImageCaster, scene: Scene) -> dict[int, int]:
     sem = scene.semantic[ids].copy()
     g = sem == SEM_GROUND
     if g.any() and scene.layout is not None:
-        pts = caster.dirs[hit][g] * caster.ranges[hit][g][:, None]
+        pts = caster.wdirs[hit][g] * caster.ranges[hit][g][:, None]
         sem[g], _ = scene.layout.classify(pts[:, 0], pts[:, 1])
     u, c = np.unique(sem, return_counts=True)
     return {int(a): int(b) for a, b in zip(u, c)}
+
+
+def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitude: float,
+                wavelength: tuple[float, float] = (15.0, 60.0), waves: int = 4) -> np.ndarray:
+    """A smooth random height field (metres) at x, y (metres), zero at the sensor, |h| <~ amplitude."""
+    h = np.zeros_like(x)
+    for _ in range(waves):
+        k = 2 * math.pi / _u(rng, *wavelength)
+        a = _u(rng, 0, 2 * math.pi)
+        ph = _u(rng, 0, 2 * math.pi)
+        h += (np.sin(k * (math.cos(a) * x + math.sin(a) * y) + ph) - math.sin(ph)) * (amplitude / waves)
+    return h
 
 
 def _to_points(scene: Scene, caster: RangeImageCaster, rng: np.random.Generator) -> SynthScan:
@@ -1576,7 +1640,7 @@ def _to_points(scene: Scene, caster: RangeImageCaster, rng: np.random.Generator)
     rows, cols = np.nonzero(keep)
     ids = ids_all[rows, cols]
     t = caster.ranges[rows, cols]
-    d = caster.dirs[rows, cols]
+    d = caster.wdirs[rows, cols]  # scene frame, for the physics; points are made in the sensor frame
     hitp = d * t[:, None]
 
     sem = scene.semantic[ids].copy()
@@ -1593,22 +1657,35 @@ def _to_points(scene: Scene, caster: RangeImageCaster, rng: np.random.Generator)
     tex = scene.texture[ids].copy()
     tex[ground] = np.where(sem[ground] == TERRAIN, 0.08, np.where(sem[ground] == PARKING, 0.05, 0.03))
     refl = refl + rng.normal(0.0, 1.0, refl.shape) * tex
-    intensity = np.clip(refl * (0.3 + 0.7 * cos_inc) + rng.normal(0.0, 0.015, refl.shape), 0.0, 1.0)
+    intensity = np.clip(refl * (0.55 + 0.45 * cos_inc) + rng.normal(0.0, 0.015, refl.shape), 0.0, 1.0)
+
+    # The ground is not a perfect plane: move ground-plane returns along their ray onto a gently
+    # undulating surface (a few cm on pavement, more on terrain), level under the sensor.
+    gp = ground & (scene.kind[ids] == PLANE)
+    dz_surf = _undulation(rng, hitp[gp, 0], hitp[gp, 1], _u(rng, 0.01, 0.05))
+    dz_surf += np.where(sem[gp] == TERRAIN, 1.0, 0.0) * _undulation(rng, hitp[gp, 0], hitp[gp, 1],
+                                                                      _u(rng, 0.05, 0.2), wavelength=(4.0, 20.0))
+    t[gp] = t[gp] + np.clip(dz_surf / np.minimum(d[gp, 2], -0.02), -3.0, 3.0)
+    # Grass is rough: a couple of cm of height noise, along the ray so the point stays on its beam.
+    rough = sem == TERRAIN
+    dz_rough = rng.normal(0.0, 0.02, int(rough.sum()))
+    t[rough] = t[rough] + np.clip(dz_rough / np.minimum(d[rough, 2], -0.02), -0.5, 0.5)
 
     # Range noise; leaves let the beam in a little before it returns.
     por = scene.porosity[ids]
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & (por > 0)
     t[leafy] += np.minimum(rng.exponential(0.12, int(leafy.sum())), 0.5)
+    # What the adjustments pushed past the sensor's range gives no return.
+    ok = (t <= MAX_RANGE) & (t >= MIN_RANGE)
+    d, t, sem, inst, intensity = d[ok], t[ok], sem[ok], inst[ok], intensity[ok]
     xyz = d * t[:, None]
-    rough = (sem == TERRAIN)
-    xyz[rough, 2] += rng.normal(0.0, 0.02, int(rough.sum()))
 
     # Outliers: multipath returns that appear below the road, and a few dust returns.
     road_idx = np.nonzero(sem == ROAD)[0]
     k1 = min(int(rng.poisson(20)), road_idx.size)
     mp = rng.choice(road_idx, size=k1, replace=False) if k1 else np.zeros(0, dtype=np.int64)
-    xyz[mp] = d[mp] * (t[mp] + rng.uniform(3.0, 25.0, k1))[:, None]
+    xyz[mp] = d[mp] * np.minimum(t[mp] + rng.uniform(3.0, 25.0, k1), MAX_RANGE)[:, None]
     k2 = int(rng.poisson(8))
     du = rng.choice(t.size, size=min(k2, t.size), replace=False)
     xyz[du] = d[du] * (rng.uniform(0.1, 0.9, du.size) * t[du])[:, None]
@@ -1626,7 +1703,7 @@ def _to_points(scene: Scene, caster: RangeImageCaster, rng: np.random.Generator)
         inst[thing] = new[np.searchsorted(uniq, inst[thing])]
 
     points = np.empty((t.size, 4), dtype=np.float32)
-    points[:, :3] = xyz
+    points[:, :3] = xyz @ caster.rot  # scene frame -> sensor frame (row vectors: x @ R = R^T x)
     points[:, 3] = intensity
     labels = (sem.astype(np.uint32) & np.uint32(0xFFFF)) | (inst.astype(np.uint32) << np.uint32(16))
     return SynthScan(points=points, labels=labels)

@@ -23,7 +23,7 @@ CAR, BICYCLE, TRUCK, PERSON, ROAD = 1, 2, 4, 6, 9
 
 def oracle_centroids(heat, coords, cfg, top_k, threshold, kernel):
     """Brute-force max-pool NMS. Returns (list of (x, y) float32 pairs, list of float32 scores)."""
-    w, h = cfg.bev_shape
+    h = cfg.bev_shape[1]
     cells = {}
     for (ix, iy), s in zip(coords.tolist(), heat.tolist()):
         cells[(ix, iy)] = np.float32(s)
@@ -162,13 +162,13 @@ def test_postprocess_matches_oracle(quantised, grid_always, monkeypatch):
         monkeypatch.setattr(pp, "_GRID_MIN_PAIRS", 0)
     rng = np.random.default_rng(11 + 2 * quantised + grid_always)
     seen_instances = 0
-    for _ in range(120):
+    for _ in range(250):
         case = random_case(rng, TINY, quantised=quantised)
         top_k = int(rng.integers(1, 10))
         out = check_against_oracle(*case, TINY, top_k, float(rng.choice([0.0, 0.1, 0.3])),
                                    int(rng.choice([1, 3])))
         seen_instances += out.scores.shape[0]
-    assert seen_instances > 100  # the cases did exercise the assignment
+    assert seen_instances > 200  # the cases did exercise the assignment
 
 
 def test_postprocess_matches_oracle_with_config_defaults():

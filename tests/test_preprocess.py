@@ -15,7 +15,7 @@ import itertools
 import math
 import re
 from collections import Counter, defaultdict
-from pathlib import Path
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -32,9 +32,8 @@ from scan.runtime.contract import (
     input_specs,
     pool_bucket_count,
 )
+from scan.runtime import preprocess as preprocess_module
 from scan.runtime.preprocess import hash_query, preprocess, sparse_align, voxel_keys
-
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti-sample"
 
 #: A 4.8 x 4.8 x 2.4 m box: grids 24^3 at s, 12^3 at 2s, 6^3 at 4s, BEV 6 x 6.
 BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
@@ -327,8 +326,12 @@ def test_max_points_per_voxel_caps_to_first_points() -> None:
 # ---------------------------------------------------------------------------------------------
 # Kernel maps
 # ---------------------------------------------------------------------------------------------
-def test_kernel_maps_match_brute_force(box_scan) -> None:
-    _, prep = box_scan
+@pytest.mark.parametrize("lookup", ["dense", "sorted"])
+def test_kernel_maps_match_brute_force(box_scan, lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    pts, prep = box_scan
+    if lookup == "sorted":  # the fallback for grids too large for the dense lookup table
+        monkeypatch.setattr(preprocess_module, "DENSE_LOOKUP_MAX_CELLS", 0)
+        prep = preprocess(pts, BOX)
     for k in range(len(BOX.scales)):
         coords = prep.voxel_coords[k]
         want = brute_kernel_map(coords, NEIGHBOURS_3D)
@@ -402,8 +405,11 @@ def test_preprocess_is_invariant_to_point_order() -> None:
         assert np.array_equal(vb, va[to_a])
 
 
-def test_batch_of_two_scans_equals_each_alone() -> None:
+@pytest.mark.parametrize("lookup", ["dense", "sorted"])
+def test_batch_of_two_scans_equals_each_alone(lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two overlapping scans in one batch: same voxels, neighbours and point maps as alone."""
+    if lookup == "sorted":
+        monkeypatch.setattr(preprocess_module, "DENSE_LOOKUP_MAX_CELLS", 0)
     rng = np.random.default_rng(8)
     sa = random_box_scan(rng, 600)
     sb = random_box_scan(rng, 500)
@@ -437,6 +443,18 @@ def test_batch_of_two_scans_equals_each_alone() -> None:
     assert set(rows_by_coord(pab.bev_coords)) == bev_a | bev_b
     assert np.array_equal(pab.feeds["point_features"], np.concatenate(
         [pa.feeds["point_features"], pb.feeds["point_features"]]))
+
+
+def test_repeated_and_concurrent_calls_agree() -> None:
+    """The per-thread lookup scratch is restored after each call: reuse and threads change nothing."""
+    rng = np.random.default_rng(11)
+    scans = [random_box_scan(rng, n, (24, 24, 24)) for n in (900, 50, 400, 1)]
+    first = [preprocess(s, BOX).feeds for s in scans]
+    again = [preprocess(s, BOX).feeds for s in scans[::-1]][::-1]
+    with ThreadPoolExecutor(max_workers=4) as pool_:
+        threaded = list(pool_.map(lambda s: preprocess(s, BOX).feeds, scans * 2))
+    for want, got in zip(first * 3, again + threaded):
+        assert all(np.array_equal(want[n], got[n]) for n in want)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -526,11 +544,9 @@ def test_bad_dtype_and_batch_raise() -> None:
 # The real sample (slow: a full SemanticKITTI scan)
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_real_scan_kernel_maps_and_pools() -> None:
-    path = SAMPLE / "sequences" / "00" / "velodyne" / "000000.bin"
-    if not path.exists():
-        pytest.skip(f"{path} is absent")
-    pts = np.fromfile(path, np.float32).reshape(-1, 4)
+def test_real_scan_kernel_maps_and_pools(real_scan: np.ndarray) -> None:
+    """The real SemanticKITTI sample (conftest's ``real_scan``, skipped when absent)."""
+    pts = real_scan
     cfg = ScanConfig.paper()
     prep = preprocess(pts, cfg)
     check_feeds(prep.feeds, cfg)

@@ -1,0 +1,574 @@
+"""The SCAN training loop: Adam with a one-cycle schedule, checkpoints with exact resume, DDP.
+
+Paper ("Implementation Details"): Adam, 1-cycle schedule, initial learning rate 0.003 rising tenfold
+until 40 % of training (epoch 16 of 40) and decaying after, batch 4 per GPU, rotation and flip
+augmentation. ``torch.optim.lr_scheduler.OneCycleLR(max_lr=0.03, div_factor=10, pct_start=0.4)``
+is exactly that schedule (cosine annealing both ways; it also cycles Adam's beta1 between 0.95 and
+0.85, its default, as in Smith's 1-cycle policy).
+
+A run lives in one folder:
+
+* ``config.json``: the model config, the training settings, the data and the world size;
+* ``checkpoint.pt``: the latest checkpoint (model, optimiser, scheduler, step, epoch, config, RNG
+  states, the attention's random-feature generators), replaced atomically;
+* ``metrics.jsonl``: one JSON object per line: ``{"type": "train", "step", "epoch", "lr", "loss",
+  "heatmap", "offset", "semantic", "semantic_lovasz", "semantic_focal", "voxel", "voxel_b2",
+  "voxel_b3", "voxel_b4", "points", "data_seconds", "seconds", "elapsed"}`` per step (loss terms
+  averaged over the ranks) and ``{"type": "val", "step", "epoch", "pq", "miou", …}`` after an epoch
+  when there is a validation set.
+
+Exact resume. A batch depends only on (seed, epoch, position) (``scan.data``), and the checkpoint
+holds every other piece of state that changes while training, so an interrupted run resumed from
+its checkpoint ends with the same parameters, bit for bit, as an uninterrupted one (same device,
+same thread count). When a run is resumed, the records of ``metrics.jsonl`` past the checkpoint's
+step (written after it, before the interruption) are dropped.
+
+Distributed. Under ``torchrun`` (or any launcher that initialises ``torch.distributed``) the model
+is wrapped in ``DistributedDataParallel`` (gloo on CPU, NCCL on CUDA); each rank trains on its own
+shard of every epoch (``scan.data.epoch_batches``); rank 0 alone writes the run folder.
+BatchNorm: ``SyncBatchNorm`` needs GPU tensors (torch 2.13 raises "SyncBatchNorm expected input
+tensor to be on GPU" on CPU), so on CPU the model keeps plain BatchNorm: each rank normalises with
+its own batch statistics, gradients are averaged by DDP, and the running statistics (buffers) are
+broadcast from rank 0 at every forward (``forward_sync_buffers=True``, formerly ``broadcast_buffers``), so parameters and buffers stay
+identical on all ranks. On CUDA with several ranks, BatchNorm is converted to SyncBatchNorm
+(``sync_bn``; the state-dict keys are unchanged, so checkpoints load into the plain model).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, fields
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from scan.data import (
+    Batch,
+    BatchDataset,
+    SampleSource,
+    epoch_batches,
+    feeds_and_targets_to_torch,
+    make_batch,
+    steps_per_epoch,
+)
+from scan.losses import LOSS_TERMS, scan_losses
+from scan.model import FavorCrossAttention, ScanModel
+from scan.runtime.config import ScanConfig
+from scan.runtime.io import atomic_write_bytes
+from scan.targets import HEATMAP_SIGMA_CELLS
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "TrainSettings",
+    "TrainResult",
+    "DistInfo",
+    "init_distributed",
+    "train",
+    "train_step",
+    "validate",
+    "load_checkpoint",
+    "model_from_checkpoint",
+    "CHECKPOINT_NAME",
+    "METRICS_NAME",
+    "CONFIG_NAME",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+METRICS_NAME = "metrics.jsonl"
+CONFIG_NAME = "config.json"
+CHECKPOINT_FORMAT = "scan-train-checkpoint"
+CHECKPOINT_VERSION = 1
+
+#: Settings that must not change when a run is resumed (they change the schedule or the data).
+_RESUME_FIXED = ("epochs", "batch_size", "max_steps", "seed", "lr", "lr_factor", "pct_start",
+                 "heatmap_sigma", "augment", "grad_clip")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """How to train (the model itself is described by ``ScanConfig``).
+
+    epochs: passes over the training set (paper: 40). batch_size: scans per step and rank (paper: 4).
+    max_steps: cap on the optimiser steps; the one-cycle schedule spans min(epochs x steps per
+    epoch, max_steps) steps. seed: model initialisation, data order and augmentation.
+    lr: initial learning rate (paper: 0.003); lr_factor: the peak is lr x lr_factor (paper: tenfold),
+    reached at pct_start of training (paper: epoch 16 of 40 = 0.4).
+    heatmap_sigma: Gaussian σ of the centroid heatmap, BEV cells. augment: rotation + flips.
+    grad_clip: max global gradient norm, or None (the paper clips nothing).
+    checkpoint_every: steps between checkpoints (also written after each epoch and at the end).
+    log_every: steps between progress log lines. workers: data-loader processes (0 = in the
+    training process). threads: torch intra-op threads (None: the cores divided by the ranks on this
+    machine). device: "cpu" or "cuda". val_max_scans: validate on at most this many scans.
+    """
+
+    epochs: int = 40
+    batch_size: int = 4
+    max_steps: int | None = None
+    seed: int = 0
+    lr: float = 0.003
+    lr_factor: float = 10.0
+    pct_start: float = 0.4
+    heatmap_sigma: float = HEATMAP_SIGMA_CELLS
+    augment: bool = True
+    grad_clip: float | None = None
+    checkpoint_every: int = 100
+    log_every: int = 10
+    workers: int = 0
+    threads: int | None = None
+    device: str = "cpu"
+    val_max_scans: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if not 0.0 < self.pct_start < 1.0:
+            raise ValueError(f"pct_start must lie in (0, 1), got {self.pct_start}")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.checkpoint_every < 1 or self.log_every < 1:
+            raise ValueError("checkpoint_every and log_every must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainSettings":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where a call to ``train`` stopped: global step, epoch of the next step, total steps, the last
+    metrics record, the run folder and the trained model (unwrapped from DDP)."""
+
+    step: int
+    epoch: int
+    total_steps: int
+    last: dict[str, Any] | None
+    run_dir: Path
+    model: ScanModel
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    """This process's place in a distributed run (rank 0 of 1 when not distributed)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    local_world_size: int = 1
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str = "cpu", *, timeout_s: float = 1800.0) -> DistInfo:
+    """Join the process group that ``torchrun`` describes in the environment (``WORLD_SIZE`` > 1).
+
+    Uses gloo on CPU and NCCL on CUDA. Without those variables (a plain ``python -m``), returns a
+    single-process ``DistInfo``. Where a group is already initialised, it is used as it is.
+    """
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    if dist.is_available() and dist.is_initialized():
+        return DistInfo(dist.get_rank(), dist.get_world_size(), local_rank, local_world)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    backend = "nccl" if device == "cuda" else "gloo"
+    if device == "cuda":
+        torch.cuda.set_device(local_rank)
+    dist.init_process_group(backend=backend, timeout=timedelta(seconds=timeout_s))
+    info = DistInfo(dist.get_rank(), dist.get_world_size(), local_rank, local_world)
+    logger.info("rank %d of %d (%s)", info.rank, info.world_size, backend)
+    return info
+
+
+def _dist_info() -> DistInfo:
+    if dist.is_available() and dist.is_initialized():
+        return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")),
+                        int(os.environ.get("LOCAL_WORLD_SIZE", str(dist.get_world_size()))))
+    return DistInfo()
+
+
+# --------------------------------------------------------------------------------------------
+# Files of a run
+# --------------------------------------------------------------------------------------------
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, then replace ``path`` (never half written)."""
+    atomic_write_bytes(path, data)
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    _atomic_write(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Keep the records of ``metrics.jsonl`` up to ``step`` (drop those written after the checkpoint)."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut short by the interruption
+        if int(rec.get("step", 0)) <= step:
+            kept.append(line)
+    _atomic_write(path, "".join(line + "\n" for line in kept).encode())
+
+
+def _attention_modules(model: nn.Module) -> list[FavorCrossAttention]:
+    return [m for m in model.modules() if isinstance(m, FavorCrossAttention)]
+
+
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                             "python": random.getstate()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a training checkpoint (on the CPU); ValueError naming the file if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # a truncated or foreign file
+        raise ValueError(f"{path}: not a readable checkpoint ({e})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a SCAN training checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {ckpt.get('version')}, this code reads {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def model_from_checkpoint(path: str | os.PathLike[str]) -> ScanModel:
+    """The trained ``ScanModel`` of a checkpoint (eval mode, on the CPU), e.g. for export."""
+    ckpt = load_checkpoint(path)
+    model = ScanModel(ScanConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    _load_attention_state(model, ckpt.get("attention", []))
+    return model.eval()
+
+
+def _attention_state(model: nn.Module) -> list[dict[str, Any]]:
+    # The random-feature redraw schedule lives outside the state dict (a call counter and a
+    # generator), yet it decides the projection after the next redraw: exact resume needs it.
+    return [{"calls": m._calls, "generator": m._generator.get_state()} for m in _attention_modules(model)]
+
+
+def _load_attention_state(model: nn.Module, states: list[dict[str, Any]]) -> None:
+    mods = _attention_modules(model)
+    if states and len(states) != len(mods):
+        raise ValueError(f"checkpoint has {len(states)} attention states, the model {len(mods)}")
+    for m, s in zip(mods, states):
+        m._calls = int(s["calls"])
+        m._generator.set_state(s["generator"])
+
+
+# --------------------------------------------------------------------------------------------
+# Steps
+# --------------------------------------------------------------------------------------------
+def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Batch, device: torch.device, *,
+               grad_clip: float | None = None) -> dict[str, torch.Tensor]:
+    """One optimiser step on a batch; returns the detached loss terms (``LOSS_TERMS``)."""
+    feeds, targets = feeds_and_targets_to_torch(batch, device)
+    model.train()
+    outputs = model(feeds)
+    losses = scan_losses(outputs, targets)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    return {k: v.detach() for k, v in losses.items()}
+
+
+@torch.no_grad()
+def validate(model: ScanModel, source: SampleSource, config: ScanConfig, device: torch.device, *,
+             max_scans: int | None = None, sigma: float = HEATMAP_SIGMA_CELLS,
+             min_points: int | None = None) -> dict[str, Any]:
+    """Panoptic quality and inference-mode losses of ``model`` on (up to ``max_scans`` of) ``source``.
+
+    Each scan goes through the model in eval mode, ``scan.runtime.postprocess.postprocess`` and
+    ``scan.evaluate.PanopticEvaluator`` (points outside the range predicted 0, as the runtime does).
+    Returns pq, pq_things, pq_stuff, sq, rq, miou, the mean heatmap / offset / semantic losses and
+    the number of scans.
+    """
+    from scan.evaluate import KITTI_MIN_POINTS, NUSCENES_MIN_POINTS, PanopticEvaluator
+    from scan.runtime.labels import NUSCENES_CLASS_NAMES
+    from scan.runtime.postprocess import postprocess
+
+    nuscenes = config.num_classes == len(NUSCENES_CLASS_NAMES) - 1
+    evaluator = PanopticEvaluator(
+        num_classes=config.num_classes, thing_ids=config.thing_classes,
+        min_points=min_points if min_points is not None else (NUSCENES_MIN_POINTS if nuscenes else KITTI_MIN_POINTS),
+        class_names=NUSCENES_CLASS_NAMES if nuscenes else None)
+    was_training = model.training
+    model.eval()
+    sums = {"heatmap": 0.0, "offset": 0.0, "semantic": 0.0}
+    n = len(source) if max_scans is None else min(len(source), max_scans)
+    try:
+        for i in range(n):
+            sample = source[i]
+            batch = make_batch([sample], config, sigma=sigma)
+            feeds, targets = feeds_and_targets_to_torch(batch, device)
+            out = model(feeds)
+            losses = scan_losses(out, targets)
+            for k in sums:
+                sums[k] += float(losses[k])
+            pp = postprocess(batch.prepared.points_xyz, out["semantic_logits"].cpu().numpy(),
+                             out["offsets"].cpu().numpy(), out["heatmap"].cpu().numpy(),
+                             batch.prepared.bev_coords[:, 1:], config)
+            total = sample.points.shape[0]
+            pred_sem = np.zeros(total, np.int64)
+            pred_inst = np.zeros(total, np.int64)
+            pred_sem[batch.prepared.in_range] = pp.semantic
+            pred_inst[batch.prepared.in_range] = pp.instance
+            evaluator.add(pred_sem, pred_inst, sample.semantic, np.maximum(sample.instance, 0))
+    finally:
+        model.train(was_training)
+    res = evaluator.result()
+    out_rec = {k: res[k] for k in ("pq", "pq_dagger", "pq_things", "pq_stuff", "sq", "rq", "miou")}
+    out_rec.update({f"val_{k}": v / max(n, 1) for k, v in sums.items()})
+    out_rec["scans"] = n
+    return out_rec
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------
+def _identity(x: Any) -> Any:
+    return x
+
+
+def _loader(ds: BatchDataset, workers: int) -> Iterator[Batch]:
+    if workers <= 0:
+        return (ds[j] for j in range(len(ds)))
+    return iter(torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=workers,
+                                            collate_fn=_identity, prefetch_factor=2))
+
+
+def _reduce_mean(values: torch.Tensor, info: DistInfo) -> torch.Tensor:
+    if info.distributed:
+        values = values.clone()
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+        values /= info.world_size
+    return values
+
+
+def _check_resume(ckpt: dict[str, Any], config: ScanConfig, settings: TrainSettings, info: DistInfo,
+                  path: Path) -> None:
+    saved_cfg = ScanConfig.from_dict(ckpt["config"])
+    if saved_cfg != config:
+        diff = sorted(k for k, v in config.to_dict().items() if saved_cfg.to_dict().get(k) != v)
+        raise ValueError(f"{path}: the checkpoint's model config differs in {diff}")
+    saved = ckpt["settings"]
+    diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(settings, k)!r}"
+            for k in _RESUME_FIXED if saved.get(k) != getattr(settings, k)]
+    if ckpt.get("world_size", 1) != info.world_size:
+        diff.append(f"world size: checkpoint {ckpt.get('world_size', 1)}, now {info.world_size}")
+    if diff:
+        raise ValueError(f"{path}: cannot resume with different settings ({'; '.join(diff)})")
+
+
+def train(config: ScanConfig, settings: TrainSettings, source: SampleSource, run_dir: str | os.PathLike[str], *,
+          val_source: SampleSource | None = None, resume: bool = False, stop_after: int | None = None,
+          on_step: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
+    """Train (or, with ``resume``, continue training) a SCAN model; write the run folder.
+
+    config: the model; settings: how to train; source: training samples; run_dir: the run folder.
+    val_source: validated after every epoch (rank 0). resume: continue from ``run_dir/checkpoint.pt``
+    (its model config and fixed settings must match). stop_after: stop once this global step is
+    done, after writing a checkpoint (an interruption, for tests and time-boxed jobs). on_step: called
+    on rank 0 with each metrics record. Runs distributed when a process group is initialised
+    (``init_distributed``).
+    """
+    run_dir = Path(run_dir)
+    info = _dist_info()
+    if settings.device == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("--device cuda: torch reports no CUDA device")
+        device = torch.device("cuda", info.local_rank)
+    else:
+        device = torch.device("cpu")
+    if settings.threads is not None:
+        torch.set_num_threads(settings.threads)
+    elif device.type == "cpu" and info.local_world_size > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // info.local_world_size))
+
+    n = len(source)
+    spe = steps_per_epoch(n, settings.batch_size, info.world_size)
+    total = spe * settings.epochs
+    if settings.max_steps is not None:
+        total = min(total, settings.max_steps)
+
+    torch.manual_seed(settings.seed)
+    np.random.seed(settings.seed % 2**32)
+    random.seed(settings.seed)
+    model = ScanModel(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=settings.lr * settings.lr_factor, total_steps=total,
+        div_factor=settings.lr_factor, pct_start=settings.pct_start)
+
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    metrics_path = run_dir / METRICS_NAME
+    step = 0
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        _check_resume(ckpt, config, settings, info, ckpt_path)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        _load_attention_state(model, ckpt["attention"])
+        _set_rng_state(ckpt["rng"], device)
+        step = int(ckpt["step"])
+        if info.is_main:
+            _truncate_metrics(metrics_path, step)
+        logger.info("resumed %s at step %d of %d", ckpt_path, step, total)
+    elif info.is_main:
+        if ckpt_path.exists():
+            raise FileExistsError(f"{ckpt_path}: a run already exists here (resume it, or use another folder)")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / CONFIG_NAME, {
+            "model": config.to_dict(), "train": settings.to_dict(), "data": source.describe(),
+            "val_data": val_source.describe() if val_source is not None else None,
+            "world_size": info.world_size, "steps_per_epoch": spe, "total_steps": total,
+        })
+        metrics_path.write_text("")
+
+    net: nn.Module = model
+    if info.distributed:
+        if device.type == "cuda":
+            net = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        net = nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None, forward_sync_buffers=True)
+
+    def save(epoch: int) -> None:
+        if not info.is_main:
+            return
+        state = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": step, "epoch": epoch, "total_steps": total,
+            "config": config.to_dict(), "settings": settings.to_dict(), "world_size": info.world_size,
+            "rng": _rng_state(device), "attention": _attention_state(model),
+        }
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        _atomic_write(ckpt_path, buf.getbuffer())
+        logger.debug("checkpoint at step %d: %s", step, ckpt_path)
+
+    start_step = step
+    metrics_file = open(metrics_path, "a") if info.is_main else None
+    last: dict[str, Any] | None = None
+    t_start = time.perf_counter()
+    stopped = False
+    try:
+        while step < total and not stopped:
+            epoch = step // spe
+            batches = epoch_batches(n, epoch=epoch, seed=settings.seed, batch_size=settings.batch_size,
+                                    rank=info.rank, world_size=info.world_size)
+            skip = step - epoch * spe
+            ds = BatchDataset(source, batches[skip:], config, epoch=epoch, seed=settings.seed,
+                              augment=settings.augment, sigma=settings.heatmap_sigma)
+            t_data = time.perf_counter()
+            for batch in _loader(ds, settings.workers):
+                t0 = time.perf_counter()
+                lr = scheduler.get_last_lr()[0]
+                losses = train_step(net, optimizer, batch, device, grad_clip=settings.grad_clip)
+                scheduler.step()
+                step += 1
+                values = _reduce_mean(torch.stack([losses[k] for k in LOSS_TERMS]).float(), info).cpu()
+                t1 = time.perf_counter()
+                rec: dict[str, Any] = {"type": "train", "step": step, "epoch": epoch, "lr": lr}
+                rec.update({k: float(v) for k, v in zip(LOSS_TERMS, values.tolist())})
+                rec.update({"points": batch.num_input_points, "data_seconds": round(t0 - t_data, 4),
+                            "seconds": round(t1 - t_data, 4), "elapsed": round(t1 - t_start, 3)})
+                last = rec
+                if not math.isfinite(rec["loss"]):
+                    save(epoch)
+                    raise FloatingPointError(f"loss is {rec['loss']} at step {step} (batch {batch.names})")
+                if metrics_file is not None:
+                    metrics_file.write(json.dumps(rec) + "\n")
+                    metrics_file.flush()
+                    if on_step is not None:
+                        on_step(rec)
+                    if step % settings.log_every == 0 or step == total:
+                        logger.info("step %d/%d epoch %d lr %.2e loss %.4f (heatmap %.4f offset %.4f "
+                                    "semantic %.4f voxel %.4f) %.2f s/step", step, total, epoch, lr,
+                                    rec["loss"], rec["heatmap"], rec["offset"], rec["semantic"],
+                                    rec["voxel"], rec["seconds"])
+                epoch_done = step % spe == 0
+                if stop_after is not None and step >= stop_after and not epoch_done:
+                    save(epoch)
+                    stopped = True
+                    break
+                if step % settings.checkpoint_every == 0 and not epoch_done:
+                    save(epoch)
+                if step >= total:
+                    break
+                t_data = time.perf_counter()
+            if step % spe == 0 and not stopped:  # the epoch is complete
+                if val_source is not None:
+                    if info.is_main:
+                        val = validate(model, val_source, config, device, max_scans=settings.val_max_scans,
+                                       sigma=settings.heatmap_sigma)
+                        vrec = {"type": "val", "step": step, "epoch": epoch, **val}
+                        logger.info("validation after epoch %d: PQ %.4f mIoU %.4f (%d scans)",
+                                    epoch, val["pq"], val["miou"], val["scans"])
+                        if metrics_file is not None:
+                            metrics_file.write(json.dumps(vrec) + "\n")
+                            metrics_file.flush()
+                            if on_step is not None:
+                                on_step(vrec)
+                    if info.distributed:
+                        dist.barrier()
+                save(epoch + 1)
+                if stop_after is not None and step >= stop_after:
+                    stopped = True
+        if step >= total and step % spe != 0 and step > start_step:
+            save(step // spe)
+    finally:
+        if metrics_file is not None:
+            metrics_file.close()
+    if info.distributed:
+        # DDP syncs buffers at the start of a forward, so after the last step each rank still holds
+        # its own last BatchNorm statistics; give every rank rank 0's (those in the checkpoint).
+        for buf in model.buffers():
+            dist.broadcast(buf, 0)
+    return TrainResult(step=step, epoch=step // spe, total_steps=total, last=last, run_dir=run_dir,
+                       model=model)

@@ -1,0 +1,179 @@
+"""``scan-train``: train SCAN on SemanticKITTI (real or ``scan-synth``) or nuScenes panoptic.
+
+Single process::
+
+    scan-train --data ROOT --split train --val-split valid --config small --epochs 40 \\
+        --batch-size 4 --out runs/small
+
+Several processes (CPU ranks use gloo, GPU ranks NCCL)::
+
+    torchrun --nproc-per-node 2 -m scan.train_cli --data ROOT --split train --out runs/ddp ...
+
+``--resume`` continues the run in ``--out`` from its latest checkpoint; options left out are taken
+from the run's ``config.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from scan.runtime.config import ScanConfig
+from scan.runtime.io import ScanFileError
+
+logger = logging.getLogger(__name__)
+
+# CLI option name → TrainSettings field, for the options a resumed run takes from config.json.
+_SETTING_OPTIONS = {
+    "epochs": "epochs", "batch_size": "batch_size", "max_steps": "max_steps", "seed": "seed",
+    "lr": "lr", "grad_clip": "grad_clip", "sigma": "heatmap_sigma", "augment": "augment",
+    "checkpoint_every": "checkpoint_every", "val_max_scans": "val_max_scans",
+}
+
+
+def _source(dataset: str, data: Path, split: str, limit: int | None) -> Any:
+    from scan.data import KittiSource, NuScenesSource
+
+    if dataset == "nuscenes":
+        if not data.is_dir():
+            raise click.ClickException(f"{data}: for --dataset nuscenes, --data is the folder holding "
+                                       f"the list files SPLIT.txt (here {split}.txt)")
+        return NuScenesSource(data / f"{split}.txt", limit=limit)
+    return KittiSource(data, split, limit=limit)
+
+
+def _model_config(preset: str, dataset: str) -> ScanConfig:
+    cfg = ScanConfig.preset(preset)
+    if dataset == "nuscenes":
+        cfg = cfg.replace(num_classes=16, thing_classes=tuple(range(1, 11)))
+    return cfg
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
+@click.option("--data", type=click.Path(exists=True, path_type=Path),
+              help="SemanticKITTI root (the folder holding sequences/), or for --dataset nuscenes a "
+                   "folder of list files SPLIT.txt (lines 'PCD_PATH PANOPTIC_PATH').")
+@click.option("--dataset", type=click.Choice(["kitti", "nuscenes"]), default="kitti")
+@click.option("--split", default="train", help="Training split (SemanticKITTI: train / valid / test).")
+@click.option("--val-split", default=None, help="Validated after every epoch (e.g. valid).")
+@click.option("--config", "preset", type=click.Choice(["small", "paper"]), default="small",
+              help="Model preset (ScanConfig.small() or the paper's).")
+@click.option("--epochs", type=click.IntRange(min=1), default=40)
+@click.option("--batch-size", type=click.IntRange(min=1), default=4, help="Scans per step and process.")
+@click.option("--out", "run_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: checkpoint.pt, metrics.jsonl, config.json.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@click.option("--max-steps", type=click.IntRange(min=1), default=None,
+              help="Cap on optimiser steps; the one-cycle schedule spans the capped run.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="torch threads per process [default: cores / processes on this machine].")
+@click.option("--seed", type=int, default=0)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu")
+@click.option("--lr", type=float, default=0.003, help="Initial learning rate (peak: ten times it).")
+@click.option("--grad-clip", type=float, default=None, help="Clip the gradient norm to this.")
+@click.option("--sigma", type=float, default=1.0, help="Heatmap Gaussian sigma, BEV cells.")
+@click.option("--augment/--no-augment", default=True, help="Rotation and flips.")
+@click.option("--workers", type=click.IntRange(min=0), default=0, help="Data-loader processes.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Use only the first N training scans.")
+@click.option("--val-max-scans", type=click.IntRange(min=1), default=None, help="Validate on at most N scans.")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=100, help="Steps between checkpoints.")
+@click.option("--log-every", type=click.IntRange(min=1), default=10, help="Steps between progress lines.")
+@click.option("-v", "--verbose", is_flag=True, help="Log at INFO level.")
+@click.pass_context
+def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_split: str | None, preset: str,
+         epochs: int, batch_size: int, run_dir: Path, resume: bool, max_steps: int | None,
+         threads: int | None, seed: int, device: str, lr: float, grad_clip: float | None, sigma: float,
+         augment: bool, workers: int, limit: int | None, val_max_scans: int | None, checkpoint_every: int,
+         log_every: int, verbose: bool) -> None:
+    """Train SCAN; write RUN_DIR/checkpoint.pt (latest), RUN_DIR/metrics.jsonl and RUN_DIR/config.json."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from scan.train import CONFIG_NAME, TrainSettings, init_distributed, train
+    from scan.data import steps_per_epoch
+
+    opts: dict[str, Any] = dict(epochs=epochs, batch_size=batch_size, max_steps=max_steps, seed=seed, lr=lr,
+                                grad_clip=grad_clip, sigma=sigma, augment=augment,
+                                checkpoint_every=checkpoint_every, val_max_scans=val_max_scans)
+    config: ScanConfig | None = None
+    if resume:
+        cfg_path = run_dir / CONFIG_NAME
+        if not cfg_path.is_file():
+            raise click.ClickException(f"{cfg_path}: no run to resume here")
+        stored = json.loads(cfg_path.read_text())
+        config = ScanConfig.from_dict(stored["model"])
+        for opt, field in _SETTING_OPTIONS.items():
+            if ctx.get_parameter_source(opt) == click.core.ParameterSource.DEFAULT:
+                opts[opt] = stored["train"][field]
+        d = stored.get("data", {})
+        if d.get("dataset") == "nuscenes":
+            dataset = "nuscenes"
+        if data is None:
+            data = Path(d["root"]) if "root" in d else Path(d["list"]).parent
+        if ctx.get_parameter_source("split") == click.core.ParameterSource.DEFAULT:
+            split = d.get("split") or (Path(d["list"]).stem if "list" in d else split)
+        if ctx.get_parameter_source("preset") != click.core.ParameterSource.DEFAULT and \
+                config != _model_config(preset, dataset):
+            raise click.ClickException(f"{cfg_path}: the run was made with another model config than --config {preset}")
+    if data is None:
+        raise click.UsageError("--data is required")
+    if config is None:
+        config = _model_config(preset, dataset)
+
+    info = init_distributed(device)
+    try:
+        settings = TrainSettings(
+            epochs=opts["epochs"], batch_size=opts["batch_size"], max_steps=opts["max_steps"], seed=opts["seed"],
+            lr=opts["lr"], grad_clip=opts["grad_clip"], heatmap_sigma=opts["sigma"], augment=opts["augment"],
+            checkpoint_every=opts["checkpoint_every"], val_max_scans=opts["val_max_scans"],
+            log_every=log_every, workers=workers, threads=threads, device=device)
+        source = _source(dataset, data, split, limit)
+        val_source = _source(dataset, data, val_split, None) if val_split else None
+    except (ValueError, ScanFileError, FileNotFoundError) as e:
+        raise click.ClickException(str(e)) from None
+
+    total = steps_per_epoch(len(source), settings.batch_size, info.world_size) * settings.epochs
+    if settings.max_steps is not None:
+        total = min(total, settings.max_steps)
+    main_rank = info.is_main
+    if main_rank:
+        click.echo(f"training {len(source)} scans ({dataset} {split}) for {total} steps on "
+                   f"{info.world_size} process(es), {settings.device}; run folder {run_dir}")
+
+    tty = sys.stdout.isatty()
+    bar_cm = click.progressbar(length=total, label="training", show_pos=True,
+                               item_show_func=lambda r: r, file=sys.stdout) if (main_rank and tty) else None
+    bar = bar_cm.__enter__() if bar_cm is not None else None
+
+    def on_step(rec: dict[str, Any]) -> None:
+        if rec.get("type") == "val":
+            click.echo(f"\nvalidation epoch {rec['epoch']}: PQ {rec['pq']:.4f} mIoU {rec['miou']:.4f} "
+                       f"({rec['scans']} scans)")
+            return
+        if bar is not None:
+            bar.update(rec["step"] - bar.pos, f"loss {rec['loss']:.3f}")
+        elif rec["step"] % log_every == 0 or rec["step"] == total:
+            click.echo(f"step {rec['step']}/{total} epoch {rec['epoch']} lr {rec['lr']:.2e} loss {rec['loss']:.4f} "
+                       f"(heatmap {rec['heatmap']:.4f} offset {rec['offset']:.4f} semantic {rec['semantic']:.4f} "
+                       f"voxel {rec['voxel']:.4f}) {rec['seconds']:.2f} s/step")
+
+    try:
+        result = train(config, settings, source, run_dir, val_source=val_source, resume=resume,
+                       on_step=on_step if main_rank else None)
+    except (ValueError, ScanFileError, FileNotFoundError, FileExistsError) as e:
+        raise click.ClickException(str(e)) from None
+    finally:
+        if bar_cm is not None:
+            bar_cm.__exit__(None, None, None)
+    if main_rank:
+        loss = f"{result.last['loss']:.4f}" if result.last else "n/a"
+        click.echo(f"done: step {result.step}/{result.total_steps}, last loss {loss}; "
+                   f"checkpoint {run_dir / 'checkpoint.pt'}")
+
+
+if __name__ == "__main__":  # torchrun -m scan.train_cli
+    main()

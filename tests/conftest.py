@@ -1,0 +1,84 @@
+"""Shared fixtures: one exported small SCAN model per test session and a few synthetic scans.
+
+torch, onnx and the exporter are imported inside the fixtures, so test files that need none of them
+(I/O, post-processing, evaluation) do not pay for importing torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+#: The one real SemanticKITTI scan shared beside the repository (never copied into it).
+SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti-sample"
+REAL_SCAN = SAMPLE_ROOT / "sequences" / "00" / "velodyne" / "000000.bin"
+
+#: Seeds of the three session synthetic scans.
+SYNTH_SEEDS = (101, 102, 103)
+#: Seed of ``torch.manual_seed`` before building the session model.
+MODEL_SEED = 0
+
+
+@dataclass(frozen=True)
+class ExportedModel:
+    """A torch model (eval mode) and the ONNX file exported from it."""
+
+    model: Any  # scan.model.ScanModel; typed loosely so that this module does not import torch
+    onnx_path: Path
+
+
+@pytest.fixture(scope="session")
+def exported_small(tmp_path_factory: pytest.TempPathFactory) -> ExportedModel:
+    """A random-initialised ``ScanConfig.small()`` model (torch seed 0) exported once per session."""
+    import torch
+
+    from scan.export.onnx_export import export_onnx
+    from scan.model import ScanModel
+    from scan.runtime.config import ScanConfig
+
+    torch.manual_seed(MODEL_SEED)
+    model = ScanModel(ScanConfig.small()).eval()
+    path = export_onnx(model, tmp_path_factory.mktemp("model") / "scan_small.onnx")
+    return ExportedModel(model=model, onnx_path=path)
+
+
+@pytest.fixture(scope="session")
+def synth_scans() -> list[np.ndarray]:
+    """Three full synthetic scans, float32[~90k, 4] each (seeds ``SYNTH_SEEDS``)."""
+    from scan.synth import generate_scan
+
+    return [generate_scan(seed).points for seed in SYNTH_SEEDS]
+
+
+@pytest.fixture(scope="session")
+def small_scans(synth_scans: list[np.ndarray]) -> list[np.ndarray]:
+    """The synthetic scans cropped to every 4th point (~22k points each), for fast tests."""
+    return [np.ascontiguousarray(s[::4]) for s in synth_scans]
+
+
+@pytest.fixture(scope="session")
+def tiny_scans(synth_scans: list[np.ndarray]) -> list[np.ndarray]:
+    """The synthetic scans cropped to every 16th point (~5.6k points each), for the CLI tests."""
+    return [np.ascontiguousarray(s[::16]) for s in synth_scans]
+
+
+@pytest.fixture(scope="session")
+def real_scan() -> np.ndarray:
+    """The real SemanticKITTI sample scan float32[123389, 4]; skips when the sample is absent."""
+    if not REAL_SCAN.is_file():
+        pytest.skip(f"real SemanticKITTI sample not found at {REAL_SCAN}")
+    from scan.runtime.io import read_bin
+
+    return read_bin(REAL_SCAN)
+
+
+@pytest.fixture(scope="session")
+def predictor(exported_small: ExportedModel) -> Any:
+    """One ``Predictor`` (2 intra-op threads) on the session model, shared by the tests."""
+    from scan.runtime.predictor import Predictor
+
+    return Predictor(exported_small.onnx_path, threads=2)

@@ -1,0 +1,237 @@
+"""scan-bench: the JSON it writes, its per-layer attribution and FLOP counts, its helpers.
+
+Timings are never asserted; only that they exist, are finite and positive, and agree with each
+other where they must (end-to-end = pre + graph + post per repeat, ratios = quotients).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from scan.export.bench import (
+    _original_node_name,
+    conv_layers,
+    main,
+    parse_profile,
+    replicate_scan,
+)
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import OFFSETS_2D, OFFSETS_3D
+from scan.runtime.io import write_bin
+from scan.runtime.preprocess import preprocess
+
+TOP_LEVEL = ("end_to_end_ms", "preprocess_ms", "graph_ms", "postprocess_ms", "torch_eager_ms",
+             "speedup_vs_torch", "sgemm_gflops", "conv_useful_gflops", "conv_efficiency",
+             "prepost_fraction", "peak_rss_mb")
+STAGES = ("preprocess", "graph", "postprocess", "end_to_end")
+
+
+def _run_bench(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> dict[str, Any]:
+    """Run scan-bench in-process on ``scan`` and return its JSON."""
+    scan_path = write_bin(tmp_path / "scan.bin", scan)
+    out = tmp_path / "bench.json"
+    args = [str(scan_path), "-m", str(model), "--json", str(out), "--warmup", "0",
+            "--scaling-repeats", "1", "--profile-runs", "1", *extra]
+    res = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "SubMConv layer" in res.output and f"wrote {out}" in res.output
+    return json.loads(out.read_text())
+
+
+def _positive(x: Any) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def _check_stats(s: dict[str, float], n: int) -> None:
+    assert s["n"] == n
+    assert all(_positive(s[k]) for k in ("median", "min", "p10", "p90", "max"))
+    assert s["min"] <= s["p10"] <= s["p25"] <= s["median"] <= s["p75"] <= s["p90"] <= s["max"]
+    assert s["iqr"] == pytest.approx(s["p75"] - s["p25"])
+
+
+def _submconv_names(model: Any) -> list[str]:
+    """Module paths of the SubMConv layers in the inference graph (the MSS head is training-only)."""
+    from scan.model import SubMConv
+
+    return [n for n, m in model.named_modules() if isinstance(m, SubMConv) and not n.startswith("mss_")]
+
+
+def _brute_force_pairs(coords: np.ndarray, offsets: list[tuple[int, ...]]) -> int:
+    """Existing (site, site + offset) pairs, centre included, by a set lookup per site and offset."""
+    occupied = {tuple(int(v) for v in c) for c in coords}
+    count = 0
+    for c in occupied:
+        for d in offsets:
+            n = (c[0],) + tuple(c[1 + i] + d[i] for i in range(len(d)))
+            count += n in occupied
+    return count
+
+
+def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_scans: list[np.ndarray]) -> None:
+    scan = tiny_scans[0]
+    repeats = 2
+    doc = _run_bench(tmp_path, scan, exported_small.onnx_path, "--threads", "1,2", "--repeats", str(repeats),
+                     "--no-torch")
+    config = ScanConfig.small()
+    assert doc["model"]["config"] == config.to_dict()
+    for key in TOP_LEVEL:
+        assert key in doc
+        if key in ("torch_eager_ms", "speedup_vs_torch"):
+            assert doc[key] is None  # --no-torch
+        else:
+            assert _positive(doc[key]), (key, doc[key])
+    assert doc["threads"] == 2 and doc["settings"]["threads"] == [1, 2]
+
+    # Per thread count: stats ordered, end-to-end = pre + graph + post of the same repeat.
+    for t in ("1", "2"):
+        rec = doc["by_threads"][t]
+        assert set(rec) == {"onnxruntime"}
+        st = rec["onnxruntime"]
+        for stage in STAGES:
+            _check_stats(st[stage], repeats)
+        parts = [st[s] for s in ("preprocess", "graph", "postprocess")]
+        assert st["end_to_end"]["min"] >= sum(p["min"] for p in parts) * (1 - 1e-9)
+        assert st["end_to_end"]["max"] <= sum(p["max"] for p in parts) * (1 + 1e-9)
+    head = doc["by_threads"]["2"]["onnxruntime"]
+    assert doc["graph_ms"] == head["graph"]["median"] and doc["end_to_end_ms"] == head["end_to_end"]["median"]
+    assert doc["prepost_fraction"] == pytest.approx(
+        (doc["preprocess_ms"] + doc["postprocess_ms"]) / doc["end_to_end_ms"])
+    assert 0 < doc["prepost_fraction"] < 1
+
+    # sgemm: the better shape at 2 threads; efficiency = conv / sgemm.
+    assert set(doc["sgemm"]) == {"1", "2"}
+    assert doc["sgemm_gflops"] == max(d["gflops"] for d in doc["sgemm"]["2"].values())
+    assert all(d["gflops_best"] >= d["gflops"] > 0 for t in doc["sgemm"].values() for d in t.values())
+    assert doc["conv_efficiency"] == pytest.approx(doc["conv_useful_gflops"] / doc["sgemm_gflops"])
+
+    # Per-layer table: every SubMConv of the torch model, each with profiled nodes.
+    prof = doc["profile"]
+    names = _submconv_names(exported_small.model)
+    assert len(names) == 4 * config.ssc_per_block + config.bev_ssc_layers
+    assert [r["layer"] for r in prof["layers"]] == names == [c.name for c in conv_layers(config)]
+    for r in prof["layers"]:
+        assert r["nodes"] > 0 and _positive(r["ms"]) and _positive(r["useful_gflops"])
+        assert r["useful_gflops"] == pytest.approx(r["useful_flop"] / (r["ms"] * 1e6))
+    assert prof["conv_useful_flop"] == sum(r["useful_flop"] for r in prof["layers"])
+    assert doc["conv_useful_gflops"] == pytest.approx(prof["conv_useful_flop"] / (prof["conv_ms"] * 1e6))
+    assert sum(r["ms"] for r in prof["op_types"]) == pytest.approx(prof["node_total_ms"])
+    assert prof["conv_ms"] <= prof["node_total_ms"]
+    assert {"Gather", "MatMul", "ReduceSum"} <= {r["op_type"] for r in prof["op_types"]}
+
+    # Useful FLOP of a layer = 2 C_in C_out (existing pairs, centre included), counted by brute force.
+    prep = preprocess(scan, config)
+    c = config.channels
+    rows = {r["layer"]: r for r in prof["layers"]}
+    first = rows["blocks.0.ssc.0.conv"]
+    assert first["sites"] == prep.voxel_coords[0].shape[0]
+    assert first["useful_flop"] == 2 * c * c * _brute_force_pairs(prep.voxel_coords[0], list(OFFSETS_3D))
+    bev = rows["bev_ssc.0.conv"]
+    assert bev["useful_flop"] == 2 * c * c * _brute_force_pairs(prep.bev_coords, list(OFFSETS_2D))
+    assert doc["scan"]["voxels"] == [v.shape[0] for v in prep.voxel_coords]
+
+    # Scaling: 1x, 2x, 4x the points, ratios relative to 1x.
+    sc = doc["scaling"]
+    assert [r["factor"] for r in sc["rows"]] == [1, 2, 4]
+    assert [r["points"] for r in sc["rows"]] == [scan.shape[0] * k for k in (1, 2, 4)]
+    vox = [r["voxels_s"] for r in sc["rows"]]
+    assert vox[0] == prep.voxel_coords[0].shape[0] and vox[0] < vox[1] < vox[2]
+    for r in sc["rows"]:
+        assert _positive(r["graph_ms"]) and _positive(r["end_to_end_ms"])
+        assert r["graph_ratio"] == pytest.approx(r["graph_ms"] / sc["rows"][0]["graph_ms"])
+    assert sc["ratio_4x_graph"] == sc["rows"][-1]["graph_ratio"]
+
+    assert doc["peak_rss"]["source"].startswith("VmHWM")
+    m = doc["machine"]
+    assert m["cpu_count"] >= 1 and m["onnxruntime"] and m["numpy"]
+
+
+def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans: list[np.ndarray]) -> None:
+    # One thread only: on a loaded machine torch's spinning OpenMP barriers (torch is already
+    # imported by the fixture, so OMP_WAIT_POLICY cannot apply) make 2-thread forwards take seconds.
+    doc = _run_bench(tmp_path, tiny_scans[1], exported_small.onnx_path, "--threads", "1", "--repeats", "1")
+    assert doc["threads"] == 1 and set(doc["by_threads"]) == {"1"}
+    rec = doc["by_threads"]["1"]
+    assert set(rec) == {"onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch"}
+    for stage in STAGES:
+        _check_stats(rec["torch"][stage], 1)
+    # The same numpy pre-processing feeds both sides within a repeat.
+    assert rec["torch"]["preprocess"] == rec["onnxruntime"]["preprocess"]
+    assert _positive(doc["torch_eager_ms"]) and doc["torch_forward_ms"] < doc["torch_eager_ms"]
+    assert doc["speedup_vs_torch"] == pytest.approx(doc["torch_eager_ms"] / doc["end_to_end_ms"])
+    assert "random-init" in doc["formulation"]["torch_weights"]
+    assert "gather" in doc["formulation"]["torch"].lower()
+
+
+def test_bench_rejects_bad_inputs(tmp_path: Path, exported_small: Any) -> None:
+    bad_scan = tmp_path / "bad.bin"
+    bad_scan.write_bytes(b"\0" * 10)  # not a whole number of 16-byte points
+    res = CliRunner().invoke(main, [str(bad_scan), "-m", str(exported_small.onnx_path), "--no-torch", "-q"])
+    assert res.exit_code != 0 and "bad.bin" in res.output
+    not_onnx = tmp_path / "model.onnx"
+    not_onnx.write_bytes(b"not an onnx file")
+    good = write_bin(tmp_path / "ok.bin", np.zeros((4, 4), np.float32))
+    res = CliRunner().invoke(main, [str(good), "-m", str(not_onnx), "--no-torch", "-q"])
+    assert res.exit_code != 0 and "model.onnx" in res.output
+    res = CliRunner().invoke(main, [str(good), "-m", str(exported_small.onnx_path), "--config", "small"])
+    assert res.exit_code != 0 and "not both" in res.output
+    res = CliRunner().invoke(main, [str(good), "-m", str(exported_small.onnx_path), "--threads", "0,2"])
+    assert res.exit_code != 0 and "thread" in res.output
+
+
+def test_replicate_scan_rotates_copies_about_z() -> None:
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-40, 40, (500, 3)), rng.uniform(0, 1, (500, 1))], axis=1).astype(np.float32)
+    out = replicate_scan(pts, 4, jitter_m=0.03, seed=1)
+    assert out.shape == (2000, 4) and out.dtype == np.float32
+    np.testing.assert_array_equal(out[:500], pts)  # copy 0 untouched
+    x, y = pts[:, 0], pts[:, 1]
+    expected = {1: (-y, x), 2: (-x, -y), 3: (y, -x)}  # rotations by 90°, 180°, 270°
+    for k, (ex, ey) in expected.items():
+        copy = out[500 * k: 500 * (k + 1)]
+        dev = np.abs(np.stack([copy[:, 0] - ex, copy[:, 1] - ey, copy[:, 2] - pts[:, 2]]))
+        assert 0 < dev.max() < 0.03 * 6  # jittered by a few cm, never more
+        np.testing.assert_array_equal(copy[:, 3], pts[:, 3])
+    assert len(np.unique(out[:, :3], axis=0)) == 2000
+    with pytest.raises(ValueError):
+        replicate_scan(pts, 0)
+
+
+def test_parse_profile_assigns_nodes_to_runs() -> None:
+    def run(ts: int, dur: int) -> dict[str, Any]:
+        return {"cat": "Session", "name": "model_run", "ts": ts, "dur": dur}
+
+    def node(name: str, op: str, ts: int, dur: int) -> dict[str, Any]:
+        return {"cat": "Node", "name": f"{name}_kernel_time", "ts": ts, "dur": dur, "args": {"op_name": op}}
+
+    events = [run(0, 100), node("a", "MatMul", 10, 50),  # warm-up run, dropped
+              run(200, 100), node("a", "MatMul", 210, 30), node("fused b", "FusedGemm", 250, 20),
+              {"cat": "Node", "name": "a_fence_before", "ts": 205, "dur": 0},
+              run(400, 80), node("a", "MatMul", 410, 40), node("a", "MatMul", 460, 4)]
+    prof = parse_profile(events, skip_runs=1)
+    assert prof["runs"] == 2 and prof["model_run_ms"] == [0.1, 0.08]
+    assert prof["nodes"]["a"][0] == "MatMul" and prof["nodes"]["a"][1] == pytest.approx([0.03, 0.044])
+    assert prof["nodes"]["fused b"] == ("FusedGemm", [0.02, 0.0])
+    assert _original_node_name("fused node_Gemm_5") == "node_Gemm_5"
+    assert _original_node_name("node_matmul_27/MatMulAddFusion") == "node_matmul_27"
+    assert _original_node_name("node_matmul") == "node_matmul"
+
+
+@pytest.mark.slow
+def test_bench_exports_a_preset(tmp_path: Path, tiny_scans: list[np.ndarray]) -> None:
+    scan_path = write_bin(tmp_path / "scan.bin", tiny_scans[2])
+    out = tmp_path / "bench.json"
+    res = CliRunner().invoke(main, [str(scan_path), "--config", "small", "--threads", "1", "--repeats", "1",
+                                    "--warmup", "0", "--scaling-repeats", "1", "--profile-runs", "1",
+                                    "--json", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert doc["model"]["exported_preset"] == "small"
+    assert doc["formulation"]["torch_weights"].startswith("the same model")
+    assert _positive(doc["torch_eager_ms"]) and _positive(doc["speedup_vs_torch"])

@@ -1,0 +1,287 @@
+"""The torch → ONNX export: graph rules, dynamic inputs, metadata, checkpoints and ``scan-export``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from click.testing import CliRunner
+from onnx import TensorProto, helper, numpy_helper
+
+import scan
+from scan.export.cli import main as export_main
+from scan.export.onnx_export import OPSET, build_metadata, check_graph_rules, load_checkpoint
+from scan.model import ScanModel, parameter_count
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import CONTRACT_VERSION, input_names, input_specs, output_names, output_specs
+from scan.runtime.labels import KITTI_CLASS_NAMES, class_tables
+from scan.runtime.metadata import METADATA_KEY
+from scan.runtime.predictor import Predictor
+
+from conftest import ExportedModel
+
+
+@pytest.fixture(scope="module")
+def proto(exported_small: ExportedModel) -> onnx.ModelProto:
+    return onnx.load(str(exported_small.onnx_path))
+
+
+def all_nodes(graph: onnx.GraphProto):
+    """Every node of a graph and of its subgraphs (If/Loop bodies)."""
+    for node in graph.node:
+        yield node
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                yield from all_nodes(attr.g)
+            for g in attr.graphs:
+                yield from all_nodes(g)
+
+
+def metadata(proto: onnx.ModelProto) -> dict:
+    entries = [m for m in proto.metadata_props if m.key == METADATA_KEY]
+    assert len(entries) == 1, [m.key for m in proto.metadata_props]
+    return json.loads(entries[0].value)
+
+
+# ----- graph rules --------------------------------------------------------------------------------
+
+
+def test_file_passes_the_full_checker(exported_small):
+    onnx.checker.check_model(str(exported_small.onnx_path), full_check=True)
+    # Written atomically: nothing but the model is left in its folder.
+    assert sorted(p.name for p in exported_small.onnx_path.parent.iterdir()) == [exported_small.onnx_path.name]
+
+
+def test_standard_domain_and_opset(proto):
+    opsets = {o.domain: o.version for o in proto.opset_import}
+    assert set(opsets) <= {"", "ai.onnx"}, opsets
+    assert opsets.get("", opsets.get("ai.onnx", 0)) >= 18
+    assert not proto.functions
+    nodes = list(all_nodes(proto.graph))
+    assert len(nodes) > 100
+    assert {n.domain for n in nodes} <= {"", "ai.onnx"}
+
+
+def test_no_scatter_with_reduction(proto):
+    for node in all_nodes(proto.graph):
+        if node.op_type in ("ScatterND", "ScatterElements"):
+            red = {a.name: a.s for a in node.attribute}.get("reduction", b"none")
+            assert red in (b"", b"none"), (node.name, node.op_type, red)
+    check_graph_rules(proto)  # the exporter's own check passes on its own output
+
+
+def tiny_scatter_model(op: str, reduction: str | None, *, domain: str = "", opset: int = 18) -> onnx.ModelProto:
+    """A one-node model: ``op``(data, indices, updates) with an optional ``reduction`` attribute."""
+    idx_shape = [2, 1] if op == "ScatterND" else [2]
+    inputs = [helper.make_tensor_value_info("data", TensorProto.FLOAT, [4]),
+              helper.make_tensor_value_info("idx", TensorProto.INT64, idx_shape),
+              helper.make_tensor_value_info("upd", TensorProto.FLOAT, [2])]
+    out = helper.make_tensor_value_info("out", TensorProto.FLOAT, [4])
+    attrs = {} if reduction is None else {"reduction": reduction}
+    node = helper.make_node(op, ["data", "idx", "upd"], ["out"], name="scatter", domain=domain, **attrs)
+    imports = [helper.make_opsetid("", opset)] + ([helper.make_opsetid(domain, 1)] if domain else [])
+    return helper.make_model(helper.make_graph([node], "g", inputs, [out]), opset_imports=imports)
+
+
+@pytest.mark.parametrize("op,reduction", [("ScatterND", "add"), ("ScatterND", "max"),
+                                          ("ScatterElements", "add"), ("ScatterElements", "max")])
+def test_check_graph_rules_rejects_scatter_reduction(op, reduction):
+    model = tiny_scatter_model(op, reduction)
+    onnx.checker.check_model(model)  # a valid model: only the project's rule rejects it
+    with pytest.raises(RuntimeError, match=rf"{op} with reduction b?'{reduction}'"):
+        check_graph_rules(model)
+
+
+@pytest.mark.parametrize("reduction", [None, "none"])
+def test_check_graph_rules_accepts_plain_scatter(reduction):
+    check_graph_rules(tiny_scatter_model("ScatterND", reduction))
+
+
+def test_check_graph_rules_rejects_old_opset_and_other_domains():
+    with pytest.raises(RuntimeError, match="opset 16 < 18"):
+        check_graph_rules(tiny_scatter_model("ScatterND", None, opset=16))
+    with pytest.raises(RuntimeError, match="non-standard domain 'com.microsoft'"):
+        check_graph_rules(tiny_scatter_model("ScatterND", None, domain="com.microsoft"))
+
+
+# ----- inputs and outputs -------------------------------------------------------------------------
+
+
+def dims(value_info: onnx.ValueInfoProto) -> list[str | int]:
+    return [d.dim_param if d.HasField("dim_param") else d.dim_value for d in value_info.type.tensor_type.shape.dim]
+
+
+def test_inputs_follow_the_contract(proto, exported_small):
+    config = exported_small.model.config
+    graph_inputs = list(proto.graph.input)
+    assert [i.name for i in graph_inputs] == input_names(config)
+    dtypes = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}
+    for spec, vi in zip(input_specs(config), graph_inputs):
+        got = dims(vi)
+        assert vi.type.tensor_type.elem_type == dtypes[spec.dtype], spec.name
+        assert len(got) == len(spec.shape), (spec.name, got, spec.shape)
+        for want, d in zip(spec.shape, got):
+            if isinstance(want, str):
+                assert isinstance(d, str) and d, f"{spec.name}: dimension {want} is fixed ({d}) in the graph"
+            else:
+                assert d == want, (spec.name, got, spec.shape)
+        assert isinstance(got[0], str)  # every table grows with the scan
+
+
+def test_outputs_follow_the_contract(proto, exported_small):
+    config = exported_small.model.config
+    outs = {o.name: dims(o) for o in proto.graph.output}
+    assert [o.name for o in proto.graph.output] == output_names(config)
+    ins = {i.name: dims(i) for i in proto.graph.input}
+    n_sym = ins["point_features"][0]
+    # One symbol N for every per-point array, one MB for the BEV cells: the graph ties them.
+    assert all(ins[f"p2v_{k}"][0] == n_sym for k in range(len(config.scales)))
+    assert outs["semantic_logits"] == [n_sym, config.num_classes]
+    assert outs["offsets"] == [n_sym, 2]
+    assert outs["heatmap"] == [ins["pool_bev_order"][0]]
+    assert [s.name for s in output_specs(config)] == list(outs)
+
+
+# ----- metadata -----------------------------------------------------------------------------------
+
+
+def test_metadata(proto, exported_small):
+    meta = metadata(proto)
+    config = exported_small.model.config
+    assert meta["contract_version"] == CONTRACT_VERSION
+    assert ScanConfig.from_dict(meta["config"]) == config == ScanConfig.small()
+    assert meta["class_tables"] == class_tables()
+    assert meta["class_tables"]["names"] == list(KITTI_CLASS_NAMES)
+    assert meta["postprocess"] == {"top_k": 100, "score_threshold": 0.1, "nms_kernel": 3}
+    assert meta["package"] == {"name": "scan-lps", "version": scan.__version__}
+    assert meta["torch_version"] == torch.__version__
+    assert meta["onnx_opset"] == OPSET == {o.domain: o.version for o in proto.opset_import}[""]
+    assert meta["checkpoint_sha256"] is None
+    assert meta["inputs"] == input_names(config) and meta["outputs"] == output_names(config)
+    # The runtime reads back the same document.
+    pred = Predictor(exported_small.onnx_path)
+    assert pred.metadata.raw == meta and pred.config == config
+    assert pred.metadata.class_names == list(KITTI_CLASS_NAMES)
+
+
+def save_checkpoint(path: Path, model: ScanModel, *, prefix: str = "") -> Path:
+    state = {prefix + k: v for k, v in model.state_dict().items()}
+    torch.save({"model": state, "config": model.config.to_dict()}, path)
+    return path
+
+
+def test_load_checkpoint_hash_and_weights(tmp_path, exported_small):
+    model = exported_small.model
+    path = save_checkpoint(tmp_path / "checkpoint.pt", model)
+    loaded, sha = load_checkpoint(path)
+    assert sha == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert not loaded.training and loaded.config == model.config
+    want = model.state_dict()
+    got = loaded.state_dict()
+    assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
+    assert build_metadata(loaded.config, checkpoint_sha256=sha)["checkpoint_sha256"] == sha
+    # DataParallel checkpoints ("module." prefix) load too; another file, another hash.
+    path2 = save_checkpoint(tmp_path / "dp.pt", model, prefix="module.")
+    loaded2, sha2 = load_checkpoint(path2)
+    assert sha2 == hashlib.sha256(path2.read_bytes()).hexdigest() != sha
+    assert torch.equal(loaded2.bev_out.weight, model.bev_out.weight)
+
+
+def test_load_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"absent\.pt: no such checkpoint"):
+        load_checkpoint(tmp_path / "absent.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match=r"junk\.pt: not a readable torch checkpoint"):
+        load_checkpoint(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": {}}, other)
+    with pytest.raises(ValueError, match=r"other\.pt: not a SCAN checkpoint"):
+        load_checkpoint(other)
+
+
+# ----- the training-only head ---------------------------------------------------------------------
+
+
+def value_key(a: np.ndarray) -> tuple:
+    """Order-free fingerprint of a tensor's values (finds it transposed or reshaped too)."""
+    return (a.size, np.sort(a.astype(np.float32).ravel()).tobytes())
+
+
+def test_training_head_is_not_in_the_graph(proto, exported_small):
+    model = exported_small.model
+    inits = [numpy_helper.to_array(t) for t in proto.graph.initializer]
+    keys = {value_key(a) for a in inits}
+    params = dict(model.named_parameters())
+    mss = {n: p for n, p in params.items() if n.startswith("mss_")}
+    assert mss, "the model has a multi-scale supervision head"
+    for name, p in mss.items():
+        if p.numel() > 1 and torch.unique(p).numel() > 1:  # constants (BN init) are not fingerprints
+            assert value_key(p.detach().numpy()) not in keys, f"{name} is in the exported graph"
+    # Control: same-shaped inference weights are found by the same fingerprint.
+    for name in ("semantic_head.1.weight", "blocks.1.ssc.0.conv.weight"):
+        assert value_key(params[name].detach().numpy()) in keys, name
+    # And by count: the graph holds no more numbers than the inference parameters and buffers.
+    buffers = sum(b.numel() for n, b in model.named_buffers() if not n.startswith("mss_"))
+    stored = sum(a.size for a in inits)
+    assert parameter_count(model) - parameter_count(model, inference_only=True) == sum(p.numel() for p in mss.values())
+    assert stored <= parameter_count(model, inference_only=True) + buffers
+
+
+# ----- scan-export --------------------------------------------------------------------------------
+
+
+def test_cli_needs_exactly_one_source(tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(export_main, ["-o", str(tmp_path / "m.onnx")])
+    assert r.exit_code == 2 and "exactly one of --checkpoint" in r.output
+    ckpt = tmp_path / "c.pt"
+    ckpt.write_bytes(b"x")
+    r = runner.invoke(export_main, ["--checkpoint", str(ckpt), "--random-init", "-o", str(tmp_path / "m.onnx")])
+    assert r.exit_code == 2 and "exactly one of" in r.output
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_cli_bad_checkpoint(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "m.onnx"
+    missing = tmp_path / "missing.pt"
+    r = runner.invoke(export_main, ["--checkpoint", str(missing), "-o", str(out)])
+    assert r.exit_code == 1, r.output
+    assert f"{missing}: no such checkpoint" in r.output
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00" * 64)
+    r = runner.invoke(export_main, ["--checkpoint", str(junk), "-o", str(out)])
+    assert r.exit_code == 1 and f"{junk}: not a readable torch checkpoint" in r.output
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["junk.pt"]
+
+
+@pytest.mark.slow
+def test_cli_random_init_with_verify(tmp_path):
+    """``scan-export --random-init --config small -o X --verify`` (exports again: ~1 min)."""
+    out = tmp_path / "small.onnx"
+    r = CliRunner().invoke(export_main, ["--random-init", "--config", "small", "-o", str(out), "--verify"])
+    assert r.exit_code == 0, r.output
+    assert "parity: 3 scans" in r.output and f"wrote {out}" in r.output
+    meta = metadata(onnx.load(str(out)))
+    assert ScanConfig.from_dict(meta["config"]) == ScanConfig.small() and meta["checkpoint_sha256"] is None
+    assert Predictor(out).config == ScanConfig.small()
+
+
+@pytest.mark.slow
+def test_cli_checkpoint_export_records_its_hash(tmp_path, exported_small):
+    ckpt = save_checkpoint(tmp_path / "checkpoint.pt", exported_small.model)
+    out = tmp_path / "from_ckpt.onnx"
+    r = CliRunner().invoke(export_main, ["--checkpoint", str(ckpt), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    meta = metadata(onnx.load(str(out)))
+    assert meta["checkpoint_sha256"] == hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    # Same weights as the session file: the initializers are equal.
+    a = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer}
+    b = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(exported_small.onnx_path)).graph.initializer}
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)

@@ -1,0 +1,415 @@
+"""Tests of the torch SCAN model (scan.model) against independent oracles.
+
+- The submanifold convolution against torch's dense ``conv3d`` / ``conv2d`` on the densified grid.
+- The position encoding against the paper's formula evaluated with ``math.sin`` / ``math.cos``.
+- FAVOR+ against exact softmax attention, with a growing number of random features.
+- Whole-model properties: invariance to the order of the points, gradients reaching every
+  parameter, training-only outputs, empty and one-point scans, the paper config's size.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from scan.model import (
+    ScanModel,
+    SubMConv,
+    feeds_to_torch,
+    linear_attention,
+    orthogonal_gaussian,
+    parameter_count,
+    position_encoding,
+    softmax_kernel,
+)
+from scan.runtime.config import ScanConfig
+from scan.runtime.contract import OFFSETS_2D, OFFSETS_3D, check_feeds, input_specs
+from scan.runtime.preprocess import preprocess
+
+#: A 4.8 x 4.8 x 2.4 m box: grids 24^3 at s, 12^3 at 2s, 6^3 at 4s, BEV 6 x 6.
+BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
+#: The small network on that box.
+SMALL_BOX = ScanConfig.small().replace(range_min=BOX.range_min, range_max=BOX.range_max)
+OUTPUTS = {"semantic_logits", "offsets", "heatmap"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic scans
+# ---------------------------------------------------------------------------------------------
+def points_in_cells(cells: np.ndarray, config: ScanConfig, rng: np.random.Generator) -> np.ndarray:
+    """One point per s-cell of ``cells`` int[n, 3], at least 0.1 voxel from the cell's faces: float32[n, 4]."""
+    lo = np.asarray(config.range_min)
+    vs = np.asarray(config.voxel_size)
+    u = rng.uniform(0.1, 0.9, size=(len(cells), 3))
+    xyz = lo + (np.asarray(cells, np.float64) + u) * vs
+    return np.concatenate([xyz, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
+
+
+def conv_scene(rng: np.random.Generator, n_random: int = 400) -> np.ndarray:
+    """A scan of the BOX with, at every scale, voxels of 0 and of all 26 neighbours.
+
+    Random points fill s-cells [0, 12)^3; at each scale sc in (1, 2, 4) a full 3 x 3 x 3 block of
+    sc-voxels sits at the origin (so its centre has all 26 neighbours, and the BEV centre all 8);
+    one point in the far 4s voxel (5, 5, 5) has no neighbour at any scale.
+    """
+    parts = [rng.integers(0, 12, size=(n_random, 3))]
+    for sc in (1, 2, 4):
+        block = np.array(list(itertools.product(range(3), repeat=3)))
+        parts.append(block * sc + rng.integers(0, sc, size=block.shape))
+    parts.append(np.array([[21, 22, 23]]))
+    return points_in_cells(np.concatenate(parts), BOX, rng)
+
+
+def dense_scene(rng: np.random.Generator, n_dense: int = 2500, n_scattered: int = 600) -> np.ndarray:
+    """A scan of the default range: a dense 2.4 x 2.4 x 1.2 m box (3^3 voxels at 4s) and scattered points."""
+    config = ScanConfig()
+    box = rng.integers(0, 12, size=(n_dense, 3)) + np.array([240, 240, 20])  # origin of the range, z ≈ -1 m
+    lo, hi = np.zeros(3, np.int64), np.asarray(config.grid_shape(1))
+    scattered = rng.integers(lo, hi, size=(n_scattered, 3))
+    return points_in_cells(np.concatenate([box, scattered]), config, rng)
+
+
+def torch_feeds(feeds: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return feeds_to_torch(feeds)
+
+
+def conv_maps(feeds: dict[str, torch.Tensor], prefix: str, n: int) -> tuple[list, list]:
+    return ([feeds[f"{prefix}_pairs_{o}"] for o in range(n)],
+            [feeds[f"{prefix}_bucket_{j}"] for j in range(1, n + 1)])
+
+
+# ---------------------------------------------------------------------------------------------
+# Submanifold convolution vs dense convolution
+# ---------------------------------------------------------------------------------------------
+def dense_kernel(conv: SubMConv, offsets: tuple[tuple[int, ...], ...]) -> torch.Tensor:
+    """The dense conv weight [Cout, Cin, 3, ...] equal to ``conv``: offset d's [Cin, Cout] goes to tap d + 1."""
+    k, cin, cout = conv.weight.shape
+    w = torch.zeros((cout, cin) + (3,) * len(offsets[0]), dtype=conv.weight.dtype)
+    for i, off in enumerate(offsets):
+        w[(slice(None), slice(None)) + tuple(d + 1 for d in off)] = conv.weight[i].T
+    return w
+
+
+def random_conv(cin: int, cout: int, dims: int, seed: int) -> SubMConv:
+    torch.manual_seed(seed)
+    conv = SubMConv(cin, cout, dims=dims).double()
+    with torch.no_grad():
+        conv.weight.normal_()
+    return conv
+
+
+def densify(coords: np.ndarray, feats: torch.Tensor, grid: tuple[int, ...], batches: int) -> torch.Tensor:
+    """[batches, C, *grid] with ``feats`` [M, C] at (batch, *site) ``coords`` and zeros elsewhere."""
+    dense = torch.zeros((batches, feats.shape[1]) + tuple(grid), dtype=feats.dtype)
+    idx = tuple(torch.from_numpy(coords[:, a]) for a in range(coords.shape[1]))
+    dense[idx[0], :, *idx[1:]] = feats
+    return dense
+
+
+def read_sites(dense: torch.Tensor, coords: np.ndarray) -> torch.Tensor:
+    idx = tuple(torch.from_numpy(coords[:, a]) for a in range(coords.shape[1]))
+    return dense[idx[0], :, *idx[1:]]
+
+
+@pytest.fixture(scope="module")
+def conv_prep():
+    return preprocess(conv_scene(np.random.default_rng(0)), BOX)
+
+
+def test_dense_kernel_layout_is_a_permute() -> None:
+    """The contract's note: dense weight = weight.permute(2, 1, 0).reshape(Cout, Cin, 3, 3, 3)."""
+    conv = random_conv(3, 5, 3, seed=1)
+    assert torch.equal(dense_kernel(conv, OFFSETS_3D), conv.weight.permute(2, 1, 0).reshape(5, 3, 3, 3, 3))
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_submanifold_conv3d_equals_dense_conv3d(conv_prep, k: int) -> None:
+    prep = conv_prep
+    feeds = torch_feeds(prep.feeds)
+    coords = prep.voxel_coords[k]
+    sizes = [feeds[f"conv_{k}_bucket_{j}"].shape[0] for j in range(1, 27)]
+    assert len(coords) - sum(sizes) > 0 and sizes[-1] > 0  # voxels with 0 and with 26 neighbours
+    x = torch.from_numpy(np.random.default_rng(10 + k).normal(size=(len(coords), 3)))
+    conv = random_conv(3, 4, 3, seed=k)
+    got = conv(x, *conv_maps(feeds, f"conv_{k}", 26))
+
+    grid = BOX.grid_shape(BOX.scales[k])
+    dense = F.conv3d(densify(coords, x, grid, 1), dense_kernel(conv, OFFSETS_3D), padding=1)
+    want = read_sites(dense, coords)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+def test_submanifold_conv2d_equals_dense_conv2d(conv_prep) -> None:
+    prep = conv_prep
+    feeds = torch_feeds(prep.feeds)
+    coords = prep.bev_coords
+    sizes = [feeds[f"conv_bev_bucket_{j}"].shape[0] for j in range(1, 9)]
+    assert len(coords) - sum(sizes) > 0 and sizes[-1] > 0  # cells with 0 and with 8 neighbours
+    x = torch.from_numpy(np.random.default_rng(20).normal(size=(len(coords), 4)))
+    conv = random_conv(4, 3, 2, seed=20)
+    got = conv(x, *conv_maps(feeds, "conv_bev", 8))
+    dense = F.conv2d(densify(coords, x, BOX.bev_shape, 1), dense_kernel(conv, OFFSETS_2D), padding=1)
+    torch.testing.assert_close(got, read_sites(dense, coords), rtol=1e-10, atol=1e-10)
+
+
+def test_submanifold_conv_on_a_batch_equals_batched_dense_conv() -> None:
+    """Two overlapping scans in one batch: the dense oracle convolves each batch item separately."""
+    rng = np.random.default_rng(30)
+    a, b = conv_scene(rng, 300), conv_scene(rng, 300)
+    prep = preprocess(np.concatenate([a, b]), BOX, batch=np.repeat([0, 1], [len(a), len(b)]))
+    feeds = torch_feeds(prep.feeds)
+    for k in range(len(BOX.scales)):
+        coords = prep.voxel_coords[k]
+        x = torch.from_numpy(rng.normal(size=(len(coords), 2)))
+        conv = random_conv(2, 3, 3, seed=30 + k)
+        got = conv(x, *conv_maps(feeds, f"conv_{k}", 26))
+        dense = F.conv3d(densify(coords, x, BOX.grid_shape(BOX.scales[k]), 2), dense_kernel(conv, OFFSETS_3D),
+                         padding=1)
+        torch.testing.assert_close(got, read_sites(dense, coords), rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------
+# Position encoding
+# ---------------------------------------------------------------------------------------------
+def pe_oracle(coord: tuple[float, float, float], channels: int) -> list[float]:
+    """The paper's PE_2i = sin(p / 10000^(2i/d)), PE_2i+1 = cos(…), d = channels / 3, per axis block.
+
+    Block sizes per the function's docstring: x and y take 2 * round(channels / 6) channels, z the rest.
+    """
+    d = channels / 3
+    nxy = 2 * round(channels / 6)
+    out = []
+    for axis, n in enumerate((nxy, nxy, channels - 2 * nxy)):
+        for ch in range(n):
+            i = ch // 2
+            angle = coord[axis] / 10000 ** (2 * i / d)
+            out.append(math.sin(angle) if ch % 2 == 0 else math.cos(angle))
+    return out
+
+
+@pytest.mark.parametrize("channels", [64, 32, 48])
+def test_position_encoding_matches_formula(channels: int) -> None:
+    coords = [(0.0, 0.0, 0.0), (1.0, 2.0, 3.0), (119.0, 57.0, 11.0), (5.0, 100.0, 2.0)]
+    got = position_encoding(torch.tensor(coords, dtype=torch.float32), channels)
+    assert got.shape == (len(coords), channels) and got.dtype == torch.float32
+    want = torch.tensor([pe_oracle(c, channels) for c in coords], dtype=torch.float32)
+    torch.testing.assert_close(got, want, rtol=0, atol=3e-5)
+
+
+def test_position_encoding_channel_split_for_the_paper() -> None:
+    """C = 64: x in channels 0..21, y in 22..43, z in 44..63 (origin: sin 0 = 0, cos 0 = 1)."""
+    pe = position_encoding(torch.tensor([[0.0, 0.0, 7.0], [3.0, 0.0, 0.0]]), 64)
+    assert pe[0, :44].tolist() == [0.0, 1.0] * 22
+    assert pe[0, 44] == pytest.approx(math.sin(7.0), abs=1e-6)
+    assert pe[1, 0] == pytest.approx(math.sin(3.0), abs=1e-6) and pe[1, 22:].tolist() == [0.0, 1.0] * 21
+    assert position_encoding(torch.zeros(0, 3), 64).shape == (0, 64)
+
+
+# ---------------------------------------------------------------------------------------------
+# FAVOR+
+# ---------------------------------------------------------------------------------------------
+def test_orthogonal_gaussian_blocks_are_orthogonal() -> None:
+    g = torch.Generator().manual_seed(0)
+    w = orthogonal_gaussian(40, 16, g).double()
+    assert w.shape == (40, 16)
+    for start in (0, 16, 32):
+        block = w[start:start + 16]
+        unit = block / block.norm(dim=1, keepdim=True)
+        torch.testing.assert_close(unit @ unit.T, torch.eye(len(block), dtype=torch.float64), atol=1e-5, rtol=0)
+    # Rows of different blocks are independent draws, not orthogonal.
+    assert (w[0] @ w[16]).abs() > 1e-3 or (w[1] @ w[17]).abs() > 1e-3
+
+
+def test_orthogonal_gaussian_rows_are_sign_symmetric() -> None:
+    """Each entry is as often positive as negative (marginals of a Gaussian matrix).
+
+    Plain QR ties each column's sign to the data (LAPACK makes diag(R) carry it), which made the
+    first entry of every block negative and biased FAVOR+; this guards the sign correction.
+    """
+    g = torch.Generator().manual_seed(1)
+    w = orthogonal_gaussian(16 * 400, 16, g).reshape(400, 16, 16)
+    positive = (w > 0).double().mean(dim=0)  # per (row in block, column), over 400 blocks
+    assert positive.min() > 0.3 and positive.max() < 0.7
+    norms2 = (w * w).sum(dim=-1).mean()  # chi-square with 16 degrees of freedom
+    assert 14.0 < norms2 < 18.0
+
+
+def test_linear_attention_matches_loops() -> None:
+    g = torch.Generator().manual_seed(2)
+    q, k = (torch.rand(2, n, 4, generator=g, dtype=torch.float64) for n in (3, 5))  # positive features
+    v = torch.randn(2, 5, 2, generator=g, dtype=torch.float64)
+    got = linear_attention(q, k, v)
+    for h in range(2):
+        for i in range(3):
+            w = [float(q[h, i] @ k[h, j]) for j in range(5)]
+            want = sum(wj * v[h, j] for j, wj in enumerate(w)) / sum(w)
+            torch.testing.assert_close(got[h, i], want, rtol=1e-12, atol=1e-12)
+
+
+def favor_error(nb_features: int, seed: int) -> float:
+    """Relative error of FAVOR+ vs exact softmax(q k^T / sqrt(d)) v for one random draw."""
+    g = torch.Generator().manual_seed(seed)
+    h, m, d = 2, 48, 16
+    q, k = (0.5 * torch.randn(h, m, d, generator=g, dtype=torch.float64) for _ in range(2))
+    v = torch.randn(h, m, d, generator=g, dtype=torch.float64)
+    exact = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d), dim=-1) @ v
+    proj = orthogonal_gaussian(nb_features, d, g).double()
+    approx = linear_attention(softmax_kernel(q, proj, is_query=True), softmax_kernel(k, proj, is_query=False), v)
+    return float((approx - exact).norm() / exact.norm())
+
+
+def test_favor_approaches_softmax_attention() -> None:
+    errors = [np.mean([favor_error(f, seed) for seed in range(4)]) for f in (16, 256, 4096)]
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 0.08  # ≈ 0.04 measured; Monte Carlo error shrinks as 1/sqrt(features)
+    assert errors[0] > 0.2  # 16 features are genuinely rough: the test does measure something
+
+
+def test_softmax_kernel_keys_may_be_empty() -> None:
+    proj = orthogonal_gaussian(8, 4, torch.Generator().manual_seed(3))
+    assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=False).shape == (2, 0, 8)
+    assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=True).shape == (2, 0, 8)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole model
+# ---------------------------------------------------------------------------------------------
+def build(config: ScanConfig, seed: int = 0) -> ScanModel:
+    torch.manual_seed(seed)
+    return ScanModel(config)
+
+
+def test_model_is_invariant_to_point_order() -> None:
+    rng = np.random.default_rng(40)
+    pts = conv_scene(rng, 500)
+    pts = np.concatenate([pts, np.array([[9.0, 1, 1, 0.2], [np.nan, 0, 0, 0]], np.float32)])
+    perm = rng.permutation(len(pts))
+    model = build(SMALL_BOX).eval()
+    a, b = preprocess(pts, SMALL_BOX), preprocess(pts[perm], SMALL_BOX)
+    with torch.no_grad():
+        out_a, out_b = model(torch_feeds(a.feeds)), model(torch_feeds(b.feeds))
+    row_a = {int(i): r for r, i in enumerate(a.in_range)}
+    to_a = torch.tensor([row_a[int(perm[i])] for i in b.in_range])
+    assert len(to_a) == len(pts) - 2
+    for name in ("semantic_logits", "offsets"):
+        torch.testing.assert_close(out_b[name], out_a[name][to_a], rtol=1e-5, atol=1e-5)
+    heat_a = {tuple(c): h for c, h in zip(a.bev_coords.tolist(), out_a["heatmap"].tolist())}
+    heat_b = {tuple(c): h for c, h in zip(b.bev_coords.tolist(), out_b["heatmap"].tolist())}
+    assert heat_a.keys() == heat_b.keys()
+    assert all(heat_b[c] == pytest.approx(heat_a[c], abs=1e-6) for c in heat_a)
+
+
+@pytest.fixture(scope="module")
+def dense_prep():
+    return preprocess(dense_scene(np.random.default_rng(50)), ScanConfig.small())
+
+
+def test_training_step_reaches_every_parameter(dense_prep) -> None:
+    cfg = ScanConfig.small()
+    prep = dense_prep
+    # Every kernel offset has pairs at every scale, so every weight slice can get a gradient.
+    for prefix, n in [(f"conv_{k}", 26) for k in range(3)] + [("conv_bev", 8)]:
+        assert all(prep.feeds[f"{prefix}_pairs_{o}"].size for o in range(n)), prefix
+    model = build(cfg).train()
+    out = model(torch_feeds(prep.feeds))
+    m = [len(c) for c in prep.voxel_coords]
+    assert set(out) == OUTPUTS | {"voxel_logits_b2", "voxel_logits_b3", "voxel_logits_b4"}
+    assert out["voxel_logits_b2"].shape == (m[1], cfg.num_classes)
+    assert out["voxel_logits_b3"].shape == out["voxel_logits_b4"].shape == (m[2], cfg.num_classes)
+    g = torch.Generator().manual_seed(51)
+    loss = sum((o * torch.randn(o.shape, generator=g)).sum() for o in out.values())
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, f"{name} gets no gradient"
+        assert p.grad.abs().sum() > 0, f"{name} gets a zero gradient"
+        if isinstance(p, torch.nn.Parameter) and name.endswith("conv.weight"):
+            per_offset = p.grad.abs().flatten(1).sum(dim=1)
+            assert bool((per_offset > 0).all()), f"{name}: an offset gets no gradient"
+
+
+def test_eval_outputs_shapes_and_heatmap_range(dense_prep) -> None:
+    cfg = ScanConfig.small()
+    prep = dense_prep
+    model = build(cfg).eval()
+    with torch.no_grad():
+        out = model(torch_feeds(prep.feeds))
+    n, mb = len(prep.in_range), len(prep.bev_coords)
+    assert set(out) == OUTPUTS  # no training-only voxel_logits_*
+    assert out["semantic_logits"].shape == (n, cfg.num_classes)
+    assert out["offsets"].shape == (n, 2)
+    assert out["heatmap"].shape == (mb,)
+    assert all(o.dtype == torch.float32 and torch.isfinite(o).all() for o in out.values())
+    assert float(out["heatmap"].min()) >= 0.0 and float(out["heatmap"].max()) <= 1.0
+
+
+@pytest.mark.parametrize("pts", [
+    np.zeros((0, 4), np.float32),
+    np.array([[60, 0, 0, 0.5], [0, 0, np.inf, 0.5]], np.float32),
+], ids=["empty", "all-outside"])
+def test_empty_scan_gives_empty_outputs(pts: np.ndarray) -> None:
+    cfg = ScanConfig.small()
+    prep = preprocess(pts, cfg)
+    check_feeds(prep.feeds, cfg)
+    with torch.no_grad():
+        out = build(cfg).eval()(torch_feeds(prep.feeds))
+    assert set(out) == OUTPUTS
+    assert out["semantic_logits"].shape == (0, cfg.num_classes)
+    assert out["offsets"].shape == (0, 2) and out["heatmap"].shape == (0,)
+
+
+def test_one_point_scan_forward() -> None:
+    cfg = ScanConfig.small()
+    prep = preprocess(np.array([[3.1, -7.3, -1.05, 0.4]], np.float32), cfg)
+    with torch.no_grad():
+        out = build(cfg).eval()(torch_feeds(prep.feeds))
+    assert out["semantic_logits"].shape == (1, cfg.num_classes) and out["offsets"].shape == (1, 2)
+    assert out["heatmap"].shape == (1,) and 0.0 <= float(out["heatmap"][0]) <= 1.0
+    assert all(torch.isfinite(o).all() for o in out.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# Size of the paper configuration
+# ---------------------------------------------------------------------------------------------
+def expected_parameters(cfg: ScanConfig) -> tuple[int, int]:
+    """(all, inference-only) parameter counts worked out from the architecture by hand."""
+    c, inner, ncls = cfg.channels, cfg.attn_inner, cfg.num_classes
+    bn = 2 * c  # BatchNorm / LayerNorm: weight and bias
+    ssc3, ssc2 = 27 * c * c + bn, 9 * c * c + bn  # SubMConv (no bias) + BatchNorm
+    mlp = lambda i, o: i * o + 2 * o  # Linear without bias + BatchNorm  # noqa: E731
+    block = lambda i: mlp(i, c) + cfg.ssc_per_block * ssc3 + c * c + (c * c + c) + bn  # noqa: E731
+    backbone = block(cfg.point_in_features) + 3 * block(c)
+    ff = c * c * cfg.attn_ff_mult + c * cfg.attn_ff_mult + c * cfg.attn_ff_mult * c + c
+    layer = bn + bn + 3 * c * inner + (inner * c + c) + bn + ff
+    attention = cfg.attn_depth * layer  # shared by both stages: counted once
+    bev = cfg.bev_ssc_layers * ssc2 + c + 1
+    heads = 3 * c * c + (c * c + c) + bn + mlp(c, c) + c * ncls + ncls + mlp(c, c) + 2 * c + 2
+    mss = 3 * (cfg.mss_ssc_layers * ssc3 + c * ncls + ncls)
+    inference = backbone + attention + bev + heads
+    return inference + mss, inference
+
+
+def test_paper_parameter_count() -> None:
+    cfg = ScanConfig.paper()
+    model = ScanModel(cfg)
+    total, inference = parameter_count(model), parameter_count(model, inference_only=True)
+    assert (total, inference) == expected_parameters(cfg)
+    assert (total, inference) == (1_501_455, 1_165_590)
+    assert expected_parameters(ScanConfig.small()) == (
+        parameter_count(ScanModel(ScanConfig.small())),
+        parameter_count(ScanModel(ScanConfig.small()), inference_only=True))
+
+
+def test_contract_inputs_are_all_consumed(dense_prep) -> None:
+    """Every contract input reaches the model: dropping any one makes ``forward`` fail."""
+    cfg = ScanConfig.small()
+    feeds = torch_feeds(dense_prep.feeds)
+    model = build(cfg).eval()
+    for spec in input_specs(cfg)[::7]:
+        partial = {k: v for k, v in feeds.items() if k != spec.name}
+        with pytest.raises(KeyError, match=spec.name), torch.no_grad():
+            model(partial)

@@ -1,0 +1,336 @@
+"""Tests of the synthetic LiDAR world (scan.synth) and of ``scan-synth``.
+
+Scans cost ~0.3 s each: the module generates a short sequence of three once (module fixture) and
+reuses it; the CLI test writes one of them again plus one more.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from scan import synth
+from scan.runtime.labels import map_raw_to_learning
+from scan.synth import (
+    BOX,
+    CLASS_RAW_IDS,
+    CYLINDER,
+    ELLIPSOID,
+    HDL64_ELEVATIONS_DEG,
+    MAX_RANGE,
+    PLANE,
+    THING_RAW_IDS,
+    RangeImageCaster,
+    Scene,
+    cast_rays,
+    compose_scene,
+    frame_seed,
+    generate_scan,
+    surface_normals,
+)
+from scan.synth_cli import expand_sequence_args, main
+
+BASE_SEED = 7
+SEQUENCE = "00"
+FRAMES = 3
+
+
+@pytest.fixture(scope="module")
+def sequence() -> list[synth.SynthScan]:
+    """Frames 0..2 of sequence 00 under base seed 7, as ``scan-synth`` would make them."""
+    return [generate_scan(frame_seed(BASE_SEED, SEQUENCE, f)) for f in range(FRAMES)]
+
+
+def _split(scan: synth.SynthScan) -> tuple[np.ndarray, np.ndarray]:
+    return (scan.labels & 0xFFFF).astype(np.int64), (scan.labels >> 16).astype(np.int64)
+
+
+def _scene(*prims: tuple) -> Scene:
+    """A scene from (kind, center, size, yaw, porosity, semantic) tuples."""
+    n = len(prims)
+    return Scene(
+        kind=np.array([p[0] for p in prims], dtype=np.int8),
+        center=np.array([p[1] for p in prims], dtype=np.float64).reshape(n, 3),
+        size=np.array([p[2] for p in prims], dtype=np.float64).reshape(n, 3),
+        yaw=np.array([p[3] for p in prims], dtype=np.float64),
+        porosity=np.array([p[4] for p in prims], dtype=np.float64),
+        semantic=np.array([p[5] for p in prims], dtype=np.int64),
+        instance=np.zeros(n, dtype=np.int64),
+        reflectivity=np.full(n, 0.3),
+        texture=np.zeros(n),
+    )
+
+
+# ------------------------------------------------------------------------------- ray caster
+
+
+def test_ray_hits_boxes_cylinders_ellipsoids_and_ground_at_worked_ranges():
+    scene = _scene(
+        (BOX, (10, 0, 0), (1, 1, 1), 0.0, 0.0, 50),  # face at x = 9
+        (BOX, (0, -10, 0), (1, 1, 1), math.pi / 4, 0.0, 50),  # a corner points at the origin
+        (CYLINDER, (0, 5, 0), (0.5, 0.5, 1.0), 0.0, 0.0, 80),  # side at y = 4.5, top at z = 1
+        (ELLIPSOID, (-10, 0, 0), (3, 1, 1), math.pi / 2, 0.0, 70),  # long axis turned onto y
+        (ELLIPSOID, (0, 0, 6), (1, 2, 3), 0.0, 0.0, 70),  # bottom at z = 3
+        (PLANE, (0, 0, -1.73), (0, 0, 0), 0.0, 0.0, -1),
+    )
+    origins = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 5, 5], [0, 0, 0], [0, 0, 0], [0, 0, 0],
+                        [0, 0, 0], [0, 0, 0]], dtype=np.float64)
+    dirs = np.array([
+        [1, 0, 0],  # box face
+        [0, -1, 0],  # yawed box corner: 10 - sqrt(2)
+        [0, 1, 0],  # cylinder side
+        [0, 0, -1],  # cylinder top cap from above
+        [-1, 0, 0],  # yawed ellipsoid: radius 1 along x after the turn
+        [0, 0, 1],  # ellipsoid from below
+        [1, 0, -1],  # ground at 45 degrees
+        [0, 1, 0.5],  # passes over the cylinder (z = 2.25 at y = 4.5) and hits nothing
+        [1, 0, 0.2],  # over the box top (z = 1.8 at x = 9)
+    ], dtype=np.float64)
+    hits = cast_rays(origins, dirs, scene)
+    expected = [9.0, 10 - math.sqrt(2), 4.5, 4.0, 9.0, 3.0, 1.73 * math.sqrt(2), np.inf, np.inf]
+    np.testing.assert_allclose(hits.ranges, expected, rtol=1e-12, atol=1e-12)
+    assert hits.ids.tolist() == [0, 1, 2, 2, 3, 4, 5, -1, -1]
+
+
+def test_nearest_surface_wins_and_the_sensor_inside_a_box_sees_out():
+    scene = _scene(
+        (BOX, (20, 0, 0), (1, 3, 3), 0.0, 0.0, 50),
+        (BOX, (12, 0, 0), (0.5, 0.5, 0.5), 0.0, 0.0, 10),
+        (BOX, (0, 0, 0), (0.5, 0.5, 0.5), 0.0, 0.0, 10),  # contains the origin: never hit from inside
+    )
+    hits = cast_rays(np.zeros(3), np.array([[1.0, 0, 0], [1.0, 0.1, 0], [-1.0, 0, 0]]), scene)
+    np.testing.assert_allclose(hits.ranges[0], 11.5, rtol=1e-12)
+    # This ray passes beside the small box (y = 1.15 at x = 11.5) and reaches the wall at x = 19.
+    np.testing.assert_allclose(hits.ranges[1], 19 * math.hypot(1, 0.1), rtol=1e-12)
+    assert hits.ranges[2] == np.inf
+    assert hits.ids.tolist() == [1, 0, -1]
+
+
+def test_surface_normals_of_worked_hits():
+    scene = _scene(
+        (BOX, (10, 0, 0), (1, 1, 1), 0.0, 0.0, 50),
+        (CYLINDER, (0, 5, 0), (0.5, 0.5, 1.0), 0.3, 0.0, 80),
+        (ELLIPSOID, (0, 0, 6), (1, 2, 3), 0.0, 0.0, 70),
+        (PLANE, (0, 0, -1.73), (0, 0, 0), 0.0, 0.0, -1),
+        (BOX, (0, -10, 0), (1, 1, 1), math.pi / 2, 0.0, 50),
+    )
+    ids = np.array([0, 1, 1, 2, 3, 4])
+    pts = np.array([[9, 0, 0.2], [0, 4.5, 0.3], [0.1, 5.0, 1.0], [0, 0, 3], [5, 5, -1.73], [0.3, -9, 0.1]])
+    n = surface_normals(scene, ids, pts)
+    np.testing.assert_allclose(n, [[-1, 0, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 1], [0, 1, 0]],
+                               atol=1e-12)
+
+
+def test_porous_primitive_lets_its_porosity_through_independently_of_ray_batches():
+    scene = _scene((BOX, (10, 0, 0), (0.1, 50, 50), 0.0, 0.3, 70), (BOX, (20, 0, 0), (0.1, 50, 50), 0.0, 0.0, 50))
+    rng = np.random.default_rng(0)
+    dirs = np.column_stack([np.ones(20000), rng.uniform(-1, 1, 20000), rng.uniform(-1, 1, 20000)])
+    hits = cast_rays(np.zeros(3), dirs, scene)
+    through = np.mean(hits.ids == 1)
+    assert abs(through - 0.3) < 4 * math.sqrt(0.3 * 0.7 / 20000)
+    # The same ray (same id) makes the same decision when cast alone.
+    for i in (0, 1, 2, 17, 999):
+        sub = cast_rays(np.zeros(3), dirs[: i + 1], scene)
+        assert sub.ids[i] == hits.ids[i]
+
+
+def test_range_image_caster_equals_the_reference_caster_on_a_street_scene():
+    """The culled depth-buffer caster gives exactly the brute-force answer (tilted sensor too)."""
+    scene = compose_scene(3)
+    tilt = 0.02
+    rot = np.array([[math.cos(tilt), 0, math.sin(tilt)], [0, 1, 0], [-math.sin(tilt), 0, math.cos(tilt)]])
+    caster = RangeImageCaster(HDL64_ELEVATIONS_DEG, 0.123, 96, rot)
+    caster.add(scene, range(scene.n))
+    ref = cast_rays(np.zeros(3), caster.wdirs.reshape(-1, 3), scene)
+    # The range image skips what lies beyond the sensor's range.
+    r_ref = np.where(ref.ranges > MAX_RANGE, np.inf, ref.ranges)
+    r_img = np.where(caster.ranges.ravel() > MAX_RANGE, np.inf, caster.ranges.ravel())
+    assert np.isfinite(r_ref).mean() > 0.9
+    # (cast_rays renormalises the directions: the last bits may differ)
+    np.testing.assert_allclose(r_img, r_ref, rtol=1e-9)
+    ok = np.isfinite(r_ref)
+    np.testing.assert_array_equal(caster.ids.ravel()[ok], ref.ids[ok])
+
+
+# ------------------------------------------------------------------------------------ scans
+
+
+def test_same_seed_same_scan_bitwise_and_seeds_differ(sequence):
+    again = generate_scan(frame_seed(BASE_SEED, SEQUENCE, 0))
+    assert again.points.tobytes() == sequence[0].points.tobytes()
+    assert again.labels.tobytes() == sequence[0].labels.tobytes()
+    assert sequence[0].points.shape != sequence[1].points.shape or not np.array_equal(
+        sequence[0].points, sequence[1].points)
+
+
+def test_frame_seed_is_stable_across_processes_and_distinct():
+    code = "from scan.synth import frame_seed; print(frame_seed(7, '08', 3))"
+    outs = set()
+    for hs in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hs}
+        outs.add(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                check=True).stdout.strip())
+    assert outs == {str(frame_seed(7, "08", 3))}
+    seeds = {frame_seed(b, s, f) for b in (0, 1) for s in ("00", "08") for f in range(50)}
+    assert len(seeds) == 200
+    assert all(0 <= s < 2**63 for s in seeds)
+
+
+def test_scans_look_like_an_hdl64_scan(sequence):
+    for scan in sequence:
+        p, lab = scan.points, scan.labels
+        assert p.dtype == np.float32 and p.ndim == 2 and p.shape[1] == 4
+        assert lab.dtype == np.uint32 and lab.shape == (p.shape[0],)
+        assert 100_000 <= p.shape[0] <= 130_000
+        assert np.isfinite(p).all()
+        assert p[:, 3].min() >= 0.0 and p[:, 3].max() <= 1.0
+        rng_ = np.linalg.norm(p[:, :3], axis=1)
+        assert rng_.max() <= MAX_RANGE + 0.2 and rng_.min() > 0.05
+        # Points lie on the 64 beams (float32 rounding aside).
+        el = np.degrees(np.arcsin(p[:, 2] / rng_))
+        off = np.min(np.abs(el[:, None] - HDL64_ELEVATIONS_DEG[None, :]), axis=1)
+        assert np.mean(off < 0.01) > 0.999
+        assert el.max() < 2.5 and el.min() > -25.5
+        # Some rays get no return: fewer points than 64 x 2048.
+        assert p.shape[0] < 0.95 * 64 * synth.N_AZIMUTH
+
+
+def test_ground_is_at_minus_173_under_the_sensor(sequence):
+    for scan in sequence:
+        sem, _ = _split(scan)
+        p = scan.points
+        near = (sem == synth.ROAD) & (np.hypot(p[:, 0], p[:, 1]) < 6.0)
+        assert near.sum() > 1000
+        z = p[near, 2]
+        assert abs(np.median(z) + 1.73) < 0.05
+        assert np.percentile(np.abs(z + 1.73), 95) < 0.25
+        # Sidewalks are a curb above the road.
+        sw = (sem == synth.SIDEWALK) & (np.hypot(p[:, 0], p[:, 1]) < 15.0)
+        assert 0.03 < np.median(p[sw, 2]) - np.median(z) < 0.3
+
+
+def test_every_class_in_every_scan(sequence):
+    for scan in sequence:
+        sem, _ = _split(scan)
+        present = set(np.unique(sem).tolist())
+        assert set(CLASS_RAW_IDS) <= present, sorted(set(CLASS_RAW_IDS) - present)
+
+
+def test_labels_survive_the_learning_map(sequence):
+    for scan in sequence:
+        sem, inst = _split(scan)
+        learn = map_raw_to_learning(sem)
+        ignored = learn == 0
+        np.testing.assert_array_equal(ignored, np.isin(sem, [0, 1]))
+        assert ignored.mean() < 0.02
+        assert set(np.unique(learn[~ignored]).tolist()) == set(range(1, 20))
+        assert set(np.unique(sem).tolist()) <= set(CLASS_RAW_IDS) | {0, 1}
+
+
+def test_instances_are_unique_per_scan_and_only_on_things(sequence):
+    fractions = []
+    for scan in sequence:
+        sem, inst = _split(scan)
+        thing = np.isin(sem, THING_RAW_IDS)
+        assert (inst[thing] > 0).all()
+        assert (inst[~thing] == 0).all()
+        ids = np.unique(inst[thing])
+        # 1..K, each with points, each of one class.
+        np.testing.assert_array_equal(ids, np.arange(1, ids.size + 1))
+        for i in ids:
+            assert np.unique(sem[inst == i]).size == 1
+        assert ids.size >= len(THING_RAW_IDS)
+        fractions.append(thing.mean())
+    assert all(0.01 < f < 0.5 for f in fractions), fractions
+    assert 0.03 < float(np.mean(fractions)) < 0.35
+
+
+def _min_gaps(scan: synth.SynthScan, cls: int) -> list[float]:
+    """For each instance of ``cls``, the 2-D distance to the nearest other instance of ``cls`` (m)."""
+    sem, inst = _split(scan)
+    pts = {int(i): scan.points[(inst == i) & (sem == cls), :2] for i in np.unique(inst[sem == cls])}
+    out = []
+    for i, a in pts.items():
+        best = np.inf
+        for j, b in pts.items():
+            if i != j:
+                a_s, b_s = a[:: max(1, a.shape[0] // 300)], b[:: max(1, b.shape[0] // 300)]
+                best = min(best, float(np.min(np.linalg.norm(a_s[:, None] - b_s[None], axis=2))))
+        out.append(best)
+    return out
+
+
+def test_the_hard_cases_of_the_paper_occur(sequence):
+    """Cars parked bumper to bumper and pedestrians standing close together."""
+    car_gaps = [g for s in sequence for g in _min_gaps(s, synth.CAR)]
+    person_gaps = [g for s in sequence for g in _min_gaps(s, synth.PERSON)]
+    assert sum(g < 1.5 for g in car_gaps) >= 2
+    assert sum(g < 0.8 for g in person_gaps) >= 2
+
+
+# -------------------------------------------------------------------------------------- CLI
+
+
+def test_expand_sequence_args():
+    assert expand_sequence_args(["OUT", "--sequences", "00", "08", "--frames", "3"]) == [
+        "OUT", "--sequences", "00", "--sequences", "08", "--frames", "3"]
+    assert expand_sequence_args(["--sequences", "00", "08", "/tmp/out"]) == [
+        "--sequences", "00", "--sequences", "08", "/tmp/out"]
+    assert expand_sequence_args(["-s", "01,02", "x", "--sequences=03"]) == [
+        "--sequences", "01", "--sequences", "02", "x", "--sequences", "03"]
+    assert expand_sequence_args(["x", "--", "--sequences", "1"]) == ["x", "--", "--sequences", "1"]
+
+
+def test_cli_writes_the_tree_that_generate_scan_makes(tmp_path, sequence):
+    from scan.runtime.io import read_bin, read_label
+
+    out = tmp_path / "synth"
+    res = CliRunner().invoke(main, [str(out), "--sequences", "00", "08", "--frames", "1", "--seed",
+                                    str(BASE_SEED)])
+    assert res.exit_code == 0, res.output
+    files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert files == ["sequences/00/labels/000000.label", "sequences/00/velodyne/000000.bin",
+                     "sequences/08/labels/000000.label", "sequences/08/velodyne/000000.bin", "synth.json"]
+    expected = {"00": sequence[0], "08": generate_scan(frame_seed(BASE_SEED, "08", 0))}
+    total = 0
+    for seq, scan in expected.items():
+        pts = read_bin(out / "sequences" / seq / "velodyne" / "000000.bin")
+        lab = read_label(out / "sequences" / seq / "labels" / "000000.label")
+        np.testing.assert_array_equal(pts, scan.points)
+        np.testing.assert_array_equal(lab, scan.labels)
+        total += pts.shape[0]
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["seed"] == BASE_SEED and meta["sequences"] == ["00", "08"] and meta["frames"] == 1
+    assert meta["version"] == synth.SYNTH_VERSION
+    last = res.output.strip().splitlines()[-1]
+    assert last.startswith("wrote 2 scans") and f"{total:,} points" in last
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--frames", "0"], "0 is not in the range"),
+    (["--sequences", "8"], "'8' is not two digits"),
+    (["--sequences", "00", "ab"], "unexpected extra argument"),  # 'ab' is not a sequence: a second OUT
+    (["--sequences", "0a"], "'0a' is not two digits"),
+    (["--sequences", "00", "00"], "given twice"),
+])
+def test_cli_rejects_bad_arguments_and_writes_nothing(tmp_path, args, message):
+    out = tmp_path / "o"
+    res = CliRunner().invoke(main, [str(out), *args])
+    assert res.exit_code == 2
+    assert message in res.output
+    assert not out.exists()
+
+
+def test_write_synthetic_dataset_validates_before_writing(tmp_path):
+    with pytest.raises(ValueError, match="frames must be >= 1"):
+        synth.write_synthetic_dataset(tmp_path / "a", ["00"], 0, 1)
+    with pytest.raises(ValueError, match="'123' is not two digits"):
+        synth.write_synthetic_dataset(tmp_path / "a", ["123"], 1, 1)
+    assert not (tmp_path / "a").exists()
