@@ -48,9 +48,6 @@ from scan.runtime.preprocess import Prepared, preprocess, validate_points
 
 log = logging.getLogger(__name__)
 
-#: Where the README's figures come from, relative to the repository (never copied into it).
-REAL_SAMPLE = (Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti-sample"
-               / "sequences" / "00" / "velodyne" / "000000.bin")
 #: Point multiples of the scaling table (copies of the scan rotated about z).
 SCALING_FACTORS = (1, 2, 4)
 #: Side of the square sgemm (float32 [S, S] @ [S, S]).

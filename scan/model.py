@@ -214,12 +214,24 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
     return ratio * (torch.exp(dash - diag - stab) + eps)
 
 
-def linear_attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-    """Non-causal linear attention on features: q [H, Mq, F], k [H, Mk, F], v [H, Mk, D] → [H, Mq, D]."""
-    k_sum = k.sum(dim=-2)  # [H, F]
-    denom = torch.einsum("hnf,hf->hn", q, k_sum)
-    context = torch.einsum("hnf,hnd->hfd", k, v)
-    return torch.einsum("hnf,hfd->hnd", q, context) / denom.unsqueeze(-1)
+def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = None) -> Tensor:
+    """Non-causal linear attention on features: q [H, Mq, F], k [H, Mk, F], v [H, Mk, D] → [H, Mq, D].
+
+    segments: optional one-hot float [B, M] (M = Mq = Mk) of the scan each row belongs to, for
+    training batches: each query then attends only to the keys of its own scan.
+    """
+    if segments is None:
+        k_sum = k.sum(dim=-2)  # [H, F]
+        denom = torch.einsum("hnf,hf->hn", q, k_sum)
+        context = torch.einsum("hnf,hnd->hfd", k, v)
+        return torch.einsum("hnf,hfd->hnd", q, context) / denom.unsqueeze(-1)
+    k_seg = k.unsqueeze(1) * segments[None, :, :, None]  # [H, B, M, F]
+    k_sum = k_seg.sum(dim=-2)  # [H, B, F]
+    context = torch.einsum("hbnf,hnd->hbfd", k_seg, v)
+    num = torch.einsum("hnf,hbfd->hbnd", q, context)
+    denom = torch.einsum("hnf,hbf->hbn", q, k_sum)
+    pick = segments[None, :, :]  # [1, B, M]
+    return (num * pick[..., None]).sum(dim=1) / (denom * pick).sum(dim=1).unsqueeze(-1)
 
 
 class FavorCrossAttention(nn.Module):
@@ -238,7 +250,6 @@ class FavorCrossAttention(nn.Module):
         self._generator = torch.Generator().manual_seed(seed)
         # A buffer: fixed in eval mode, saved in the state dict, exported as a constant.
         self.register_buffer("projection", orthogonal_gaussian(nb_features, dim_head, self._generator))
-        self._calls = 0
 
     def redraw(self) -> None:
         """Draw fresh orthogonal random features (training only)."""
@@ -247,19 +258,19 @@ class FavorCrossAttention(nn.Module):
         self.projection = orthogonal_gaussian(self.projection.shape[0], self.dim_head,
                                               self._generator).to(self.projection.device)
 
-    def forward(self, x: Tensor, context: Tensor, pe_x: Tensor, pe_context: Tensor) -> Tensor:
-        """x: [Mq, dim] queries, context: [Mk, dim]; PE added to query and key inputs. → [Mq, dim]."""
-        if self.training and self.redraw_interval > 0:
-            self._calls += 1
-            if self._calls % self.redraw_interval == 0:
-                self.redraw()
+    def forward(self, x: Tensor, context: Tensor, pe_x: Tensor, pe_context: Tensor,
+                segments: Tensor | None = None) -> Tensor:
+        """x: [Mq, dim] queries, context: [Mk, dim]; PE added to query and key inputs. → [Mq, dim].
+
+        segments: optional one-hot [B, M] scan membership (training batches; see linear_attention).
+        """
         h, d = self.heads, self.dim_head
         q = self.to_q(x + pe_x).reshape(-1, h, d).transpose(0, 1)
         k = self.to_k(context + pe_context).reshape(-1, h, d).transpose(0, 1)
         v = self.to_v(context).reshape(-1, h, d).transpose(0, 1)
         q = softmax_kernel(q, self.projection, is_query=True)
         k = softmax_kernel(k, self.projection, is_query=False)
-        out = linear_attention(q, k, v)  # [H, Mq, D]
+        out = linear_attention(q, k, v, segments)  # [H, Mq, D]
         return self.to_out(out.transpose(0, 1).reshape(-1, h * d))
 
 
@@ -277,8 +288,8 @@ class AttentionLayer(nn.Module):
         self.ff = nn.Sequential(nn.Linear(c, c * config.attn_ff_mult), nn.GELU(),
                                 nn.Linear(c * config.attn_ff_mult, c))
 
-    def forward(self, x: Tensor, context: Tensor, pe: Tensor) -> Tensor:
-        x = x + self.attn(self.norm_q(x), self.norm_ctx(context), pe, pe)
+    def forward(self, x: Tensor, context: Tensor, pe: Tensor, segments: Tensor | None = None) -> Tensor:
+        x = x + self.attn(self.norm_q(x), self.norm_ctx(context), pe, pe, segments)
         return x + self.ff(self.norm_ff(x))
 
 
@@ -292,10 +303,10 @@ class CrossScaleAttention(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(AttentionLayer(config, seed=1000 + i) for i in range(config.attn_depth))
 
-    def forward(self, query: Tensor, context: Tensor, pe: Tensor) -> Tensor:
+    def forward(self, query: Tensor, context: Tensor, pe: Tensor, segments: Tensor | None = None) -> Tensor:
         x = query
         for layer in self.layers:
-            x = layer(x, context, pe)
+            x = layer(x, context, pe, segments)
         return x
 
 
@@ -333,6 +344,7 @@ class ScanModel(nn.Module):
         self.mss_ssc = nn.ModuleList(
             nn.ModuleList(SSC(c, c) for _ in range(config.mss_ssc_layers)) for _ in range(3))
         self.mss_out = nn.ModuleList(nn.Linear(c, config.num_classes) for _ in range(3))
+        self.train_steps = 0
 
     def _conv_maps(self, feeds: Feeds, prefix: str, n_offsets: int) -> tuple[list[Tensor], list[Tensor]]:
         pairs = [feeds[f"{prefix}_pairs_{o}"] for o in range(n_offsets)]
@@ -341,6 +353,13 @@ class ScanModel(nn.Module):
 
     def forward(self, feeds: Feeds) -> dict[str, Tensor]:
         cfg = self.config
+        if self.training and cfg.attn_redraw_interval > 0:
+            # Counted per training forward (the shared attention runs twice per forward).
+            self.train_steps += 1
+            if self.train_steps % cfg.attn_redraw_interval == 0:
+                for m in self.modules():
+                    if isinstance(m, FavorCrossAttention):
+                        m.redraw()
         n3 = len(NEIGHBOURS_3D)
         x = feeds["point_features"]
         point_feats: list[Tensor] = []
@@ -360,8 +379,15 @@ class ScanModel(nn.Module):
             nb = pool_bucket_count(chain_pool_children(cfg, k))
             aligned = segment_max(aligned, [feeds[f"pool_{k}_{b}"] for b in range(nb)], feeds[f"pool_{k}_order"])
         pe = position_encoding(feeds["attn_coords"], cfg.channels)
-        a1 = self.attention(voxel_feats[2], aligned, pe)
-        attn = self.attention(voxel_feats[3], a1, pe)
+        segments = None
+        if "attn_batch" in feeds:
+            # Training batches: one-hot scan membership keeps the global attention within each scan.
+            # Not a graph input: the exported graph serves one scan, where this is the identity.
+            ab = feeds["attn_batch"]
+            segments = (ab[None, :] == torch.arange(int(ab.max()) + 1 if ab.numel() else 1,
+                                                    device=ab.device)[:, None]).to(pe.dtype)
+        a1 = self.attention(voxel_feats[2], aligned, pe, segments)
+        attn = self.attention(voxel_feats[3], a1, pe, segments)
 
         # BEV sparse centroid distribution: flatten z (max over each column), SSC on the BEV grid.
         nb = pool_bucket_count(bev_pool_children(cfg))

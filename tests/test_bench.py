@@ -169,20 +169,22 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     assert "gather" in doc["formulation"]["torch"].lower()
 
 
-def test_bench_rejects_bad_inputs(tmp_path: Path, exported_small: Any) -> None:
-    bad_scan = tmp_path / "bad.bin"
-    bad_scan.write_bytes(b"\0" * 10)  # not a whole number of 16-byte points
-    res = CliRunner().invoke(main, [str(bad_scan), "-m", str(exported_small.onnx_path), "--no-torch", "-q"])
-    assert res.exit_code != 0 and "bad.bin" in res.output
+def test_bench_rejects_bad_inputs(tmp_path: Path) -> None:
     not_onnx = tmp_path / "model.onnx"
     not_onnx.write_bytes(b"not an onnx file")
+    bad_scan = tmp_path / "bad.bin"
+    bad_scan.write_bytes(b"\0" * 10)  # not a whole number of 16-byte points
+    res = CliRunner().invoke(main, [str(bad_scan), "-m", str(not_onnx), "--no-torch", "-q"])
+    assert res.exit_code != 0 and "bad.bin" in res.output
     good = write_bin(tmp_path / "ok.bin", np.zeros((4, 4), np.float32))
     res = CliRunner().invoke(main, [str(good), "-m", str(not_onnx), "--no-torch", "-q"])
-    assert res.exit_code != 0 and "model.onnx" in res.output
-    res = CliRunner().invoke(main, [str(good), "-m", str(exported_small.onnx_path), "--config", "small"])
+    assert res.exit_code != 0 and "model.onnx" in res.output and "cannot load" in res.output
+    res = CliRunner().invoke(main, [str(good), "-m", str(not_onnx), "--config", "small"])
     assert res.exit_code != 0 and "not both" in res.output
-    res = CliRunner().invoke(main, [str(good), "-m", str(exported_small.onnx_path), "--threads", "0,2"])
+    res = CliRunner().invoke(main, [str(good), "-m", str(not_onnx), "--threads", "0,2"])
     assert res.exit_code != 0 and "thread" in res.output
+    res = CliRunner().invoke(main, [str(good), "-m", str(tmp_path / "missing.onnx")])
+    assert res.exit_code != 0 and "missing.onnx" in res.output
 
 
 def test_replicate_scan_rotates_copies_about_z() -> None:

@@ -38,6 +38,18 @@ SMALL_BOX = ScanConfig.small().replace(range_min=BOX.range_min, range_max=BOX.ra
 OUTPUTS = {"semantic_logits", "offsets", "heatmap"}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Run this module's small tensors on one intra-op thread, restoring the setting afterwards.
+
+    On a loaded 2-core machine torch's two spinning pool threads made these tests 2-8x slower.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ---------------------------------------------------------------------------------------------
 # Synthetic scans
 # ---------------------------------------------------------------------------------------------
@@ -68,14 +80,10 @@ def conv_scene(rng: np.random.Generator, n_random: int = 400) -> np.ndarray:
 def dense_scene(rng: np.random.Generator, n_dense: int = 2500, n_scattered: int = 600) -> np.ndarray:
     """A scan of the default range: a dense 2.4 x 2.4 x 1.2 m box (3^3 voxels at 4s) and scattered points."""
     config = ScanConfig()
-    box = rng.integers(0, 12, size=(n_dense, 3)) + np.array([240, 240, 20])  # origin of the range, z ≈ -1 m
+    box = rng.integers(0, 12, size=(n_dense, 3)) + np.array([240, 240, 20])  # x, y from 0 m, z from -1 m
     lo, hi = np.zeros(3, np.int64), np.asarray(config.grid_shape(1))
     scattered = rng.integers(lo, hi, size=(n_scattered, 3))
     return points_in_cells(np.concatenate([box, scattered]), config, rng)
-
-
-def torch_feeds(feeds: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return feeds_to_torch(feeds)
 
 
 def conv_maps(feeds: dict[str, torch.Tensor], prefix: str, n: int) -> tuple[list, list]:
@@ -130,7 +138,7 @@ def test_dense_kernel_layout_is_a_permute() -> None:
 @pytest.mark.parametrize("k", [0, 1, 2])
 def test_submanifold_conv3d_equals_dense_conv3d(conv_prep, k: int) -> None:
     prep = conv_prep
-    feeds = torch_feeds(prep.feeds)
+    feeds = feeds_to_torch(prep.feeds)
     coords = prep.voxel_coords[k]
     sizes = [feeds[f"conv_{k}_bucket_{j}"].shape[0] for j in range(1, 27)]
     assert len(coords) - sum(sizes) > 0 and sizes[-1] > 0  # voxels with 0 and with 26 neighbours
@@ -146,7 +154,7 @@ def test_submanifold_conv3d_equals_dense_conv3d(conv_prep, k: int) -> None:
 
 def test_submanifold_conv2d_equals_dense_conv2d(conv_prep) -> None:
     prep = conv_prep
-    feeds = torch_feeds(prep.feeds)
+    feeds = feeds_to_torch(prep.feeds)
     coords = prep.bev_coords
     sizes = [feeds[f"conv_bev_bucket_{j}"].shape[0] for j in range(1, 9)]
     assert len(coords) - sum(sizes) > 0 and sizes[-1] > 0  # cells with 0 and with 8 neighbours
@@ -162,7 +170,7 @@ def test_submanifold_conv_on_a_batch_equals_batched_dense_conv() -> None:
     rng = np.random.default_rng(30)
     a, b = conv_scene(rng, 300), conv_scene(rng, 300)
     prep = preprocess(np.concatenate([a, b]), BOX, batch=np.repeat([0, 1], [len(a), len(b)]))
-    feeds = torch_feeds(prep.feeds)
+    feeds = feeds_to_torch(prep.feeds)
     for k in range(len(BOX.scales)):
         coords = prep.voxel_coords[k]
         x = torch.from_numpy(rng.normal(size=(len(coords), 2)))
@@ -292,7 +300,7 @@ def test_model_is_invariant_to_point_order() -> None:
     model = build(SMALL_BOX).eval()
     a, b = preprocess(pts, SMALL_BOX), preprocess(pts[perm], SMALL_BOX)
     with torch.no_grad():
-        out_a, out_b = model(torch_feeds(a.feeds)), model(torch_feeds(b.feeds))
+        out_a, out_b = model(feeds_to_torch(a.feeds)), model(feeds_to_torch(b.feeds))
     row_a = {int(i): r for r, i in enumerate(a.in_range)}
     to_a = torch.tensor([row_a[int(perm[i])] for i in b.in_range])
     assert len(to_a) == len(pts) - 2
@@ -316,7 +324,7 @@ def test_training_step_reaches_every_parameter(dense_prep) -> None:
     for prefix, n in [(f"conv_{k}", 26) for k in range(3)] + [("conv_bev", 8)]:
         assert all(prep.feeds[f"{prefix}_pairs_{o}"].size for o in range(n)), prefix
     model = build(cfg).train()
-    out = model(torch_feeds(prep.feeds))
+    out = model(feeds_to_torch(prep.feeds))
     m = [len(c) for c in prep.voxel_coords]
     assert set(out) == OUTPUTS | {"voxel_logits_b2", "voxel_logits_b3", "voxel_logits_b4"}
     assert out["voxel_logits_b2"].shape == (m[1], cfg.num_classes)
@@ -327,7 +335,7 @@ def test_training_step_reaches_every_parameter(dense_prep) -> None:
     for name, p in model.named_parameters():
         assert p.grad is not None, f"{name} gets no gradient"
         assert p.grad.abs().sum() > 0, f"{name} gets a zero gradient"
-        if isinstance(p, torch.nn.Parameter) and name.endswith("conv.weight"):
+        if name.endswith("conv.weight"):  # SubMConv [K, Cin, Cout]: each kernel offset separately
             per_offset = p.grad.abs().flatten(1).sum(dim=1)
             assert bool((per_offset > 0).all()), f"{name}: an offset gets no gradient"
 
@@ -337,7 +345,7 @@ def test_eval_outputs_shapes_and_heatmap_range(dense_prep) -> None:
     prep = dense_prep
     model = build(cfg).eval()
     with torch.no_grad():
-        out = model(torch_feeds(prep.feeds))
+        out = model(feeds_to_torch(prep.feeds))
     n, mb = len(prep.in_range), len(prep.bev_coords)
     assert set(out) == OUTPUTS  # no training-only voxel_logits_*
     assert out["semantic_logits"].shape == (n, cfg.num_classes)
@@ -356,7 +364,7 @@ def test_empty_scan_gives_empty_outputs(pts: np.ndarray) -> None:
     prep = preprocess(pts, cfg)
     check_feeds(prep.feeds, cfg)
     with torch.no_grad():
-        out = build(cfg).eval()(torch_feeds(prep.feeds))
+        out = build(cfg).eval()(feeds_to_torch(prep.feeds))
     assert set(out) == OUTPUTS
     assert out["semantic_logits"].shape == (0, cfg.num_classes)
     assert out["offsets"].shape == (0, 2) and out["heatmap"].shape == (0,)
@@ -366,10 +374,70 @@ def test_one_point_scan_forward() -> None:
     cfg = ScanConfig.small()
     prep = preprocess(np.array([[3.1, -7.3, -1.05, 0.4]], np.float32), cfg)
     with torch.no_grad():
-        out = build(cfg).eval()(torch_feeds(prep.feeds))
+        out = build(cfg).eval()(feeds_to_torch(prep.feeds))
     assert out["semantic_logits"].shape == (1, cfg.num_classes) and out["offsets"].shape == (1, 2)
     assert out["heatmap"].shape == (1,) and 0.0 <= float(out["heatmap"][0]) <= 1.0
     assert all(torch.isfinite(o).all() for o in out.values())
+
+
+def test_feature_redraw_in_training_keeps_backward_working() -> None:
+    """A redraw between the two uses of the shared attention in one forward must not break backward.
+
+    With ``attn_redraw_interval = 2`` the redraw falls on the second use (b3+A1 → b4) of the first
+    step; the default 1000 hits the same case at step 500.
+    """
+    cfg = SMALL_BOX.replace(attn_redraw_interval=2)
+    prep = preprocess(conv_scene(np.random.default_rng(60), 300), cfg)
+    feeds = feeds_to_torch(prep.feeds)
+    model = build(cfg).train()
+    attn = model.attention.layers[0].attn
+    before = attn.projection.clone()
+    for _ in range(2):
+        out = model(feeds)
+        sum(o.sum() for o in out.values()).backward()
+    assert not torch.equal(attn.projection, before)
+    assert "attention.layers.0.attn.projection" in model.state_dict()
+    model.eval()
+    frozen = attn.projection.clone()
+    with torch.no_grad():
+        for _ in range(3):
+            model(feeds)
+    assert torch.equal(attn.projection, frozen)  # fixed in eval mode (and so in the export)
+
+
+def test_batched_attention_stays_within_each_scan() -> None:
+    """With ``attn_batch`` (training batches) each scan's outputs equal those of the scan alone."""
+    rng = np.random.default_rng(61)
+    a, b = conv_scene(rng, 400), conv_scene(rng, 300)
+    model = build(SMALL_BOX).eval()
+    both = preprocess(np.concatenate([a, b]), SMALL_BOX, batch=np.repeat([0, 1], [len(a), len(b)]))
+    feeds = feeds_to_torch(both.feeds)
+    feeds["attn_batch"] = torch.from_numpy(both.voxel_coords[-1][:, 0].copy())
+    with torch.no_grad():
+        out = model(feeds)
+        alone = [model(feeds_to_torch(preprocess(x, SMALL_BOX).feeds)) for x in (a, b)]
+    first = torch.from_numpy(both.batch == 0)
+    for name in ("semantic_logits", "offsets"):
+        torch.testing.assert_close(out[name][first], alone[0][name], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(out[name][~first], alone[1][name], rtol=1e-5, atol=1e-5)
+    # Without the segments the attention is global over the batch and the scans see each other.
+    del feeds["attn_batch"]
+    with torch.no_grad():
+        mixed = model(feeds)
+    assert not torch.allclose(mixed["semantic_logits"][first], alone[0]["semantic_logits"], atol=1e-5)
+
+
+def test_features_are_redrawn_once_per_interval_of_training_steps() -> None:
+    cfg = SMALL_BOX.replace(attn_redraw_interval=3)
+    feeds = feeds_to_torch(preprocess(conv_scene(np.random.default_rng(62), 200), cfg).feeds)
+    model = build(cfg).train()
+    attn = model.attention.layers[0].attn
+    seen = [attn.projection.clone()]
+    for _ in range(6):
+        model(feeds)
+        seen.append(attn.projection.clone())
+    changed = [not torch.equal(x, y) for x, y in zip(seen, seen[1:])]
+    assert changed == [False, False, True, False, False, True]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -407,7 +475,7 @@ def test_paper_parameter_count() -> None:
 def test_contract_inputs_are_all_consumed(dense_prep) -> None:
     """Every contract input reaches the model: dropping any one makes ``forward`` fail."""
     cfg = ScanConfig.small()
-    feeds = torch_feeds(dense_prep.feeds)
+    feeds = feeds_to_torch(dense_prep.feeds)
     model = build(cfg).eval()
     for spec in input_specs(cfg)[::7]:
         partial = {k: v for k, v in feeds.items() if k != spec.name}

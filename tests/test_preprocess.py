@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from scan.model import segment_max
+from scan.runtime import preprocess as preprocess_module
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import (
     NEIGHBOURS_2D,
@@ -32,7 +33,6 @@ from scan.runtime.contract import (
     input_specs,
     pool_bucket_count,
 )
-from scan.runtime import preprocess as preprocess_module
 from scan.runtime.preprocess import hash_query, preprocess, sparse_align, voxel_keys
 
 #: A 4.8 x 4.8 x 2.4 m box: grids 24^3 at s, 12^3 at 2s, 6^3 at 4s, BEV 6 x 6.
@@ -356,9 +356,10 @@ def test_feeds_follow_the_contract(box_scan) -> None:
     m = [len(c) for c in prep.voxel_coords]
     n = len(prep.in_range)
     # Every index table is a plain Gather index: non-negative (no -1 sentinel) and below its source size.
-    bound = {"pool_pts": n, "p2v": None, "pool_bev": m[-1], "conv_bev_pairs": len(prep.bev_coords)}
+    bound = {"pool_pts": n, "pool_bev": m[-1], "conv_bev_pairs": len(prep.bev_coords)}
     for k in range(len(BOX.scales)):
-        bound[f"pool_{k}"] = m[k - 1] if k else None
+        if k:
+            bound[f"pool_{k}"] = m[k - 1]
         bound[f"conv_{k}_pairs"] = m[k]
         bound[f"conv_{k}_bucket"] = sum(prep.feeds[f"conv_{k}_pairs_{o}"].size for o in range(26))
     bound["conv_bev_bucket"] = sum(prep.feeds[f"conv_bev_pairs_{o}"].size for o in range(8))
@@ -554,10 +555,15 @@ def test_real_scan_kernel_maps_and_pools(real_scan: np.ndarray) -> None:
         coords = prep.voxel_coords[k]
         assert decode_kernel_map(prep.feeds, f"conv_{k}", 26, len(coords)) == \
             brute_kernel_map(coords, NEIGHBOURS_3D)
-    feats = np.random.default_rng(10).normal(size=(len(prep.in_range), 2))
+    kept = pts[prep.in_range]
+    for k, sc in enumerate(cfg.scales):
+        per_point = [(0,) + scale_cell(p, cfg, sc) for p in kept]
+        assert set(rows_by_coord(prep.voxel_coords[k])) == set(per_point)
+        assert [tuple(c) for c in prep.voxel_coords[k][prep.feeds[f"p2v_{k}"]].tolist()] == per_point
+    feats = np.random.default_rng(10).normal(size=(len(kept), 2))
     best: dict[Coord, np.ndarray] = {}
-    for c, f in zip(prep.voxel_coords[0][prep.feeds["p2v_0"]].tolist(), feats):
-        key = tuple(c)
+    for p, f in zip(kept, feats):
+        key = (0,) + scale_cell(p, cfg, 1)
         best[key] = np.maximum(best[key], f) if key in best else f
     got = pool(feats, prep.feeds, "pool_pts")
     for row, c in enumerate(prep.voxel_coords[0].tolist()):
