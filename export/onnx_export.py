@@ -202,7 +202,7 @@ def check_graph_rules(proto: onnx.ModelProto) -> None:
     opset = {o.domain: o.version for o in proto.opset_import}
     if opset.get("", 0) < 18:
         raise RuntimeError(f"exported opset {opset.get('')} < 18")
-    for node in proto.graph.node:
+    for node in _all_nodes(proto.graph):
         if node.domain not in ("", "ai.onnx"):
             raise RuntimeError(f"node {node.name} uses non-standard domain {node.domain!r}")
         if node.op_type in ("ScatterND", "ScatterElements"):
@@ -213,9 +213,21 @@ def check_graph_rules(proto: onnx.ModelProto) -> None:
         raise RuntimeError("exported graph has local functions; inline them")
 
 
+def _all_nodes(graph: onnx.GraphProto):
+    """Every node of a graph, including those of If/Loop/Scan subgraphs."""
+    for node in graph.node:
+        yield node
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                yield from _all_nodes(attr.g)
+            elif attr.type == onnx.AttributeProto.GRAPHS:
+                for g in attr.graphs:
+                    yield from _all_nodes(g)
+
+
 @dataclass(frozen=True)
 class ParityReport:
-    """Worst differences between torch and onnxruntime over the verified scans."""
+    """Worst differences between torch and onnxruntime over the verified scans (those with in-range points)."""
 
     scans: int
     max_abs_logits: float
@@ -251,11 +263,12 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
     config = predictor.config
     model = model.eval()
     worst = dict(logits=0.0, offsets=0.0, heatmap=0.0)
-    agree = tot = pan_agree = 0
+    agree = tot = pan_agree = compared = 0
     for points in scans:
         prep = preprocess(points, config)
         if prep.in_range.shape[0] == 0:
             continue
+        compared += 1
         ort_out = predictor.run_graph(prep.feeds)
         with torch.no_grad():
             t_out = model({k: torch.from_numpy(v) for k, v in prep.feeds.items()})
@@ -269,6 +282,6 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
         la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
         lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
         pan_agree += int((la == lb)[prep.in_range].sum())
-    return ParityReport(scans=len(scans), max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
+    return ParityReport(scans=compared, max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
                         max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),
                         panoptic_agreement=pan_agree / max(tot, 1))
