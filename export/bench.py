@@ -599,7 +599,8 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
     if not threads or threads[0] < 1:
         raise ValueError(f"threads must be positive integers, got {threads}")
     if repeats < 1 or warmup < 0 or profile_runs < 1:
-        raise ValueError(f"need repeats >= 1, warmup >= 0, profile_runs >= 1; got {repeats}, {warmup}, {profile_runs}")
+        raise ValueError(f"need repeats >= 1, warmup >= 0, profile_runs >= 1; "
+                         f"got {repeats}, {warmup}, {profile_runs}")
     main_t = headline_threads(threads)
     model_path = Path(model_path)
     sessions = {t: make_session(model_path, t) for t in threads}
@@ -800,7 +801,8 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
               help="Comma-separated intra-op thread counts.")
 @click.option("--profile-runs", type=click.IntRange(min=1), default=3, show_default=True,
               help="Profiled graph runs (after the timed ones, in a separate session).")
-@click.option("--scaling-repeats", type=click.IntRange(min=1), help="Repeats of the 1x/2x/4x scaling table (default: --repeats).")
+@click.option("--scaling-repeats", type=click.IntRange(min=1),
+              help="Repeats of the 1x/2x/4x scaling table (default: --repeats).")
 @click.option("--no-torch", is_flag=True, help="Skip the torch eager comparison.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write the results here.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress lines.")

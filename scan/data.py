@@ -129,7 +129,7 @@ class NuScenesSource:
     folder; blank lines and lines starting with ``#`` are skipped. For example::
 
         # nuScenes v1.0-trainval, panoptic, train
-        samples/LIDAR_TOP/n008-2018-08-01-15-16-36-0400__LIDAR_TOP__1533151603547590.pcd.bin panoptic/v1.0-trainval/3b4f…_panoptic.npz
+        samples/LIDAR_TOP/n008-…__LIDAR_TOP__1533151603547590.pcd.bin panoptic/v1.0-trainval/3b4f…_panoptic.npz
 
     Semantic ids are the challenge ids 0..16; the instance key is ``semantic << 16 | instance`` (the
     devkit numbers instances with one counter per scene, so this only keeps the SemanticKITTI form),

@@ -109,15 +109,17 @@ def mlp(in_channels: int, out_channels: int) -> nn.Sequential:
 class DualBlock(nn.Module):
     """One backbone block: point features in, point and sparse voxel features out.
 
-    Voxelises the point features by max pooling at the block's scale, encodes them with SSC layers,
-    and projects back to the points with an MLP over [point feature, its voxel's feature]. The MLP's
-    first layer is split (``W [f; v] = W_p f + W_v v``) so the voxel half is multiplied on the
-    voxels before the gather: the same function, without an [N, 2C] concatenation.
+    Voxelises the incoming point features by max pooling at the block's scale, encodes them with
+    SSC layers, and projects back to the points with an MLP over [point feature, its voxel's
+    feature] (paper: "sparse features are projected back to point features ... by MLPs"). Only b1,
+    whose input is the raw 7-feature point, first lifts it to C channels with a point MLP. The
+    projection's first layer is split (``W [f; v] = W_p f + W_v v``) so the voxel half is multiplied
+    on the voxels before the gather: the same function, without an [N, 2C] concatenation.
     """
 
     def __init__(self, in_channels: int, channels: int, n_ssc: int) -> None:
         super().__init__()
-        self.point_in = mlp(in_channels, channels)
+        self.point_in = mlp(in_channels, channels) if in_channels != channels else nn.Identity()
         self.ssc = nn.ModuleList(SSC(channels, channels) for _ in range(n_ssc))
         self.out_point = nn.Linear(channels, channels, bias=False)
         self.out_voxel = nn.Linear(channels, channels, bias=True)

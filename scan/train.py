@@ -29,9 +29,10 @@ shard of every epoch (``scan.data.epoch_batches``); rank 0 alone writes the run 
 BatchNorm: ``SyncBatchNorm`` needs GPU tensors (torch 2.13 raises "SyncBatchNorm expected input
 tensor to be on GPU" on CPU), so on CPU the model keeps plain BatchNorm: each rank normalises with
 its own batch statistics, gradients are averaged by DDP, and the running statistics (buffers) are
-broadcast from rank 0 at every forward (``forward_sync_buffers=True``, formerly ``broadcast_buffers``), so parameters and buffers stay
-identical on all ranks. On CUDA with several ranks, BatchNorm is converted to SyncBatchNorm
-(``sync_bn``; the state-dict keys are unchanged, so checkpoints load into the plain model).
+broadcast from rank 0 at every forward (``forward_sync_buffers=True``, formerly
+``broadcast_buffers``) and once more at the end, so parameters and buffers stay identical on all
+ranks. On CUDA with several ranks, BatchNorm is converted to SyncBatchNorm (the state-dict keys are
+unchanged, so checkpoints load into the plain model).
 """
 
 from __future__ import annotations
@@ -390,7 +391,7 @@ def _reduce_mean(values: torch.Tensor, info: DistInfo) -> torch.Tensor:
 
 
 def _check_resume(ckpt: dict[str, Any], config: ScanConfig, settings: TrainSettings, info: DistInfo,
-                  path: Path) -> None:
+                  num_samples: int, path: Path) -> None:
     saved_cfg = ScanConfig.from_dict(ckpt["config"])
     if saved_cfg != config:
         diff = sorted(k for k, v in config.to_dict().items() if saved_cfg.to_dict().get(k) != v)
@@ -398,6 +399,8 @@ def _check_resume(ckpt: dict[str, Any], config: ScanConfig, settings: TrainSetti
     saved = ckpt["settings"]
     diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(settings, k)!r}"
             for k in _RESUME_FIXED if saved.get(k) != getattr(settings, k)]
+    if ckpt.get("samples") != num_samples:
+        diff.append(f"training scans: checkpoint {ckpt.get('samples')}, now {num_samples}")
     if ckpt.get("world_size", 1) != info.world_size:
         diff.append(f"world size: checkpoint {ckpt.get('world_size', 1)}, now {info.world_size}")
     if diff:
@@ -449,7 +452,7 @@ def train(config: ScanConfig, settings: TrainSettings, source: SampleSource, run
     step = 0
     if resume:
         ckpt = load_checkpoint(ckpt_path)
-        _check_resume(ckpt, config, settings, info, ckpt_path)
+        _check_resume(ckpt, config, settings, info, n, ckpt_path)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -459,9 +462,9 @@ def train(config: ScanConfig, settings: TrainSettings, source: SampleSource, run
         if info.is_main:
             _truncate_metrics(metrics_path, step)
         logger.info("resumed %s at step %d of %d", ckpt_path, step, total)
+    elif ckpt_path.exists():  # checked on every rank, so that no rank is left waiting for rank 0
+        raise FileExistsError(f"{ckpt_path}: a run already exists here (resume it, or use another folder)")
     elif info.is_main:
-        if ckpt_path.exists():
-            raise FileExistsError(f"{ckpt_path}: a run already exists here (resume it, or use another folder)")
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / CONFIG_NAME, {
             "model": config.to_dict(), "train": settings.to_dict(), "data": source.describe(),
@@ -483,7 +486,7 @@ def train(config: ScanConfig, settings: TrainSettings, source: SampleSource, run
         state = {
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "step": step, "epoch": epoch, "total_steps": total,
+            "scheduler": scheduler.state_dict(), "step": step, "epoch": epoch, "total_steps": total, "samples": n,
             "config": config.to_dict(), "settings": settings.to_dict(), "world_size": info.world_size,
             "rng": _rng_state(device), "attention": _attention_state(model),
         }

@@ -209,7 +209,8 @@ def test_scan_losses_total_is_the_sum_of_the_terms() -> None:
     losses = {k: v.detach() for k, v in losses.items()}
     assert float(losses["loss"]) == pytest.approx(
         float(losses["heatmap"] + losses["offset"] + losses["semantic"] + losses["voxel"]), rel=1e-6)
-    assert float(losses["semantic"]) == pytest.approx(float(losses["semantic_lovasz"] + losses["semantic_focal"]), rel=1e-6)
+    assert float(losses["semantic"]) == pytest.approx(
+        float(losses["semantic_lovasz"] + losses["semantic_focal"]), rel=1e-6)
     assert float(losses["voxel"]) == pytest.approx(
         float(losses["voxel_b2"] + losses["voxel_b3"] + losses["voxel_b4"]), rel=1e-6)
 
