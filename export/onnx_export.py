@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -46,6 +47,60 @@ class _Positional(torch.nn.Module):
     def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.model(dict(zip(self.names, tensors)))
         return tuple(out[n] for n in self.outputs)
+
+
+def _bn_affine(bn: torch.nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eval-mode BatchNorm as ``y = a * x + b``: (a, b), each [C]."""
+    a = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return a, bn.bias - bn.running_mean * a
+
+
+def _scale_linear(lin: torch.nn.Linear, a: torch.Tensor, b: torch.Tensor | None) -> torch.nn.Linear:
+    """A Linear computing ``a * lin(x) + b`` (b None: no shift)."""
+    out = torch.nn.Linear(lin.in_features, lin.out_features, bias=lin.bias is not None or b is not None)
+    out.weight.copy_(lin.weight * a[:, None])
+    if out.bias is not None:
+        base = lin.bias * a if lin.bias is not None else torch.zeros_like(a)
+        out.bias.copy_(base + (b if b is not None else 0))
+    return out
+
+
+@torch.no_grad()
+def fold_batchnorm(model: ScanModel) -> ScanModel:
+    """A copy of an eval-mode model with every BatchNorm folded into the linear map before it.
+
+    BatchNorm after Linear, after a submanifold convolution, and after the split projections
+    (``W_p f + gather(W_v v)``, ``Σ W_i p_i + gather(W_A a)``) is an affine map per channel, so it
+    moves into those weights and biases: the graph loses one pass over every [N, C] and [M, C]
+    tensor it normalised. Same function up to float rounding (parity tests hold for the folded graph).
+    """
+    from scan.model import SSC, DualBlock, SubMConv
+
+    folded = copy.deepcopy(model).eval()
+    for module in list(folded.modules()):
+        if isinstance(module, torch.nn.Sequential):
+            for i in range(len(module) - 1):
+                lin, bn = module[i], module[i + 1]
+                if isinstance(lin, torch.nn.Linear) and isinstance(bn, torch.nn.BatchNorm1d):
+                    a, b = _bn_affine(bn)
+                    module[i] = _scale_linear(lin, a, b)
+                    module[i + 1] = torch.nn.Identity()
+        elif isinstance(module, SSC):
+            a, b = _bn_affine(module.norm)
+            conv: SubMConv = module.conv
+            conv.weight.mul_(a[None, None, :])
+            conv.bias = torch.nn.Parameter(b.clone() if conv.bias is None else conv.bias * a + b)
+            module.norm = torch.nn.Identity()
+        elif isinstance(module, DualBlock):
+            a, b = _bn_affine(module.out_norm)
+            module.out_point = _scale_linear(module.out_point, a, None)
+            module.out_voxel = _scale_linear(module.out_voxel, a, b)
+            module.out_norm = torch.nn.Identity()
+    a, b = _bn_affine(folded.fuse_norm)
+    folded.fuse_points = torch.nn.ModuleList(_scale_linear(lin, a, None) for lin in folded.fuse_points)
+    folded.fuse_attention = _scale_linear(folded.fuse_attention, a, b)
+    folded.fuse_norm = torch.nn.Identity()
+    return folded
 
 
 def example_feeds(config: ScanConfig, seed: int = 0) -> dict[str, np.ndarray]:
@@ -166,7 +221,7 @@ def export_onnx(model: ScanModel, out: str | os.PathLike, *, checkpoint_sha256: 
     out = Path(out)
     model = model.eval()
     config = model.config
-    wrapper = _Positional(model).eval()
+    wrapper = _Positional(fold_batchnorm(model)).eval()
     ex = example_feeds(config)
     names = input_names(config)
     args = tuple(torch.from_numpy(ex[n]) for n in names)

@@ -334,6 +334,11 @@ def targets_to_torch(targets: Targets, device: torch.device | str = "cpu") -> di
 
 def feeds_and_targets_to_torch(batch: Batch, device: torch.device | str = "cpu"
                                ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """Graph feeds and targets of a batch as tensors on ``device``."""
+    """Graph feeds (plus ``attn_batch`` for several scans) and targets as tensors on ``device``."""
     feeds = {k: torch.from_numpy(v).to(device) for k, v in batch.prepared.feeds.items()}
+    if len(batch.names) > 1:
+        # Scan index of each attention-scale voxel: keeps the global attention within each scan
+        # (a training-only model input, not part of the graph contract).
+        feeds["attn_batch"] = torch.from_numpy(
+            np.ascontiguousarray(batch.prepared.voxel_coords[-1][:, 0])).to(device)
     return feeds, targets_to_torch(batch.targets, device)

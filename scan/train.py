@@ -280,23 +280,27 @@ def model_from_checkpoint(path: str | os.PathLike[str]) -> ScanModel:
     ckpt = load_checkpoint(path)
     model = ScanModel(ScanConfig.from_dict(ckpt["config"]))
     model.load_state_dict(ckpt["model"])
-    _load_attention_state(model, ckpt.get("attention", []))
+    _load_attention_state(model, ckpt["attention"])
     return model.eval()
 
 
-def _attention_state(model: nn.Module) -> list[dict[str, Any]]:
-    # The random-feature redraw schedule lives outside the state dict (a call counter and a
-    # generator), yet it decides the projection after the next redraw: exact resume needs it.
-    return [{"calls": m._calls, "generator": m._generator.get_state()} for m in _attention_modules(model)]
+def _attention_state(model: nn.Module) -> dict[str, Any]:
+    # The random-feature redraw schedule lives outside the state dict (a forward counter and one
+    # generator per attention), yet it decides the projections after the next redraw: exact resume
+    # needs it.
+    return {"train_steps": getattr(model, "train_steps", None),
+            "generators": [m._generator.get_state() for m in _attention_modules(model)]}
 
 
-def _load_attention_state(model: nn.Module, states: list[dict[str, Any]]) -> None:
+def _load_attention_state(model: nn.Module, state: dict[str, Any]) -> None:
     mods = _attention_modules(model)
-    if states and len(states) != len(mods):
-        raise ValueError(f"checkpoint has {len(states)} attention states, the model {len(mods)}")
-    for m, s in zip(mods, states):
-        m._calls = int(s["calls"])
-        m._generator.set_state(s["generator"])
+    gens = state.get("generators", [])
+    if len(gens) != len(mods):
+        raise ValueError(f"checkpoint has {len(gens)} attention generators, the model {len(mods)}")
+    for m, g in zip(mods, gens):
+        m._generator.set_state(g)
+    if state.get("train_steps") is not None:
+        model.train_steps = int(state["train_steps"])
 
 
 # --------------------------------------------------------------------------------------------

@@ -285,3 +285,34 @@ def test_cli_checkpoint_export_records_its_hash(tmp_path, exported_small):
     a = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer}
     b = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(exported_small.onnx_path)).graph.initializer}
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_fold_batchnorm_keeps_the_function(tiny_scans) -> None:
+    """Folding eval-mode BatchNorms into the preceding linear maps changes outputs only by rounding."""
+    import torch
+
+    from scan.export.onnx_export import fold_batchnorm
+    from scan.model import ScanModel, feeds_to_torch
+    from scan.runtime.config import ScanConfig
+    from scan.runtime.preprocess import preprocess
+
+    torch.manual_seed(3)
+    model = ScanModel(ScanConfig.small()).eval()
+    gen = torch.Generator().manual_seed(4)
+    n_bn = 0
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):  # non-trivial statistics, so folding has work to do
+            n_bn += 1
+            m.running_mean.copy_(torch.randn(m.num_features, generator=gen) * 0.3)
+            m.running_var.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=gen) * 0.1)
+    folded = fold_batchnorm(model)
+    assert n_bn > 0
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())  # the original is untouched
+    feeds = feeds_to_torch(preprocess(tiny_scans[0], model.config).feeds)
+    with torch.no_grad():
+        a, b = model(feeds), folded(feeds)
+    for name in ("semantic_logits", "offsets", "heatmap"):
+        torch.testing.assert_close(b[name], a[name], rtol=1e-4, atol=1e-5)

@@ -523,7 +523,7 @@ def test_resume_gives_bitwise_the_same_parameters(tmp_path: Path) -> None:
         assert torch.equal(a[k], b[k]), k
     ca = load_checkpoint(tmp_path / "full" / "checkpoint.pt")
     cb = load_checkpoint(tmp_path / "part" / "checkpoint.pt")
-    assert ca["attention"][0]["calls"] == cb["attention"][0]["calls"] == 8
+    assert ca["attention"]["train_steps"] == cb["attention"]["train_steps"] == 4
     ra = [json.loads(l) for l in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     rb = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rb] == [1, 2, 3, 4]
@@ -647,3 +647,19 @@ def test_validate_reports_panoptic_quality() -> None:
     for k in ("pq", "miou", "sq", "rq"):
         assert 0.0 <= res[k] <= 1.0
     assert res["val_heatmap"] > 0 and model.training
+
+
+def test_scans_of_a_batch_do_not_see_each_other() -> None:
+    from scan.data import feeds_and_targets_to_torch
+
+    a, b = tiny_sample(71, stride=64), tiny_sample(72, stride=64)
+    torch.manual_seed(0)
+    model = ScanModel(SMALL).eval()  # eval: BatchNorm uses running statistics, not the batch's
+    with torch.no_grad():
+        both_feeds, _ = feeds_and_targets_to_torch(make_batch([a, b], SMALL))
+        alone_feeds, _ = feeds_and_targets_to_torch(make_batch([a], SMALL))
+        assert "attn_batch" in both_feeds and "attn_batch" not in alone_feeds
+        both, alone = model(both_feeds), model(alone_feeds)
+    n = alone["semantic_logits"].shape[0]
+    torch.testing.assert_close(both["semantic_logits"][:n], alone["semantic_logits"], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(both["offsets"][:n], alone["offsets"], rtol=1e-4, atol=1e-4)
