@@ -102,6 +102,7 @@ class KittiSource:
         self.root = Path(root)
         self.split = split
         self.frames = kitti_frames(root, split, sequences=sequences, require_labels=True)
+        self.limit = limit
         if limit is not None:
             self.frames = self.frames[: int(limit)]
 
@@ -118,7 +119,7 @@ class KittiSource:
 
     def describe(self) -> dict[str, Any]:
         return {"dataset": "semantickitti", "root": str(self.root), "split": self.split,
-                "frames": len(self.frames)}
+                "frames": len(self.frames), "limit": self.limit}
 
 
 class NuScenesSource:
@@ -153,6 +154,7 @@ class NuScenesSource:
             self.pairs.append((base / parts[0], base / parts[1]))
         if not self.pairs:
             raise ScanFileError(f"{self.list_file}: lists no samples")
+        self.limit = limit
         if limit is not None:
             self.pairs = self.pairs[: int(limit)]
 
@@ -168,7 +170,8 @@ class NuScenesSource:
         return Sample(points, semantic, key, pcd.name)
 
     def describe(self) -> dict[str, Any]:
-        return {"dataset": "nuscenes", "list": str(self.list_file), "samples": len(self.pairs)}
+        return {"dataset": "nuscenes", "list": str(self.list_file), "samples": len(self.pairs),
+                "limit": self.limit}
 
 
 class MemorySource:

@@ -10,7 +10,7 @@ A run lives in one folder:
 
 * ``config.json``: the model config, the training settings, the data and the world size;
 * ``checkpoint.pt``: the latest checkpoint (model, optimiser, scheduler, step, epoch, config, RNG
-  states, the attention's random-feature generators), replaced atomically;
+  states, the attention's redraw counter and generators), replaced atomically;
 * ``metrics.jsonl``: one JSON object per line: ``{"type": "train", "step", "epoch", "lr", "loss",
   "heatmap", "offset", "semantic", "semantic_lovasz", "semantic_focal", "voxel", "voxel_b2",
   "voxel_b3", "voxel_b4", "points", "data_seconds", "seconds", "elapsed"}`` per step (loss terms

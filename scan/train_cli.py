@@ -114,11 +114,17 @@ def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_sp
             dataset = "nuscenes"
         if data is None:
             data = Path(d["root"]) if "root" in d else Path(d["list"]).parent
+        if limit is None:
+            limit = d.get("limit")
+        vd = stored.get("val_data") or {}
+        if val_split is None and vd:
+            val_split = vd.get("split") or Path(vd["list"]).stem
         if ctx.get_parameter_source("split") == click.core.ParameterSource.DEFAULT:
             split = d.get("split") or (Path(d["list"]).stem if "list" in d else split)
         if ctx.get_parameter_source("preset") != click.core.ParameterSource.DEFAULT and \
                 config != _model_config(preset, dataset):
-            raise click.ClickException(f"{cfg_path}: the run was made with another model config than --config {preset}")
+            raise click.ClickException(
+                f"{cfg_path}: the run was made with another model config than --config {preset}")
     if data is None:
         raise click.UsageError("--data is required")
     if config is None:

@@ -223,9 +223,13 @@ def test_training_head_is_not_in_the_graph(proto, exported_small):
     for name, p in mss.items():
         if p.numel() > 1 and torch.unique(p).numel() > 1:  # constants (BN init) are not fingerprints
             assert value_key(p.detach().numpy()) not in keys, f"{name} is in the exported graph"
-    # Control: same-shaped inference weights are found by the same fingerprint.
+    # Control: same-shaped inference weights are found by the same fingerprint (in their exported,
+    # BatchNorm-folded form).
+    from scan.export.onnx_export import fold_batchnorm
+
+    folded = dict(fold_batchnorm(model).named_parameters())
     for name in ("semantic_head.1.weight", "blocks.1.ssc.0.conv.weight"):
-        assert value_key(params[name].detach().numpy()) in keys, name
+        assert value_key(folded[name].detach().numpy()) in keys, name
     # And by count: the graph holds no more numbers than the inference parameters and buffers.
     buffers = sum(b.numel() for n, b in model.named_buffers() if not n.startswith("mss_"))
     stored = sum(a.size for a in inits)

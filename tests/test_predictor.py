@@ -56,6 +56,8 @@ from conftest import ExportedModel
 
 #: bev_out bias of the perturbed model: sigmoid(2 + w·x) is far above the 0.1 threshold.
 PERTURBED_BIAS = 2.0
+#: Gain on the bev_out weights of the perturbed model, so its heatmap has distinct peaks.
+PERTURBED_HEAT_GAIN = 20.0
 
 
 # ----- helpers ------------------------------------------------------------------------------------
@@ -206,7 +208,7 @@ def perturbed(exported_small: ExportedModel, small_scans: list[np.ndarray],
     """The session model perturbed so that instances form, in torch and (same weights) in ONNX.
 
     ``bev_out.bias`` = +2 lifts every heatmap cell far above the threshold, so the NMS peaks become
-    centroids. The random semantic head is near-constant (one class wins everywhere, usually a stuff
+    centroids; its weights are scaled up so those peaks are distinct. The random semantic head is near-constant (one class wins everywhere, usually a stuff
     class); its last layer is scaled by 30 and its bias set to centre each logit on a scan, so the
     per-point variations pick the class and things and stuff mix.
     """
@@ -219,9 +221,12 @@ def perturbed(exported_small: ExportedModel, small_scans: list[np.ndarray],
     mean_features = captured[0].mean(dim=0)
     with torch.no_grad():
         model.bev_out.bias.fill_(PERTURBED_BIAS)
+        # Distinct peaks, as a trained heatmap has: a near-flat random heatmap makes NMS decide
+        # between neighbours that differ by float rounding, which no two implementations agree on.
+        model.bev_out.weight.mul_(PERTURBED_HEAT_GAIN)
         head.weight.mul_(30.0)
         head.bias.copy_(-(head.weight @ mean_features))
-    changed = ["bev_out.bias", "semantic_head.1.weight", "semantic_head.1.bias"]
+    changed = ["bev_out.weight", "bev_out.bias", "semantic_head.1.weight", "semantic_head.1.bias"]
     path = onnx_copy(exported_small.onnx_path, tmp_path_factory.mktemp("perturbed") / "perturbed.onnx",
                      lambda proto: sync_initializers(proto, model, changed))
     return ExportedModel(model=MemoModel(model), onnx_path=path)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import subprocess
 import sys
@@ -14,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 from click.testing import CliRunner
 
 from scan.data import (
@@ -535,19 +533,15 @@ def test_resume_gives_bitwise_the_same_parameters(tmp_path: Path) -> None:
         train(cfg, settings, src, tmp_path / "full")
 
 
-def test_one_cycle_schedule_is_the_papers() -> None:
-    src = MemorySource([tiny_sample(21, stride=64)])
-    model = torch.nn.Linear(1, 1)
-    opt = torch.optim.Adam(model.parameters(), lr=0.003)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=0.03, total_steps=100, div_factor=10, pct_start=0.4)
-    lrs = []
-    for _ in range(100):
-        lrs.append(sched.get_last_lr()[0])
-        opt.step()
-        sched.step()
-    assert lrs[0] == pytest.approx(0.003) and max(lrs) == pytest.approx(0.03, rel=1e-3)
-    assert 38 <= int(np.argmax(lrs)) <= 40 and lrs[-1] < 1e-5
-    assert len(src) == 1
+def test_training_follows_the_papers_one_cycle_schedule(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    src = MemorySource([tiny_sample(24, stride=128)])
+    res = train(SMALL, TrainSettings(epochs=10, batch_size=1, seed=0, threads=1), src, tmp_path / "run")
+    assert res.total_steps == 10  # one step per epoch
+    lrs = [json.loads(l)["lr"] for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert lrs[0] == pytest.approx(0.003)  # initial lr 0.003 ...
+    assert max(lrs) == pytest.approx(0.03) and int(np.argmax(lrs)) == 3  # ... tenfold at 40 % ...
+    assert all(a > b for a, b in zip(lrs[3:], lrs[4:])) and lrs[-1] < 0.003  # ... then decaying
 
 
 def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
@@ -586,7 +580,6 @@ def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
         assert torch.equal(ckpt["model"][k], s0[k]), k
 
 
-@pytest.mark.slow
 def test_torchrun_cli_two_ranks(tmp_path: Path) -> None:
     root = write_tiny_tree(tmp_path / "data", {"00": [41, 42, 43, 44]})
     port = _free_port()
