@@ -223,10 +223,10 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = 
     training batches: each query then attends only to the keys of its own scan.
     """
     if segments is None:
-        k_sum = k.sum(dim=-2)  # [H, F]
-        denom = torch.einsum("hnf,hf->hn", q, k_sum)
-        context = torch.einsum("hnf,hnd->hfd", k, v)
-        return torch.einsum("hnf,hfd->hnd", q, context) / denom.unsqueeze(-1)
+        # Batched MatMuls rather than einsum: onnxruntime's Einsum kernel is several times slower.
+        k_sum = k.sum(dim=-2, keepdim=True).transpose(-1, -2)  # [H, F, 1]
+        context = torch.matmul(k.transpose(-1, -2), v)  # [H, F, D]
+        return torch.matmul(q, context) / torch.matmul(q, k_sum)
     k_seg = k.unsqueeze(1) * segments[None, :, :, None]  # [H, B, M, F]
     k_sum = k_seg.sum(dim=-2)  # [H, B, F]
     context = torch.einsum("hbnf,hnd->hbfd", k_seg, v)

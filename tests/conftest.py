@@ -6,12 +6,17 @@ torch, onnx and the exporter are imported inside the fixtures, so test files tha
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+
+# torch's OpenMP workers spin while idle; on a shared 2-core machine that starves everything else
+# (forwards 10-100x slower). Set before any test imports torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 #: The one real SemanticKITTI scan shared beside the repository (never copied into it).
 SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "semantickitti-sample"
