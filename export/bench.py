@@ -532,6 +532,100 @@ def measure_scaling(points: np.ndarray, config: ScanConfig, variant: Variant, *,
             f"ratio_{last['factor']}x_end_to_end": last["end_to_end_ratio"]}
 
 
+def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[int], repeats: int,
+                     seed: int = 0) -> dict[str, Any]:
+    """One C x C submanifold layer at the finest scale: onnxruntime vs torch eager vs spconv (CPU).
+
+    The same weights and voxels on every side; spconv (``pip install spconv``, CPU build) runs with
+    one torch thread because its CPU path gives wrong results with more (DESIGN.md). Also returns
+    the largest difference between spconv's output and ours: an independent check of the kernel
+    offset convention. Times are medians in ms; spconv's include building its index (as it does per
+    scan).
+    """
+    import torch
+
+    from scan.export.onnx_export import example_feeds
+    from scan.model import SubMConv
+
+    c = config.channels
+    feeds = prep.feeds
+    n_off = 26
+    pair_names = [f"conv_0_pairs_{o}" for o in range(n_off)]
+    bucket_names = [f"conv_0_bucket_{j}" for j in range(1, n_off + 1)]
+    torch.manual_seed(seed)
+    conv = SubMConv(c, c).eval()
+    m = grid_rows(feeds, "conv_0")
+    x = torch.randn(m, c, generator=torch.Generator().manual_seed(seed))
+    pairs = [torch.from_numpy(feeds[n]) for n in pair_names]
+    buckets = [torch.from_numpy(feeds[n]) for n in bucket_names]
+
+    def median_ms(fn: Any) -> float:
+        fn()
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return float(np.median(ts))
+
+    class _One(torch.nn.Module):
+        def __init__(self, layer: SubMConv) -> None:
+            super().__init__()
+            self.layer = layer
+
+        def forward(self, x: Any, *tables: Any) -> Any:
+            return self.layer(x, list(tables[:n_off]), list(tables[n_off:]))
+
+    saved = torch.get_num_threads()
+    out: dict[str, Any] = {"voxels": m, "useful_gflop": useful_flop(feeds, ConvLayer("layer", "conv_0", c, c)) / 1e9}
+    try:
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            ours = conv(x, pairs, buckets)
+            out["torch_ms_1"] = median_ms(lambda: conv(x, pairs, buckets))
+            ex = example_feeds(config)
+            args = (torch.randn(ex["pool_pts_order"].shape[0], c),) + tuple(
+                torch.from_numpy(ex[n]) for n in pair_names + bucket_names)
+            dims = tuple({0: torch.export.Dim.AUTO} for _ in args)
+            names = ["x"] + pair_names + bucket_names
+            program = torch.onnx.export(_One(conv).eval(), args, None, dynamo=True,
+                                        dynamic_shapes=(dims[0], dims[1:]), input_names=names,
+                                        opset_version=18, verbose=False)
+        model = program.model_proto.SerializeToString()
+        ort_feeds = {"x": x.numpy(), **{n: feeds[n] for n in pair_names + bucket_names}}
+        for t in sorted(set(threads) | {1}):
+            sess = make_session(model, t)
+            got = sess.run(None, ort_feeds)[0]
+            out[f"onnxruntime_ms_{t}"] = median_ms(lambda: sess.run(None, ort_feeds))
+            out["onnxruntime_max_abs_diff_vs_torch"] = float(np.abs(got - ours.numpy()).max())
+        try:
+            import spconv.pytorch as spconv_torch
+        except ImportError:
+            out["spconv_ms_1"] = None
+            out["spconv"] = "not installed (pip install spconv)"
+        else:
+            coords = torch.from_numpy(prep.voxel_coords[0].astype(np.int32))
+            shape = list(config.grid_shape(1))
+            sc = spconv_torch.SubMConv3d(c, c, 3, bias=False, indice_key="bench")
+            with torch.no_grad():
+                # spconv 2.x keeps [Cout, kx, ky, kz, Cin]; ours is [k(dx, dy, dz), Cin, Cout].
+                sc.weight.copy_(conv.weight.reshape(3, 3, 3, c, c).permute(4, 0, 1, 2, 3))
+
+                def run_spconv() -> Any:
+                    return sc(spconv_torch.SparseConvTensor(x, coords, shape, 1)).features
+
+                out["spconv_max_abs_diff"] = float((run_spconv() - ours).abs().max())
+                out["spconv_ms_1"] = median_ms(run_spconv)
+            import spconv
+
+            out["spconv"] = spconv.__version__
+    finally:
+        torch.set_num_threads(saved)
+    if out.get("spconv_ms_1"):
+        out["speedup_vs_spconv_1thread"] = out["spconv_ms_1"] / out["onnxruntime_ms_1"]
+    return out
+
+
 def passive_openmp() -> str | None:
     """Make torch's OpenMP threads sleep rather than spin while idle, if torch is not loaded yet.
 
@@ -761,6 +855,15 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
                  f"{_f(res['speedup_vs_torch'], '.2f')}x")
     lines.append(f"conv useful {_f(res['conv_useful_gflops'])} GFLOP/s of sgemm {res['sgemm_gflops']:.1f} GFLOP/s "
                  f"(efficiency {_f(res['conv_efficiency'], '.1%')}); peak RSS of scan-infer {res['peak_rss_mb']:.0f} MB")
+    lc = res.get("layer_vs_spconv")
+    if lc:
+        ort_ms = ", ".join(f"{k.rsplit('_', 1)[1]} thr {v:.1f}" for k, v in lc.items()
+                           if k.startswith("onnxruntime_ms_"))
+        lines.append(f"one {cfg['channels']}x{cfg['channels']} layer at s ({lc['voxels']} voxels, "
+                     f"{lc['useful_gflop']:.2f} GFLOP): onnxruntime {ort_ms} ms; torch eager 1 thr "
+                     f"{lc['torch_ms_1']:.1f} ms; spconv ({lc['spconv']}) 1 thr {_f(lc.get('spconv_ms_1'))} ms"
+                     + (f", max |diff| vs ours {lc['spconv_max_abs_diff']:.1e}; onnxruntime/spconv at 1 thread "
+                        f"{lc['speedup_vs_spconv_1thread']:.2f}x faster" if lc.get("spconv_ms_1") else ""))
     return "\n".join(lines)
 
 
@@ -804,11 +907,13 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
 @click.option("--scaling-repeats", type=click.IntRange(min=1),
               help="Repeats of the 1x/2x/4x scaling table (default: --repeats).")
 @click.option("--no-torch", is_flag=True, help="Skip the torch eager comparison.")
+@click.option("--spconv", "compare_layer", is_flag=True,
+              help="Also time one C x C layer at the finest scale against spconv's CPU build (needs torch).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write the results here.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress lines.")
 def main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int, warmup: int,
          threads: tuple[int, ...], profile_runs: int, scaling_repeats: int | None, no_torch: bool,
-         json_path: Path | None, quiet: bool) -> None:
+         compare_layer: bool, json_path: Path | None, quiet: bool) -> None:
     """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin; default: a synthetic scan).
 
     Measures onnxruntime at each --threads count against the torch eager forward of the same model,
@@ -823,7 +928,7 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         log.propagate = False
     try:
         _main(scan_file, model_path, preset, seed, repeats, warmup, threads, profile_runs, scaling_repeats,
-              no_torch, json_path)
+              no_torch, json_path, compare_layer)
     finally:
         if not quiet:
             log.removeHandler(handler)
@@ -832,7 +937,7 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
 
 def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int,
           warmup: int, threads: tuple[int, ...], profile_runs: int, scaling_repeats: int | None,
-          no_torch: bool, json_path: Path | None) -> None:
+          no_torch: bool, json_path: Path | None, compare_layer: bool = False) -> None:
     from scan.runtime.io import ScanFileError, read_bin
     from scan.runtime.metadata import ModelContractError
 
@@ -900,6 +1005,11 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
             raise click.ClickException(str(e)) from e
         except ValueError as e:
             raise click.ClickException(f"{scan_file or 'the synthetic scan'}: {e}") from e
+        if compare_layer:
+            log.info("one finest-scale layer: onnxruntime vs torch vs spconv")
+            cfg = ScanConfig.from_dict(res["model"]["config"])
+            res["layer_vs_spconv"] = layer_comparison(preprocess(points, cfg), cfg, threads=threads,
+                                                      repeats=repeats)
         if preset is not None:
             res["model"]["path"] = f"(temporary) random-init {preset} export"
             res["model"]["exported_preset"] = preset

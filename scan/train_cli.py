@@ -17,14 +17,19 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
-import click
+# torch's OpenMP workers spin while idle; with other work on the cores that makes every step up to
+# 10x slower. Passive waiting costs nothing measurable on an idle machine. Must precede torch's import.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from scan.runtime.config import ScanConfig
-from scan.runtime.io import ScanFileError
+import click  # noqa: E402
+
+from scan.runtime.config import ScanConfig  # noqa: E402
+from scan.runtime.io import ScanFileError  # noqa: E402
 
 logger = logging.getLogger(__name__)
 

@@ -237,3 +237,19 @@ def test_bench_exports_a_preset(tmp_path: Path, tiny_scans: list[np.ndarray]) ->
     assert doc["model"]["exported_preset"] == "small"
     assert doc["formulation"]["torch_weights"].startswith("the same model")
     assert _positive(doc["torch_eager_ms"]) and _positive(doc["speedup_vs_torch"])
+
+
+def test_layer_comparison_against_spconv(tiny_scans) -> None:
+    """The one-layer comparison runs; where spconv is installed its output equals ours."""
+    pytest.importorskip("torch")
+    from scan.export.bench import layer_comparison
+    from scan.runtime.config import ScanConfig
+    from scan.runtime.preprocess import preprocess
+
+    cfg = ScanConfig.small()
+    res = layer_comparison(preprocess(tiny_scans[0], cfg), cfg, threads=(1,), repeats=1)
+    assert res["onnxruntime_ms_1"] > 0 and res["torch_ms_1"] > 0
+    assert res["onnxruntime_max_abs_diff_vs_torch"] < 1e-4
+    if res["spconv_ms_1"] is not None:
+        assert res["spconv_max_abs_diff"] < 1e-4
+        assert res["speedup_vs_spconv_1thread"] > 0
