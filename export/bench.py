@@ -83,6 +83,7 @@ def session_options(threads: int, *, profile_prefix: str | None = None) -> ort.S
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_mem_pattern = False  # as the Predictor runs it (dynamic shapes: no reusable plan)
     # Idle pools that spin steal cores from the session being timed (DESIGN.md).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.add_session_config_entry("session.inter_op.allow_spinning", "0")

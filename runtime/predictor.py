@@ -98,6 +98,10 @@ class Predictor:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # Every size in this graph changes from scan to scan, so onnxruntime's memory pattern (a
+        # plan cached per input shape) never gets reused; without it the peak memory of a scan drops
+        # by about a third (918 → 564 MB resident on the real sample, paper config).
+        options.enable_mem_pattern = False
         try:
             self.session = ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for unreadable files
