@@ -31,6 +31,10 @@ class ScanConfig:
     channels: int = 64
     #: Input features per point: x, y, z, intensity (normalised) and the offset to its s-voxel centre.
     point_in_features: int = 7
+    #: Factor on the raw intensity before it is clipped to [0, 1]: 1 for SemanticKITTI (stored in
+    #: [0, 1]), 1/255 for nuScenes (stored as 0..255). Part of the model, so a runtime fed raw sensor
+    #: values needs no dataset-specific code.
+    intensity_scale: float = 1.0
     #: Submanifold 3x3x3 layers per block. The paper says "SSC layers"; two is the usual choice.
     ssc_per_block: int = 2
     #: Attention (GKA / FAVOR+): 8 heads x 16 channels, depth 2, non-causal.
@@ -74,6 +78,8 @@ class ScanConfig:
             raise ValueError("range_max must exceed range_min on every axis")
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ValueError("nms_kernel must be an odd number >= 1")
+        if not self.intensity_scale > 0:
+            raise ValueError("intensity_scale must be positive")
         if self.max_points_per_voxel < 1 or self.max_points_per_voxel & (self.max_points_per_voxel - 1):
             raise ValueError("max_points_per_voxel must be a power of two")
 

@@ -73,7 +73,8 @@ def crop(points: np.ndarray, config: ScanConfig) -> np.ndarray:
 def point_features(xyz: np.ndarray, intensity: np.ndarray, config: ScanConfig) -> np.ndarray:
     """The network's per-point input, float32[N, 7].
 
-    Columns: x, y, z scaled to [-1, 1] over the range; intensity clipped to [0, 1]; the point's
+    Columns: x, y, z scaled to [-1, 1] over the range; intensity times ``config.intensity_scale``,
+    clipped to [0, 1]; the point's
     offset from its s-voxel centre in voxel units ([-0.5, 0.5)). The paper feeds (x, y, z, intensity);
     the offset within the voxel restores the sub-voxel position that max pooling otherwise loses, as
     the dual point/voxel networks SCAN builds on (DRINet, same group) do.
@@ -85,7 +86,7 @@ def point_features(xyz: np.ndarray, intensity: np.ndarray, config: ScanConfig) -
     rel = (xyz - lo) / vs
     out = np.empty((xyz.shape[0], 7), np.float32)
     out[:, 0:3] = (xyz - centre) / half
-    out[:, 3] = np.clip(intensity, 0.0, 1.0)
+    out[:, 3] = np.clip(intensity * np.float32(config.intensity_scale), 0.0, 1.0)
     out[:, 4:7] = rel - np.floor(rel) - 0.5
     return out
 

@@ -58,7 +58,8 @@ __all__ = [
     "NUSCENES_INTENSITY_SCALE",
 ]
 
-#: nuScenes stores intensity as 0..255; the network's input feature expects [0, 1] (it clips).
+#: nuScenes stores intensity as 0..255; the model's ``intensity_scale`` maps it to [0, 1] (in
+#: pre-processing, so the runtime applies the same factor to raw sensor values).
 NUSCENES_INTENSITY_SCALE = 1.0 / 255.0
 
 
@@ -134,7 +135,8 @@ class NuScenesSource:
 
     Semantic ids are the challenge ids 0..16; the instance key is ``semantic << 16 | instance`` (the
     devkit numbers instances with one counter per scene, so this only keeps the SemanticKITTI form),
-    -1 for instance 0. Intensity is scaled from 0..255 to [0, 1].
+    -1 for instance 0. Intensity stays 0..255 as stored: the nuScenes model config has
+    ``intensity_scale = 1/255`` and pre-processing applies it.
     """
 
     def __init__(self, list_file: str | os.PathLike[str], *, limit: int | None = None) -> None:
@@ -164,8 +166,6 @@ class NuScenesSource:
     def __getitem__(self, index: int) -> Sample:
         pcd, pan = self.pairs[index]
         points, semantic, instance = read_nuscenes_sample(pcd, pan)
-        points = points.copy()
-        points[:, 3] *= NUSCENES_INTENSITY_SCALE
         key = np.where(instance > 0, (semantic << 16) | instance, -1)
         return Sample(points, semantic, key, pcd.name)
 

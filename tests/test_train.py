@@ -467,7 +467,7 @@ def test_sources_read_kitti_and_nuscenes(tmp_path: Path) -> None:
     (nus / "train.txt").write_text("# pairs\n\nsamples/a.pcd.bin a_panoptic.npz\n")
     ns = NuScenesSource(nus / "train.txt")
     n0 = ns[0]
-    np.testing.assert_allclose(n0.points[:, 3], [1.0, 0.2, 0.0])
+    np.testing.assert_allclose(n0.points[:, 3], [255.0, 51.0, 0.0])  # raw; the config scales it
     np.testing.assert_array_equal(n0.semantic, [4, 11, 0])  # car, driveable surface, ignored
     np.testing.assert_array_equal(n0.instance, [(4 << 16) | 3, -1, -1])
     (nus / "bad.txt").write_text("samples/a.pcd.bin\n")
