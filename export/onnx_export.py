@@ -196,7 +196,7 @@ def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None, extra: 
     return {
         "contract_version": CONTRACT_VERSION,
         "config": config.to_dict(),
-        "class_tables": class_tables(),
+        "class_tables": class_tables(config.num_classes),
         "postprocess": {"top_k": config.top_k, "score_threshold": config.score_threshold,
                         "nms_kernel": config.nms_kernel},
         "inputs": input_names(config),

@@ -111,8 +111,22 @@ def map_nuscenes_general(general: np.ndarray) -> np.ndarray:
     return out
 
 
-def class_tables() -> dict[str, object]:
-    """The class tables as plain JSON-able data (written into an exported model's metadata)."""
+def class_tables(num_classes: int = NUM_KITTI_CLASSES) -> dict[str, object]:
+    """The class tables as plain JSON-able data (written into an exported model's metadata).
+
+    19 classes: SemanticKITTI (outputs are written as raw ids through the inverse learning map);
+    16 classes: the nuScenes panoptic challenge (outputs are the challenge ids themselves).
+    """
+    if num_classes == len(NUSCENES_CLASS_NAMES) - 1:
+        return {
+            "dataset": "nuscenes",
+            "names": list(NUSCENES_CLASS_NAMES),
+            "things": list(NUSCENES_THING_IDS),
+            "stuff": list(NUSCENES_STUFF_IDS),
+            "general_to_challenge": {str(k): v for k, v in NUSCENES_GENERAL_TO_CHALLENGE.items()},
+        }
+    if num_classes != NUM_KITTI_CLASSES:
+        raise ValueError(f"no class tables for {num_classes} classes (SemanticKITTI 19, nuScenes 16)")
     return {
         "dataset": "semantickitti",
         "names": list(KITTI_CLASS_NAMES),

@@ -18,7 +18,7 @@ import onnxruntime as ort
 
 from .config import ScanConfig
 from .contract import output_names
-from .labels import map_learning_to_raw
+from .labels import NUM_KITTI_CLASSES, map_learning_to_raw
 from .metadata import METADATA_KEY, ModelContractError, ModelMetadata, check_graph_io, parse_metadata
 from .postprocess import assemble_labels, postprocess
 from .preprocess import Prepared, preprocess, validate_points
@@ -37,7 +37,7 @@ class NoDefaultModelError(FileNotFoundError):
 class PanopticResult:
     """Panoptic labels of one scan.
 
-    semantic: int64[N] raw SemanticKITTI ids (0 for points outside the range).
+    semantic: int64[N] raw SemanticKITTI ids (nuScenes models: challenge ids 1..16); 0 outside the range.
     instance: int64[N] instance ids, unique in the scan, 0 for stuff and outside the range, < 32768.
     labels: uint32[N] packed words as written to ``.label`` (semantic | instance << 16).
     centroids: float32[K, 2] the centroids kept, metres (x, y); instance k + 1 belongs to row k.
@@ -71,7 +71,9 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     """
     post = postprocess(prep.points_xyz, outputs["semantic_logits"], outputs["offsets"], outputs["heatmap"],
                        prep.bev_coords[:, 1:], config)
-    labels = assemble_labels(num_points, prep.in_range, map_learning_to_raw(post.semantic), post.instance)
+    # SemanticKITTI models write raw ids (inverse learning map); nuScenes models their challenge ids.
+    semantic = map_learning_to_raw(post.semantic) if config.num_classes == NUM_KITTI_CLASSES else post.semantic
+    labels = assemble_labels(num_points, prep.in_range, semantic, post.instance)
     return PanopticResult(semantic=(labels & 0xFFFF).astype(np.int64), instance=(labels >> 16).astype(np.int64),
                           labels=labels, centroids=post.centroids, centroid_scores=post.scores)
 

@@ -571,3 +571,22 @@ def test_parity_paper_config(tmp_path, small_scans, real_scan):
     report = verify_parity(model, path, scans)
     print(report.describe())
     assert report.ok, report.describe()
+
+
+def test_nuscenes_outputs_are_challenge_ids() -> None:
+    """A 16-class (nuScenes) model's labels carry its challenge ids, not SemanticKITTI raw ids."""
+    from scan.runtime.config import ScanConfig
+    from scan.runtime.labels import class_tables
+    from scan.runtime.predictor import labels_from_outputs
+    from scan.runtime.preprocess import preprocess
+
+    cfg = ScanConfig(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_scale=1 / 255)
+    assert class_tables(16)["dataset"] == "nuscenes" and class_tables(19)["dataset"] == "semantickitti"
+    pts = np.array([[1.0, 2.0, -1.0, 100.0], [60.0, 0.0, 0.0, 5.0]], np.float32)
+    prep = preprocess(pts, cfg)
+    logits = np.zeros((1, 16), np.float32)
+    logits[0, 12] = 5.0  # learning/challenge id 13 = sidewalk
+    out = {"semantic_logits": logits, "offsets": np.zeros((1, 2), np.float32),
+           "heatmap": np.zeros(prep.bev_coords.shape[0], np.float32)}
+    res = labels_from_outputs(2, prep, out, cfg)
+    assert res.semantic.tolist() == [13, 0] and res.instance.tolist() == [0, 0]
