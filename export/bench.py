@@ -870,16 +870,9 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
 
 def write_json(path: Path, doc: dict[str, Any]) -> None:
     """Write ``doc`` as JSON to ``path`` atomically (temporary file in the same folder, then replace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from scan.runtime.io import atomic_write_bytes
+
+    atomic_write_bytes(path, (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode())
 
 
 def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, ...]:
