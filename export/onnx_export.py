@@ -20,6 +20,7 @@ import scan
 from scan.model import ScanModel
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import CONTRACT_VERSION, input_names, input_specs, output_names
+from scan.runtime.io import _UMASK
 from scan.runtime.labels import class_tables
 from scan.runtime.metadata import METADATA_KEY
 from scan.runtime.preprocess import preprocess
@@ -243,6 +244,7 @@ def export_onnx(model: ScanModel, out: str | os.PathLike, *, checkpoint_sha256: 
     os.close(fd)
     try:
         onnx.save_model(proto, tmp, save_as_external_data=False)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file a plain open()'s mode
         onnx.checker.check_model(tmp, full_check=True)
         os.replace(tmp, out)
     except BaseException:

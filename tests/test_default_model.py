@@ -1,0 +1,70 @@
+"""The bundled default model: present, speaks the contract, segments a scan, agrees with its card."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from scan.runtime.labels import KITTI_LEARNING_MAP_INV
+from scan.runtime.predictor import DEFAULT_MODEL_NAME, Predictor, default_model_path
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def test_default_model_is_installed_and_loads() -> None:
+    path = default_model_path()
+    assert path.name == DEFAULT_MODEL_NAME and path.is_file()
+    predictor = Predictor()
+    assert predictor.path == path
+    meta = predictor.metadata.raw
+    assert meta["checkpoint_sha256"] and len(meta["checkpoint_sha256"]) == 64  # a trained checkpoint
+    assert predictor.config.num_classes == 19
+
+
+def test_default_model_segments_a_synthetic_scan() -> None:
+    """A trained model finds things: instances form and cars get the car class."""
+    from scan.synth import generate_scan
+
+    scan = generate_scan(seed=4242)
+    result = Predictor(threads=2)(scan.points)
+    assert result.labels.shape == (scan.points.shape[0],)
+    assert set(np.unique(result.semantic)) <= set(KITTI_LEARNING_MAP_INV.values())
+    assert len(result.centroids) > 0 and result.instance.max() > 0
+    gt_sem = scan.labels & 0xFFFF
+    road = gt_sem == 40
+    # A trained model gets the largest class mostly right (a random one predicts one class everywhere).
+    assert np.mean(result.semantic[road] == 40) > 0.5
+
+
+def test_model_card_states_the_measured_figures() -> None:
+    card = (MODELS / "MODEL_CARD.md").read_text()
+    for needed in ("PQ", "PQ†", "mIoU", "Parity", "scan-train", "synthetic"):
+        assert needed in card, needed
+    assert re.search(r"\| \d+\.\d \| \d+\.\d \|", card)  # the results table has numbers
+
+
+def test_default_model_parity_with_its_torch_weights() -> None:
+    """The shipped ONNX graph equals the shipped torch weights it was exported from (issue parity bar)."""
+    import hashlib
+
+    import pytest
+
+    torch = pytest.importorskip("torch")
+    from scan.export.onnx_export import load_checkpoint, verify_parity
+    from scan.synth import generate_scan
+
+    weights = MODELS / "scan_default.pt"
+    model, sha = load_checkpoint(weights)
+    predictor = Predictor()
+    assert predictor.metadata.raw["checkpoint_sha256"] == sha == hashlib.sha256(weights.read_bytes()).hexdigest()
+    scans = [generate_scan(seed=s).points[::2] for s in (7001, 7002, 7003)]
+    real = Path(__file__).resolve().parents[2] / "shared/data/semantickitti-sample/sequences/00/velodyne/000000.bin"
+    if real.is_file():
+        from scan.runtime.io import read_bin
+
+        scans.append(read_bin(real))
+    report = verify_parity(model, predictor.path, scans)
+    assert report.ok, report.describe()
+    assert torch is not None
