@@ -121,69 +121,78 @@ def _lookup_buffer(cells: int) -> np.ndarray:
     return buf
 
 
-def neighbour_table(coords: np.ndarray, grid: tuple[int, int, int],
-                    offsets: list[tuple[int, ...]]) -> np.ndarray:
-    """Row of each voxel's neighbour at every offset, or -1: int64[M, len(offsets)].
+def neighbour_rows(coords: np.ndarray, grid: tuple[int, int, int],
+                   offsets: list[tuple[int, ...]]) -> np.ndarray:
+    """Row of each voxel's neighbour at every offset, or -1: int32[len(offsets), M] (offset-major).
 
     coords: int64[M, 4] (batch, x, y, z), unique. Offsets are (dx, dy, dz) (or (dx, dy) for a BEV
     grid whose z is 0 and GZ = 1). Keys on a grid padded by one cell on every side make each
     offset a constant key difference with no bounds test (padding cells are never occupied, and the
-    x padding also separates the scans of a batch).
+    x padding also separates the scans of a batch). Offset-major int32 keeps the per-offset scans
+    that follow on contiguous memory, at half the traffic of int64.
     """
     m = coords.shape[0]
     if m == 0:
-        return np.full((0, len(offsets)), -1, np.int64)
+        return np.full((len(offsets), 0), -1, np.int32)
     gx, gy, gz = (g + 2 for g in grid)
     pk = ((coords[:, 0] * gx + coords[:, 1] + 1) * gy + coords[:, 2] + 1) * gz + coords[:, 3] + 1
     d = np.zeros((len(offsets), 3), np.int64)
     d[:, : len(offsets[0])] = offsets
     delta = (d[:, 0] * gy + d[:, 1]) * gz + d[:, 2]
-    nk = pk[:, None] + delta[None, :]
     cells = int(coords[:, 0].max() + 1) * gx * gy * gz
     if cells <= DENSE_LOOKUP_MAX_CELLS:
+        pk32 = pk.astype(np.int32)
         lut = _lookup_buffer(cells)
-        lut[pk] = np.arange(m, dtype=np.int32)
+        lut[pk32] = np.arange(m, dtype=np.int32)
         try:
-            return lut[nk].astype(np.int64)
+            return lut[delta.astype(np.int32)[:, None] + pk32[None, :]]
         finally:
-            lut[pk] = -1
+            lut[pk32] = -1
+    nk = delta[:, None] + pk[None, :]
     order = np.argsort(pk, kind="stable")
     sk = pk[order]
     pos = np.minimum(np.searchsorted(sk, nk), m - 1)
-    return np.where(sk[pos] == nk, order[pos], -1).astype(np.int64)
+    return np.where(sk[pos] == nk, order[pos], -1).astype(np.int32)
 
 
-def count_order(table: np.ndarray) -> np.ndarray:
-    """Voxel order by neighbour count: int64[M] old row of each new row (stable)."""
-    return np.argsort((table >= 0).sum(axis=1), kind="stable").astype(np.int64)
+def neighbour_table(coords: np.ndarray, grid: tuple[int, int, int],
+                    offsets: list[tuple[int, ...]]) -> np.ndarray:
+    """``neighbour_rows`` as int64[M, len(offsets)] (voxel-major), for callers that want rows."""
+    return neighbour_rows(coords, grid, offsets).T.astype(np.int64)
 
 
-def conv_tables(table: np.ndarray, prefix: str) -> dict[str, np.ndarray]:
-    """Kernel-map arrays of one grid whose rows are already in neighbour-count order.
+def count_order(rows_t: np.ndarray) -> np.ndarray:
+    """Voxel order by neighbour count: int64[M] old row of each new row (stable).
 
-    table: int64[M, K] neighbour rows (new order) or -1, K non-centre offsets.
+    rows_t: the offset-major neighbour rows of ``neighbour_rows`` (int[K, M], -1 = none).
+    """
+    return np.argsort((rows_t >= 0).sum(axis=0), kind="stable").astype(np.int64)
+
+
+def conv_tables(rows_t: np.ndarray, prefix: str) -> dict[str, np.ndarray]:
+    """Kernel-map arrays of one grid whose voxels are already in neighbour-count order.
+
+    rows_t: int[K, M] offset-major neighbour rows (new order) or -1, K non-centre offsets.
     Returns ``{prefix}_pairs_{o}`` (input rows of offset o's pairs, by increasing output row) and
     ``{prefix}_bucket_{j}`` (for the block of rows with j neighbours, their rows in the
     concatenation over o of the pair products).
     """
-    m, k = table.shape
-    by_offset = np.ascontiguousarray(table.T)  # column scans below run on contiguous rows
-    valid_t = by_offset >= 0
+    k, m = rows_t.shape
+    valid_t = rows_t >= 0
     out: dict[str, np.ndarray] = {}
-    prod_row_t = np.full((k, m), -1, np.int64)
+    prod_row_t = np.full((k, m), -1, np.int32 if valid_t.sum() < 2**31 else np.int64)
     start = 0
     for o in range(k):
         rows = np.flatnonzero(valid_t[o])
-        out[f"{prefix}_pairs_{o}"] = by_offset[o, rows]
-        prod_row_t[o, rows] = np.arange(start, start + rows.shape[0], dtype=np.int64)
+        out[f"{prefix}_pairs_{o}"] = rows_t[o, rows].astype(np.int64)
+        prod_row_t[o, rows] = np.arange(start, start + rows.shape[0], dtype=prod_row_t.dtype)
         start += rows.shape[0]
-    prod_row = prod_row_t.T
     counts = valid_t.sum(axis=0)
     bounds = np.searchsorted(counts, np.arange(k + 2))  # rows are sorted by count
     for j in range(1, k + 1):
         lo, hi = bounds[j], bounds[j + 1]
-        block = prod_row[lo:hi]
-        out[f"{prefix}_bucket_{j}"] = block[block >= 0].reshape(hi - lo, j)
+        block = prod_row_t[:, lo:hi].T
+        out[f"{prefix}_bucket_{j}"] = block[block >= 0].reshape(hi - lo, j).astype(np.int64)
     return out
 
 
@@ -252,16 +261,16 @@ def hash_query(target_keys: np.ndarray, source_keys: np.ndarray) -> np.ndarray:
 
 def _reorder(coords: np.ndarray, inverse: np.ndarray, grid: tuple[int, int, int],
              offsets: list[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Put voxels in neighbour-count order: (coords, inverse map of the sources, neighbour table).
+    """Put voxels in neighbour-count order: (coords, inverse map of the sources, neighbour rows int[K, M]).
 
-    The table is looked up again on the reordered voxels: that is cheaper than remapping an [M, K]
-    table through the permutation.
+    The neighbours are looked up again on the reordered voxels: that is cheaper than remapping a
+    [K, M] table through the permutation.
     """
-    order = count_order(neighbour_table(coords, grid, offsets))
+    order = count_order(neighbour_rows(coords, grid, offsets))
     rank = np.empty_like(order)
     rank[order] = np.arange(order.shape[0], dtype=np.int64)
     coords = coords[order]
-    return coords, rank[inverse], neighbour_table(coords, grid, offsets)
+    return coords, rank[inverse], neighbour_rows(coords, grid, offsets)
 
 
 def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None) -> Prepared:
