@@ -87,3 +87,12 @@ def predictor(exported_small: ExportedModel) -> Any:
     from scan.runtime.predictor import Predictor
 
     return Predictor(exported_small.onnx_path, threads=2)
+
+
+def points_in_cells(cells: np.ndarray, config: Any, rng: np.random.Generator) -> np.ndarray:
+    """One point per s-cell of ``cells`` int[n, 3], at least 0.1 voxel from the cell's faces: float32[n, 4]."""
+    lo = np.asarray(config.range_min)
+    vs = np.asarray(config.voxel_size)
+    u = rng.uniform(0.1, 0.9, size=(len(cells), 3))
+    xyz = lo + (np.asarray(cells, np.float64) + u) * vs
+    return np.concatenate([xyz, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)

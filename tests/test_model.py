@@ -27,6 +27,7 @@ from scan.model import (
     position_encoding,
     softmax_kernel,
 )
+from conftest import points_in_cells
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import OFFSETS_2D, OFFSETS_3D, check_feeds, input_specs
 from scan.runtime.preprocess import preprocess
@@ -53,15 +54,6 @@ def _one_torch_thread():
 # ---------------------------------------------------------------------------------------------
 # Synthetic scans
 # ---------------------------------------------------------------------------------------------
-def points_in_cells(cells: np.ndarray, config: ScanConfig, rng: np.random.Generator) -> np.ndarray:
-    """One point per s-cell of ``cells`` int[n, 3], at least 0.1 voxel from the cell's faces: float32[n, 4]."""
-    lo = np.asarray(config.range_min)
-    vs = np.asarray(config.voxel_size)
-    u = rng.uniform(0.1, 0.9, size=(len(cells), 3))
-    xyz = lo + (np.asarray(cells, np.float64) + u) * vs
-    return np.concatenate([xyz, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
-
-
 def conv_scene(rng: np.random.Generator, n_random: int = 400) -> np.ndarray:
     """A scan of the BOX with, at every scale, voxels of 0 and of all 26 neighbours.
 

@@ -23,6 +23,7 @@ import torch
 
 from scan.model import segment_max
 from scan.runtime import preprocess as preprocess_module
+from conftest import points_in_cells
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import (
     NEIGHBOURS_2D,
@@ -44,15 +45,6 @@ Coord = tuple[int, ...]
 # ---------------------------------------------------------------------------------------------
 # Synthetic scans and brute-force helpers
 # ---------------------------------------------------------------------------------------------
-def points_in_cells(cells: np.ndarray, config: ScanConfig, rng: np.random.Generator) -> np.ndarray:
-    """One point per s-cell of ``cells`` int[n, 3], at least 0.1 voxel from the cell's faces: float32[n, 4]."""
-    lo = np.asarray(config.range_min)
-    vs = np.asarray(config.voxel_size)
-    u = rng.uniform(0.1, 0.9, size=(len(cells), 3))
-    xyz = lo + (np.asarray(cells, np.float64) + u) * vs
-    return np.concatenate([xyz, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
-
-
 def random_box_scan(rng: np.random.Generator, n: int, extent: tuple[int, int, int] = (12, 12, 12),
                     config: ScanConfig = BOX) -> np.ndarray:
     """``n`` points in random s-cells of the box [0, extent) (s-cell units): float32[n, 4]."""
