@@ -53,11 +53,16 @@ SCALING_FACTORS = (1, 2, 4)
 #: Side of the square sgemm (float32 [S, S] @ [S, S]).
 SQUARE_SGEMM = 1024
 #: How each side computes a submanifold convolution (``scan.model.SubMConv``).
-FORMULATION = ("submanifold convolution as gather-matmul per kernel offset over the existing "
-               "neighbour pairs only, then a Gather + ReduceSum per neighbour-count bucket "
-               "(scatter-free, voxels sorted by neighbour count); the same scan.model.SubMConv "
-               "module in torch eager (index_select, matmul, index_select + sum) and in the ONNX "
-               "graph exported from it (Gather, MatMul, Gather, ReduceSum)")
+#: How each side computes the network (the same scan.model.ScanModel, scatter-free submanifold
+#: convolutions over the existing neighbour pairs only, voxels sorted by neighbour count).
+FORMULATION_ONNX = ("the ONNX graph exported from scan.model.ScanModel with eval-mode BatchNorms folded: "
+                    "each submanifold convolution is one Gather of all pairs (chunks of Q pairs of one "
+                    "kernel offset), one batched MatMul by the chunks' weights, then Gather + ReduceSum "
+                    "per neighbour-count bucket; FAVOR+ attention as MatMuls; fused Gelu")
+FORMULATION_TORCH = ("scan.model.ScanModel in torch eager, eval mode, BatchNorms unfolded (the training "
+                     "path's forward): the same tables, with the pair products as one index_select + "
+                     "matmul per kernel offset (faster in eager torch than one bmm over all chunks), "
+                     "then index_select + sum per neighbour-count bucket")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -151,9 +156,13 @@ def grid_rows(feeds: dict[str, np.ndarray], grid: str) -> int:
 
 
 def grid_pairs(feeds: dict[str, np.ndarray], grid: str) -> int:
-    """Existing (output, input) neighbour pairs of a grid over its non-centre offsets."""
+    """Existing (output, input) neighbour pairs of a grid over its non-centre offsets.
+
+    Counted from the buckets, which name every real pair's product once (the chunked pair table
+    also holds padding).
+    """
     n = len(NEIGHBOURS_2D) if grid == "conv_bev" else len(NEIGHBOURS_3D)
-    return int(sum(feeds[f"{grid}_pairs_{o}"].shape[0] for o in range(n)))
+    return int(sum(feeds[f"{grid}_bucket_{j}"].size for j in range(1, n + 1)))
 
 
 def useful_flop(feeds: dict[str, np.ndarray], layer: ConvLayer) -> int:
@@ -551,14 +560,12 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
     c = config.channels
     feeds = prep.feeds
     n_off = 26
-    pair_names = [f"conv_0_pairs_{o}" for o in range(n_off)]
-    bucket_names = [f"conv_0_bucket_{j}" for j in range(1, n_off + 1)]
+    table_names = ["conv_0_pairs", "conv_0_chunk_offset"] + [f"conv_0_bucket_{j}" for j in range(1, n_off + 1)]
     torch.manual_seed(seed)
     conv = SubMConv(c, c).eval()
     m = grid_rows(feeds, "conv_0")
     x = torch.randn(m, c, generator=torch.Generator().manual_seed(seed))
-    pairs = [torch.from_numpy(feeds[n]) for n in pair_names]
-    buckets = [torch.from_numpy(feeds[n]) for n in bucket_names]
+    pairs, chunk_offset, *buckets = (torch.from_numpy(feeds[n]) for n in table_names)
 
     def median_ms(fn: Any) -> float:
         fn()
@@ -575,25 +582,27 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
             self.layer = layer
 
         def forward(self, x: Any, *tables: Any) -> Any:
-            return self.layer(x, list(tables[:n_off]), list(tables[n_off:]))
+            return self.layer(x, tables[0], tables[1], list(tables[2:]))
 
     saved = torch.get_num_threads()
     out: dict[str, Any] = {"voxels": m, "useful_gflop": useful_flop(feeds, ConvLayer("layer", "conv_0", c, c)) / 1e9}
     try:
         torch.set_num_threads(1)
         with torch.no_grad():
-            ours = conv(x, pairs, buckets)
-            out["torch_ms_1"] = median_ms(lambda: conv(x, pairs, buckets))
+            ours = conv(x, pairs, chunk_offset, buckets)
+            out["torch_ms_1"] = median_ms(lambda: conv(x, pairs, chunk_offset, buckets))
             ex = example_feeds(config)
             args = (torch.randn(ex["pool_pts_order"].shape[0], c),) + tuple(
-                torch.from_numpy(ex[n]) for n in pair_names + bucket_names)
-            dims = tuple({0: torch.export.Dim.AUTO} for _ in args)
-            names = ["x"] + pair_names + bucket_names
+                torch.from_numpy(ex[n]) for n in table_names)
+            # Every size dynamic but a bucket's width j.
+            dims = tuple({i: torch.export.Dim.AUTO for i in range(a.ndim if n in ("x", "conv_0_pairs") else 1)}
+                         for n, a in zip(["x"] + table_names, args))
+            names = ["x"] + table_names
             program = torch.onnx.export(_One(conv).eval(), args, None, dynamo=True,
                                         dynamic_shapes=(dims[0], dims[1:]), input_names=names,
                                         opset_version=18, verbose=False)
         model = program.model_proto.SerializeToString()
-        ort_feeds = {"x": x.numpy(), **{n: feeds[n] for n in pair_names + bucket_names}}
+        ort_feeds = {"x": x.numpy(), **{n: feeds[n] for n in table_names}}
         for t in sorted(set(threads) | {1}):
             sess = make_session(model, t)
             got = sess.run(None, ort_feeds)[0]
@@ -771,7 +780,7 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
                  "voxels": [int(c.shape[0]) for c in prep.voxel_coords], "bev_cells": int(prep.bev_coords.shape[0])},
         "model": {"path": str(model_path), "size_mb": model_path.stat().st_size / 1e6,
                   "config": config.to_dict()},
-        "formulation": {"onnx": FORMULATION, "torch": FORMULATION if torch_module is not None else None,
+        "formulation": {"onnx": FORMULATION_ONNX, "torch": FORMULATION_TORCH if torch_module is not None else None,
                         "torch_weights": torch_weights if torch_module is not None else None},
         "settings": {"repeats": repeats, "warmup": warmup, "threads": threads, "profile_runs": profile_runs,
                      "scaling_repeats": scaling_repeats or repeats,
@@ -821,8 +830,11 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
         if "speedup_vs_torch" in rec:
             lines.append(f"speedup vs torch @{t}: end-to-end {rec['speedup_vs_torch']:.2f}x, "
                          f"graph {rec['graph_speedup_vs_torch']:.2f}x")
+    lines.append(f"onnxruntime side: {res['formulation']['onnx']}")
+    if res["formulation"]["torch"]:
+        lines.append(f"torch side: {res['formulation']['torch']}")
     if res["formulation"]["torch_weights"]:
-        lines.append(f"torch: {res['formulation']['torch_weights']}")
+        lines.append(f"torch weights: {res['formulation']['torch_weights']}")
     lines.append("")
     p = res["profile"]
     lines.append(f"profile @{p['threads']} threads ({p['runs']} runs, median per node): model_run "

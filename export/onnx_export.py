@@ -6,6 +6,7 @@ import copy
 import hashlib
 import json
 import logging
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -104,6 +105,27 @@ def fold_batchnorm(model: ScanModel) -> ScanModel:
     return folded
 
 
+class ErfGelu(torch.nn.Module):
+    """Exact (erf) GELU written as ``x * 0.5 * (1 + erf(x / √2))``, the same function as ``nn.GELU()``.
+
+    The exporter lowers ``nn.GELU`` at opset 18 to Div, Erf, Add and two Muls in an order that
+    onnxruntime's Gelu fusion does not match (five passes over the [M, 4C] feed-forward tensor);
+    written this way the five become one fused Gelu kernel.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * 0.5 * (1.0 + torch.erf(x / math.sqrt(2.0)))
+
+
+def fusable_activations(model: torch.nn.Module) -> torch.nn.Module:
+    """Replace every exact ``nn.GELU`` in ``model`` (in place) by ``ErfGelu``; returns the model."""
+    for module in list(model.modules()):
+        for name, child in list(module.named_children()):
+            if isinstance(child, torch.nn.GELU) and child.approximate == "none":
+                setattr(module, name, ErfGelu())
+    return model
+
+
 def example_feeds(config: ScanConfig, seed: int = 0) -> dict[str, np.ndarray]:
     """Valid-shaped contract arrays whose every dynamic size is >= 2 and distinct, for tracing.
 
@@ -142,12 +164,18 @@ def example_feeds(config: ScanConfig, seed: int = 0) -> dict[str, np.ndarray]:
             hi = sizes[f"M{int(name.split('_')[1]) - 1}"]
         elif name.endswith("_order"):
             hi = 1
-        elif "_pairs_" in name:
-            prefix = name.split("_pairs_")[0]
+        elif name.endswith("_pairs"):
+            prefix = name.removesuffix("_pairs")
             hi = sizes["MB"] if prefix == "conv_bev" else sizes[f"M{prefix.split('_')[1]}"]
-        else:  # conv bucket: rows of the concatenated pair products
+        elif name.endswith("_chunk_offset"):
+            # Kernel indices, never the centre.
+            kernel = 9 if name.startswith("conv_bev") else 27
+            choice = np.array([i for i in range(kernel) if i != kernel // 2], np.int64)
+            feeds[name] = rng.choice(choice, size=shape)
+            continue
+        else:  # conv bucket: rows of the flattened pair products [B * Q]
             prefix = name.split("_bucket_")[0]
-            hi = sum(sizes[f"P{prefix}_{o}"] for o in range(26 if prefix != "conv_bev" else 8))
+            hi = sizes[f"B{prefix}"] * sizes[f"Q{prefix}"]
         feeds[name] = rng.integers(0, hi, size=shape, dtype=np.int64)
     # Pool orders and conv buckets must be consistent with the row counts they produce.
     for prefix, dest in [("pool_pts", "M0")] + [(f"pool_{k}", f"M{k}") for k in range(1, n_scales)] + [("pool_bev", "MB")]:
@@ -222,7 +250,7 @@ def export_onnx(model: ScanModel, out: str | os.PathLike, *, checkpoint_sha256: 
     out = Path(out)
     model = model.eval()
     config = model.config
-    wrapper = _Positional(fold_batchnorm(model)).eval()
+    wrapper = _Positional(fusable_activations(fold_batchnorm(model))).eval()
     ex = example_feeds(config)
     names = input_names(config)
     args = tuple(torch.from_numpy(ex[n]) for n in names)

@@ -8,8 +8,8 @@ Index tables are int64 and always index rows that exist (no -1 sentinels), so th
 masking: every table below is a plain ``Gather`` index.
 
 Symbols in the shapes: ``N`` in-range points, ``M{k}`` voxels at scale index ``k`` (scale
-``config.scales[k]`` times s), ``MB`` occupied BEV cells, ``P{k}_{o}`` neighbour pairs of kernel
-offset ``o``, ``T…`` bucket sizes.
+``config.scales[k]`` times s), ``MB`` occupied BEV cells, ``B…`` and ``Q…`` the number and size of
+the pair chunks of a convolution grid, ``T…`` bucket sizes.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 from .config import ScanConfig
 
 #: Bumped whenever a name, dtype, shape or meaning below changes.
-CONTRACT_VERSION = 1
+CONTRACT_VERSION = 2
 
 #: The 27 offsets of a 3x3x3 kernel, in the order of a dense ``conv3d`` weight flattened over
 #: (x, y, z) = (D, H, W); index 13 is the centre.
@@ -75,16 +75,25 @@ def pool_specs(prefix: str, buckets: int, dest: str, src: str) -> list[TensorSpe
 
 
 def conv_specs(prefix: str, offsets: int, vox: str) -> list[TensorSpec]:
-    """Kernel-map tables of one submanifold convolution grid (``offsets`` non-centre offsets)."""
+    """Kernel-map tables of one submanifold convolution grid (``offsets`` non-centre offsets).
+
+    The neighbour pairs of all offsets are cut into chunks of Q pairs of one offset each, so the
+    graph multiplies them all with one Gather and one batched MatMul (each chunk by its offset's
+    weight) and the products land in one tensor [B * Q, C], with no concatenation.
+    """
     specs = [
-        TensorSpec(f"{prefix}_pairs_{o}", "int64", (f"P{prefix}_{o}",),
-                   f"input row of each pair of neighbour offset {o}, pairs sorted by output row")
-        for o in range(offsets)
+        TensorSpec(f"{prefix}_pairs", "int64", (f"B{prefix}", f"Q{prefix}"),
+                   f"input row of each neighbour pair, in chunks of Q pairs of one kernel offset; the "
+                   f"chunks of an offset are consecutive and hold its pairs by increasing output row; "
+                   f"an offset's last chunk is padded by repeating its last pair (those products are "
+                   f"never read)"),
+        TensorSpec(f"{prefix}_chunk_offset", "int64", (f"B{prefix}",),
+                   "kernel offset of each chunk: its index in the kernel's offsets (never the centre)"),
     ]
     specs += [
         TensorSpec(f"{prefix}_bucket_{j}", "int64", (f"T{prefix}_{j}", j),
                    f"for the {vox} rows with exactly {j} neighbours (contiguous, after those with "
-                   f"fewer), their rows in the concatenated pair products")
+                   f"fewer), their rows in the pair products flattened to [B * Q, C]")
         for j in range(1, offsets + 1)
     ]
     return specs

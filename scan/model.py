@@ -25,6 +25,8 @@ from scan.runtime.contract import (
 )
 
 Feeds = dict[str, Tensor]
+#: One grid's kernel map from the contract: (pairs [B, Q], chunk_offset [B], buckets [T_j, j] for j = 1..K).
+KernelMap = tuple[Tensor, Tensor, list[Tensor]]
 
 
 # --------------------------------------------------------------------------------------------
@@ -33,10 +35,11 @@ Feeds = dict[str, Tensor]
 def take_rows(x: Tensor, index: Tensor) -> Tensor:
     """Rows of ``x`` [S, C] at an int64 index of any shape → [*index.shape, C].
 
-    ``index_select`` on the flattened index exports to one ONNX ``Gather`` (plain ``x[index]`` with a
-    2-D index lowers to the slower GatherND).
+    ``embedding`` exports to one ONNX ``Gather`` with the index as it is (``index_select`` needs a
+    flat index and two Reshapes around it, 570 extra graph nodes in the paper configuration; plain
+    ``x[index]`` with a 2-D index lowers to the slower GatherND).
     """
-    return torch.index_select(x, 0, index.reshape(-1)).reshape(*index.shape, x.shape[-1])
+    return F.embedding(index, x)
 
 
 def segment_max(x: Tensor, tables: list[Tensor], order: Tensor) -> Tensor:
@@ -52,10 +55,12 @@ def segment_max(x: Tensor, tables: list[Tensor], order: Tensor) -> Tensor:
 class SubMConv(nn.Module):
     """Submanifold sparse convolution (Graham et al. 2018) as gathers and matrix products.
 
-    ``y[v] = x[v] W_centre + sum over existing neighbours u = v + d of x[u] W_d``. The products of
-    each offset are computed for its existing pairs only (Gather → MatMul); each voxel's products
-    are summed by a Gather + ReduceSum over its neighbour-count bucket (voxels come sorted by count,
-    so the buckets are contiguous blocks of rows and no scatter is needed).
+    ``y[v] = x[v] W_centre + sum over existing neighbours u = v + d of x[u] W_d``. The products are
+    computed for the existing pairs only: one Gather of all pairs, in chunks of Q pairs of one
+    offset, and one batched MatMul of each chunk by its offset's weight, so every product lands in
+    one [B * Q, C] tensor. Each voxel's products are summed by a Gather + ReduceSum over its
+    neighbour-count bucket (voxels come sorted by count, so the buckets are contiguous blocks of
+    rows and no scatter is needed).
     """
 
     def __init__(self, in_channels: int, out_channels: int, *, dims: int = 3, bias: bool = False) -> None:
@@ -68,18 +73,35 @@ class SubMConv(nn.Module):
         bound = 1.0 / math.sqrt(in_channels * k)
         nn.init.uniform_(self.weight, -bound * math.sqrt(3.0), bound * math.sqrt(3.0))
 
-    def neighbour_weights(self) -> list[Tensor]:
-        """The non-centre weight matrices, in the contract's offset order."""
-        return [self.weight[i] for i in range(self.weight.shape[0]) if i != self.centre]
+    def pair_products(self, x: Tensor, pairs: Tensor, chunk_offset: Tensor) -> Tensor:
+        """Products of every chunked pair row with its offset's weight: [B * Q, Cout].
 
-    def forward(self, x: Tensor, pairs: list[Tensor], buckets: list[Tensor]) -> Tensor:
-        """x: float32[M, Cin] → float32[M, Cout]; pairs/buckets: the contract's ``conv_*`` tables."""
-        y = x @ self.weight[self.centre]
-        products = torch.cat([take_rows(x, p) @ w for p, w in zip(pairs, self.neighbour_weights())], dim=0)
-        summed = torch.cat([take_rows(products, t).sum(dim=1) for t in buckets], dim=0)
+        Traced for export: one Gather and one batched MatMul (each chunk by its offset's weight), the
+        fastest form in onnxruntime. Eager torch (training, the benchmark's torch side): one Gather
+        and MatMul per offset over its consecutive chunks, 10–20 % faster there than torch's bmm
+        (measured on the real sample, C = 64, 1 thread) and the same products in the same layout.
+        """
+        if torch.compiler.is_compiling():
+            products = torch.matmul(take_rows(x, pairs), torch.index_select(self.weight, 0, chunk_offset))
+            return products.reshape(-1, products.shape[-1])
+        kernels, counts = torch.unique_consecutive(chunk_offset, return_counts=True)
+        parts, start = [], 0
+        for k, n in zip(kernels.tolist(), counts.tolist()):
+            parts.append(take_rows(x, pairs[start: start + n].reshape(-1)) @ self.weight[k])
+            start += n
+        if not parts:
+            return x.new_zeros(0, self.weight.shape[2])
+        return torch.cat(parts, dim=0)
+
+    def forward(self, x: Tensor, pairs: Tensor, chunk_offset: Tensor, buckets: list[Tensor]) -> Tensor:
+        """x: float32[M, Cin] → float32[M, Cout]; pairs, chunk_offset, buckets: the contract's ``conv_*`` tables."""
+        products = self.pair_products(x, pairs, chunk_offset)
         # Voxels without neighbours come first and get no neighbour term.
-        lonely = y.shape[0] - summed.shape[0]
-        y = y + torch.cat([summed.new_zeros(lonely, summed.shape[1]), summed], dim=0)
+        lonely = x.shape[0] - sum(t.shape[0] for t in buckets)
+        summed = torch.cat([products.new_zeros(lonely, products.shape[1])]
+                           + [take_rows(products, t).sum(dim=1) for t in buckets], dim=0)
+        # x @ W + summed exports as MatMul + Add, which onnxruntime fuses into one Gemm.
+        y = x @ self.weight[self.centre] + summed
         if self.bias is not None:
             y = y + self.bias
         return y
@@ -93,8 +115,8 @@ class SSC(nn.Module):
         self.conv = SubMConv(in_channels, out_channels, dims=dims)
         self.norm = nn.BatchNorm1d(out_channels)
 
-    def forward(self, x: Tensor, pairs: list[Tensor], buckets: list[Tensor]) -> Tensor:
-        return F.relu(self.norm(self.conv(x, pairs, buckets)))
+    def forward(self, x: Tensor, kmap: "KernelMap") -> Tensor:
+        return F.relu(self.norm(self.conv(x, *kmap)))
 
 
 def mlp(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -125,13 +147,14 @@ class DualBlock(nn.Module):
         self.out_voxel = nn.Linear(channels, channels, bias=True)
         self.out_norm = nn.BatchNorm1d(channels)
 
-    def forward(self, points: Tensor, pool: "PoolFn", pairs: list[Tensor], buckets: list[Tensor],
-                p2v: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, points: Tensor, pool: "PoolFn", kmap: KernelMap, p2v: Tensor) -> tuple[Tensor, Tensor]:
         """points: [N, Cin] → (point features [N, C], voxel features [M, C] in the contract's order)."""
         f = self.point_in(points)
         v = pool(f)
         for layer in self.ssc:
-            v = layer(v, pairs, buckets)
+            v = layer(v, kmap)
+        # Linear(f) + g, not f @ W^T + g: onnxruntime would fuse the latter into one Gemm whose
+        # [N, C] addend is copied into the output on one thread (measured slower at 2 threads).
         p = F.relu(self.out_norm(self.out_point(f) + take_rows(self.out_voxel(v), p2v)))
         return p, v
 
@@ -197,23 +220,26 @@ def orthogonal_gaussian(nb_rows: int, nb_columns: int, generator: torch.Generato
 
 
 def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = 1e-4) -> Tensor:
-    """Positive random features of the softmax kernel (FAVOR+): [H, M, D] → [H, M, F].
+    """Positive random features of the softmax kernel (FAVOR+), up to a constant: [H, M, D] → [H, M, F].
 
-    ``phi(x) = exp(w·x / d^¼ - |x|² / (2 √d) - max) / √F``; the max (per row for queries, per head for
-    keys) only stabilises the exponent and cancels in the attention normalisation.
+    ``phi(x) = exp(w·x / d^¼ - |x|² / (2 √d) - max) + eps`` with Performer's stabiliser: the max of
+    ``w·x / d^¼`` over each row for queries and over each head for keys. Performer's constant factor
+    ``F^-½`` (like the max) cancels in the attention normalisation, since every feature of a query
+    row, or of one head's keys, shares it, so it is left out. The scales are folded into constant
+    weights and ``|x|²`` is a MatMul with a constant column: onnxruntime then makes three passes fewer
+    over the features (measured: 12.0 → 9.4 ms per query/key pair at C = 64 on the real sample, 2 threads).
     """
     d = data.shape[-1]
     normalizer = d ** -0.25
-    ratio = projection.shape[0] ** -0.5
-    dash = torch.matmul(data * normalizer, projection.T)
-    diag = (data * data).sum(dim=-1, keepdim=True) * (normalizer * normalizer / 2.0)
+    dash = torch.matmul(data, projection.T * normalizer)
+    diag = torch.matmul(data * data, projection.new_full((d, 1), normalizer * normalizer / 2.0))
     if is_query:
         stab = dash.amax(dim=-1, keepdim=True)
     else:
         # One extra -inf row keeps the reduction defined for an empty scan (Mk = 0); it never wins.
         row_max = F.pad(dash.amax(dim=-1, keepdim=True), (0, 0, 0, 1), value=float("-inf"))
         stab = row_max.amax(dim=-2, keepdim=True)
-    return ratio * (torch.exp(dash - diag - stab) + eps)
+    return torch.exp(dash - (diag + stab)) + eps
 
 
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = None) -> Tensor:
@@ -348,10 +374,10 @@ class ScanModel(nn.Module):
         self.mss_out = nn.ModuleList(nn.Linear(c, config.num_classes) for _ in range(3))
         self.train_steps = 0
 
-    def _conv_maps(self, feeds: Feeds, prefix: str, n_offsets: int) -> tuple[list[Tensor], list[Tensor]]:
-        pairs = [feeds[f"{prefix}_pairs_{o}"] for o in range(n_offsets)]
+    @staticmethod
+    def _conv_maps(feeds: Feeds, prefix: str, n_offsets: int) -> KernelMap:
         buckets = [feeds[f"{prefix}_bucket_{j}"] for j in range(1, n_offsets + 1)]
-        return pairs, buckets
+        return feeds[f"{prefix}_pairs"], feeds[f"{prefix}_chunk_offset"], buckets
 
     def forward(self, feeds: Feeds) -> dict[str, Tensor]:
         cfg = self.config
@@ -367,8 +393,7 @@ class ScanModel(nn.Module):
         point_feats: list[Tensor] = []
         voxel_feats: list[Tensor] = []
         for block, k in zip(self.blocks, self.block_scale_index):
-            pairs, buckets = self._conv_maps(feeds, f"conv_{k}", n3)
-            x, v = block(x, PoolFn(feeds, cfg, k), pairs, buckets, feeds[f"p2v_{k}"])
+            x, v = block(x, PoolFn(feeds, cfg, k), self._conv_maps(feeds, f"conv_{k}", n3), feeds[f"p2v_{k}"])
             point_feats.append(x)
             voxel_feats.append(v)
 
@@ -394,9 +419,9 @@ class ScanModel(nn.Module):
         # BEV sparse centroid distribution: flatten z (max over each column), SSC on the BEV grid.
         nb = pool_bucket_count(bev_pool_children(cfg))
         bev = segment_max(attn, [feeds[f"pool_bev_{b}"] for b in range(nb)], feeds["pool_bev_order"])
-        pairs, buckets = self._conv_maps(feeds, "conv_bev", len(NEIGHBOURS_2D))
+        kmap = self._conv_maps(feeds, "conv_bev", len(NEIGHBOURS_2D))
         for layer in self.bev_ssc:
-            bev = layer(bev, pairs, buckets)
+            bev = layer(bev, kmap)
         heatmap = torch.sigmoid(self.bev_out(bev)).reshape(-1)
 
         # Point heads on the concatenated point features of b2, b3, b4 and the attention.
@@ -412,10 +437,10 @@ class ScanModel(nn.Module):
         if self.training:
             for i, (layers, head) in enumerate(zip(self.mss_ssc, self.mss_out)):
                 k = self.block_scale_index[i + 1]
-                pairs, buckets = self._conv_maps(feeds, f"conv_{k}", n3)
+                kmap = self._conv_maps(feeds, f"conv_{k}", n3)
                 v = voxel_feats[i + 1]
                 for layer in layers:
-                    v = layer(v, pairs, buckets)
+                    v = layer(v, kmap)
                 out[f"voxel_logits_b{i + 2}"] = head(v)
         return out
 

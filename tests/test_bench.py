@@ -166,7 +166,8 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     assert _positive(doc["torch_eager_ms"]) and doc["torch_forward_ms"] < doc["torch_eager_ms"]
     assert doc["speedup_vs_torch"] == pytest.approx(doc["torch_eager_ms"] / doc["end_to_end_ms"])
     assert "random-init" in doc["formulation"]["torch_weights"]
-    assert "gather" in doc["formulation"]["torch"].lower()
+    assert "eager" in doc["formulation"]["torch"] and "per kernel offset" in doc["formulation"]["torch"]
+    assert "batched MatMul" in doc["formulation"]["onnx"]
 
 
 def test_bench_rejects_bad_inputs(tmp_path: Path) -> None:

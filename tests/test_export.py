@@ -320,3 +320,28 @@ def test_fold_batchnorm_keeps_the_function(tiny_scans) -> None:
         a, b = model(feeds), folded(feeds)
     for name in ("semantic_logits", "offsets", "heatmap"):
         torch.testing.assert_close(b[name], a[name], rtol=1e-4, atol=1e-5)
+
+
+def test_erf_gelu_equals_torch_gelu() -> None:
+    """The export's GELU is torch's exact GELU (oracle: ``F.gelu`` in float64)."""
+    from scan.export.onnx_export import ErfGelu, fusable_activations
+
+    x = torch.linspace(-8, 8, 4001, dtype=torch.float64)
+    torch.testing.assert_close(ErfGelu()(x), torch.nn.functional.gelu(x), rtol=0, atol=1e-15)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.GELU(), torch.nn.GELU(approximate="tanh"))
+    fusable_activations(net)
+    assert isinstance(net[1], ErfGelu) and isinstance(net[2], torch.nn.GELU)  # tanh GELU is another function
+
+
+def test_onnxruntime_fuses_the_feed_forward_gelu(tmp_path, exported_small) -> None:
+    """No Erf is left after onnxruntime's graph optimisation: the GELU pattern was recognised."""
+    import onnxruntime as ort
+
+    proto = onnx.load(str(exported_small.onnx_path))
+    assert any(n.op_type == "Erf" for n in proto.graph.node)  # the exported graph is standard ONNX
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(exported_small.onnx_path), options, providers=["CPUExecutionProvider"])
+    optimized = onnx.load(str(tmp_path / "optimized.onnx"))
+    assert not any(n.op_type == "Erf" for n in optimized.graph.node)
+    assert any(n.op_type == "Gelu" for n in optimized.graph.node)

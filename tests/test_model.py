@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -78,8 +79,8 @@ def dense_scene(rng: np.random.Generator, n_dense: int = 2500, n_scattered: int 
     return points_in_cells(np.concatenate([box, scattered]), config, rng)
 
 
-def conv_maps(feeds: dict[str, torch.Tensor], prefix: str, n: int) -> tuple[list, list]:
-    return ([feeds[f"{prefix}_pairs_{o}"] for o in range(n)],
+def conv_maps(feeds: dict[str, torch.Tensor], prefix: str, n: int) -> tuple:
+    return (feeds[f"{prefix}_pairs"], feeds[f"{prefix}_chunk_offset"],
             [feeds[f"{prefix}_bucket_{j}"] for j in range(1, n + 1)])
 
 
@@ -142,6 +143,10 @@ def test_submanifold_conv3d_equals_dense_conv3d(conv_prep, k: int) -> None:
     dense = F.conv3d(densify(coords, x, grid, 1), dense_kernel(conv, OFFSETS_3D), padding=1)
     want = read_sites(dense, coords)
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    # The traced form (one batched MatMul over all chunks) computes the same convolution.
+    with mock.patch.object(torch.compiler, "is_compiling", return_value=True):
+        traced = conv(x, *conv_maps(feeds, f"conv_{k}", 26))
+    torch.testing.assert_close(traced, want, rtol=1e-10, atol=1e-10)
 
 
 def test_submanifold_conv2d_equals_dense_conv2d(conv_prep) -> None:
@@ -270,6 +275,31 @@ def test_favor_approaches_softmax_attention() -> None:
     assert errors[0] > 0.2  # 16 features are genuinely rough: the test does measure something
 
 
+def performer_features(data: torch.Tensor, projection: torch.Tensor, *, is_query: bool,
+                       eps: float = 1e-4) -> torch.Tensor:
+    """performer-pytorch's ``softmax_kernel``, transcribed: the oracle for ours."""
+    d = data.shape[-1]
+    normalizer = d ** -0.25
+    ratio = projection.shape[0] ** -0.5
+    dash = (data * normalizer) @ projection.T
+    diag = (data ** 2).sum(dim=-1, keepdim=True) / 2.0 * normalizer ** 2
+    stab = dash.amax(dim=-1, keepdim=True) if is_query else dash.amax(dim=(-1, -2), keepdim=True)
+    return ratio * (torch.exp(dash - diag - stab) + eps)
+
+
+def test_softmax_kernel_is_performers_up_to_the_constants_that_cancel() -> None:
+    """Ours leaves out F^-1/2 and folds the scales: same features up to that factor, same attention."""
+    g = torch.Generator().manual_seed(7)
+    proj = orthogonal_gaussian(12, 6, g).double()
+    q, k, v = (torch.randn(3, 40, 6, generator=g, dtype=torch.float64) * 1.5 for _ in range(3))
+    for x, is_query in ((q, True), (k, False)):
+        ours, ref = softmax_kernel(x, proj, is_query=is_query), performer_features(x, proj, is_query=is_query)
+        torch.testing.assert_close(ours * 12 ** -0.5, ref, rtol=1e-12, atol=0)
+    ours = linear_attention(softmax_kernel(q, proj, is_query=True), softmax_kernel(k, proj, is_query=False), v)
+    ref = linear_attention(performer_features(q, proj, is_query=True), performer_features(k, proj, is_query=False), v)
+    torch.testing.assert_close(ours, ref, rtol=1e-12, atol=1e-14)
+
+
 def test_softmax_kernel_keys_may_be_empty() -> None:
     proj = orthogonal_gaussian(8, 4, torch.Generator().manual_seed(3))
     assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=False).shape == (2, 0, 8)
@@ -314,7 +344,8 @@ def test_training_step_reaches_every_parameter(dense_prep) -> None:
     prep = dense_prep
     # Every kernel offset has pairs at every scale, so every weight slice can get a gradient.
     for prefix, n in [(f"conv_{k}", 26) for k in range(3)] + [("conv_bev", 8)]:
-        assert all(prep.feeds[f"{prefix}_pairs_{o}"].size for o in range(n)), prefix
+        kernel = 27 if n == 26 else 9
+        assert set(prep.feeds[f"{prefix}_chunk_offset"]) == set(range(kernel)) - {kernel // 2}, prefix
     model = build(cfg).train()
     out = model(feeds_to_torch(prep.feeds))
     m = [len(c) for c in prep.voxel_coords]

@@ -34,7 +34,14 @@ from scan.runtime.contract import (
     input_specs,
     pool_bucket_count,
 )
-from scan.runtime.preprocess import hash_query, preprocess, sparse_align, voxel_keys
+from scan.runtime.preprocess import (
+    MAX_PAIR_CHUNK,
+    hash_query,
+    pair_chunk_size,
+    preprocess,
+    sparse_align,
+    voxel_keys,
+)
 
 #: A 4.8 x 4.8 x 2.4 m box: grids 24^3 at s, 12^3 at 2s, 6^3 at 4s, BEV 6 x 6.
 BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
@@ -76,23 +83,38 @@ def decode_kernel_map(feeds: dict[str, np.ndarray], prefix: str, n_offsets: int,
                       m: int) -> set[tuple[int, int, int]]:
     """The (output row, offset index, input row) triples that the ``conv_*`` tables encode.
 
-    Product rows are the pairs of offset 0, then offset 1, …; bucket j lists, for each voxel with j
-    neighbours (rows after the neighbourless ones, in order), its product rows.
+    Product row r is position r % Q of chunk r // Q, whose pairs belong to kernel offset
+    ``chunk_offset[r // Q]`` (offset indices here skip the centre); bucket j lists, for each voxel
+    with j neighbours (rows after the neighbourless ones, in order), its product rows. Also checks the
+    layout the contract promises: one offset's chunks are consecutive, each product row is used at
+    most once, and only the end of an offset's last chunk is padding, repeating its last pair.
     """
-    owner: list[tuple[int, int]] = []
-    for o in range(n_offsets):
-        owner += [(o, int(i)) for i in feeds[f"{prefix}_pairs_{o}"]]
+    pairs, chunk_offset = feeds[f"{prefix}_pairs"], feeds[f"{prefix}_chunk_offset"]
+    assert pairs.ndim == 2 and chunk_offset.shape == (pairs.shape[0],)
+    q = pairs.shape[1]
+    centre = n_offsets // 2
+    assert centre not in set(chunk_offset.tolist())
+    assert np.all(np.diff(chunk_offset) >= 0), "chunks are grouped by offset, in offset order"
     triples = set()
+    used = np.zeros(pairs.size, bool)
     row = m - sum(feeds[f"{prefix}_bucket_{j}"].shape[0] for j in range(1, n_offsets + 1))
-    seen = 0
     for j in range(1, n_offsets + 1):
         for entry in feeds[f"{prefix}_bucket_{j}"]:
             for p in entry:
-                o, src = owner[int(p)]
-                triples.add((row, o, src))
-                seen += 1
+                kernel = int(chunk_offset[int(p) // q])
+                o = kernel - (kernel > centre)
+                triples.add((row, o, int(pairs.reshape(-1)[int(p)])))
+                assert not used[int(p)], "every product belongs to at most one output voxel"
+                used[int(p)] = True
             row += 1
-    assert seen == len(owner), "every product belongs to exactly one output voxel"
+    for kernel in set(chunk_offset.tolist()):
+        chunks = np.flatnonzero(chunk_offset == kernel)
+        flags = used.reshape(-1, q)[chunks].reshape(-1)
+        n_real = int(flags.sum())
+        assert n_real > (len(chunks) - 1) * q, "no chunk of padding only"
+        assert flags[:n_real].all(), "padding only at the end of an offset's last chunk"
+        values = pairs[chunks].reshape(-1)
+        assert (values[n_real:] == values[n_real - 1]).all(), "padding repeats the last pair"
     return triples
 
 
@@ -112,6 +134,33 @@ def neighbour_counts(feeds: dict[str, np.ndarray], prefix: str, n_offsets: int, 
     """Neighbour count of each voxel row, read off the bucket sizes (rows come sorted by count)."""
     sizes = [feeds[f"{prefix}_bucket_{j}"].shape[0] for j in range(1, n_offsets + 1)]
     return np.repeat(np.arange(n_offsets + 1), [m - sum(sizes)] + sizes)
+
+
+#: The lookup paths of the voxel hashing: "dense" (the defaults: one lookup window on these small
+#: grids), "slabs" (windows of 2 x-lines plus halo on the main grid of a test, so the lookups run
+#: slab by slab with most voxels on a slab boundary), "lines" (one x-line per slab on every grid)
+#: and "sorted" (the fallback for grids too large for dense lookup).
+LOOKUPS = ["dense", "slabs", "lines", "sorted"]
+
+
+def use_lookup(lookup: str, monkeypatch: pytest.MonkeyPatch, line: int = 26 * 26) -> None:
+    """Select a lookup path of ``LOOKUPS``; ``line``: cells of an x-line of the test's padded grid
+    (default: the s-grid of ``BOX``, 26 x 26)."""
+    if lookup == "sorted":
+        monkeypatch.setattr(preprocess_module, "DENSE_LOOKUP_MAX_CELLS", 0)
+    elif lookup == "slabs":
+        monkeypatch.setattr(preprocess_module, "SLAB_CELLS", 4 * line)
+    elif lookup == "lines":
+        monkeypatch.setattr(preprocess_module, "SLAB_CELLS", 1)
+    else:
+        assert lookup == "dense"
+
+
+def assert_scratch_restored() -> None:
+    """This thread's lookup scratch windows are back to all -1 (row grid) and all 0 (occupancy)."""
+    for name, fill in (("grid", -1), ("occupied", 0)):
+        buf = getattr(preprocess_module._scratch, name, None)
+        assert buf is None or bool((buf == fill).all()), name
 
 
 # ---------------------------------------------------------------------------------------------
@@ -318,11 +367,11 @@ def test_max_points_per_voxel_caps_to_first_points() -> None:
 # ---------------------------------------------------------------------------------------------
 # Kernel maps
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("lookup", ["dense", "sorted"])
+@pytest.mark.parametrize("lookup", LOOKUPS)
 def test_kernel_maps_match_brute_force(box_scan, lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
     pts, prep = box_scan
-    if lookup == "sorted":  # the fallback for grids too large for the dense lookup table
-        monkeypatch.setattr(preprocess_module, "DENSE_LOOKUP_MAX_CELLS", 0)
+    if lookup != "dense":
+        use_lookup(lookup, monkeypatch)
         prep = preprocess(pts, BOX)
     for k in range(len(BOX.scales)):
         coords = prep.voxel_coords[k]
@@ -348,13 +397,14 @@ def test_feeds_follow_the_contract(box_scan) -> None:
     m = [len(c) for c in prep.voxel_coords]
     n = len(prep.in_range)
     # Every index table is a plain Gather index: non-negative (no -1 sentinel) and below its source size.
-    bound = {"pool_pts": n, "pool_bev": m[-1], "conv_bev_pairs": len(prep.bev_coords)}
+    bound = {"pool_pts": n, "pool_bev": m[-1], "conv_bev_pairs": len(prep.bev_coords),
+             "conv_bev_chunk_offset": 9, "conv_bev_bucket": prep.feeds["conv_bev_pairs"].size}
     for k in range(len(BOX.scales)):
         if k:
             bound[f"pool_{k}"] = m[k - 1]
         bound[f"conv_{k}_pairs"] = m[k]
-        bound[f"conv_{k}_bucket"] = sum(prep.feeds[f"conv_{k}_pairs_{o}"].size for o in range(26))
-    bound["conv_bev_bucket"] = sum(prep.feeds[f"conv_bev_pairs_{o}"].size for o in range(8))
+        bound[f"conv_{k}_chunk_offset"] = 27
+        bound[f"conv_{k}_bucket"] = prep.feeds[f"conv_{k}_pairs"].size
     for name, a in prep.feeds.items():
         assert a.flags["C_CONTIGUOUS"], name
         if a.dtype != np.int64 or a.size == 0:
@@ -365,8 +415,8 @@ def test_feeds_follow_the_contract(box_scan) -> None:
         elif name.endswith("_order"):
             assert sorted(a.tolist()) == list(range(len(a))), name
         else:
-            prefix = name.rsplit("_", 1)[0]
-            assert a.max() < bound[prefix], name
+            key = name if name.endswith(("_pairs", "_chunk_offset")) else name.rsplit("_", 1)[0]
+            assert a.max() < bound[key], name
 
 
 # ---------------------------------------------------------------------------------------------
@@ -398,11 +448,10 @@ def test_preprocess_is_invariant_to_point_order() -> None:
         assert np.array_equal(vb, va[to_a])
 
 
-@pytest.mark.parametrize("lookup", ["dense", "sorted"])
+@pytest.mark.parametrize("lookup", LOOKUPS)
 def test_batch_of_two_scans_equals_each_alone(lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two overlapping scans in one batch: same voxels, neighbours and point maps as alone."""
-    if lookup == "sorted":
-        monkeypatch.setattr(preprocess_module, "DENSE_LOOKUP_MAX_CELLS", 0)
+    use_lookup(lookup, monkeypatch)
     rng = np.random.default_rng(8)
     sa = random_box_scan(rng, 600)
     sb = random_box_scan(rng, 500)
@@ -438,16 +487,66 @@ def test_batch_of_two_scans_equals_each_alone(lookup: str, monkeypatch: pytest.M
         [pa.feeds["point_features"], pb.feeds["point_features"]]))
 
 
-def test_repeated_and_concurrent_calls_agree() -> None:
+@pytest.mark.parametrize("lookup", ["dense", "slabs"])
+def test_repeated_and_concurrent_calls_agree(lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """The per-thread lookup scratch is restored after each call: reuse and threads change nothing."""
+    use_lookup(lookup, monkeypatch)
     rng = np.random.default_rng(11)
     scans = [random_box_scan(rng, n, (24, 24, 24)) for n in (900, 50, 400, 1)]
     first = [preprocess(s, BOX).feeds for s in scans]
     again = [preprocess(s, BOX).feeds for s in scans[::-1]][::-1]
+
+    def in_thread(s: np.ndarray) -> dict[str, np.ndarray]:
+        feeds = preprocess(s, BOX).feeds
+        assert_scratch_restored()
+        return feeds
+
     with ThreadPoolExecutor(max_workers=4) as pool_:
-        threaded = list(pool_.map(lambda s: preprocess(s, BOX).feeds, scans * 2))
+        threaded = list(pool_.map(in_thread, scans * 2))
     for want, got in zip(first * 3, again + threaded):
         assert all(np.array_equal(want[n], got[n]) for n in want)
+    assert_scratch_restored()
+
+
+def test_lookup_slabs_change_no_output(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Slab-by-slab lookups give exactly the feeds of one whole-grid window, for a batch too."""
+    rng = np.random.default_rng(14)
+    sa, sb = random_box_scan(rng, 1500, (24, 24, 24)), random_box_scan(rng, 700)
+    both = np.concatenate([sa, sb])
+    batch = np.repeat([0, 2], [len(sa), len(sb)])  # scan 1 empty: a run of empty slabs
+    perm = rng.permutation(len(both))  # points (so keys) in no particular order
+    want = preprocess(both[perm], BOX, batch=batch[perm])
+    for cells in (4 * 26 * 26, 3 * 26 * 26, 1000, 1):
+        monkeypatch.setattr(preprocess_module, "SLAB_CELLS", cells)
+        got = preprocess(both[perm], BOX, batch=batch[perm])
+        assert list(got.feeds) == list(want.feeds)
+        for name in want.feeds:
+            assert got.feeds[name].dtype == want.feeds[name].dtype, name
+            assert np.array_equal(got.feeds[name], want.feeds[name]), (cells, name)
+        assert all(np.array_equal(g, w) for g, w in zip(got.voxel_coords, want.voxel_coords))
+        assert np.array_equal(got.bev_coords, want.bev_coords)
+        assert_scratch_restored()
+
+
+def test_scratch_is_one_window_on_the_paper_grid() -> None:
+    """On the paper's grids a thread keeps at most ``SLAB_CELLS`` cells of each scratch, not the grid."""
+    cfg = ScanConfig.paper()
+    rng = np.random.default_rng(15)
+    pts = rng.uniform(-40, 40, (3000, 4)).astype(np.float32)
+    pts[:, 2] = rng.uniform(-2.5, 1.0, len(pts))
+    pts[:, 3] = 0.5
+
+    def run() -> dict[str, int]:
+        preprocess(pts, cfg)
+        preprocess(np.concatenate([pts, pts]), cfg, batch=np.repeat([0, 1], len(pts)))
+        assert_scratch_restored()
+        return {name: getattr(preprocess_module._scratch, name).shape[0] for name in ("grid", "occupied")}
+
+    with ThreadPoolExecutor(max_workers=1) as pool_:  # a fresh thread: fresh scratch
+        sizes = pool_.submit(run).result()
+    g = cfg.grid_shape(1)
+    assert (g[0] + 2) * (g[1] + 2) * (g[2] + 2) > 8 * preprocess_module.SLAB_CELLS
+    assert all(0 < n <= preprocess_module.SLAB_CELLS for n in sizes.values()), sizes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -502,7 +601,7 @@ def test_one_point_scan() -> None:
     for k, sc in enumerate(cfg.scales):
         assert prep.voxel_coords[k].tolist() == [[0, *scale_cell(pts[0], cfg, sc)]]
         assert prep.feeds[f"p2v_{k}"].tolist() == [0]
-        assert all(prep.feeds[f"conv_{k}_pairs_{o}"].size == 0 for o in range(26))
+        assert prep.feeds[f"conv_{k}_pairs"].size == 0 and prep.feeds[f"conv_{k}_chunk_offset"].size == 0
         assert all(prep.feeds[f"conv_{k}_bucket_{j}"].shape == (0, j) for j in range(1, 27))
     assert prep.feeds["pool_pts_0"].tolist() == [[0]] and prep.feeds["pool_pts_order"].tolist() == [0]
     assert prep.bev_coords.tolist() == [[0, *scale_cell(pts[0], cfg, 4)[:2]]]
@@ -575,3 +674,81 @@ def test_intensity_scale_maps_raw_sensor_values() -> None:
     np.testing.assert_allclose(nus[:, 3], np.clip(kitti[:, 3], 0, 1), rtol=1e-6)
     with pytest.raises(ValueError, match="intensity_scale"):
         ScanConfig(intensity_scale=0.0)
+
+
+def test_pair_chunk_size_bounds() -> None:
+    for total in (0, 1, 15, 16 * 26 * 4, 10**5, 209_028, 10**8):
+        q = pair_chunk_size(total, 26)
+        assert q & (q - 1) == 0 and 16 <= q <= MAX_PAIR_CHUNK, (total, q)
+        if 16 * 4 * 26 <= total <= MAX_PAIR_CHUNK * 4 * 26:
+            assert total // (8 * 26) < q <= total // (4 * 26)  # about a quarter of the mean per offset
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Voxel hashing helpers, on the dense lookup grid and on its sorted fallback
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("lookup", LOOKUPS)
+def test_unique_voxels_match_dict(lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    use_lookup(lookup, monkeypatch, line=7 * 8)
+    rng = np.random.default_rng(12)
+    grid = (7, 5, 6)
+    coords = np.concatenate([rng.integers(0, 3, (600, 1)), rng.integers(0, grid, (600, 3))], axis=1)
+    uniq, inverse = preprocess_module.unique_voxels(coords, grid)
+    assert uniq.dtype == np.int64 and inverse.dtype == np.int64
+    assert [tuple(c) for c in uniq.tolist()] == sorted({tuple(c) for c in coords.tolist()})
+    assert np.array_equal(uniq[inverse], coords)
+    uniq, inverse = preprocess_module.unique_voxels(np.zeros((0, 4), np.int64), grid)
+    assert uniq.shape == (0, 4) and inverse.shape == (0,)
+
+
+@pytest.mark.parametrize("lookup", LOOKUPS)
+@pytest.mark.parametrize("kind", ["3d", "2d", "partial"])
+def test_neighbour_rows_and_counts_match_dict(kind: str, lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both kernels of ``neighbour_counts`` (whole 3^d neighbourhood, any offsets) and ``neighbour_rows``."""
+    use_lookup(lookup, monkeypatch, line=9 * 7)
+    offsets = {"3d": NEIGHBOURS_3D, "2d": NEIGHBOURS_2D, "partial": [(1, 0, 0), (0, -1, 1), (-1, -1, -1), (0, 0, 1)]}[kind]
+    grid = (6, 7, 1) if kind == "2d" else (6, 7, 5)
+    rng = np.random.default_rng(13)
+    raw = {(int(rng.integers(0, 2)),) + tuple(int(v) for v in rng.integers(0, grid)) for _ in range(300)}
+    coords = np.array(sorted(raw), np.int64)[rng.permutation(len(raw))]
+    row_of = {c: i for i, c in enumerate(map(tuple, coords.tolist()))}
+    want = [[row_of.get((b, x + o[0], y + o[1], z + (o[2] if len(o) == 3 else 0)), -1)
+             for b, x, y, z in coords.tolist()] for o in offsets]
+    rows = preprocess_module.neighbour_rows(coords, grid, offsets)
+    counts = preprocess_module.neighbour_counts(coords, grid, offsets)
+    assert rows.dtype == np.int32 and rows.tolist() == want
+    assert counts.dtype == np.uint8
+    assert counts.tolist() == [sum(r[i] >= 0 for r in want) for i in range(len(coords))]
+    assert counts.max() > len(offsets) // 2  # dense enough to exercise the sums
+    assert preprocess_module.neighbour_counts(coords[:0], grid, offsets).shape == (0,)
+    assert_scratch_restored()
+    # Keys in key order (as ``_reorder`` has them) and a permutation of them: the same tables.
+    pk, dims, cells = preprocess_module._padded_keys(coords, grid)
+    srt = np.argsort(pk)
+    if lookup in ("slabs", "lines"):
+        assert len(preprocess_module._slabs(pk[srt], dims, cells)[1]) > 2  # several slabs with voxels
+    by_key = preprocess_module._key_neighbour_counts(pk[srt], dims, cells, offsets)
+    assert by_key.tolist() == counts[srt].tolist()
+    perm = rng.permutation(len(coords))
+    got = preprocess_module._key_neighbour_rows(pk[srt], dims, cells, offsets, perm)  # pk[srt][perm]
+    assert got.tolist() == preprocess_module.neighbour_rows(coords[srt[perm]], grid, offsets).tolist()
+    assert_scratch_restored()
+
+
+@pytest.mark.parametrize("lookup", ["dense", "slabs"])
+def test_scratch_is_restored_after_an_error(lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An exception in the middle of the dense lookups leaves the per-thread scratch restored."""
+    use_lookup(lookup, monkeypatch, line=9 * 7)
+    grid = (6, 7, 5)
+    rng = np.random.default_rng(16)
+    coords = np.unique(np.concatenate([rng.integers(0, 2, (200, 1)), rng.integers(0, grid, (200, 3))], axis=1),
+                       axis=0)
+    far = [(0, 0, 10**6)]  # a key difference beyond every window: np.take raises mid-way
+    with pytest.raises(IndexError):
+        preprocess_module.neighbour_rows(coords, grid, far)
+    assert_scratch_restored()
+    with pytest.raises(IndexError):
+        preprocess_module.neighbour_counts(coords, grid, far)
+    assert_scratch_restored()
+    assert preprocess_module.neighbour_rows(coords, grid, NEIGHBOURS_3D).max() >= 0  # still usable
