@@ -219,7 +219,11 @@ def orthogonal_gaussian(nb_rows: int, nb_columns: int, generator: torch.Generato
     return norms[:, None] * m
 
 
-def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = 1e-4) -> Tensor:
+#: FAVOR+'s floor on the random features (Performer's ``kernel_epsilon``).
+FAVOR_EPS = 1e-4
+
+
+def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = FAVOR_EPS) -> Tensor:
     """Positive random features of the softmax kernel (FAVOR+), up to a constant: [H, M, D] → [H, M, F].
 
     ``phi(x) = exp(w·x / d^¼ - |x|² / (2 √d) - max) + eps`` with Performer's stabiliser: the max of
@@ -242,9 +246,14 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
     return torch.exp(dash - (diag + stab)) + eps
 
 
-def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = None) -> Tensor:
+def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = None, *,
+                     eps: float = 0.0) -> Tensor:
     """Non-causal linear attention on features: q [H, Mq, F], k [H, Mk, F], v [H, Mk, D] → [H, Mq, D].
 
+    The features used are ``q + eps`` and ``k + eps`` (FAVOR+'s floor, see ``softmax_kernel``).
+    Without segments the floor is applied to the small products instead of the features, by
+    linearity (``(k + eps)^T v = k^T v + eps 1^T v``, and the same for the sums and for q): the same
+    function with two passes fewer over the [H, M, F] features.
     segments: optional one-hot float [B, M] (M = Mq = Mk) of the scan each row belongs to, for
     training batches: each query then attends only to the keys of its own scan.
     """
@@ -252,7 +261,13 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, segments: Tensor | None = 
         # Batched MatMuls rather than einsum: onnxruntime's Einsum kernel is several times slower.
         k_sum = k.sum(dim=-2, keepdim=True).transpose(-1, -2)  # [H, F, 1]
         context = torch.matmul(k.transpose(-1, -2), v)  # [H, F, D]
+        if eps:
+            k_sum = k_sum + eps * k.shape[-2]
+            context = context + eps * v.sum(dim=-2, keepdim=True)
+            num = torch.matmul(q, context) + eps * context.sum(dim=-2, keepdim=True)
+            return num / (torch.matmul(q, k_sum) + eps * k_sum.sum(dim=-2, keepdim=True))
         return torch.matmul(q, context) / torch.matmul(q, k_sum)
+    q, k = q + eps, k + eps
     k_seg = k.unsqueeze(1) * segments[None, :, :, None]  # [H, B, M, F]
     k_sum = k_seg.sum(dim=-2)  # [H, B, F]
     context = torch.einsum("hbnf,hnd->hbfd", k_seg, v)
@@ -296,9 +311,10 @@ class FavorCrossAttention(nn.Module):
         q = self.to_q(x + pe_x).reshape(-1, h, d).transpose(0, 1)
         k = self.to_k(context + pe_context).reshape(-1, h, d).transpose(0, 1)
         v = self.to_v(context).reshape(-1, h, d).transpose(0, 1)
-        q = softmax_kernel(q, self.projection, is_query=True)
-        k = softmax_kernel(k, self.projection, is_query=False)
-        out = linear_attention(q, k, v, segments)  # [H, Mq, D]
+        # The features' floor eps is applied inside linear_attention, on the smaller products.
+        q = softmax_kernel(q, self.projection, is_query=True, eps=0.0)
+        k = softmax_kernel(k, self.projection, is_query=False, eps=0.0)
+        out = linear_attention(q, k, v, segments, eps=FAVOR_EPS)  # [H, Mq, D]
         return self.to_out(out.transpose(0, 1).reshape(-1, h * d))
 
 

@@ -300,6 +300,20 @@ def test_softmax_kernel_is_performers_up_to_the_constants_that_cancel() -> None:
     torch.testing.assert_close(ours, ref, rtol=1e-12, atol=1e-14)
 
 
+def test_linear_attention_floor_on_products_equals_floor_on_features() -> None:
+    """eps folded into the products by linearity = eps added to every feature (with and without segments)."""
+    g = torch.Generator().manual_seed(8)
+    q, k = (torch.rand(2, 30, 5, generator=g, dtype=torch.float64) for _ in range(2))
+    v = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    eps = 0.25  # large, so a mistake shows
+    want = linear_attention(q + eps, k + eps, v)
+    torch.testing.assert_close(linear_attention(q, k, v, eps=eps), want, rtol=1e-12, atol=1e-14)
+    segments = torch.zeros(2, 30, dtype=torch.float64)
+    segments[0, :12], segments[1, 12:] = 1, 1
+    torch.testing.assert_close(linear_attention(q, k, v, segments, eps=eps),
+                               linear_attention(q + eps, k + eps, v, segments), rtol=1e-12, atol=1e-14)
+
+
 def test_softmax_kernel_keys_may_be_empty() -> None:
     proj = orthogonal_gaussian(8, 4, torch.Generator().manual_seed(3))
     assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=False).shape == (2, 0, 8)
