@@ -100,7 +100,6 @@ class SubMConv(nn.Module):
         lonely = x.shape[0] - sum(t.shape[0] for t in buckets)
         summed = torch.cat([products.new_zeros(lonely, products.shape[1])]
                            + [take_rows(products, t).sum(dim=1) for t in buckets], dim=0)
-        # x @ W + summed exports as MatMul + Add, which onnxruntime fuses into one Gemm.
         y = x @ self.weight[self.centre] + summed
         if self.bias is not None:
             y = y + self.bias
@@ -115,7 +114,7 @@ class SSC(nn.Module):
         self.conv = SubMConv(in_channels, out_channels, dims=dims)
         self.norm = nn.BatchNorm1d(out_channels)
 
-    def forward(self, x: Tensor, kmap: "KernelMap") -> Tensor:
+    def forward(self, x: Tensor, kmap: KernelMap) -> Tensor:
         return F.relu(self.norm(self.conv(x, *kmap)))
 
 
