@@ -739,6 +739,11 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
         if "torch" in rec:
             rec["speedup_vs_torch"] = rec["torch"]["end_to_end"]["median"] / rec["onnxruntime"]["end_to_end"]["median"]
             rec["graph_speedup_vs_torch"] = rec["torch"]["graph"]["median"] / rec["onnxruntime"]["graph"]["median"]
+            # The two sides of one repeat share its pre-processing and run back to back, so the
+            # ratio within each repeat is less exposed to slow drifts of the machine than the
+            # ratio of medians.
+            ort_e2e, torch_e2e = (samples[f"{b}@{t}"]["end_to_end"] for b in ("onnxruntime", "torch"))
+            rec["speedup_per_repeat"] = summarize([b / a for a, b in zip(ort_e2e, torch_e2e)])
 
     log.info("profiling the graph (%d runs, %d threads)", profile_runs, main_t)
     profile = profile_graph(model_path, prep.feeds, config, threads=main_t, runs=profile_runs)
@@ -769,6 +774,7 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
         "torch_eager_ms": torch_e2e,
         "torch_forward_ms": head["torch"]["graph"]["median"] if "torch" in head else None,
         "speedup_vs_torch": head.get("speedup_vs_torch"),
+        "speedup_vs_torch_per_repeat": head["speedup_per_repeat"]["median"] if "torch" in head else None,
         "sgemm_gflops": sg["gflops"],
         "conv_useful_gflops": conv_gflops,
         "conv_efficiency": conv_gflops / sg["gflops"] if conv_gflops else None,
@@ -828,7 +834,9 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
     for t in map(str, st["threads"]):
         rec = res["by_threads"][t]
         if "speedup_vs_torch" in rec:
-            lines.append(f"speedup vs torch @{t}: end-to-end {rec['speedup_vs_torch']:.2f}x, "
+            per = rec["speedup_per_repeat"]
+            lines.append(f"speedup vs torch @{t}: end-to-end {rec['speedup_vs_torch']:.2f}x "
+                         f"(per repeat {per['median']:.2f}x [{per['p10']:.2f}–{per['p90']:.2f}]), "
                          f"graph {rec['graph_speedup_vs_torch']:.2f}x")
     lines.append(f"onnxruntime side: {res['formulation']['onnx']}")
     if res["formulation"]["torch"]:

@@ -85,6 +85,7 @@ def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_s
         assert key in doc
         if key in ("torch_eager_ms", "speedup_vs_torch"):
             assert doc[key] is None  # --no-torch
+            assert doc["speedup_vs_torch_per_repeat"] is None
         else:
             assert _positive(doc[key]), (key, doc[key])
     assert doc["threads"] == 2 and doc["settings"]["threads"] == [1, 2]
@@ -158,13 +159,19 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     doc = _run_bench(tmp_path, tiny_scans[1], exported_small.onnx_path, "--threads", "1", "--repeats", "1")
     assert doc["threads"] == 1 and set(doc["by_threads"]) == {"1"}
     rec = doc["by_threads"]["1"]
-    assert set(rec) == {"onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch"}
+    assert set(rec) == {"onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch", "speedup_per_repeat"}
+    per = rec["speedup_per_repeat"]
+    assert per["n"] == rec["torch"]["end_to_end"]["n"] and per["min"] <= per["median"] <= per["max"]
+    # Every per-repeat ratio lies within the extremes of the two sides' times.
+    assert per["max"] <= rec["torch"]["end_to_end"]["max"] / rec["onnxruntime"]["end_to_end"]["min"] + 1e-9
+    assert per["min"] >= rec["torch"]["end_to_end"]["min"] / rec["onnxruntime"]["end_to_end"]["max"] - 1e-9
     for stage in STAGES:
         _check_stats(rec["torch"][stage], 1)
     # The same numpy pre-processing feeds both sides within a repeat.
     assert rec["torch"]["preprocess"] == rec["onnxruntime"]["preprocess"]
     assert _positive(doc["torch_eager_ms"]) and doc["torch_forward_ms"] < doc["torch_eager_ms"]
     assert doc["speedup_vs_torch"] == pytest.approx(doc["torch_eager_ms"] / doc["end_to_end_ms"])
+    assert doc["speedup_vs_torch_per_repeat"] == rec["speedup_per_repeat"]["median"]
     assert "random-init" in doc["formulation"]["torch_weights"]
     assert "eager" in doc["formulation"]["torch"] and "per kernel offset" in doc["formulation"]["torch"]
     assert "batched MatMul" in doc["formulation"]["onnx"]
