@@ -152,8 +152,8 @@ class DualBlock(nn.Module):
         v = pool(f)
         for layer in self.ssc:
             v = layer(v, kmap)
-        # Linear(f) + g, not f @ W^T + g: onnxruntime would fuse the latter into one Gemm whose
-        # [N, C] addend is copied into the output on one thread (measured slower at 2 threads).
+        # Linear(f) + g, not f @ W^T + g: onnxruntime would fuse the latter into one Gemm that first
+        # copies its [N, C] addend into the output (measured slower than Gemm + Add at 2 threads).
         p = F.relu(self.out_norm(self.out_point(f) + take_rows(self.out_voxel(v), p2v)))
         return p, v
 
