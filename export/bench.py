@@ -6,12 +6,18 @@ the same pre-processed arrays; a per-op-type and per-submanifold-layer profile o
 useful GFLOP/s of each layer; the machine's sgemm GFLOP/s; the peak resident memory of a
 ``scan-infer`` process; and how the time grows with the number of points.
 
-Fair timing. Every onnxruntime session here is created with ``session.intra_op.allow_spinning = 0``:
-with several sessions in one process, idle pools that spin steal cores from the one that runs
-(DESIGN.md measured +50 %). The variants (onnxruntime and torch at each thread count) run in an
-order that rotates every repeat, so slow phases of a shared machine hit all of them alike; the
-ratios measured that way are what to trust, absolute figures rise with the machine's load.
-Profiling runs in a separate session after the timed runs, so its overhead pollutes no timing.
+Fair timing. By default each side waits as its library does when idle, as ``scan-infer`` and
+training run: onnxruntime's pool spins (about 30 ms after every run, measured) and torch's OpenMP
+threads spin briefly. A spinning pool steals cores from whatever runs next (DESIGN.md measured
++50 % with several sessions), so the benchmark idles ``SPIN_IDLE_S`` before every timed stage and
+each side runs on cores the other has let go. ``--passive`` makes both sides sleep at once instead
+(onnxruntime ``allow_spinning = 0``, ``OMP_WAIT_POLICY=PASSIVE``): the setting for a loaded or
+shared machine, where spinning barriers wait out other processes' time slices, but on an idle one
+it slows the graph by about 8 % and torch by about 30 % (measured on the real sample, 2 threads).
+The variants (onnxruntime and torch at each thread count) run in an order that rotates every
+repeat, so slow phases of a shared machine hit all of them alike; the ratios measured that way are
+what to trust, absolute figures rise with the machine's load. Profiling runs in a separate session
+after the timed runs, so its overhead pollutes no timing.
 
 Library code logs progress; ``main`` prints the table.
 """
@@ -52,6 +58,9 @@ log = logging.getLogger(__name__)
 SCALING_FACTORS = (1, 2, 4)
 #: Side of the square sgemm (float32 [S, S] @ [S, S]).
 SQUARE_SGEMM = 1024
+#: Idle time (s) before each timed stage when pools spin: onnxruntime's workers spin about 30 ms
+#: after a run and libgomp's under 1 ms (measured: the process's CPU time while it sleeps).
+SPIN_IDLE_S = 0.1
 #: How each side computes a submanifold convolution (``scan.model.SubMConv``).
 #: How each side computes the network (the same scan.model.ScanModel, scatter-free submanifold
 #: convolutions over the existing neighbour pairs only, voxels sorted by neighbour count).
@@ -81,17 +90,18 @@ def summarize(samples: Sequence[float]) -> dict[str, float | int]:
 # ----------------------------------------------------------------------------------------------
 # Sessions and models
 # ----------------------------------------------------------------------------------------------
-def session_options(threads: int, *, profile_prefix: str | None = None) -> ort.SessionOptions:
-    """onnxruntime options: ``threads`` intra-op threads, one inter-op thread, no idle spinning."""
+def session_options(threads: int, *, profile_prefix: str | None = None, spin: bool = True) -> ort.SessionOptions:
+    """onnxruntime options: ``threads`` intra-op threads, one inter-op thread; idle workers spin
+    (onnxruntime's default, as the Predictor runs) unless ``spin`` is False."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.enable_mem_pattern = False  # as the Predictor runs it (dynamic shapes: no reusable plan)
-    # Idle pools that spin steal cores from the session being timed (DESIGN.md).
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    if not spin:
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.add_session_config_entry("session.inter_op.allow_spinning", "0")
     if profile_prefix is not None:
         options.enable_profiling = True
         options.profile_file_prefix = profile_prefix
@@ -99,11 +109,11 @@ def session_options(threads: int, *, profile_prefix: str | None = None) -> ort.S
 
 
 def make_session(model: str | os.PathLike | bytes, threads: int, *,
-                 profile_prefix: str | None = None) -> ort.InferenceSession:
+                 profile_prefix: str | None = None, spin: bool = True) -> ort.InferenceSession:
     """A CPU session on a model file (or serialized bytes) with ``session_options``."""
     src = model if isinstance(model, bytes) else str(model)
     try:
-        return ort.InferenceSession(src, session_options(threads, profile_prefix=profile_prefix),
+        return ort.InferenceSession(src, session_options(threads, profile_prefix=profile_prefix, spin=spin),
                                     providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for unreadable files
         what = "the model bytes" if isinstance(model, bytes) else str(model)
@@ -230,26 +240,40 @@ def _ms(t0: float, t1: float) -> float:
     return (t1 - t0) * 1e3
 
 
+def _idle(seconds: float) -> None:
+    if seconds > 0:
+        time.sleep(seconds)
+
+
 def time_stages(points: np.ndarray, config: ScanConfig, variants: Sequence[Variant], *, repeats: int,
-                warmup: int) -> dict[str, dict[str, list[float]]]:
+                warmup: int, idle_s: float = 0.0) -> dict[str, dict[str, list[float]]]:
     """Per-repeat stage times (ms) of each variant on one scan.
 
-    Each repeat pre-processes once (numpy, the same for every variant), then runs each variant's
-    graph and the numpy post-processing of its outputs, in an order rotated by one every repeat.
-    end_to_end of a variant = preprocess + its graph + its postprocess of the same repeat.
+    Each repeat pre-processes once per thread count (numpy, ``preprocess(threads=t)``: the same
+    arrays, shared by the variants of that count), then runs each variant's graph and the numpy
+    post-processing of its outputs, in an order rotated by one every repeat. end_to_end of a
+    variant = its thread count's preprocess + its graph + its postprocess of the same repeat.
+    idle_s: seconds slept before each pre-processing and before each variant (untimed), so that
+    thread pools still spinning from the previous stage have gone to sleep.
     Returns {variant key: {"preprocess", "graph", "postprocess", "end_to_end": [repeats]}}.
     """
     n = points.shape[0]
     out: dict[str, dict[str, list[float]]] = {
         v.key: {"preprocess": [], "graph": [], "postprocess": [], "end_to_end": []} for v in variants}
+    thread_counts = sorted({v.threads for v in variants})
     for r in range(warmup + repeats):
-        t0 = time.perf_counter()
-        prep = preprocess(points, config)
-        t1 = time.perf_counter()
-        if prep.in_range.shape[0] == 0:
-            raise ValueError("the scan has no point inside the model's range; nothing to benchmark")
+        preps: dict[int, tuple[Prepared, float]] = {}
+        for t in thread_counts[r % len(thread_counts):] + thread_counts[:r % len(thread_counts)]:
+            _idle(idle_s)
+            t0 = time.perf_counter()
+            prep = preprocess(points, config, threads=t)
+            preps[t] = (prep, _ms(t0, time.perf_counter()))
+            if prep.in_range.shape[0] == 0:
+                raise ValueError("the scan has no point inside the model's range; nothing to benchmark")
         shift = r % len(variants)
         for v in list(variants[shift:]) + list(variants[:shift]):
+            prep, pre_ms = preps[v.threads]
+            _idle(idle_s)
             t2 = time.perf_counter()
             outputs = v.run(prep.feeds)
             t3 = time.perf_counter()
@@ -257,10 +281,10 @@ def time_stages(points: np.ndarray, config: ScanConfig, variants: Sequence[Varia
             t4 = time.perf_counter()
             if r >= warmup:
                 rec = out[v.key]
-                rec["preprocess"].append(_ms(t0, t1))
+                rec["preprocess"].append(pre_ms)
                 rec["graph"].append(_ms(t2, t3))
                 rec["postprocess"].append(_ms(t3, t4))
-                rec["end_to_end"].append(_ms(t0, t1) + _ms(t2, t4))
+                rec["end_to_end"].append(pre_ms + _ms(t2, t4))
         log.info("%s %d/%d", "warm-up" if r < warmup else "repeat", r + 1 - (0 if r < warmup else warmup),
                  warmup if r < warmup else repeats)
     return out
@@ -328,7 +352,7 @@ def parse_profile(events: list[dict[str, Any]], *, skip_runs: int = 1) -> dict[s
 
 
 def profile_graph(model_path: str | os.PathLike, feeds: dict[str, np.ndarray], config: ScanConfig, *,
-                  threads: int, runs: int) -> dict[str, Any]:
+                  threads: int, runs: int, spin: bool = True) -> dict[str, Any]:
     """Per-op-type and per-SubMConv-layer times (ms, median over ``runs`` profiled runs).
 
     A separate profiling session runs once to warm up and ``runs`` more times. Each layer's useful
@@ -338,7 +362,7 @@ def profile_graph(model_path: str | os.PathLike, feeds: dict[str, np.ndarray], c
     if not layer_of:
         log.warning("%s: nodes carry no torch module metadata; no per-layer profile", model_path)
     with tempfile.TemporaryDirectory(prefix="scan-bench-profile-") as tmp:
-        session = make_session(model_path, threads, profile_prefix=str(Path(tmp) / "profile"))
+        session = make_session(model_path, threads, profile_prefix=str(Path(tmp) / "profile"), spin=spin)
         names = output_names(config)
         for _ in range(runs + 1):
             session.run(names, feeds)
@@ -414,7 +438,8 @@ def measure_sgemm(threads: Sequence[int], shapes: dict[str, tuple[int, int, int]
         a = rng.standard_normal((m, k)).astype(np.float32)
         model = matmul_model(k, n)
         for t in threads:
-            cases.append((t, label, (m, k, n), a, make_session(model, t)))
+            # Without spinning: one op per run wakes the pool once, and the sessions here take turns.
+            cases.append((t, label, (m, k, n), a, make_session(model, t, spin=False)))
     times: dict[tuple[int, str], list[float]] = defaultdict(list)
     for r in range(warmup + repeats):
         for t, label, _, a, s in cases:
@@ -496,10 +521,11 @@ def replicate_scan(points: np.ndarray, copies: int, *, jitter_m: float = 0.03, s
 
 
 def measure_scaling(points: np.ndarray, config: ScanConfig, variant: Variant, *, factors: Sequence[int],
-                    repeats: int, warmup: int) -> dict[str, Any]:
+                    repeats: int, warmup: int, idle_s: float = 0.0) -> dict[str, Any]:
     """Graph and end-to-end medians (ms) of one variant on the scan replicated ``factors`` times.
 
-    The sizes take turns within every repeat (rotated order), like the variants of ``time_stages``.
+    The sizes take turns within every repeat (rotated order), like the variants of ``time_stages``,
+    with ``idle_s`` seconds of sleep before each.
     """
     scans = {f: replicate_scan(points, f) for f in factors}
     samples: dict[int, dict[str, list[float]]] = {f: {"graph": [], "end_to_end": []} for f in factors}
@@ -509,8 +535,9 @@ def measure_scaling(points: np.ndarray, config: ScanConfig, variant: Variant, *,
         shift = r % len(order)
         for f in order[shift:] + order[:shift]:
             pts = scans[f]
+            _idle(idle_s)
             t0 = time.perf_counter()
-            prep = preprocess(pts, config)
+            prep = preprocess(pts, config, threads=variant.threads)
             t1 = time.perf_counter()
             outputs = variant.run(prep.feeds)
             t2 = time.perf_counter()
@@ -543,7 +570,7 @@ def measure_scaling(points: np.ndarray, config: ScanConfig, variant: Variant, *,
 
 
 def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[int], repeats: int,
-                     seed: int = 0) -> dict[str, Any]:
+                     seed: int = 0, spin: bool = True) -> dict[str, Any]:
     """One C x C submanifold layer at the finest scale: onnxruntime vs torch eager vs spconv (CPU).
 
     The same weights and voxels on every side; spconv (``pip install spconv``, CPU build) runs with
@@ -568,6 +595,7 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
     pairs, chunk_offset, *buckets = (torch.from_numpy(feeds[n]) for n in table_names)
 
     def median_ms(fn: Any) -> float:
+        _idle(SPIN_IDLE_S if spin else 0.0)
         fn()
         ts = []
         for _ in range(repeats):
@@ -604,7 +632,7 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
         model = program.model_proto.SerializeToString()
         ort_feeds = {"x": x.numpy(), **{n: feeds[n] for n in table_names}}
         for t in sorted(set(threads) | {1}):
-            sess = make_session(model, t)
+            sess = make_session(model, t, spin=spin)
             got = sess.run(None, ort_feeds)[0]
             out[f"onnxruntime_ms_{t}"] = median_ms(lambda: sess.run(None, ort_feeds))
             out["onnxruntime_max_abs_diff_vs_torch"] = float(np.abs(got - ours.numpy()).max())
@@ -639,18 +667,32 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
 def passive_openmp() -> str | None:
     """Make torch's OpenMP threads sleep rather than spin while idle, if torch is not loaded yet.
 
-    The onnxruntime sessions here do not spin either, so both sides wait alike. On a shared machine
-    a spinning OpenMP barrier waits out other processes' time slices at every parallel op: measured
-    here under a load of 5 on 2 cores, torch at 2 threads took 6-7 s per forward of a small model
-    instead of 60 ms. libgomp reads ``OMP_WAIT_POLICY`` once, when torch is first imported.
-    Returns the policy in effect (None: the library default, spinning for a while).
+    For ``--passive``, where the onnxruntime sessions do not spin either, so both sides wait alike.
+    On a shared machine a spinning OpenMP barrier waits out other processes' time slices at every
+    parallel op: measured here under a load of 5 on 2 cores, torch at 2 threads took 6-7 s per
+    forward of a small model instead of 60 ms. libgomp reads ``OMP_WAIT_POLICY`` once, when torch is
+    first imported. Returns the policy in effect (None: the library default, spinning for a while).
     """
     if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
     elif os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE":
         log.warning("torch was imported before OMP_WAIT_POLICY=PASSIVE could be set; its idle "
                     "threads spin, which inflates its multi-thread figures on a loaded machine")
     return os.environ.get("OMP_WAIT_POLICY")
+
+
+def check_spinning_openmp() -> str | None:
+    """Warn when torch's OpenMP threads will not spin although the benchmark lets both sides spin.
+
+    ``OMP_WAIT_POLICY=PASSIVE`` in the environment (the test suite and ``scan-train --passive-wait``
+    set it) makes torch about 30 % slower at 2 threads on an idle machine (measured on the real
+    sample), which flatters the speed-up. Returns the policy in effect.
+    """
+    policy = os.environ.get("OMP_WAIT_POLICY")
+    if (policy or "").upper() == "PASSIVE":
+        log.warning("OMP_WAIT_POLICY=PASSIVE is set: torch's idle threads sleep while onnxruntime's "
+                    "spin, which slows torch on an idle machine; unset it or pass --passive")
+    return policy
 
 
 def machine_info() -> dict[str, Any]:
@@ -688,13 +730,16 @@ def headline_threads(threads: Sequence[int]) -> int:
 def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads: Sequence[int] = (1, 2),
                   repeats: int = 10, warmup: int = 2, torch_module: Any = None, torch_weights: str | None = None,
                   profile_runs: int = 3, scaling_repeats: int | None = None,
-                  scan_path: str | os.PathLike | None = None) -> dict[str, Any]:
+                  scan_path: str | os.PathLike | None = None, passive: bool = False) -> dict[str, Any]:
     """Measure everything ``scan-bench`` reports on one scan; returns the JSON document (a dict).
 
     points: float32[N, >=4] (x, y, z metres, intensity). model_path: a SCAN ONNX file.
     torch_module: the torch model to compare with (None: no torch figures); torch_weights says how
     its weights relate to the ONNX model's. scan_path: the scan as a ``.bin`` for the ``scan-infer``
-    memory measurement (None: written to a temporary file).
+    memory measurement (None: written to a temporary file). passive: onnxruntime sessions without
+    idle spinning and no idle gaps (torch's OpenMP policy is the environment's: see
+    ``passive_openmp``); by default the sessions spin as the Predictor's do and every timed stage
+    starts after ``SPIN_IDLE_S`` of sleep.
     Top-level figures are medians at ``headline_threads(threads)`` threads.
     """
     points = validate_points(points)
@@ -707,7 +752,9 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
                          f"got {repeats}, {warmup}, {profile_runs}")
     main_t = headline_threads(threads)
     model_path = Path(model_path)
-    sessions = {t: make_session(model_path, t) for t in threads}
+    spin = not passive
+    idle_s = SPIN_IDLE_S if spin else 0.0
+    sessions = {t: make_session(model_path, t, spin=spin) for t in threads}
     config = model_config(sessions[main_t], str(model_path))
     variants = [onnx_variant(sessions[t], config, t) for t in threads]
     if torch_module is not None:
@@ -723,10 +770,10 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
         torch_threads = torch.get_num_threads()
     log.info("timing %s: %d warm-up + %d repeats", ", ".join(v.key for v in variants), warmup, repeats)
     try:
-        samples = time_stages(points, config, variants, repeats=repeats, warmup=warmup)
+        samples = time_stages(points, config, variants, repeats=repeats, warmup=warmup, idle_s=idle_s)
         log.info("scaling with the number of points (x%s)", ", x".join(map(str, SCALING_FACTORS)))
         scaling = measure_scaling(points, config, variants[threads.index(main_t)], factors=SCALING_FACTORS,
-                                  repeats=scaling_repeats or repeats, warmup=min(warmup, 1))
+                                  repeats=scaling_repeats or repeats, warmup=min(warmup, 1), idle_s=idle_s)
     finally:
         if torch_threads is not None:
             torch.set_num_threads(torch_threads)
@@ -746,7 +793,7 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
             rec["speedup_per_repeat"] = summarize([b / a for a, b in zip(ort_e2e, torch_e2e)])
 
     log.info("profiling the graph (%d runs, %d threads)", profile_runs, main_t)
-    profile = profile_graph(model_path, prep.feeds, config, threads=main_t, runs=profile_runs)
+    profile = profile_graph(model_path, prep.feeds, config, threads=main_t, runs=profile_runs, spin=spin)
     m0 = grid_rows(prep.feeds, "conv_0")
     shapes = {"conv": (m0, config.channels, config.channels),
               "square": (SQUARE_SGEMM, SQUARE_SGEMM, SQUARE_SGEMM)}
@@ -790,9 +837,14 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
                         "torch_weights": torch_weights if torch_module is not None else None},
         "settings": {"repeats": repeats, "warmup": warmup, "threads": threads, "profile_runs": profile_runs,
                      "scaling_repeats": scaling_repeats or repeats,
+                     "wait": "passive" if passive else "spin",
+                     "idle_s": idle_s,
                      "timing": "per repeat: one numpy pre-processing, then every variant's graph + numpy "
-                               "post-processing in a rotated order; onnxruntime sessions without idle "
-                               "spinning; end_to_end = pre + graph + post of the same repeat"},
+                               "post-processing in a rotated order; "
+                               + ("onnxruntime sessions without idle spinning"
+                                  if passive else f"idle pools spin (library defaults), {idle_s:g} s of "
+                                  "sleep before every timed stage")
+                               + "; end_to_end = pre + graph + post of the same repeat"},
         "by_threads": by_threads,
         "profile": profile,
         "sgemm": sgemm,
@@ -820,7 +872,10 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
     lines.append(f"machine: {m['cpu']}, {m['usable_cpus']} usable CPUs, load {_f((m['load_average'] or [None])[0], '.2f')}; "
                  f"onnxruntime {m['onnxruntime']}, numpy {m['numpy']}, torch {m['torch'] or '—'}")
     st = res["settings"]
-    lines.append(f"{st['repeats']} repeats after {st['warmup']} warm-up; ms, median [p10–p90]")
+    wait = ("idle threads sleep (--passive)" if st.get("wait") == "passive" else
+            f"idle threads spin as their libraries do, {st.get('idle_s', 0):g} s pause before each timed stage")
+    lines.append(f"{st['repeats']} repeats after {st['warmup']} warm-up; {wait}; torch OMP_WAIT_POLICY "
+                 f"{m.get('omp_wait_policy') or 'unset'}; ms, median [p10–p90]")
     lines.append("")
     cols = [(t, b) for t in map(str, st["threads"]) for b in ("onnxruntime", "torch") if b in res["by_threads"][t]]
     head = f"{'stage':<14}" + "".join(f"{b + '@' + t:>22}" for t, b in cols)
@@ -923,11 +978,15 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
 @click.option("--no-torch", is_flag=True, help="Skip the torch eager comparison.")
 @click.option("--spconv", "compare_layer", is_flag=True,
               help="Also time one C x C layer at the finest scale against spconv's CPU build (needs torch).")
+@click.option("--passive", is_flag=True,
+              help="Idle threads sleep at once on both sides (onnxruntime allow_spinning=0, "
+                   "OMP_WAIT_POLICY=PASSIVE): for a loaded machine. Default: both spin as their libraries "
+                   "do, with a pause before each timed stage.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write the results here.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress lines.")
 def main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int, warmup: int,
          threads: tuple[int, ...], profile_runs: int, scaling_repeats: int | None, no_torch: bool,
-         compare_layer: bool, json_path: Path | None, quiet: bool) -> None:
+         compare_layer: bool, passive: bool, json_path: Path | None, quiet: bool) -> None:
     """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin; default: a synthetic scan).
 
     Measures onnxruntime at each --threads count against the torch eager forward of the same model,
@@ -942,7 +1001,7 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         log.propagate = False
     try:
         _main(scan_file, model_path, preset, seed, repeats, warmup, threads, profile_runs, scaling_repeats,
-              no_torch, json_path, compare_layer)
+              no_torch, json_path, compare_layer, passive)
     finally:
         if not quiet:
             log.removeHandler(handler)
@@ -951,12 +1010,15 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
 
 def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int,
           warmup: int, threads: tuple[int, ...], profile_runs: int, scaling_repeats: int | None,
-          no_torch: bool, json_path: Path | None, compare_layer: bool = False) -> None:
+          no_torch: bool, json_path: Path | None, compare_layer: bool = False, passive: bool = False) -> None:
     from scan.runtime.io import ScanFileError, read_bin
     from scan.runtime.metadata import ModelContractError
 
     if not no_torch:
-        passive_openmp()
+        if passive:
+            passive_openmp()
+        else:
+            check_spinning_openmp()
     if model_path is not None and preset is not None:
         raise click.UsageError("give -m MODEL or --config PRESET, not both")
     if model_path is None and preset is None:
@@ -1014,7 +1076,7 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
         try:
             res = run_benchmark(points, model_path, threads=threads, repeats=repeats, warmup=warmup,
                                 torch_module=module, torch_weights=weights, profile_runs=profile_runs,
-                                scaling_repeats=scaling_repeats, scan_path=scan_file)
+                                scaling_repeats=scaling_repeats, scan_path=scan_file, passive=passive)
         except ModelContractError as e:
             raise click.ClickException(str(e)) from e
         except ValueError as e:
@@ -1023,7 +1085,7 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
             log.info("one finest-scale layer: onnxruntime vs torch vs spconv")
             cfg = ScanConfig.from_dict(res["model"]["config"])
             res["layer_vs_spconv"] = layer_comparison(preprocess(points, cfg), cfg, threads=threads,
-                                                      repeats=repeats)
+                                                      repeats=repeats, spin=not passive)
         if preset is not None:
             res["model"]["path"] = f"(temporary) random-init {preset} export"
             res["model"]["exported_preset"] = preset

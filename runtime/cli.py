@@ -71,10 +71,13 @@ def collect_jobs(inputs: tuple[Path, ...], out: Path, split: str | None) -> list
 @click.option("--split", type=click.Choice(["train", "valid", "test"]), help="Treat INPUT as a SemanticKITTI root and run this split.")
 @click.option("--skip-existing", is_flag=True, help="Leave scans whose .label already exists (resume a run).")
 @click.option("--threads", type=click.IntRange(min=1), help="onnxruntime intra-op threads (default: all cores).")
+@click.option("--no-spin", is_flag=True,
+              help="onnxruntime's idle threads sleep at once instead of spinning ~30 ms after each scan "
+                   "(for cores shared with other work; ~8 % slower graph).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 @click.option("-v", "--verbose", is_flag=True)
 def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split: str | None, skip_existing: bool,
-         threads: int | None, quiet: bool, verbose: bool) -> None:
+         threads: int | None, no_spin: bool, quiet: bool, verbose: bool) -> None:
     """Write SemanticKITTI .label files of panoptic predictions for INPUT scans.
 
     INPUT: .bin files, directories of them, or a SemanticKITTI root (with --split).
@@ -86,7 +89,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
 
     jobs = collect_jobs(inputs, output, split)
     try:
-        predictor = Predictor(model_path, threads=threads)
+        predictor = Predictor(model_path, threads=threads, spin=not no_spin)
     except (OSError, ModelContractError) as e:
         raise click.ClickException(str(e)) from e
     todo = [j for j in jobs if not (skip_existing and j.out.exists())]

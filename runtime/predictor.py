@@ -83,13 +83,16 @@ class Predictor:
 
     model_path: an ONNX file made by ``scan-export``; None means the bundled default model.
     providers: onnxruntime execution providers (default CPU).
-    threads: intra-op threads (default: onnxruntime's choice, all cores).
+    threads: intra-op threads (default: onnxruntime's choice, all cores); 1 also keeps the
+    pre-processing on the calling thread (``preprocess(threads=...)``).
+    spin: let idle worker threads spin (onnxruntime's default: fastest on cores of its own); False
+    makes them sleep at once, for a stack that shares the cores.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
 
     def __init__(self, model_path: str | os.PathLike | None = None, *, providers: list[str] | None = None,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, spin: bool = True) -> None:
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -100,6 +103,12 @@ class Predictor:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if not spin:
+            # onnxruntime's idle workers spin about 30 ms after every run, a core kept busy per scan;
+            # sleeping at once gives it back to the rest of the stack for ~8 % more graph time
+            # (measured on the real sample, paper config, 2 threads: 357 vs 330 ms).
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            options.add_session_config_entry("session.inter_op.allow_spinning", "0")
         # Every size in this graph changes from scan to scan, so onnxruntime's memory pattern (a
         # plan cached per input shape) never gets reused; without it the peak memory of a scan drops
         # by about a third (918 → 564 MB resident on the real sample, paper config).
@@ -115,6 +124,9 @@ class Predictor:
                        self.config, source=str(path))
         self.path = path
         self._outputs = output_names(self.config)
+        # threads=1 keeps the whole scan on one thread; otherwise the pre-processing's helper
+        # thread is used where the process may run on two CPUs.
+        self._preprocess_threads = None if threads is None else min(threads, 2)
         log.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
 
     def run_graph(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -125,7 +137,7 @@ class Predictor:
         """Segment one scan: points float32[N, >=4] (x, y, z metres, intensity in [0, 1])."""
         points = validate_points(points)
         t0 = time.perf_counter()
-        prep = preprocess(points, self.config)
+        prep = preprocess(points, self.config, threads=self._preprocess_threads)
         t1 = time.perf_counter()
         n_in = prep.in_range.shape[0]
         if n_in == 0:

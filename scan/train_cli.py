@@ -22,14 +22,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-# torch's OpenMP workers spin while idle; with other work on the cores that makes every step up to
-# 10x slower. Passive waiting costs nothing measurable on an idle machine. Must precede torch's import.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import click
 
-import click  # noqa: E402
-
-from scan.runtime.config import ScanConfig  # noqa: E402
-from scan.runtime.io import ScanFileError  # noqa: E402
+from scan.runtime.config import ScanConfig
+from scan.runtime.io import ScanFileError
 
 logger = logging.getLogger(__name__)
 
@@ -90,16 +86,27 @@ def _model_config(preset: str, dataset: str) -> ScanConfig:
 @click.option("--val-max-scans", type=click.IntRange(min=1), default=None, help="Validate on at most N scans.")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=100, help="Steps between checkpoints.")
 @click.option("--log-every", type=click.IntRange(min=1), default=10, help="Steps between progress lines.")
+@click.option("--passive-wait", is_flag=True,
+              help="torch's idle OpenMP threads sleep at once (OMP_WAIT_POLICY=PASSIVE): for a machine "
+                   "shared with other work. Default: they spin briefly, as libgomp does.")
 @click.option("-v", "--verbose", is_flag=True, help="Log at INFO level.")
 @click.pass_context
 def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_split: str | None, preset: str,
          epochs: int, batch_size: int, run_dir: Path, resume: bool, max_steps: int | None,
          threads: int | None, seed: int, device: str, lr: float, grad_clip: float | None, sigma: float,
          augment: bool, workers: int, limit: int | None, val_max_scans: int | None, checkpoint_every: int,
-         log_every: int, verbose: bool) -> None:
+         log_every: int, passive_wait: bool, verbose: bool) -> None:
     """Train SCAN; write RUN_DIR/checkpoint.pt (latest), RUN_DIR/metrics.jsonl and RUN_DIR/config.json."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if passive_wait:
+        # Spinning OpenMP barriers wait out other processes' time slices: up to 10x slower steps
+        # when the cores are shared. On an idle machine sleeping costs about 35 % per step instead
+        # (measured: small config, real sample, 2 threads, 1.43 vs 1.06 s). libgomp reads the policy
+        # once, when torch is first imported, which is just below.
+        if "torch" in sys.modules:
+            logger.warning("--passive-wait: torch is already imported; OMP_WAIT_POLICY cannot apply")
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
     from scan.train import CONFIG_NAME, TrainSettings, init_distributed, train
     from scan.data import steps_per_epoch
 

@@ -16,11 +16,15 @@ import pytest
 from click.testing import CliRunner
 
 from scan.export.bench import (
+    SPIN_IDLE_S,
+    Variant,
     _original_node_name,
     conv_layers,
     main,
     parse_profile,
     replicate_scan,
+    session_options,
+    time_stages,
 )
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import OFFSETS_2D, OFFSETS_3D
@@ -89,6 +93,8 @@ def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_s
         else:
             assert _positive(doc[key]), (key, doc[key])
     assert doc["threads"] == 2 and doc["settings"]["threads"] == [1, 2]
+    # By default both sides spin as their libraries do, with a pause before every timed stage.
+    assert doc["settings"]["wait"] == "spin" and doc["settings"]["idle_s"] == SPIN_IDLE_S
 
     # Per thread count: stats ordered, end-to-end = pre + graph + post of the same repeat.
     for t in ("1", "2"):
@@ -156,8 +162,11 @@ def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_s
 def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans: list[np.ndarray]) -> None:
     # One thread only: on a loaded machine torch's spinning OpenMP barriers (torch is already
     # imported by the fixture, so OMP_WAIT_POLICY cannot apply) make 2-thread forwards take seconds.
-    doc = _run_bench(tmp_path, tiny_scans[1], exported_small.onnx_path, "--threads", "1", "--repeats", "1")
+    doc = _run_bench(tmp_path, tiny_scans[1], exported_small.onnx_path, "--threads", "1", "--repeats", "1",
+                     "--passive")
     assert doc["threads"] == 1 and set(doc["by_threads"]) == {"1"}
+    assert doc["settings"]["wait"] == "passive" and doc["settings"]["idle_s"] == 0
+    assert "without idle spinning" in doc["settings"]["timing"]
     rec = doc["by_threads"]["1"]
     assert set(rec) == {"onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch", "speedup_per_repeat"}
     per = rec["speedup_per_repeat"]
@@ -175,6 +184,43 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     assert "random-init" in doc["formulation"]["torch_weights"]
     assert "eager" in doc["formulation"]["torch"] and "per kernel offset" in doc["formulation"]["torch"]
     assert "batched MatMul" in doc["formulation"]["onnx"]
+
+
+def test_session_options_spin_only_when_asked() -> None:
+    passive = session_options(2, spin=False)
+    assert passive.intra_op_num_threads == 2 and passive.inter_op_num_threads == 1
+    for key in ("session.intra_op.allow_spinning", "session.inter_op.allow_spinning"):
+        assert passive.get_session_config_entry(key) == "0"
+        # Spinning is onnxruntime's default, the Predictor's setting: no entry at all.
+        with pytest.raises(RuntimeError, match="does not have configuration"):
+            session_options(2).get_session_config_entry(key)
+
+
+def test_time_stages_idles_outside_the_timed_stages(tiny_scans: list[np.ndarray]) -> None:
+    """The pause before each stage is slept, not timed: wall time grows by it, stage times do not."""
+    import time
+
+    config = ScanConfig.small()
+    scan = tiny_scans[0]
+    prep = preprocess(scan, config)
+    n, nb = prep.in_range.shape[0], prep.bev_coords.shape[0]
+
+    def instant(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {"semantic_logits": np.zeros((n, config.num_classes), np.float32),
+                "offsets": np.zeros((n, 2), np.float32), "heatmap": np.zeros(nb, np.float32)}
+
+    variants = [Variant("a", 1, instant), Variant("b", 1, instant), Variant("c", 2, instant)]
+    idle, repeats = 0.05, 2
+    t0 = time.perf_counter()
+    out = time_stages(scan, config, variants, repeats=repeats, warmup=0, idle_s=idle)
+    wall = time.perf_counter() - t0
+    # One pause before each repeat's pre-processing at each thread count (1 and 2) and one before
+    # each variant.
+    assert wall >= repeats * (2 + len(variants)) * idle
+    for rec in out.values():
+        assert len(rec["graph"]) == repeats and max(rec["graph"]) < idle * 1e3
+    # Variants of one thread count share its pre-processing; the other count has its own.
+    assert out["a@1"]["preprocess"] == out["b@1"]["preprocess"] != out["c@2"]["preprocess"]
 
 
 def test_bench_rejects_bad_inputs(tmp_path: Path) -> None:

@@ -46,6 +46,23 @@ def test_single_bin(tmp_path, exported_small, tiny_scans, expected):
     assert m and m.group(1) == "1", r.stdout
 
 
+def test_no_spin_gives_the_same_labels(tmp_path, exported_small, tiny_scans, expected, monkeypatch):
+    made = []
+    real = predictor_module.Predictor
+
+    def spy(*args, **kwargs):
+        made.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(predictor_module, "Predictor", spy)
+    scan = write_bin(tmp_path / "in" / "000007.bin", tiny_scans[1])
+    r = run(scan, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "--no-spin", "-q")
+    assert r.exit_code == 0, r.output
+    assert made and made[0]["spin"] is False
+    labels = read_label(tmp_path / "out" / "000007.label", num_points=tiny_scans[1].shape[0])
+    np.testing.assert_array_equal(labels, expected[1])
+
+
 def test_directory_of_bins(tmp_path, exported_small, tiny_scans, expected):
     src = tmp_path / "scans"
     for i, s in enumerate(tiny_scans):

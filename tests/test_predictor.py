@@ -385,6 +385,17 @@ def test_two_thread_runs_are_bitwise_identical(perturbed, synth_scans):
     np.testing.assert_array_equal(ra.centroids, rb.centroids)
 
 
+def test_spin_option_sets_the_session_and_not_the_results(perturbed, perturbed_predictor, small_scans):
+    """spin=False: onnxruntime's workers sleep when idle; the labels are the same."""
+    keys = ("session.intra_op.allow_spinning", "session.inter_op.allow_spinning")
+    quiet = Predictor(perturbed.onnx_path, threads=2, spin=False)
+    for key in keys:
+        assert quiet.session.get_session_options().get_session_config_entry(key) == "0"
+        with pytest.raises(RuntimeError, match="does not have configuration"):  # the default: spinning
+            perturbed_predictor.session.get_session_options().get_session_config_entry(key)
+    np.testing.assert_array_equal(quiet(small_scans[0]).labels, perturbed_predictor(small_scans[0]).labels)
+
+
 def test_concurrent_calls_match_sequential(perturbed_predictor, small_scans, tiny_scans):
     """4 Python threads calling one Predictor at once give the sequential labels."""
     scans = small_scans + tiny_scans[:1]

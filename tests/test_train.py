@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -630,6 +631,28 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     assert bad.exit_code != 0 and "batch_size: checkpoint 2, now 1" in bad.output
     missing = CliRunner().invoke(main, ["--data", str(root), "--split", "test", "--out", str(tmp_path / "r2")])
     assert missing.exit_code != 0 and "no scans found" in missing.output
+
+
+def test_cli_passive_wait_sets_the_openmp_policy_before_torch_loads(tmp_path: Path) -> None:
+    """Importing scan.train_cli loads no torch, so --passive-wait can still set OMP_WAIT_POLICY."""
+    root = write_tiny_tree(tmp_path / "data", {"00": [71]})
+    code = (
+        "import os, sys\n"
+        "from scan.train_cli import main\n"
+        "assert 'torch' not in sys.modules\n"
+        "args = ['--data', sys.argv[1], '--split', 'train', '--config', 'small', '--epochs', '1',\n"
+        "        '--batch-size', '1', '--threads', '1', '--max-steps', '1']\n"
+        "main(args + ['--out', sys.argv[2] + '/a'], standalone_mode=False)\n"
+        "print('default', os.environ.get('OMP_WAIT_POLICY'))\n"
+        "main(args + ['--out', sys.argv[2] + '/b', '--passive-wait'], standalone_mode=False)\n"
+        "print('passive', os.environ.get('OMP_WAIT_POLICY'))\n")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    res = subprocess.run([sys.executable, "-c", code, str(root), str(tmp_path)], capture_output=True,
+                         text=True, timeout=300, cwd=REPO, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "default None" in res.stdout and "passive PASSIVE" in res.stdout
+    # The second run's torch was already loaded: the flag says it cannot apply.
+    assert "torch is already imported" in res.stderr
 
 
 def test_validate_reports_panoptic_quality() -> None:
