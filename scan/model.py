@@ -300,6 +300,18 @@ class FavorCrossAttention(nn.Module):
         self.projection = orthogonal_gaussian(self.projection.shape[0], self.dim_head,
                                               self._generator).to(self.projection.device)
 
+    def heads_of(self, linear: nn.Linear, x: Tensor) -> Tensor:
+        """A bias-free projection split into heads: x [M, dim] → [H, M, D].
+
+        Traced for export: one MatMul of x by the weight's per-head blocks [H, dim, D], which gives the
+        [H, M, D] layout directly; the Linear-then-transpose form costs onnxruntime a Transpose pass
+        per projection. Eager torch keeps Linear + transpose, where the transpose is a free view.
+        """
+        h, d = self.heads, self.dim_head
+        if torch.compiler.is_compiling():
+            return torch.matmul(x.unsqueeze(0), linear.weight.reshape(h, d, -1).transpose(1, 2))
+        return linear(x).reshape(-1, h, d).transpose(0, 1)
+
     def forward(self, x: Tensor, context: Tensor, pe_x: Tensor, pe_context: Tensor,
                 segments: Tensor | None = None) -> Tensor:
         """x: [Mq, dim] queries, context: [Mk, dim]; PE added to query and key inputs. → [Mq, dim].
@@ -307,9 +319,9 @@ class FavorCrossAttention(nn.Module):
         segments: optional one-hot [B, M] scan membership (training batches; see linear_attention).
         """
         h, d = self.heads, self.dim_head
-        q = self.to_q(x + pe_x).reshape(-1, h, d).transpose(0, 1)
-        k = self.to_k(context + pe_context).reshape(-1, h, d).transpose(0, 1)
-        v = self.to_v(context).reshape(-1, h, d).transpose(0, 1)
+        q = self.heads_of(self.to_q, x + pe_x)
+        k = self.heads_of(self.to_k, context + pe_context)
+        v = self.heads_of(self.to_v, context)
         # The features' floor eps is applied inside linear_attention, on the smaller products.
         q = softmax_kernel(q, self.projection, is_query=True, eps=0.0)
         k = softmax_kernel(k, self.projection, is_query=False, eps=0.0)

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from scan.model import (
+    FavorCrossAttention,
     ScanModel,
     SubMConv,
     feeds_to_torch,
@@ -312,6 +313,22 @@ def test_linear_attention_floor_on_products_equals_floor_on_features() -> None:
     segments[0, :12], segments[1, 12:] = 1, 1
     torch.testing.assert_close(linear_attention(q, k, v, segments, eps=eps),
                                linear_attention(q + eps, k + eps, v, segments), rtol=1e-12, atol=1e-14)
+
+
+def test_attention_heads_traced_form_equals_eager() -> None:
+    """The export form of the head split (one MatMul by per-head weight blocks) = Linear + transpose."""
+    torch.manual_seed(4)
+    attn = FavorCrossAttention(dim=6, heads=3, dim_head=4, nb_features=5, redraw_interval=0).double()
+    x, ctx = torch.randn(7, 6, dtype=torch.float64), torch.randn(9, 6, dtype=torch.float64)
+    pe_x, pe_ctx = torch.randn(7, 6, dtype=torch.float64), torch.randn(9, 6, dtype=torch.float64)
+    eager = attn(x, ctx, pe_x, pe_ctx)
+    # Independent of heads_of: the projection by hand, head h = columns h*D .. (h+1)*D of x W^T.
+    by_hand = (x @ attn.to_q.weight.T).reshape(7, 3, 4).permute(1, 0, 2)
+    with mock.patch.object(torch.compiler, "is_compiling", return_value=True):
+        torch.testing.assert_close(attn.heads_of(attn.to_q, x), by_hand, rtol=1e-12, atol=1e-12)
+        traced = attn(x, ctx, pe_x, pe_ctx)
+    torch.testing.assert_close(attn.heads_of(attn.to_q, x), by_hand, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(traced, eager, rtol=1e-12, atol=1e-12)
 
 
 def test_softmax_kernel_keys_may_be_empty() -> None:
