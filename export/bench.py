@@ -249,30 +249,25 @@ def time_stages(points: np.ndarray, config: ScanConfig, variants: Sequence[Varia
                 warmup: int, idle_s: float = 0.0) -> dict[str, dict[str, list[float]]]:
     """Per-repeat stage times (ms) of each variant on one scan.
 
-    Each repeat pre-processes once per thread count (numpy, ``preprocess(threads=t)``: the same
-    arrays, shared by the variants of that count), then runs each variant's graph and the numpy
-    post-processing of its outputs, in an order rotated by one every repeat. end_to_end of a
-    variant = its thread count's preprocess + its graph + its postprocess of the same repeat.
-    idle_s: seconds slept before each pre-processing and before each variant (untimed), so that
+    Each repeat pre-processes once (numpy, the same for every variant), then runs each variant's
+    graph and the numpy post-processing of its outputs, in an order rotated by one every repeat.
+    end_to_end of a variant = preprocess + its graph + its postprocess of the same repeat.
+    idle_s: seconds slept before the pre-processing and before each variant (untimed), so that
     thread pools still spinning from the previous stage have gone to sleep.
     Returns {variant key: {"preprocess", "graph", "postprocess", "end_to_end": [repeats]}}.
     """
     n = points.shape[0]
     out: dict[str, dict[str, list[float]]] = {
         v.key: {"preprocess": [], "graph": [], "postprocess": [], "end_to_end": []} for v in variants}
-    thread_counts = sorted({v.threads for v in variants})
     for r in range(warmup + repeats):
-        preps: dict[int, tuple[Prepared, float]] = {}
-        for t in thread_counts[r % len(thread_counts):] + thread_counts[:r % len(thread_counts)]:
-            _idle(idle_s)
-            t0 = time.perf_counter()
-            prep = preprocess(points, config, threads=t)
-            preps[t] = (prep, _ms(t0, time.perf_counter()))
-            if prep.in_range.shape[0] == 0:
-                raise ValueError("the scan has no point inside the model's range; nothing to benchmark")
+        _idle(idle_s)
+        t0 = time.perf_counter()
+        prep = preprocess(points, config)
+        pre_ms = _ms(t0, time.perf_counter())
+        if prep.in_range.shape[0] == 0:
+            raise ValueError("the scan has no point inside the model's range; nothing to benchmark")
         shift = r % len(variants)
         for v in list(variants[shift:]) + list(variants[:shift]):
-            prep, pre_ms = preps[v.threads]
             _idle(idle_s)
             t2 = time.perf_counter()
             outputs = v.run(prep.feeds)
@@ -537,7 +532,7 @@ def measure_scaling(points: np.ndarray, config: ScanConfig, variant: Variant, *,
             pts = scans[f]
             _idle(idle_s)
             t0 = time.perf_counter()
-            prep = preprocess(pts, config, threads=variant.threads)
+            prep = preprocess(pts, config)
             t1 = time.perf_counter()
             outputs = variant.run(prep.feeds)
             t2 = time.perf_counter()

@@ -83,8 +83,7 @@ class Predictor:
 
     model_path: an ONNX file made by ``scan-export``; None means the bundled default model.
     providers: onnxruntime execution providers (default CPU).
-    threads: intra-op threads (default: onnxruntime's choice, all cores); 1 also keeps the
-    pre-processing on the calling thread (``preprocess(threads=...)``).
+    threads: intra-op threads (default: onnxruntime's choice, all cores).
     spin: let idle worker threads spin (onnxruntime's default: fastest on cores of its own); False
     makes them sleep at once, for a stack that shares the cores.
 
@@ -124,9 +123,6 @@ class Predictor:
                        self.config, source=str(path))
         self.path = path
         self._outputs = output_names(self.config)
-        # threads=1 keeps the whole scan on one thread; otherwise the pre-processing's helper
-        # thread is used where the process may run on two CPUs.
-        self._preprocess_threads = None if threads is None else min(threads, 2)
         log.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
 
     def run_graph(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -137,7 +133,7 @@ class Predictor:
         """Segment one scan: points float32[N, >=4] (x, y, z metres, intensity in [0, 1])."""
         points = validate_points(points)
         t0 = time.perf_counter()
-        prep = preprocess(points, self.config, threads=self._preprocess_threads)
+        prep = preprocess(points, self.config)
         t1 = time.perf_counter()
         n_in = prep.in_range.shape[0]
         if n_in == 0:

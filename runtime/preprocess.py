@@ -12,23 +12,13 @@ reduction is racy in onnxruntime and ScatterElements is single-threaded).
 
 Keys. A voxel's hash key is ``((b * GX + x) * GY + y) * GZ + z`` with ``b`` the batch index, so the
 scans of a training batch never see each other's voxels.
-
-Threads. Each grid's voxels depend on the previous grid's, but its kernel map and pooling tables
-do not hold up the next grid: with ``threads=2`` (the default where the process may use two CPUs)
-a helper thread builds them, and the point features, while the caller goes on to the next grid.
-numpy releases the GIL in its big loops, so the two overlap: 40 → 28 ms on the real sample (paper
-config), with the same arrays bit for bit.
 """
 
 from __future__ import annotations
 
 import itertools
-import os
 import threading
-from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -647,87 +637,23 @@ def _reorder(coords: np.ndarray, inverse: np.ndarray, grid: tuple[int, int, int]
     return np.take(coords, order, axis=0), np.take(rank, inverse).astype(np.int64, copy=False), rows_t
 
 
-_helper: tuple[int, ThreadPoolExecutor] | None = None
-_helper_lock = threading.Lock()
-
-
-def _helper_pool() -> ThreadPoolExecutor:
-    """The one helper thread of this process, shared by every ``preprocess`` call (made on first use).
-
-    Keyed by process id: a process forked from one that had it (data-loader workers) inherits the
-    executor but not its thread, and would wait forever on it.
-    """
-    global _helper
-    with _helper_lock:
-        if _helper is None or _helper[0] != os.getpid():
-            _helper = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-preprocess"))
-        return _helper[1]
-
-
-def default_threads() -> int:
-    """Threads ``preprocess`` uses by default: 2 when this process may run on two CPUs or more, else 1."""
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        usable = os.cpu_count() or 1
-    return 2 if usable >= 2 else 1
-
-
-class _Tables:
-    """Table builders run on the helper thread (``parallel``) or at once on the caller's."""
-
-    def __init__(self, parallel: bool) -> None:
-        self.parallel = parallel
-        self.pending: list[Any] = []
-
-    def add(self, fn: Callable[..., Any], *args: Any) -> None:
-        self.pending.append(_helper_pool().submit(fn, *args) if self.parallel else fn(*args))
-
-    def results(self) -> list[Any]:
-        return [p.result() if isinstance(p, Future) else p for p in self.pending]
-
-    def cancel(self) -> None:
-        """Drop the builders not started yet and wait for the running one, so none outlives the call."""
-        for p in self.pending:
-            if isinstance(p, Future) and not p.cancel():
-                p.exception()
-
-
-def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None,
-               threads: int | None = None) -> Prepared:
+def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None) -> Prepared:
     """Turn one scan (or a batch) into the graph inputs of the contract.
 
     points: float32[N, >=4] (x, y, z in metres, intensity in [0, 1], extra columns ignored).
     batch: optional int64[N] scan index of each point (training batches); default all 0.
-    threads: 1 computes everything on the calling thread; 2 or more also uses the process's one
-    helper thread (see the module's docstring); None: ``default_threads()``. The arrays are the same.
     Points with a non-finite value or outside [range_min, range_max) are dropped (see ``in_range``).
     """
     points = validate_points(points)
-    if threads is None:
-        threads = default_threads()
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
     if batch is not None:
         batch = np.asarray(batch, np.int64)
         if batch.shape != (points.shape[0],) or (batch.size and batch.min() < 0):
             raise ValueError(f"batch: expected int64[{points.shape[0]}] of non-negative ids, got {list(batch.shape)}")
-    tables = _Tables(threads > 1)
-    try:
-        return _preprocess(points, config, batch, tables)
-    except BaseException:
-        tables.cancel()
-        raise
-
-
-def _preprocess(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None, tables: _Tables) -> Prepared:
-    """``preprocess`` after its argument checks, with the independent table builders sent to ``tables``."""
     keep = crop(points, config)
     pts = np.take(points, keep, axis=0)  # ~2x faster than points[keep] for rows this short
     xyz = np.ascontiguousarray(pts[:, :3])
     b = np.zeros(keep.shape[0], np.int64) if batch is None else batch[keep]
-    feeds: dict[str, np.ndarray] = {}
-    tables.add(lambda: {"point_features": point_features(xyz, pts[:, 3], config)})
+    feeds: dict[str, np.ndarray] = {"point_features": point_features(xyz, pts[:, 3], config)}
 
     scales = config.scales
     coords_list: list[np.ndarray] = []
@@ -742,14 +668,14 @@ def _preprocess(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None
         else:
             coords, inverse = sparse_align(prev_coords, sc // scales[k - 1], grid)
         coords, inverse, table = _reorder(coords, inverse, grid, NEIGHBOURS_3D)
-        tables.add(conv_tables, table, f"conv_{k}", CENTRE_3D)
+        feeds.update(conv_tables(table, f"conv_{k}", CENTRE_3D))
         if k == 0:
-            tables.add(pool_tables, inverse, coords.shape[0], pool_bucket_count(config.max_points_per_voxel),
-                       "pool_pts")
+            feeds.update(pool_tables(inverse, coords.shape[0], pool_bucket_count(config.max_points_per_voxel),
+                                     "pool_pts"))
             p2v = inverse
         else:
-            tables.add(pool_tables, inverse, coords.shape[0],
-                       pool_bucket_count(chain_pool_children(config, k)), f"pool_{k}")
+            feeds.update(pool_tables(inverse, coords.shape[0],
+                                     pool_bucket_count(chain_pool_children(config, k)), f"pool_{k}"))
             p2v = inverse[p2v_list[-1]]
         coords_list.append(coords)
         p2v_list.append(p2v)
@@ -767,8 +693,6 @@ def _preprocess(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None
     feeds.update(conv_tables(btable, "conv_bev", CENTRE_2D))
     feeds.update(pool_tables(bev_inverse, bev.shape[0], pool_bucket_count(bev_pool_children(config)), "pool_bev"))
     feeds["attn_coords"] = last[:, 1:].astype(np.float32)
-    for part in tables.results():
-        feeds.update(part)
 
     # Feed dicts in contract order make ONNX feeding and debugging predictable.
     from .contract import input_names

@@ -209,18 +209,17 @@ def test_time_stages_idles_outside_the_timed_stages(tiny_scans: list[np.ndarray]
         return {"semantic_logits": np.zeros((n, config.num_classes), np.float32),
                 "offsets": np.zeros((n, 2), np.float32), "heatmap": np.zeros(nb, np.float32)}
 
-    variants = [Variant("a", 1, instant), Variant("b", 1, instant), Variant("c", 2, instant)]
+    variants = [Variant("a", 1, instant), Variant("b", 2, instant)]
     idle, repeats = 0.05, 2
     t0 = time.perf_counter()
     out = time_stages(scan, config, variants, repeats=repeats, warmup=0, idle_s=idle)
     wall = time.perf_counter() - t0
-    # One pause before each repeat's pre-processing at each thread count (1 and 2) and one before
-    # each variant.
-    assert wall >= repeats * (2 + len(variants)) * idle
+    # One pause before each repeat's pre-processing and one before each variant.
+    assert wall >= repeats * (1 + len(variants)) * idle
     for rec in out.values():
         assert len(rec["graph"]) == repeats and max(rec["graph"]) < idle * 1e3
-    # Variants of one thread count share its pre-processing; the other count has its own.
-    assert out["a@1"]["preprocess"] == out["b@1"]["preprocess"] != out["c@2"]["preprocess"]
+    # Every variant of a repeat is fed by that repeat's one pre-processing.
+    assert out["a@1"]["preprocess"] == out["b@2"]["preprocess"]
 
 
 def test_bench_rejects_bad_inputs(tmp_path: Path) -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import itertools
 import math
 import re
-import threading
 from collections import Counter, defaultdict
 from concurrent.futures import ThreadPoolExecutor
 
@@ -507,82 +506,6 @@ def test_repeated_and_concurrent_calls_agree(lookup: str, monkeypatch: pytest.Mo
     for want, got in zip(first * 3, again + threaded):
         assert all(np.array_equal(want[n], got[n]) for n in want)
     assert_scratch_restored()
-
-
-def assert_same_prepared(got, want) -> None:
-    assert list(got.feeds) == list(want.feeds)
-    for name in want.feeds:
-        assert got.feeds[name].dtype == want.feeds[name].dtype, name
-        assert np.array_equal(got.feeds[name], want.feeds[name]), name
-    assert all(np.array_equal(g, w) for g, w in zip(got.voxel_coords, want.voxel_coords))
-    for field in ("bev_coords", "in_range", "points_xyz", "batch"):
-        assert np.array_equal(getattr(got, field), getattr(want, field)), field
-
-
-def test_helper_thread_changes_no_output() -> None:
-    """threads=2 (tables built on the helper thread) gives threads=1's arrays bit for bit."""
-    rng = np.random.default_rng(21)
-    sa, sb = random_box_scan(rng, 1200, (24, 24, 24)), random_box_scan(rng, 300)
-    cases = [(sa, None), (sb[:1], None), (sb[:0], None),
-             (np.concatenate([sa, sb]), np.repeat([0, 2], [len(sa), len(sb)]))]
-    for points, batch in cases:
-        want = preprocess(points, BOX, batch=batch, threads=1)
-        for threads in (2, 4, None):
-            assert_same_prepared(preprocess(points, BOX, batch=batch, threads=threads), want)
-    with pytest.raises(ValueError, match="threads must be >= 1"):
-        preprocess(sa, BOX, threads=0)
-
-
-def test_helper_thread_on_the_real_sample(real_scan) -> None:
-    cfg = ScanConfig.paper()
-    assert_same_prepared(preprocess(real_scan, cfg, threads=2), preprocess(real_scan, cfg, threads=1))
-
-
-def test_helper_thread_errors_reach_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A table builder failing on the helper thread fails the call; the helper keeps working."""
-    rng = np.random.default_rng(22)
-    scan = random_box_scan(rng, 500)
-    want = preprocess(scan, BOX, threads=1)
-    real = preprocess_module.pool_tables
-
-    def broken(*args, **kwargs):
-        if threading.current_thread() is not threading.main_thread():
-            raise RuntimeError("pool tables broke")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(preprocess_module, "pool_tables", broken)
-    with pytest.raises(RuntimeError, match="pool tables broke"):
-        preprocess(scan, BOX, threads=2)
-    # The caller failing first waits for the builders already sent, then raises its own error.
-    monkeypatch.setattr(preprocess_module, "pool_tables", real)
-    monkeypatch.setattr(preprocess_module, "sparse_align", lambda *a, **k: (_ for _ in ()).throw(ValueError("align broke")))
-    with pytest.raises(ValueError, match="align broke"):
-        preprocess(scan, BOX, threads=2)
-    monkeypatch.undo()
-    assert_same_prepared(preprocess(scan, BOX, threads=2), want)
-
-
-def _preprocess_in_child(queue) -> None:
-    rng = np.random.default_rng(23)
-    queue.put(preprocess(random_box_scan(rng, 400), BOX, threads=2).feeds["conv_0_pairs"].sum())
-
-
-def test_helper_thread_works_in_a_forked_child() -> None:
-    """A child forked after the parent used the helper gets its own (the parent's thread is not in it)."""
-    import multiprocessing
-
-    preprocess(random_box_scan(np.random.default_rng(23), 400), BOX, threads=2)
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_preprocess_in_child, args=(queue,))
-    child.start()
-    child.join(timeout=120)
-    alive = child.is_alive()
-    if alive:
-        child.kill()
-    assert not alive and child.exitcode == 0
-    want = preprocess(random_box_scan(np.random.default_rng(23), 400), BOX, threads=1).feeds["conv_0_pairs"].sum()
-    assert queue.get(timeout=10) == want
 
 
 def test_lookup_slabs_change_no_output(monkeypatch: pytest.MonkeyPatch) -> None:
