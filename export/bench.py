@@ -327,13 +327,16 @@ def parse_profile(events: list[dict[str, Any]], *, skip_runs: int = 1) -> dict[s
 
     Runs are the ``model_run`` events; node events (``*_kernel_time``) belong to the run whose window
     holds them; the first ``skip_runs`` runs (allocation, caches) are dropped.
-    Returns {"runs": int, "model_run_ms": [per run], "nodes": {profiled name: (op type, [ms per run])}}.
+    Returns {"runs": int, "model_run_ms": [per run], "nodes": {profiled name: (op type, [ms per run])},
+    "shapes": {profiled name: (input shapes, output shapes)}}, shapes as lists of dims (onnxruntime
+    lists no initializer among the inputs).
     """
     runs = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
                   if e.get("cat") == "Session" and e.get("name") == "model_run")
     runs = runs[skip_runs:]
     starts = [r[0] for r in runs]
     nodes: dict[str, tuple[str, list[float]]] = {}
+    shapes: dict[str, tuple[list[list[int]], list[list[int]]]] = {}
     for e in events:
         if e.get("cat") != "Node" or not e.get("name", "").endswith("_kernel_time"):
             continue
@@ -341,9 +344,38 @@ def parse_profile(events: list[dict[str, Any]], *, skip_runs: int = 1) -> dict[s
         if i < 0 or e["ts"] > runs[i][1]:
             continue  # a skipped run
         name = e["name"][: -len("_kernel_time")]
-        op, per_run = nodes.setdefault(name, (e.get("args", {}).get("op_name", "?"), [0.0] * len(runs)))
+        args = e.get("args", {})
+        op, per_run = nodes.setdefault(name, (args.get("op_name", "?"), [0.0] * len(runs)))
         per_run[i] += e["dur"] / 1e3
-    return {"runs": len(runs), "model_run_ms": [(b - a) / 1e3 for a, b in runs], "nodes": nodes}
+        if name not in shapes:
+            shapes[name] = tuple([list(next(iter(d.values()))) for d in args.get(key, []) if d]
+                                 for key in ("input_type_shape", "output_type_shape"))
+    return {"runs": len(runs), "model_run_ms": [(b - a) / 1e3 for a, b in runs], "nodes": nodes,
+            "shapes": shapes}
+
+
+#: Node types that are matrix products (onnxruntime's fused forms included).
+MATMUL_OPS = ("MatMul", "Gemm", "FusedMatMul", "FusedGemm")
+
+
+def matmul_flop(op: str, inputs: Sequence[Sequence[int]], outputs: Sequence[Sequence[int]]) -> int:
+    """Multiply-adds × 2 of one matrix-product node from its profiled shapes; 0 for other nodes.
+
+    FLOP = 2 · (elements of the output) · K. K comes from the first input A, which is [..., M, K] or,
+    transposed, [..., K, M], with M the output's second-to-last size: A[-1] when A[-2] = M (if A is
+    square both readings agree), else A[-2]. The second input is often an initializer, which the
+    profile does not list, so it is not needed.
+    """
+    if op not in MATMUL_OPS or not inputs or not outputs or not inputs[0] or not outputs[0]:
+        return 0
+    a, y = inputs[0], outputs[0]
+    if len(a) == 1:
+        k = a[0]
+    elif len(y) >= 2 and a[-2] == y[-2]:
+        k = a[-1]
+    else:
+        k = a[-2]
+    return 2 * math.prod(y) * int(k)
 
 
 def profile_graph(model_path: str | os.PathLike, feeds: dict[str, np.ndarray], config: ScanConfig, *,
@@ -366,6 +398,7 @@ def profile_graph(model_path: str | os.PathLike, feeds: dict[str, np.ndarray], c
     prof = parse_profile(events, skip_runs=1)
     node_ms = {n: (op, statistics.median(t)) for n, (op, t) in prof["nodes"].items()}
     total = sum(ms for _, ms in node_ms.values())
+    mm_flop = sum(matmul_flop(op, *prof["shapes"].get(n, ([], []))) for n, (op, _) in node_ms.items())
 
     by_op: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
     by_layer: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
@@ -398,6 +431,7 @@ def profile_graph(model_path: str | os.PathLike, feeds: dict[str, np.ndarray], c
         "op_types": op_rows, "layers": layer_rows, "conv_ms": conv_ms, "conv_useful_flop": conv_flop,
         "conv_fraction": conv_ms / total if total else 0.0,
         "conv_useful_gflops": conv_flop / (conv_ms * 1e6) if conv_ms > 0 else None,
+        "matmul_flop": mm_flop,
     }
 
 
@@ -820,6 +854,10 @@ def run_benchmark(points: np.ndarray, model_path: str | os.PathLike, *, threads:
         "sgemm_gflops": sg["gflops"],
         "conv_useful_gflops": conv_gflops,
         "conv_efficiency": conv_gflops / sg["gflops"] if conv_gflops else None,
+        # The graph's matrix products alone, at the sgemm rate: a floor under the graph time that no
+        # cheaper gather or fusion can go below.
+        "matmul_gflop": profile["matmul_flop"] / 1e9,
+        "matmul_ms_at_sgemm": profile["matmul_flop"] / (sg["gflops"] * 1e6),
         "prepost_fraction": (ort_stats["preprocess"]["median"] + ort_stats["postprocess"]["median"]) / e2e,
         "peak_rss_mb": rss["mb"],
         "threads": main_t,
@@ -926,6 +964,9 @@ def format_report(res: dict[str, Any], *, top_ops: int = 12) -> str:
                  f"{_f(res['speedup_vs_torch'], '.2f')}x")
     lines.append(f"conv useful {_f(res['conv_useful_gflops'])} GFLOP/s of sgemm {res['sgemm_gflops']:.1f} GFLOP/s "
                  f"(efficiency {_f(res['conv_efficiency'], '.1%')}); peak RSS of scan-infer {res['peak_rss_mb']:.0f} MB")
+    lines.append(f"matrix products in the graph: {res['matmul_gflop']:.2f} GFLOP (convolutions' useful work "
+                 f"{p['conv_useful_flop'] / 1e9:.2f}); at the sgemm rate they alone take "
+                 f"{res['matmul_ms_at_sgemm']:.1f} ms of the graph's {res['graph_ms']:.1f} ms")
     lc = res.get("layer_vs_spconv")
     if lc:
         ort_ms = ", ".join(f"{k.rsplit('_', 1)[1]} thr {v:.1f}" for k, v in lc.items()

@@ -21,6 +21,8 @@ from scan.export.bench import (
     _original_node_name,
     conv_layers,
     main,
+    make_session,
+    matmul_flop,
     parse_profile,
     replicate_scan,
     session_options,
@@ -46,7 +48,12 @@ def _run_bench(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> di
     res = CliRunner().invoke(main, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "SubMConv layer" in res.output and f"wrote {out}" in res.output
+    _REPORT[:] = [res.output]
     return json.loads(out.read_text())
+
+
+#: The printed report of the last ``_run_bench``.
+_REPORT: list[str] = [""]
 
 
 def _positive(x: Any) -> bool:
@@ -130,6 +137,12 @@ def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_s
     assert doc["conv_useful_gflops"] == pytest.approx(prof["conv_useful_flop"] / (prof["conv_ms"] * 1e6))
     assert sum(r["ms"] for r in prof["op_types"]) == pytest.approx(prof["node_total_ms"])
     assert prof["conv_ms"] <= prof["node_total_ms"]
+    # The graph's matrix products hold at least the convolutions' useful work (plus chunk padding,
+    # per-point layers and attention); the floor is those FLOP at the sgemm rate.
+    assert prof["matmul_flop"] > prof["conv_useful_flop"] > 0
+    assert doc["matmul_gflop"] == prof["matmul_flop"] / 1e9
+    assert doc["matmul_ms_at_sgemm"] == pytest.approx(prof["matmul_flop"] / (doc["sgemm_gflops"] * 1e6))
+    assert "matrix products in the graph" in _REPORT[0]
     assert {"Gather", "MatMul", "ReduceSum"} <= {r["op_type"] for r in prof["op_types"]}
 
     # Useful FLOP of a layer = 2 C_in C_out (existing pairs, centre included), counted by brute force.
@@ -184,6 +197,45 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     assert "random-init" in doc["formulation"]["torch_weights"]
     assert "eager" in doc["formulation"]["torch"] and "per kernel offset" in doc["formulation"]["torch"]
     assert "batched MatMul" in doc["formulation"]["onnx"]
+
+
+def test_matmul_flop_reads_k_from_the_first_input() -> None:
+    assert matmul_flop("MatMul", [[5, 7]], [[5, 3]]) == 2 * 5 * 3 * 7
+    assert matmul_flop("MatMul", [[1, 10, 4]], [[8, 10, 6]]) == 2 * 8 * 10 * 6 * 4  # broadcast A
+    # A transposed (FusedMatMul transA): [8, K=100, M=44] -> [8, 44, 16].
+    assert matmul_flop("FusedMatMul", [[8, 100, 44], [8, 100, 16]], [[8, 44, 16]]) == 2 * 8 * 44 * 16 * 100
+    assert matmul_flop("Gemm", [[6, 6], [6]], [[6, 2]]) == 2 * 6 * 2 * 6  # square A: either reading
+    assert matmul_flop("FusedGemm", [[9, 3]], [[9, 4]]) == 2 * 9 * 4 * 3
+    assert matmul_flop("Add", [[5, 7], [5, 7]], [[5, 7]]) == 0
+    assert matmul_flop("MatMul", [], [[5, 3]]) == 0
+
+
+def test_matmul_flop_of_a_profiled_graph_equals_a_hand_count(tmp_path: Path) -> None:
+    """Shapes from a real onnxruntime profile: MatMul by an initializer, Gemm with transA, batched MatMul."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((6, 5)).astype(np.float32), "W")
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "W"], ["a"]),  # [40, 6] @ [6, 5]
+         helper.make_node("Gemm", ["a", "b"], ["c"], transA=1),  # [40, 5]^T @ [40, 3] -> [5, 3]
+         helper.make_node("MatMul", ["p", "q"], ["d"])],  # [4, 7, 2] @ [4, 2, 9]
+        "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, 6]),
+              helper.make_tensor_value_info("b", TensorProto.FLOAT, [None, 3]),
+              helper.make_tensor_value_info("p", TensorProto.FLOAT, [4, 7, 2]),
+              helper.make_tensor_value_info("q", TensorProto.FLOAT, [4, 2, 9])],
+        [helper.make_tensor_value_info("c", TensorProto.FLOAT, None),
+         helper.make_tensor_value_info("d", TensorProto.FLOAT, None)], [w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    session = make_session(model.SerializeToString(), 1, profile_prefix=str(tmp_path / "p"), spin=False)
+    feeds = {"x": rng.standard_normal((40, 6)).astype(np.float32), "b": rng.standard_normal((40, 3)).astype(np.float32),
+             "p": rng.standard_normal((4, 7, 2)).astype(np.float32), "q": rng.standard_normal((4, 2, 9)).astype(np.float32)}
+    for _ in range(2):
+        session.run(None, feeds)
+    prof = parse_profile(json.loads(Path(session.end_profiling()).read_text()), skip_runs=1)
+    got = sum(matmul_flop(op, *prof["shapes"][n]) for n, (op, _) in prof["nodes"].items())
+    assert got == 2 * (40 * 5 * 6 + 5 * 3 * 40 + 4 * 7 * 9 * 2)
 
 
 def test_session_options_spin_only_when_asked() -> None:
