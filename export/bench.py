@@ -61,7 +61,6 @@ SQUARE_SGEMM = 1024
 #: Idle time (s) before each timed stage when pools spin: onnxruntime's workers spin about 30 ms
 #: after a run and libgomp's under 1 ms (measured: the process's CPU time while it sleeps).
 SPIN_IDLE_S = 0.1
-#: How each side computes a submanifold convolution (``scan.model.SubMConv``).
 #: How each side computes the network (the same scan.model.ScanModel, scatter-free submanifold
 #: convolutions over the existing neighbour pairs only, voxels sorted by neighbour count).
 FORMULATION_ONNX = ("the ONNX graph exported from scan.model.ScanModel with eval-mode BatchNorms folded: "

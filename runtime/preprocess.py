@@ -700,11 +700,3 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
     ordered = {n: np.ascontiguousarray(feeds[n]) for n in input_names(config)}
     return Prepared(feeds=ordered, in_range=keep, points_xyz=xyz, batch=b,
                     voxel_coords=coords_list, bev_coords=bev[:, :3])
-
-
-def bev_cell_centres(bev_coords: np.ndarray, config: ScanConfig) -> np.ndarray:
-    """Centres float32[MB, 2], metres, of BEV cells given as int64[MB, >=2] (…, ix, iy) in the last two columns."""
-    ij = bev_coords[:, -2:].astype(np.float64)
-    lo = np.asarray(config.range_min[:2], np.float64)
-    cell = np.asarray(config.bev_cell, np.float64)
-    return (lo + (ij + 0.5) * cell).astype(np.float32)

@@ -39,8 +39,8 @@ TOP_LEVEL = ("end_to_end_ms", "preprocess_ms", "graph_ms", "postprocess_ms", "to
 STAGES = ("preprocess", "graph", "postprocess", "end_to_end")
 
 
-def _run_bench(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> dict[str, Any]:
-    """Run scan-bench in-process on ``scan`` and return its JSON."""
+def _run_bench_report(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> tuple[dict[str, Any], str]:
+    """Run scan-bench in-process on ``scan``; return its JSON and its printed report."""
     scan_path = write_bin(tmp_path / "scan.bin", scan)
     out = tmp_path / "bench.json"
     args = [str(scan_path), "-m", str(model), "--json", str(out), "--warmup", "0",
@@ -48,12 +48,12 @@ def _run_bench(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> di
     res = CliRunner().invoke(main, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "SubMConv layer" in res.output and f"wrote {out}" in res.output
-    _REPORT[:] = [res.output]
-    return json.loads(out.read_text())
+    return json.loads(out.read_text()), res.output
 
 
-#: The printed report of the last ``_run_bench``.
-_REPORT: list[str] = [""]
+def _run_bench(tmp_path: Path, scan: np.ndarray, model: Path, *extra: str) -> dict[str, Any]:
+    """Run scan-bench in-process on ``scan`` and return its JSON."""
+    return _run_bench_report(tmp_path, scan, model, *extra)[0]
 
 
 def _positive(x: Any) -> bool:
@@ -88,8 +88,8 @@ def _brute_force_pairs(coords: np.ndarray, offsets: list[tuple[int, ...]]) -> in
 def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_scans: list[np.ndarray]) -> None:
     scan = tiny_scans[0]
     repeats = 2
-    doc = _run_bench(tmp_path, scan, exported_small.onnx_path, "--threads", "1,2", "--repeats", str(repeats),
-                     "--no-torch")
+    doc, report = _run_bench_report(tmp_path, scan, exported_small.onnx_path, "--threads", "1,2",
+                                    "--repeats", str(repeats), "--no-torch")
     config = ScanConfig.small()
     assert doc["model"]["config"] == config.to_dict()
     for key in TOP_LEVEL:
@@ -142,7 +142,7 @@ def test_bench_json_layers_and_flops(tmp_path: Path, exported_small: Any, tiny_s
     assert prof["matmul_flop"] > prof["conv_useful_flop"] > 0
     assert doc["matmul_gflop"] == prof["matmul_flop"] / 1e9
     assert doc["matmul_ms_at_sgemm"] == pytest.approx(prof["matmul_flop"] / (doc["sgemm_gflops"] * 1e6))
-    assert "matrix products in the graph" in _REPORT[0]
+    assert "matrix products in the graph" in report
     assert {"Gather", "MatMul", "ReduceSum"} <= {r["op_type"] for r in prof["op_types"]}
 
     # Useful FLOP of a layer = 2 C_in C_out (existing pairs, centre included), counted by brute force.
