@@ -259,6 +259,33 @@ def test_ground_is_rough_like_real_pavement(sequence):
         assert 0.015 < np.std(p[m, 2] - a @ coef) < 0.08
 
 
+def _cell_spread_cm(p: np.ndarray, cell: float = 0.5) -> float:
+    """Median over the (cell x cell) m BEV cells holding >= 4 of the points float64[M, 3] of the
+    standard deviation of their z, in cm: the fine-scale roughness (slopes barely enter)."""
+    ij = np.floor(p[:, :2] / cell).astype(np.int64)
+    _, inv, cnt = np.unique(ij[:, 0] * 1_000_003 + ij[:, 1], return_inverse=True, return_counts=True)
+    mean = np.bincount(inv, p[:, 2]) / cnt
+    sd = np.sqrt(np.bincount(inv, (p[:, 2] - mean[inv]) ** 2) / cnt)
+    return float(np.median(sd[cnt >= 4]) * 100)
+
+
+def test_fine_scale_roughness_is_that_of_real_ground(sequence):
+    """Within 0.5 m cells at 4-20 m, real road and sidewalk points spread 0.4-1.1 cm in z and
+    terrain 1.2-3.2 cm (the real sample and ten KITTI-360 scans); generator version 2 gave road
+    1.6-2.1 cm, rougher than its sidewalk, which taught a model that smooth ground is sidewalk."""
+    spread = {c: [] for c in (synth.ROAD, synth.SIDEWALK, synth.TERRAIN)}
+    for scan in sequence:
+        sem, _ = _split(scan)
+        p = scan.points.astype(np.float64)
+        r = np.hypot(p[:, 0], p[:, 1])
+        for c in spread:
+            m = (sem == c) & (r > 4) & (r < 20)
+            spread[c].append(_cell_spread_cm(p[m]))
+    road, walk, terrain = (float(np.median(v)) for v in spread.values())
+    assert 0.3 < road < 1.2 and 0.3 < walk < 1.2, spread
+    assert 1.2 < terrain < 4.0 and terrain > 1.5 * max(road, walk), spread
+
+
 def test_class_mix_follows_the_published_statistics(sequence):
     """SemanticKITTI (whole dataset): vegetation 27 %, road 20 %, sidewalk 14 %, building 13 %,
     terrain 8 %, fence 7 %, car 4 %. A few scans vary a lot: only the broad shape is checked."""

@@ -31,6 +31,8 @@ from scan.synth.scene import (
 
 N_AZIMUTH = 2048
 RANGE_NOISE_STD = 0.02
+#: Per-point height roughness of terrain (m, σ), on top of its undulation.
+TERRAIN_ROUGHNESS = 0.015
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
 #: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E.
 HDL64_ELEVATIONS_DEG: np.ndarray = np.concatenate(
@@ -104,14 +106,19 @@ def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitud
 def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray) -> np.ndarray:
     """Height (metres) of the ground surface above the ideal plane at x, y (float64[M]) of class sem.
 
-    Long undulations (a few cm over 15-60 m), micro-relief (1-3 cm over 0.5-4 m: patches, ruts,
-    cracks) and per-point roughness on every surface; terrain rougher still.
+    Long undulations (a few cm over 15-60 m), micro-relief (1-3 cm over 1-6 m: patches, ruts,
+    settlement), terrain's own undulation, and per-point roughness: a few millimetres on pavement
+    (its texture depth is 0.5-3 mm), 1.5 cm on terrain (grass, soil). Generator version 2 put 1-2.5
+    cm of per-point roughness on pavement, more than terrain's fine-scale spread in real scans:
+    within 0.5 m cells, real road and sidewalk points spread 0.4-1.1 cm in z and terrain 1.2-3.2 cm
+    (the real sample and ten KITTI-360 scans), synthetic v2 road 1.6-2.1 cm, sidewalk 1.0-1.3 cm,
+    terrain 4.5-5.3 cm, so that "smooth" meant sidewalk to a model trained on it.
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
-    dz += _undulation(rng, x, y, _u(rng, 0.04, 0.09), wavelength=(0.5, 4.0), waves=6)
+    dz += _undulation(rng, x, y, _u(rng, 0.04, 0.09), wavelength=(1.0, 6.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
     dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
-    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, 0.06, _u(rng, 0.01, 0.025))
+    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, TERRAIN_ROUGHNESS, _u(rng, 0.002, 0.005))
     return dz
 
 
@@ -186,7 +193,7 @@ def _rough_ranges(rng: np.random.Generator, scene: Scene, ids: np.ndarray, hitp:
     dz = ground_relief(rng, hitp[gp, 0], hitp[gp, 1], sem[gp])
     t[gp] = t[gp] + np.clip(dz / np.minimum(d[gp, 2], -0.02), -3.0, 3.0)
     slab = ~gp & np.isin(sem, (SIDEWALK, TERRAIN, OTHER_GROUND)) & (np.abs(normals[:, 2]) > 0.9)
-    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(sem[slab] == TERRAIN, 0.06, 0.012)
+    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(sem[slab] == TERRAIN, TERRAIN_ROUGHNESS, 0.004)
     t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -0.5, 0.5)
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & porous
