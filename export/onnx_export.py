@@ -33,6 +33,7 @@ OPSET = 18
 TOL_LOGITS = 1e-4
 TOL_OFFSETS = 1e-4
 TOL_HEATMAP = 1e-5
+TOL_PROBABILITY = 1e-5
 MIN_ARGMAX_AGREEMENT = 0.9999
 MIN_PANOPTIC_AGREEMENT = 0.999
 
@@ -306,17 +307,20 @@ class ParityReport:
     max_abs_heatmap: float
     argmax_agreement: float
     panoptic_agreement: float
+    max_abs_probability: float = 0.0
 
     @property
     def ok(self) -> bool:
         return (self.max_abs_logits <= TOL_LOGITS and self.max_abs_offsets <= TOL_OFFSETS
-                and self.max_abs_heatmap <= TOL_HEATMAP and self.argmax_agreement >= MIN_ARGMAX_AGREEMENT
+                and self.max_abs_heatmap <= TOL_HEATMAP and self.max_abs_probability <= TOL_PROBABILITY
+                and self.argmax_agreement >= MIN_ARGMAX_AGREEMENT
                 and self.panoptic_agreement >= MIN_PANOPTIC_AGREEMENT)
 
     def describe(self) -> str:
         return (f"{self.scans} scans: max |Δ| logits {self.max_abs_logits:.2e} (tol {TOL_LOGITS:g}), "
                 f"offsets {self.max_abs_offsets:.2e} (tol {TOL_OFFSETS:g}), heatmap "
-                f"{self.max_abs_heatmap:.2e} (tol {TOL_HEATMAP:g}); semantic argmax agreement "
+                f"{self.max_abs_heatmap:.2e} (tol {TOL_HEATMAP:g}), class probability "
+                f"{self.max_abs_probability:.2e} (tol {TOL_PROBABILITY:g}); semantic argmax agreement "
                 f"{self.argmax_agreement:.6f} (min {MIN_ARGMAX_AGREEMENT}), panoptic label agreement "
                 f"{self.panoptic_agreement:.6f} (min {MIN_PANOPTIC_AGREEMENT})")
 
@@ -325,15 +329,15 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
                   threads: int = 2) -> ParityReport:
     """Run torch and onnxruntime on ``scans`` (float32[N, 4] each) and measure their agreement.
 
-    Compares the graph outputs, the semantic argmax, and the final packed panoptic labels (both
-    sides' outputs post-processed by the same numpy code).
+    Compares the graph outputs, the semantic argmax (each side's own ``semantic_argmax`` output; the
+    logits' argmax for a contract-v2 file), and the final packed panoptic labels (both sides' outputs post-processed by the same numpy code).
     """
     from scan.runtime.predictor import Predictor, labels_from_outputs
 
     predictor = Predictor(onnx_path, threads=threads)
     config = predictor.config
     model = model.eval()
-    worst = dict(logits=0.0, offsets=0.0, heatmap=0.0)
+    worst = dict(logits=0.0, offsets=0.0, heatmap=0.0, probability=0.0)
     agree = tot = pan_agree = compared = 0
     for points in scans:
         prep = preprocess(points, config)
@@ -348,11 +352,17 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
         worst["offsets"] = max(worst["offsets"], float(np.abs(ort_out["offsets"] - t_out["offsets"]).max()))
         if ort_out["heatmap"].size:
             worst["heatmap"] = max(worst["heatmap"], float(np.abs(ort_out["heatmap"] - t_out["heatmap"]).max()))
-        agree += int((ort_out["semantic_logits"].argmax(1) == t_out["semantic_logits"].argmax(1)).sum())
+        if "semantic_argmax" in ort_out:
+            worst["probability"] = max(worst["probability"], float(np.abs(
+                ort_out["semantic_probability"] - t_out["semantic_probability"]).max()))
+            agree += int((ort_out["semantic_argmax"] == t_out["semantic_argmax"]).sum())
+        else:  # a contract-v2 file: no argmax output, compare the logits' argmaxes
+            agree += int((ort_out["semantic_logits"].argmax(1) == t_out["semantic_argmax"]).sum())
+            t_out = {k: v for k, v in t_out.items() if k not in ("semantic_argmax", "semantic_probability")}
         tot += prep.in_range.shape[0]
         la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
         lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
         pan_agree += int((la == lb)[prep.in_range].sum())
     return ParityReport(scans=compared, max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
                         max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),
-                        panoptic_agreement=pan_agree / max(tot, 1))
+                        panoptic_agreement=pan_agree / max(tot, 1), max_abs_probability=worst["probability"])

@@ -20,7 +20,10 @@ from dataclasses import dataclass
 from .config import ScanConfig
 
 #: Bumped whenever a name, dtype, shape or meaning below changes.
-CONTRACT_VERSION = 2
+CONTRACT_VERSION = 3
+#: Versions the runtime still runs. Version 2 has the same inputs and only the first three outputs
+#: (no ``semantic_argmax`` / ``semantic_probability``): its files run, with that work done in numpy.
+SUPPORTED_CONTRACT_VERSIONS = (2, 3)
 
 #: The 27 offsets of a 3x3x3 kernel, in the order of a dense ``conv3d`` weight flattened over
 #: (x, y, z) = (D, H, W); index 13 is the centre.
@@ -203,14 +206,25 @@ def input_specs(config: ScanConfig) -> list[TensorSpec]:
     return specs
 
 
-def output_specs(config: ScanConfig) -> list[TensorSpec]:
-    """The graph outputs, in ONNX output order."""
-    return [
+def output_specs(config: ScanConfig, version: int = CONTRACT_VERSION) -> list[TensorSpec]:
+    """The graph outputs of contract ``version`` (one of ``SUPPORTED_CONTRACT_VERSIONS``), in ONNX
+    output order."""
+    specs = [
         TensorSpec("semantic_logits", "float32", ("N", config.num_classes),
                    "per-point class logits; logit k is learning id k + 1"),
         TensorSpec("offsets", "float32", ("N", 2), "per-point (x, y) offset to its centroid, metres"),
         TensorSpec("heatmap", "float32", ("MB",), "centroid score of each occupied BEV cell, in [0, 1]"),
     ]
+    if version >= 3:
+        # The per-point argmax and softmax passes over [N, C] run in the graph's threads: numpy needs
+        # ~13 ms for them on 120k points (a reduction along a short inner axis), onnxruntime ~3 ms.
+        specs += [
+            TensorSpec("semantic_argmax", "int64", ("N",),
+                       "index of each point's largest logit (learning id - 1; the first on ties)"),
+            TensorSpec("semantic_probability", "float32", ("N",),
+                       "softmax probability of that class (the largest of the point's softmax)"),
+        ]
+    return specs
 
 
 def input_names(config: ScanConfig) -> list[str]:
@@ -218,6 +232,6 @@ def input_names(config: ScanConfig) -> list[str]:
     return [s.name for s in input_specs(config)]
 
 
-def output_names(config: ScanConfig) -> list[str]:
-    """Names of ``output_specs(config)``."""
-    return [s.name for s in output_specs(config)]
+def output_names(config: ScanConfig, version: int = CONTRACT_VERSION) -> list[str]:
+    """Names of ``output_specs(config, version)``."""
+    return [s.name for s in output_specs(config, version)]

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .config import ScanConfig
-from .contract import CONTRACT_VERSION, input_names, output_names
+from .contract import CONTRACT_VERSION, SUPPORTED_CONTRACT_VERSIONS, input_names, output_names
 
 METADATA_KEY = "scan_lps"
 #: Class counts the runtime has tables for (SemanticKITTI 19, nuScenes challenge 16).
@@ -197,10 +197,11 @@ def parse_metadata(text: str | None, *, source: str) -> ModelMetadata:
     """
     raw = _load_json(text, source)
     version = raw.get("contract_version")
-    if version != CONTRACT_VERSION:
+    if isinstance(version, bool) or version not in SUPPORTED_CONTRACT_VERSIONS:
+        speaks = " and ".join(str(v) for v in SUPPORTED_CONTRACT_VERSIONS)
         raise ModelContractError(
             f"{source}: graph contract version {version!r:.40}, but this runtime speaks version "
-            f"{CONTRACT_VERSION}; re-export the model with this package's scan-export")
+            f"{speaks}; re-export the model with this package's scan-export (version {CONTRACT_VERSION})")
     config = _parse_config(raw, source)
     _check_postprocess(raw, config, source)
     _check_class_tables(raw, config, source)
@@ -229,7 +230,8 @@ def check_graph_shapes(outputs: list[tuple[str, list[Any]]], config: ScanConfig,
 
     outputs: (name, shape) as onnxruntime reports them (a str or None is a dynamic size).
     """
-    want = {"semantic_logits": [None, config.num_classes], "offsets": [None, 2], "heatmap": [None]}
+    want = {"semantic_logits": [None, config.num_classes], "offsets": [None, 2], "heatmap": [None],
+            "semantic_argmax": [None], "semantic_probability": [None]}
     for name, shape in outputs:
         if name not in want:
             continue
@@ -239,15 +241,17 @@ def check_graph_shapes(outputs: list[tuple[str, list[Any]]], config: ScanConfig,
                                      f"(config.num_classes={config.num_classes}) says {want[name]}")
 
 
-def check_graph_io(got_inputs: list[str], got_outputs: list[str], config: ScanConfig, *, source: str) -> None:
-    """Raise ModelContractError when a graph's input/output names differ from the contract's."""
-    want_in, want_out = input_names(config), output_names(config)
+def check_graph_io(got_inputs: list[str], got_outputs: list[str], config: ScanConfig, *, source: str,
+                   version: int = CONTRACT_VERSION) -> None:
+    """Raise ModelContractError when a graph's input/output names differ from those of contract
+    ``version`` (the inputs are the same in every supported version)."""
+    want_in, want_out = input_names(config), output_names(config, version)
     if got_inputs != want_in:
         missing = [n for n in want_in if n not in got_inputs]
         extra = [n for n in got_inputs if n not in want_in]
         raise ModelContractError(
-            f"{source}: graph inputs differ from contract v{CONTRACT_VERSION}: missing {missing[:5]}"
+            f"{source}: graph inputs differ from contract v{version}: missing {missing[:5]}"
             f"{'…' if len(missing) > 5 else ''}, unexpected {extra[:5]}{'…' if len(extra) > 5 else ''}"
             + ("" if missing or extra else ", same names in another order"))
     if got_outputs[: len(want_out)] != want_out:
-        raise ModelContractError(f"{source}: graph outputs {got_outputs}, contract wants {want_out}")
+        raise ModelContractError(f"{source}: graph outputs {got_outputs}, contract v{version} wants {want_out}")

@@ -372,6 +372,23 @@ def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, of
     return xyz, logits, offs, things
 
 
+def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int,
+                         c: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The graph's int64[N] argmax (0..C-1) and float32[N] probability, validated; None when neither
+    is given. ValueError when only one is, or on a bad shape, index or probability."""
+    if argmax is None and probability is None:
+        return None
+    if argmax is None or probability is None:
+        raise ValueError("semantic_argmax and semantic_probability go together: give both or neither")
+    am = check_array(argmax, "semantic_argmax", shape=(n,), kind="integer",
+                     doc="N from points_xyz").astype(np.int64, copy=False)
+    if am.size and (int(am.min()) < 0 or int(am.max()) >= c):
+        raise ValueError(f"semantic_argmax must lie in 0..{c - 1} (C = config.num_classes), "
+                         f"got [{int(am.min())}, {int(am.max())}]")
+    prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=True)
+    return am, prob
+
+
 def class_confidence(semantic_logits: np.ndarray, semantic: np.ndarray) -> np.ndarray:
     """float32[N]: the softmax probability of class ``semantic`` (learning ids 1..C) of each point.
 
@@ -418,7 +435,8 @@ def _assign_instances(xyz: np.ndarray, offs: np.ndarray, semantic: np.ndarray, t
 def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np.ndarray,
                 heatmap: np.ndarray, bev_coords: np.ndarray, config: ScanConfig, *,
                 top_k: int | None = None, threshold: float | None = None,
-                kernel: int | None = None) -> PanopticOutput:
+                kernel: int | None = None, semantic_argmax: np.ndarray | None = None,
+                semantic_probability: np.ndarray | None = None) -> PanopticOutput:
     """Panoptic labels of the N in-range points from the graph outputs.
 
     points_xyz: float32[N, 3], metres. semantic_logits: float32[N, C], C = config.num_classes,
@@ -436,8 +454,13 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     class. Instance ids stay below 32768 since top_k <= 32767. ``confidence`` is the softmax
     probability of each point's final class (after the vote, so it may be below 1 / C).
 
+    semantic_argmax, semantic_probability: the graph's own argmax (int[N], 0..C-1) and softmax
+    probability of it (float32[N]), contract v3's outputs; given together, they replace the numpy
+    argmax and softmax (only the points whose class the vote changed get theirs from the logits).
+
     Raises ValueError, giving the shapes, when the shapes disagree or C != config.num_classes, and
-    on NaN or infinite logits, heatmap scores, or positions and offsets of thing points.
+    on NaN or infinite logits, probabilities, heatmap scores, or positions and offsets of thing
+    points.
     """
     top_k = _resolve_top_k(top_k, config)
     threshold = _resolve_threshold(threshold, config)
@@ -446,23 +469,35 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
-    semantic = np.argmax(logits, axis=1).astype(np.int64, copy=False) + 1
+    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c)
+    if given is None:
+        semantic = np.argmax(logits, axis=1).astype(np.int64, copy=False) + 1
+    else:
+        semantic = given[0] + 1
     thing_lut = np.zeros(c + 1, dtype=bool)
     thing_lut[things] = True
     thing_idx = np.flatnonzero(thing_lut[semantic])
 
     sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
     if sel.size == 0 or thing_idx.size == 0:
+        confidence = class_confidence(logits, semantic) if given is None else given[1]
         return PanopticOutput(semantic=semantic, instance=np.zeros(xyz.shape[0], dtype=np.int32),
                               centroids=np.zeros((0, 2), dtype=np.float32),
-                              scores=np.zeros(0, dtype=np.float32),
-                              confidence=class_confidence(logits, semantic))
+                              scores=np.zeros(0, dtype=np.float32), confidence=confidence)
     centroids = _cell_centres(lin[sel], config)
+    voted = np.take(semantic, thing_idx)
     instance, kept = _assign_instances(xyz, offs, semantic, thing_idx, centroids, c)
     logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept",
                  xyz.shape[0], thing_idx.size, int(kept.sum()), sel.size)
+    if given is None:
+        confidence = class_confidence(logits, semantic)
+    else:
+        # Only a thing point whose class the vote changed needs another class's probability.
+        changed = thing_idx[np.take(semantic, thing_idx) != voted]
+        confidence = given[1].copy()
+        confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[kept],
-                          scores=heat[sel][kept], confidence=class_confidence(logits, semantic))
+                          scores=heat[sel][kept], confidence=confidence)
 
 
 def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray,

@@ -112,8 +112,10 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     num_points: points in the original scan; prep: its pre-processing; outputs: the graph outputs.
     rows: int64 indices into the original scan of the points that were pre-processed (None: all).
     """
+    # Contract v3 graphs give the argmax and its probability; v2 graphs leave them to numpy.
     post = postprocess(prep.points_xyz, outputs["semantic_logits"], outputs["offsets"], outputs["heatmap"],
-                       prep.bev_coords[:, 1:], config)
+                       prep.bev_coords[:, 1:], config, semantic_argmax=outputs.get("semantic_argmax"),
+                       semantic_probability=outputs.get("semantic_probability"))
     # SemanticKITTI models write raw ids (inverse learning map); nuScenes models their challenge ids.
     kitti = dataset_of(config.num_classes) == "semantickitti"
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
@@ -164,7 +166,7 @@ class Predictor:
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,
                                       strict=strict_input)
         self.max_voxels, self.max_points = int(max_voxels), int(max_points)
-        self._outputs = output_names(self.config)
+        self._outputs = output_names(self.config, self.metadata.contract_version)
         logger.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
 
     def run_graph(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -93,7 +93,7 @@ def open_model(path: str | os.PathLike, *, threads: int | None = None, spin: boo
     session = build_session(path, threads=threads, spin=spin, providers=providers, profile_prefix=profile_prefix)
     meta = parse_metadata(session.get_modelmeta().custom_metadata_map.get(METADATA_KEY), source=str(path))
     check_graph_io([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()],
-                   meta.config, source=str(path))
+                   meta.config, source=str(path), version=meta.contract_version)
     check_graph_shapes([(o.name, o.shape) for o in session.get_outputs()], meta.config, source=str(path))
     try:
         shapes = initializer_shapes(path)

@@ -397,8 +397,10 @@ class ScanModel(nn.Module):
 
     ``forward(feeds)`` takes the contract's tensors by name (``scan.runtime.contract.input_names``)
     and returns ``semantic_logits`` [N, num_classes], ``offsets`` [N, 2] (metres) and ``heatmap``
-    [MB] (sigmoid scores); in training mode also ``voxel_logits_b2..b4`` [Mk, num_classes] of the
-    multi-scale sparse supervision head, which is not built into the exported graph.
+    [MB] (sigmoid scores); in eval mode also ``semantic_argmax`` int64[N] (index of the largest
+    logit) and ``semantic_probability`` [N] (its softmax probability); in training mode also
+    ``voxel_logits_b2..b4`` [Mk, num_classes] of the multi-scale sparse supervision head, which is
+    not built into the exported graph.
     """
 
     def __init__(self, config: ScanConfig) -> None:
@@ -474,11 +476,16 @@ class ScanModel(nn.Module):
         for lin, p in zip(self.fuse_points, point_feats[1:]):
             fused = fused + lin(p)
         fused = F.relu(self.fuse_norm(fused))
+        logits = self.semantic_head(fused)
         out = {
-            "semantic_logits": self.semantic_head(fused),
+            "semantic_logits": logits,
             "offsets": self.offset_head(fused),
             "heatmap": heatmap,
         }
+        if not self.training:
+            # Contract v3's per-point class and its probability: cheap here, costly in numpy.
+            out["semantic_argmax"] = logits.argmax(dim=1)
+            out["semantic_probability"] = torch.softmax(logits, dim=1).amax(dim=1)
         if self.training:
             for i, (layers, head) in enumerate(zip(self.mss_ssc, self.mss_out)):
                 k = self.block_scale_index[i + 1]

@@ -37,7 +37,7 @@ from scan.runtime.preprocess import preprocess
 BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
 #: The small network on that box.
 SMALL_BOX = ScanConfig.small().replace(range_min=BOX.range_min, range_max=BOX.range_max)
-OUTPUTS = {"semantic_logits", "offsets", "heatmap"}
+OUTPUTS = {"semantic_logits", "offsets", "heatmap", "semantic_argmax", "semantic_probability"}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -415,8 +415,15 @@ def test_eval_outputs_shapes_and_heatmap_range(dense_prep) -> None:
     assert out["semantic_logits"].shape == (n, cfg.num_classes)
     assert out["offsets"].shape == (n, 2)
     assert out["heatmap"].shape == (mb,)
-    assert all(o.dtype == torch.float32 and torch.isfinite(o).all() for o in out.values())
+    assert out["semantic_argmax"].dtype == torch.int64 and out["semantic_argmax"].shape == (n,)
+    floats = [v for k, v in out.items() if k != "semantic_argmax"]
+    assert all(o.dtype == torch.float32 and torch.isfinite(o).all() for o in floats)
     assert float(out["heatmap"].min()) >= 0.0 and float(out["heatmap"].max()) <= 1.0
+    # the argmax and its probability, against a float64 softmax of the logits
+    logits = out["semantic_logits"].double()
+    assert torch.equal(out["semantic_argmax"], logits.argmax(dim=1))
+    torch.testing.assert_close(out["semantic_probability"].double(), torch.softmax(logits, 1).amax(1),
+                               rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("pts", [
@@ -432,6 +439,7 @@ def test_empty_scan_gives_empty_outputs(pts: np.ndarray) -> None:
     assert set(out) == OUTPUTS
     assert out["semantic_logits"].shape == (0, cfg.num_classes)
     assert out["offsets"].shape == (0, 2) and out["heatmap"].shape == (0,)
+    assert out["semantic_argmax"].shape == (0,) and out["semantic_probability"].shape == (0,)
 
 
 def test_one_point_scan_forward() -> None:

@@ -193,3 +193,45 @@ def test_predictor_result_confidence_and_objects(predictor, tiny_scans):
         assert o.score == pytest.approx(float(res.centroid_scores[o.id - 1]))
         assert o.centroid == pytest.approx(tuple(points[m, :3].astype(np.float64).mean(0)), abs=1e-4)
         assert o.length >= o.width >= 0 and o.z_min <= o.z_max
+
+
+def test_postprocess_with_the_graphs_argmax_matches_the_numpy_path():
+    """Given the graph's argmax and probability (contract v3), labels equal the numpy path's and the
+    confidence equals the float64 softmax, for the vote-changed point too."""
+    cell = (10, 10)
+    cx = PAPER.range_min[0] + (cell[0] + 0.5) * PAPER.bev_cell[0]
+    cy = PAPER.range_min[1] + (cell[1] + 0.5) * PAPER.bev_cell[1]
+    rng = np.random.default_rng(3)
+    xyz = np.float32([[cx, cy, 0]] * 3 + [[cx + 5, cy, 0]] * 40)
+    logits = rng.normal(0, 2, (43, C)).astype(np.float32)
+    logits[:3] = 0.0
+    logits[0, 0] = logits[1, 0] = 2.0              # car
+    logits[2, 3] = 1.0                             # truck, outvoted to car
+    logits[3:, 8] += 6.0                           # road: stuff, no instance
+    heat, bev = np.float32([0.9]), np.array([cell])
+    offs = np.zeros((43, 2), np.float32)
+    p64 = softmax64(logits)
+    want = postprocess(xyz, logits, offs, heat, bev, PAPER)
+    got = postprocess(xyz, logits, offs, heat, bev, PAPER, semantic_argmax=np.argmax(p64, axis=1),
+                      semantic_probability=p64.max(axis=1).astype(np.float32))
+    np.testing.assert_array_equal(got.semantic, want.semantic)
+    np.testing.assert_array_equal(got.instance, want.instance)
+    assert got.semantic[:3].tolist() == [1, 1, 1] and got.instance[:3].tolist() == [1, 1, 1]
+    np.testing.assert_allclose(got.confidence, p64[np.arange(43), got.semantic - 1], rtol=1e-6)
+    assert got.confidence.dtype == np.float32
+
+
+@pytest.mark.parametrize("argmax, prob, match", [
+    (np.zeros(3, np.int64), None, "give both or neither"),
+    (None, np.ones(3, np.float32), "give both or neither"),
+    (np.array([0, 1, C]), np.ones(3, np.float32), f"0..{C - 1}"),
+    (np.array([0, 1, -1]), np.ones(3, np.float32), f"0..{C - 1}"),
+    (np.zeros(2, np.int64), np.ones(3, np.float32), "semantic_argmax"),
+    (np.zeros(3, np.float32), np.ones(3, np.float32), "semantic_argmax"),
+    (np.zeros(3, np.int64), np.float32([1, np.nan, 1]), "semantic_probability"),
+])
+def test_postprocess_refuses_bad_graph_class_outputs(argmax, prob, match):
+    xyz = np.zeros((3, 3), np.float32)
+    with pytest.raises(ValueError, match=match):
+        postprocess(xyz, np.zeros((3, C), np.float32), np.zeros((3, 2), np.float32), np.float32([0.9]),
+                    np.array([[10, 10]]), PAPER, semantic_argmax=argmax, semantic_probability=prob)

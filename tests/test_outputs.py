@@ -197,8 +197,9 @@ def test_sequences_and_missing_sequence_summary(tmp_path, exported_small, tiny_s
 def test_info_and_version(exported_small):
     r = run("--info", exported_small.onnx_path)
     assert r.exit_code == 0, r.output
-    assert "graph contract: v2" in r.stdout and "channels: 32" in r.stdout
-    assert "things 1 car" in r.stdout and "outputs semantic_logits, offsets, heatmap" in r.stdout
+    assert "graph contract: v3" in r.stdout and "channels: 32" in r.stdout
+    assert "things 1 car" in r.stdout
+    assert "outputs semantic_logits, offsets, heatmap, semantic_argmax, semantic_probability" in r.stdout
     assert 'intensity_range: [0.0, 1.0]' in r.stdout
     r = run("--info", exported_small.onnx_path.parent / "missing.onnx")
     assert r.exit_code == 1 and "no such model file" in r.output

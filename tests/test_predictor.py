@@ -467,6 +467,39 @@ def test_other_contract_version_is_refused(exported_small, tmp_path):
     assert str(path) in msg and f"version {CONTRACT_VERSION + 1}" in msg and f"version {CONTRACT_VERSION}" in msg
 
 
+def test_graph_class_outputs_match_a_numpy_softmax(predictor, small_scans):
+    """Contract v3's semantic_argmax / semantic_probability against a float64 numpy softmax of the
+    graph's own logits (first maximum on ties, as numpy's argmax)."""
+    for points in small_scans:
+        out = predictor.run_graph(preprocess(points, predictor.config).feeds)
+        logits = out["semantic_logits"].astype(np.float64)
+        e = np.exp(logits - logits.max(axis=1, keepdims=True))
+        assert out["semantic_argmax"].dtype == np.int64
+        np.testing.assert_array_equal(out["semantic_argmax"], np.argmax(out["semantic_logits"], axis=1))
+        np.testing.assert_allclose(out["semantic_probability"], (e / e.sum(axis=1, keepdims=True)).max(axis=1),
+                                   rtol=1e-5)
+
+
+def test_contract_v2_file_still_runs(exported_small, predictor, small_scans, tmp_path):
+    """A version-2 file (no semantic_argmax / semantic_probability outputs) runs, its argmax and
+    confidence computed in numpy: the same labels, the confidence within float32 rounding."""
+    def edit(proto):
+        meta = metadata_of(proto)
+        meta["contract_version"] = 2
+        set_metadata(proto, meta)
+        keep = [o for o in proto.graph.output if o.name not in ("semantic_argmax", "semantic_probability")]
+        del proto.graph.output[:]
+        proto.graph.output.extend(keep)
+
+    old = Predictor(onnx_copy(exported_small.onnx_path, tmp_path / "v2.onnx", edit), threads=2)
+    assert old.metadata.contract_version == 2 and len(old.session.get_outputs()) == 3
+    assert predictor.metadata.contract_version == CONTRACT_VERSION == 3
+    for points in small_scans:
+        a, b = old(points), predictor(points)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        np.testing.assert_allclose(a.confidence, b.confidence, rtol=1e-5)
+
+
 def test_missing_metadata_is_refused(exported_small, tmp_path):
     path = onnx_copy(exported_small.onnx_path, tmp_path / "nometa.onnx", lambda p: p.metadata_props.clear())
     with pytest.raises(ModelContractError, match=rf"nometa\.onnx.*no '{METADATA_KEY}' entry"):
