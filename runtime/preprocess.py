@@ -147,12 +147,13 @@ def pair_chunk_size(total_pairs: int, offsets: int) -> int:
     return min(1 << (q.bit_length() - 1), MAX_PAIR_CHUNK)
 
 
-def count_order(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def count_order(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The contract's voxel order of one grid: by number of occupied neighbours, ties in key order.
 
     table: int32[M, K] key-order neighbour rows or -1 (``neighbour_table``). Returns (order int64[M],
     the key-order row of each new row; rank int64[M], its inverse; counts uint8[M] (int64 for 256
-    offsets or more), the neighbours of each voxel in the new order, ascending).
+    offsets or more), the neighbours of each voxel in the new order, ascending; the table's rows
+    in the new order, int32[M, K], still holding key-order rows).
     """
     m, k = table.shape
     valid = (table >= 0).view(np.uint8)
@@ -162,64 +163,67 @@ def count_order(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     order = np.argsort(counts, kind="stable")
     rank = np.empty(m, np.int64)
     rank[order] = np.arange(m, dtype=np.int64)
-    return order, rank, np.take(counts, order)
+    return order, rank, np.take(counts, order), np.take(table, order, axis=0)
 
 
-def conv_tables(table: np.ndarray, order: np.ndarray, rank: np.ndarray, counts: np.ndarray,
-                kmap: KernelMap) -> dict[str, np.ndarray]:
+def conv_tables(table: np.ndarray, rank: np.ndarray, counts: np.ndarray, kmap: KernelMap) -> dict[str, np.ndarray]:
     """Kernel-map arrays of one grid.
 
-    table: int32[M, K] key-order neighbour rows or -1 over K non-centre offsets, in the kernel's
-    offset order with the centre (kernel index ``kmap.centre``) left out. order, rank, counts:
-    ``count_order(table)``.
+    table: int32[M, K] neighbour rows (key order) or -1 over K non-centre offsets, in the kernel's
+    offset order with the centre (kernel index ``kmap.centre``) left out, its rows in the new order;
+    rank, counts: ``count_order``'s (rank int64[M] maps key-order rows to new ones).
     Returns, by the names of ``kmap``: ``pairs`` int64[B, Q] (input rows of the pairs, in chunks of
     Q pairs of one offset, by offset then output row; each offset's last chunk padded with its last
     pair), ``chunk_offset`` int64[B] (kernel index of each chunk's offset) and ``buckets[j - 1]``
     (for the block of rows with j neighbours, their rows in the flattened pair products [B * Q]).
     """
     m, k = table.shape
-    # The pairs voxel-major in the new order (each voxel's pairs by offset): the order of the
-    # bucket tables. The flat index of a pair in [M, K] is voxel * K + offset.
-    # Permuting the table's rows costs less than gathering each pair through ``order``.
-    table = np.take(table, order, axis=0)
+    # The pairs voxel-major (each voxel's pairs by offset): the order of the bucket tables. The flat
+    # index of a pair in [M, K] is voxel * K + offset.
     flat = np.flatnonzero(table >= 0)
     n_pairs = flat.shape[0]
-    inputs = np.take(rank, np.take(table, flat))
-    if k * m < 2**31:
-        flat = flat.astype(np.int32)  # int32 division is several times faster than int64
-    offset = flat - (flat // k) * k  # np.remainder has no fast path for a constant divisor
-    per_offset = np.bincount(offset, minlength=k).astype(np.int64)
+    inputs = np.take(table, flat)  # key-order input rows, int32
+    offset = flat.astype(np.int32) if k * m < 2**31 else flat  # int32 division: several times faster
+    del flat
+    offset -= (offset // k) * k  # np.remainder has no fast path for a constant divisor
+    small = k < 2**16 - 1
+    if small:
+        offset = offset.astype(np.uint16)
+    # The pairs offset-major, by output row within an offset (a stable radix sort of uint16).
+    by_offset = np.argsort(offset, kind="stable")
+    # Each offset's run in that order from its sorted offsets (cheaper than a bincount).
+    bounds = np.searchsorted(np.take(offset, by_offset), np.arange(k + 1, dtype=offset.dtype)).tolist()
+    del offset
     q = pair_chunk_size(n_pairs, k)
-    chunks = -(-per_offset // q)
-    first_chunk = np.concatenate([[0], np.cumsum(chunks)[:-1]]).astype(np.int64)
-    before = np.concatenate([[0], np.cumsum(per_offset)[:-1]]).astype(np.int64)
-    n_chunks = int(chunks.sum())
-    # Product row of each pair: its offset's first chunk row plus its rank among the offset's pairs
-    # (a stable sort by offset, a radix sort of uint16, gives the ranks).
-    by_offset = np.argsort(offset.astype(np.uint16) if k < 2**16 else offset, kind="stable")
-    rows = np.repeat(first_chunk * q - before, per_offset)
-    rows += np.arange(n_pairs, dtype=np.int64)
+    chunks = [-(-(bounds[o + 1] - bounds[o]) // q) for o in range(k)]
     product = np.empty(n_pairs, np.int64)
-    product[by_offset] = rows
-    pairs = np.empty(n_chunks * q, np.int64)
-    pairs[product] = inputs
-    for o in np.flatnonzero(chunks * q > per_offset):
-        # Padding repeats the offset's last pair (any valid row would do: its products are never read).
-        end = (first_chunk[o] + chunks[o]) * q
-        pad = chunks[o] * q - per_offset[o]
-        pairs[end - pad: end] = pairs[end - pad - 1]
+    pairs = np.empty(sum(chunks) * q, np.int64)
+    sources = np.take(inputs, by_offset)
+    del inputs
+    base = 0
+    for o in range(k):
+        # Offset o's pairs go to chunk rows base... in output order, its last chunk padded with
+        # its last pair (any valid row would do: its products are never read).
+        first, n = bounds[o], bounds[o + 1] - bounds[o]
+        if not n:
+            continue
+        product[by_offset[first: first + n]] = np.arange(base, base + n, dtype=np.int64)
+        np.take(rank, sources[first: first + n], out=pairs[base: base + n], mode="clip")
+        end = base + chunks[o] * q
+        pairs[base + n: end] = pairs[base + n - 1]
+        base = end
     kernel_index = np.arange(k, dtype=np.int64)
     kernel_index[kernel_index >= kmap.centre] += 1
     out: dict[str, np.ndarray] = {
-        kmap.pairs: pairs.reshape(n_chunks, q),
+        kmap.pairs: pairs.reshape(-1, q),
         kmap.chunk_offset: np.repeat(kernel_index, chunks),
     }
     # Voxel-major, the product rows of consecutive voxels are the bucket tables one after another
     # (voxels are sorted by neighbour count, and each lists its pairs by offset).
-    bounds = np.searchsorted(counts, np.arange(k + 2))
+    rows = np.searchsorted(counts, np.arange(k + 2)).tolist()
     start = 0
     for j in range(1, k + 1):
-        n = int(bounds[j + 1] - bounds[j]) * j
+        n = (rows[j + 1] - rows[j]) * j
         out[kmap.buckets[j - 1]] = product[start: start + n].reshape(-1, j)
         start += n
     return out
@@ -288,8 +292,10 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     order, the source → voxel rows, and its kernel maps (``kmap``) and pooling tables (``pool``)."""
     groups = group_keys(keys, padded.cells)
     table = neighbour_table(groups.keys, padded, kmap.neighbours)
-    order, rank, counts = count_order(table)
-    feeds = conv_tables(table, order, rank, counts, kmap)
+    # Rebinding drops the key-order table, so its memory serves the kernel maps' temporaries.
+    order, rank, counts, table = count_order(table)
+    feeds = conv_tables(table, rank, counts, kmap)
+    del table
     feeds.update(pool_tables(groups, order, pool))
     source_rows = np.empty(keys.shape[0], np.int64)
     source_rows[groups.sources] = np.repeat(rank, groups.runs)
