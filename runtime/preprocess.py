@@ -243,26 +243,30 @@ def pool_tables(groups: KeyGroups, order: np.ndarray, tables: PoolTables) -> dic
     buckets = len(tables.buckets)
     num_dest = order.shape[0]
     counts = np.take(groups.runs, order)
-    # The sources of destination d are groups.sources[first[d]: last[d] + 1].
+    # The sources of destination d are groups.sources[last[d] - counts[d] + 1: last[d] + 1].
     last = np.cumsum(groups.runs)
     last -= 1
     last = np.take(last, order)
-    first = last - counts
-    first += 1
     b_of = _pool_buckets(counts, buckets)
     # The destinations of each bucket in increasing order, from one stable sort (a radix sort on
     # uint8) rather than a scan of all destinations per bucket.
     by_bucket = np.argsort(b_of, kind="stable")
-    sizes = np.bincount(b_of, minlength=buckets)
+    sizes = np.bincount(b_of, minlength=buckets).tolist()
     rows = np.empty(num_dest, np.int64)
     rows[by_bucket] = np.arange(num_dest, dtype=np.int64)
     out: dict[str, np.ndarray] = {}
     pos = 0
     for b in range(buckets):
         ds = by_bucket[pos: pos + sizes[b]]
-        j = np.take(first, ds)[:, None] + np.arange(1 << b, dtype=np.int64)[None, :]
-        np.minimum(j, np.take(last, ds)[:, None], out=j)
-        out[tables.buckets[b]] = np.take(groups.sources, j)
+        end = np.take(last, ds)
+        if b == 0:  # one source each: its own row, no padding
+            out[tables.buckets[0]] = np.take(groups.sources, end).reshape(-1, 1)
+        else:
+            j = np.take(counts, ds)
+            np.subtract(end, j, out=j)  # the row before the first source
+            j = j[:, None] + np.arange(1, (1 << b) + 1, dtype=np.int64)[None, :]
+            np.minimum(j, end[:, None], out=j)
+            out[tables.buckets[b]] = np.take(groups.sources, j)
         pos += sizes[b]
     out[tables.order] = rows
     return out
