@@ -303,8 +303,8 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     feeds.update(pool_tables(groups, order, pool))
     source_rows = np.empty(keys.shape[0], np.int64)
     source_rows[groups.sources] = np.repeat(rank, groups.runs)
-    # np.take: ~6x faster than fancy indexing for the rows of an [M, 4] array.
-    return VoxelGrid(np.take(key_coords(groups.keys, padded), order, axis=0), source_rows, feeds)
+    # The keys in the new order, then their coordinates: one int64 per voxel moved, not four.
+    return VoxelGrid(key_coords(np.take(groups.keys, order), padded), source_rows, feeds)
 
 
 def sparse_align(coords: np.ndarray, factor: int, grid: tuple[int, int, int]) -> tuple[np.ndarray, Grid]:
