@@ -186,8 +186,7 @@ def conv_tables(table: np.ndarray, rank: np.ndarray, counts: np.ndarray, kmap: K
     offset = flat.astype(np.int32) if k * m < 2**31 else flat  # int32 division: several times faster
     del flat
     offset -= (offset // k) * k  # np.remainder has no fast path for a constant divisor
-    small = k < 2**16 - 1
-    if small:
+    if k < 2**16 - 1:  # k + 1 must fit too: it bounds the searchsorted below
         offset = offset.astype(np.uint16)
     # The pairs offset-major, by output row within an offset (a stable radix sort of uint16).
     by_offset = np.argsort(offset, kind="stable")
@@ -202,8 +201,9 @@ def conv_tables(table: np.ndarray, rank: np.ndarray, counts: np.ndarray, kmap: K
     del inputs
     base = 0
     for o in range(k):
-        # Offset o's pairs go to chunk rows base... in output order, its last chunk padded with
-        # its last pair (any valid row would do: its products are never read).
+        # Offset o's pairs fill its chunks from flat row ``base`` on, in output order, written in
+        # place (``out=``; "clip" skips numpy's buffer, every index is valid); its last chunk is
+        # padded with its last pair (any valid row would do: its products are never read).
         first, n = bounds[o], bounds[o + 1] - bounds[o]
         if not n:
             continue
