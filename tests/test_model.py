@@ -37,7 +37,9 @@ from scan.runtime.preprocess import preprocess
 BOX = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
 #: The small network on that box.
 SMALL_BOX = ScanConfig.small().replace(range_min=BOX.range_min, range_max=BOX.range_max)
-OUTPUTS = {"semantic_logits", "offsets", "heatmap", "semantic_argmax", "semantic_probability"}
+#: Outputs in training mode (heads only) and in eval mode (also contract v3's argmax and probability).
+TRAIN_OUTPUTS = {"semantic_logits", "offsets", "heatmap"}
+OUTPUTS = TRAIN_OUTPUTS | {"semantic_argmax", "semantic_probability"}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -390,7 +392,7 @@ def test_training_step_reaches_every_parameter(dense_prep) -> None:
     model = build(cfg).train()
     out = model(feeds_to_torch(prep.feeds))
     m = [len(c) for c in prep.voxel_coords]
-    assert set(out) == OUTPUTS | {"voxel_logits_b2", "voxel_logits_b3", "voxel_logits_b4"}
+    assert set(out) == TRAIN_OUTPUTS | {"voxel_logits_b2", "voxel_logits_b3", "voxel_logits_b4"}
     assert out["voxel_logits_b2"].shape == (m[1], cfg.num_classes)
     assert out["voxel_logits_b3"].shape == out["voxel_logits_b4"].shape == (m[2], cfg.num_classes)
     g = torch.Generator().manual_seed(51)
