@@ -10,8 +10,8 @@ against real scans, see ``docs/synthetic-data.md``):
 * **Blind zone.** The car body hides everything within ~2.5 m of the sensor.
 * **Rough ground.** Pavement has centimetre micro-relief; terrain is rougher and banked.
 * **Reflectance.** Intensity = material reflectivity (a per-point log-normal spread per class) x
-  incidence term (``cos^k``, k per material: glossy paint and metal fall off fast) x range
-  fall-off x laser gain, plus noise, quantised to 0.01 as the KITTI files are: dark or glossy
+  incidence term (``cos^k``, k per material: glossy paint and metal fall off fast, rough ground
+  hardly) x range fall-off (flat near the car) x laser gain, plus noise, quantised to 0.01 as the KITTI files are: dark or glossy
   surfaces return exactly 0, retro-reflectors (sign faces, plates, markings) saturate.
 """
 
@@ -43,9 +43,13 @@ HDL64_ELEVATIONS_DEG.setflags(write=False)
 INTENSITY_STEP = 0.01
 
 #: Per class: (log-normal spread of the per-point reflectivity, incidence exponent k).
+# The ground classes' k is near 0: rough pavement and grass scatter back at grazing incidence.
+# Real HDL-64E intensities of road, sidewalk and terrain are the same at 4-10 m and 10-20 m
+# (incidence 70-85 degrees), where a Lambertian-like cos^0.25 term took a quarter off (generator
+# versions 2 and 3).
 _MATERIAL: dict[int, tuple[float, float]] = {
-    ROAD: (0.55, 0.25), PARKING: (0.4, 0.25), SIDEWALK: (0.3, 0.25), OTHER_GROUND: (0.35, 0.25),
-    TERRAIN: (0.3, 0.2), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
+    ROAD: (0.55, 0.05), PARKING: (0.4, 0.05), SIDEWALK: (0.3, 0.05), OTHER_GROUND: (0.35, 0.05),
+    TERRAIN: (0.3, 0.05), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
     FENCE: (0.5, 0.6), POLE: (0.6, 1.5), TRAFFIC_SIGN: (0.5, 0.8), CAR: (0.6, 1.5),
     TRUCK: (0.5, 1.2), OTHER_VEHICLE: (0.5, 1.2), BICYCLE: (0.6, 1.0), MOTORCYCLE: (0.6, 1.5),
     PERSON: (0.4, 0.5), BICYCLIST: (0.45, 0.6), MOTORCYCLIST: (0.45, 0.8),
@@ -106,8 +110,8 @@ def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitud
 def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray) -> np.ndarray:
     """Height (metres) of the ground surface above the ideal plane at x, y (float64[M]) of class sem.
 
-    Long undulations (a few cm over 15-60 m), micro-relief (1-3 cm over 1-6 m: patches, ruts,
-    settlement), terrain's own undulation, and per-point roughness: a few millimetres on pavement
+    Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
+    settlement; a plane fitted to the road at 5-15 m leaves 2-4.5 cm, real 4.6-5.0 cm), terrain's own undulation, and per-point roughness: a few millimetres on pavement
     (its texture depth is 0.5-3 mm), 1.5 cm on terrain (grass, soil). Generator version 2 put 1-2.5
     cm of per-point roughness on pavement, more than terrain's fine-scale spread in real scans:
     within 0.5 m cells, real road and sidewalk points spread 0.4-1.1 cm in z and terrain 1.2-3.2 cm
@@ -115,11 +119,23 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     terrain 4.5-5.3 cm, so that "smooth" meant sidewalk to a model trained on it.
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
-    dz += _undulation(rng, x, y, _u(rng, 0.04, 0.09), wavelength=(1.0, 6.0), waves=6)
+    dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
     dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
     dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, TERRAIN_ROUGHNESS, _u(rng, 0.002, 0.005))
     return dz
+
+
+def range_falloff(t: np.ndarray) -> np.ndarray:
+    """Intensity factor float64[M] at range t (float64[M], m): 1 up to 12 m, then falling, to 0.71
+    at 28 m and 0.28 at 50 m.
+
+    Real HDL-64E scans (the SemanticKITTI sample and ten KITTI-360 scans) keep every class's mean
+    intensity flat from 4 to 20 m and lose 25-30 % of it by 20-40 m: the sensor's gain control
+    compensates range near the car. Versions 2 and 3 used 1 / (1 + (t / 60)^2), which with the
+    incidence term made synthetic road 26 % darker at 10-20 m than at 4-10 m.
+    """
+    return 1.0 / (1.0 + (np.maximum(t - 12.0, 0.0) / 25.0) ** 2)
 
 
 def reflectance(rng: np.random.Generator, sem: np.ndarray, refl: np.ndarray, cos_inc: np.ndarray,
@@ -138,7 +154,9 @@ def reflectance(rng: np.random.Generator, sem: np.ndarray, refl: np.ndarray, cos
     rho = refl * np.exp(rng.normal(0.0, 1.0, sem.shape) * spread - spread**2 / 2)
     retro = refl >= RETRO_REFLECTIVITY
     inc = np.where(retro, 1.0, np.clip(cos_inc, 1e-3, 1.0) ** k)
-    fall = 1.0 / (1.0 + (t / 60.0) ** 2)
+    # A retro-reflector's return is orders of magnitude above a diffuse one's and saturates the
+    # detector far out; it keeps a gentle fall-off.
+    fall = np.where(retro, 1.0 / (1.0 + (t / 60.0) ** 2), range_falloff(t))
     partial = np.where(porous, rng.uniform(0.3, 1.0, sem.shape), 1.0)
     i = rho * inc * fall * partial * gain * np.where(retro, 1.6, 1.0)
     # Weak returns often fall under the detector's reporting threshold: reported as 0.

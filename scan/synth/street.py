@@ -134,8 +134,8 @@ def _compose_road(w: _World) -> None:
     vl = max(v for v, _ in w.lanes) + lane / 2 + (_u(rng, 0.3, 1.6) if rng.random() < 0.5 else 0.0)
     w.road = (vr, vl)
     S = w.S
-    road_refl = w.road_refl = _u(rng, 0.18, 0.34)
-    w.terrain_refl = _u(rng, 0.38, 0.55)
+    road_refl = w.road_refl = _u(rng, 0.16, 0.30)
+    w.terrain_refl = _u(rng, 0.31, 0.45)
     # Cross street.
     if rng.random() < 0.35:
         sx = float(rng.choice([-1, 1])) * _u(rng, 10.0, 40.0)
@@ -165,7 +165,7 @@ def _compose_road(w: _World) -> None:
     if median is not None:
         sem = OTHER_GROUND if rng.random() < 0.25 else TERRAIN
         for a, b in w.intervals:
-            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, 0.38, 0.55), 0.05)
+            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, 0.31, 0.45), 0.05)
         if sem == TERRAIN and median[1] - median[0] > 1.6:
             for a, b in w.intervals:
                 s = a + _u(rng, 0, 10)
@@ -210,9 +210,9 @@ def _compose_sides(w: _World) -> None:
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
-    refl_sw = _u(rng, 0.4, 0.56)
+    refl_sw = _u(rng, 0.29, 0.40)
     refl_pk = w.road_refl + _u(rng, 0.08, 0.16)  # paving stones: brighter than asphalt
-    refl_t = _u(rng, 0.38, 0.55)
+    refl_t = _u(rng, 0.31, 0.45)
     for sd in w.sides:
         for a, b in w.intervals:
             if sd.parking:
@@ -297,7 +297,7 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
     rng = w.rng
     setback = 0.0 if rng.random() < 0.5 else _u(rng, 1.5, 8.0)
     if setback > 0 and rng.random() < 0.15:
-        w.rect(a, b, sd.front, sd.out(sd.front, setback), OTHER_GROUND, _u(rng, 0.35, 0.55), TERRAIN)
+        w.rect(a, b, sd.front, sd.out(sd.front, setback), OTHER_GROUND, _u(rng, 0.27, 0.42), TERRAIN)
     s = a + _u(rng, 0, 6)
     while s < b - 5:
         L = min(_u(rng, 8, 30), b - s)
@@ -339,7 +339,7 @@ def _gardens(w: _World, sd: _Side, a: float, b: float) -> None:
         # Driveway through the gap, to the house.
         setback = _u(rng, 4, 12)
         w.rect(s + L - 3.1, s + L - 0.1, sd.front, sd.out(sd.front, setback), OTHER_GROUND,
-               _u(rng, 0.35, 0.55), TERRAIN)
+               _u(rng, 0.27, 0.42), TERRAIN)
         if rng.random() < 0.3:
             w.place(_car(rng), s + L - 1.6, sd.out(sd.front, _u(rng, 3.0, setback - 0.5)), math.pi / 2)
         hl = _u(rng, 4, 7)
@@ -363,7 +363,7 @@ def _open(w: _World, sd: _Side, a: float, b: float) -> None:
         w.place(_bush(rng), _u(rng, a, b), sd.out(sd.front, _u(rng, 1, 20)), 0.0)
     for _ in range(int(rng.poisson(3))):  # terrain mounds, embankments
         rx, ry = _u(rng, 3, 10), _u(rng, 2, 5)
-        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 2.5), TERRAIN, _u(rng, 0.38, 0.55), 0.08),), rx, ry,
+        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 2.5), TERRAIN, _u(rng, 0.31, 0.45), 0.08),), rx, ry,
                    False)
         w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, ry + 1, 25)), _u(rng, -0.3, 0.3), margin=0.0,
                 force=True, z=GROUND_Z)
