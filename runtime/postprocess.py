@@ -485,7 +485,7 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
                               centroids=np.zeros((0, 2), dtype=np.float32),
                               scores=np.zeros(0, dtype=np.float32), confidence=confidence)
     centroids = _cell_centres(lin[sel], config)
-    voted = np.take(semantic, thing_idx)
+    before_vote = np.take(semantic, thing_idx)
     instance, kept = _assign_instances(xyz, offs, semantic, thing_idx, centroids, c)
     logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept",
                  xyz.shape[0], thing_idx.size, int(kept.sum()), sel.size)
@@ -493,7 +493,7 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
         confidence = class_confidence(logits, semantic)
     else:
         # Only a thing point whose class the vote changed needs another class's probability.
-        changed = thing_idx[np.take(semantic, thing_idx) != voted]
+        changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
         confidence = given[1].copy()
         confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[kept],

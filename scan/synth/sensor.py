@@ -8,11 +8,13 @@ against real scans, see ``docs/synthetic-data.md``):
   origin (upper block ~0.2 m, lower ~0.15 m, as HDL-64E calibration files give) and intensity gain:
   seen from the origin, a laser's elevation then varies with range, as in real scans.
 * **Blind zone.** The car body hides everything within ~2.5 m of the sensor.
-* **Rough ground.** Pavement has centimetre micro-relief; terrain is rougher and banked.
+* **Rough ground.** Pavement has millimetre texture and centimetre micro-relief; terrain is
+  rougher and banked.
 * **Reflectance.** Intensity = material reflectivity (a per-point log-normal spread per class) x
   incidence term (``cos^k``, k per material: glossy paint and metal fall off fast, rough ground
-  hardly) x range fall-off (flat near the car) x laser gain, plus noise, quantised to 0.01 as the KITTI files are: dark or glossy
-  surfaces return exactly 0, retro-reflectors (sign faces, plates, markings) saturate.
+  hardly) x range fall-off (flat near the car) x laser gain, plus noise, quantised to 0.01 as the
+  KITTI files are: dark or glossy surfaces return exactly 0, retro-reflectors (sign faces, plates,
+  markings) saturate.
 """
 
 from __future__ import annotations
@@ -43,10 +45,9 @@ HDL64_ELEVATIONS_DEG.setflags(write=False)
 INTENSITY_STEP = 0.01
 
 #: Per class: (log-normal spread of the per-point reflectivity, incidence exponent k).
-# The ground classes' k is near 0: rough pavement and grass scatter back at grazing incidence.
-# Real HDL-64E intensities of road, sidewalk and terrain are the same at 4-10 m and 10-20 m
-# (incidence 70-85 degrees), where a Lambertian-like cos^0.25 term took a quarter off (generator
-# versions 2 and 3).
+# The ground classes' k is near 0: rough pavement and grass scatter back at grazing incidence, and
+# real HDL-64E intensities of road, sidewalk and terrain are the same at 4-10 m and 10-20 m
+# (incidence 70-85 degrees), where even cos^0.25 takes a quarter off.
 _MATERIAL: dict[int, tuple[float, float]] = {
     ROAD: (0.55, 0.05), PARKING: (0.4, 0.05), SIDEWALK: (0.3, 0.05), OTHER_GROUND: (0.35, 0.05),
     TERRAIN: (0.3, 0.05), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
@@ -111,12 +112,12 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     """Height (metres) of the ground surface above the ideal plane at x, y (float64[M]) of class sem.
 
     Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
-    settlement; a plane fitted to the road at 5-15 m leaves 2-4.5 cm, real 4.6-5.0 cm), terrain's own undulation, and per-point roughness: a few millimetres on pavement
-    (its texture depth is 0.5-3 mm), 1.5 cm on terrain (grass, soil). Generator version 2 put 1-2.5
-    cm of per-point roughness on pavement, more than terrain's fine-scale spread in real scans:
-    within 0.5 m cells, real road and sidewalk points spread 0.4-1.1 cm in z and terrain 1.2-3.2 cm
-    (the real sample and ten KITTI-360 scans), synthetic v2 road 1.6-2.1 cm, sidewalk 1.0-1.3 cm,
-    terrain 4.5-5.3 cm, so that "smooth" meant sidewalk to a model trained on it.
+    settlement; a plane fitted to the road at 5-15 m leaves 2-4.5 cm, real 4.6-5.0 cm), terrain's
+    own undulation, and per-point roughness: a few millimetres on pavement (its texture depth is
+    0.5-3 mm), 1.5 cm on terrain (grass, soil). At fine scale real ground is smooth: within 0.5 m
+    cells real road and sidewalk points spread 0.4-1.1 cm in z, terrain 1.2-3.2 cm (the real sample
+    and ten KITTI-360 scans); centimetres of per-point noise on pavement teach a model that smooth
+    ground is something else (``docs/synthetic-data.md``).
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
     dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
@@ -128,12 +129,11 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
 
 def range_falloff(t: np.ndarray) -> np.ndarray:
     """Intensity factor float64[M] at range t (float64[M], m): 1 up to 12 m, then falling, to 0.71
-    at 28 m and 0.28 at 50 m.
+    at 28 m and 0.30 at 50 m.
 
     Real HDL-64E scans (the SemanticKITTI sample and ten KITTI-360 scans) keep every class's mean
     intensity flat from 4 to 20 m and lose 25-30 % of it by 20-40 m: the sensor's gain control
-    compensates range near the car. Versions 2 and 3 used 1 / (1 + (t / 60)^2), which with the
-    incidence term made synthetic road 26 % darker at 10-20 m than at 4-10 m.
+    compensates range near the car (``docs/synthetic-data.md`` has the tables).
     """
     return 1.0 / (1.0 + (np.maximum(t - 12.0, 0.0) / 25.0) ** 2)
 
