@@ -325,12 +325,27 @@ class ParityReport:
                 f"{self.panoptic_agreement:.6f} (min {MIN_PANOPTIC_AGREEMENT})")
 
 
+def _first_seen_ids(labels: np.ndarray) -> np.ndarray:
+    """Packed labels uint32[N] with the instance ids (upper 16 bits, 0 = none) renumbered 1, 2, ...
+    in the order of each instance's first point; the classes are kept."""
+    inst = labels >> 16
+    ids, first = np.unique(inst, return_index=True)
+    by_first = np.argsort(first, kind="stable")
+    by_first = by_first[ids[by_first] != 0]
+    new_id = np.zeros(ids.shape[0], np.uint32)
+    new_id[by_first] = np.arange(1, by_first.shape[0] + 1, dtype=np.uint32)
+    return (labels & np.uint32(0xFFFF)) | (np.take(new_id, np.searchsorted(ids, inst)) << np.uint32(16))
+
+
 def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np.ndarray], *,
                   threads: int = 2) -> ParityReport:
     """Run torch and onnxruntime on ``scans`` (float32[N, 4] each) and measure their agreement.
 
     Compares the graph outputs, the semantic argmax (each side's own ``semantic_argmax`` output; the
-    logits' argmax for a contract-v2 file), and the final packed panoptic labels (both sides' outputs post-processed by the same numpy code).
+    logits' argmax for a contract-v2 file), and the final packed panoptic labels (both sides' outputs
+    post-processed by the same numpy code), with each side's instances numbered in the order of their
+    first point: two centroids whose scores tie to float rounding may be numbered the other way round
+    by the two sides, which changes no segment.
     """
     from scan.runtime.predictor import Predictor, labels_from_outputs
 
@@ -362,7 +377,7 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
         tot += prep.in_range.shape[0]
         la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
         lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
-        pan_agree += int((la == lb)[prep.in_range].sum())
+        pan_agree += int((_first_seen_ids(la) == _first_seen_ids(lb))[prep.in_range].sum())
     return ParityReport(scans=compared, max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
                         max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),
                         panoptic_agreement=pan_agree / max(tot, 1), max_abs_probability=worst["probability"])

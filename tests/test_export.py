@@ -15,7 +15,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 import scan
 from scan.export.cli import main as export_main
-from scan.export.onnx_export import OPSET, all_nodes, build_metadata, check_graph_rules, load_checkpoint
+from scan.export.onnx_export import (OPSET, _first_seen_ids, all_nodes, build_metadata, check_graph_rules,
+                                     load_checkpoint)
 from scan.model import ScanModel, parameter_count
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import (CONTRACT_VERSION, bev_pool, input_names, input_specs, output_names,
@@ -343,3 +344,19 @@ def test_onnxruntime_fuses_the_feed_forward_gelu(tmp_path, exported_small) -> No
     optimized = onnx.load(str(tmp_path / "optimized.onnx"))
     assert not any(n.op_type == "Erf" for n in optimized.graph.node)
     assert any(n.op_type == "Gelu" for n in optimized.graph.node)
+
+
+def test_parity_labels_are_compared_up_to_instance_numbering():
+    """Two sides that number the same two cars 5, 2 and 1, 7 agree; a point moved to the other car,
+    or another class, does not (hand-worked)."""
+    car, road = 10, 40
+    a = np.array([car | 5 << 16, road, car | 2 << 16, car | 5 << 16, road, car | 2 << 16], np.uint32)
+    b = np.array([car | 1 << 16, road, car | 7 << 16, car | 1 << 16, road, car | 7 << 16], np.uint32)
+    np.testing.assert_array_equal(_first_seen_ids(a) >> 16, [1, 0, 2, 1, 0, 2])
+    np.testing.assert_array_equal(_first_seen_ids(a), _first_seen_ids(b))
+    moved = b.copy()
+    moved[3] = car | 7 << 16
+    assert (_first_seen_ids(a) != _first_seen_ids(moved)).sum() == 1
+    other_class = b.copy()
+    other_class[1] = 48
+    assert (_first_seen_ids(a) != _first_seen_ids(other_class)).sum() == 1

@@ -25,7 +25,9 @@ def test_no_matmul_by_a_batched_constant(exported_small) -> None:
 def test_openvino_agrees_with_onnxruntime(exported_small, predictor, small_scans) -> None:
     ov = pytest.importorskip("openvino", reason="OpenVINO not installed (pip install -e '.[openvino]'): "
                                                 "the exported graph was not run on it")
-    compiled = ov.Core().compile_model(str(exported_small.onnx_path), "CPU", {"INFERENCE_NUM_THREADS": 2})
+    # f32: on CPUs with AMX or AVX-512 BF16 OpenVINO computes in bf16 unless told otherwise (1e-3 off).
+    compiled = ov.Core().compile_model(str(exported_small.onnx_path), "CPU",
+                                       {"INFERENCE_NUM_THREADS": 2, "INFERENCE_PRECISION_HINT": "f32"})
     for points in small_scans[:2]:
         prep = preprocess(points, predictor.config)
         want = predictor.run_graph(prep.feeds)
