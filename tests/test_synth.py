@@ -35,6 +35,8 @@ from scan.synth import (
     generate_scan,
     surface_normals,
 )
+from scan.synth.sensor import TERRAIN_ROUGHNESS, terrain_roughness
+from scan.synth.street import RARE_THING_RATES, _compose
 from scan.synth_cli import main
 
 BASE_SEED = 7
@@ -274,8 +276,9 @@ def _cell_spread_cm(p: np.ndarray, cell: float = 0.5) -> float:
 
 def test_fine_scale_roughness_is_that_of_real_ground(sequence):
     """Within 0.5 m cells at 4-20 m, real road and sidewalk points spread 0.4-1.1 cm in z and
-    terrain 1.2-3.2 cm (the real sample and ten KITTI-360 scans); generator version 2 gave road
-    1.6-2.1 cm, rougher than its sidewalk, which taught a model that smooth ground is sidewalk."""
+    terrain 1.2-3.7 cm (the real sample's mown lawn 1.2-1.3, ten KITTI-360 scans 2.8-3.7);
+    generator version 2 gave road 1.6-2.1 cm, rougher than its sidewalk, which taught a model that
+    smooth ground is sidewalk."""
     spread = {c: [] for c in (synth.ROAD, synth.SIDEWALK, synth.TERRAIN)}
     for scan in sequence:
         sem, _ = _split(scan)
@@ -286,7 +289,18 @@ def test_fine_scale_roughness_is_that_of_real_ground(sequence):
             spread[c].append(_cell_spread_cm(p[m]))
     road, walk, terrain = (float(np.median(v)) for v in spread.values())
     assert 0.3 < road < 1.2 and 0.3 < walk < 1.2, spread
-    assert 1.2 < terrain < 4.0 and terrain > 1.5 * max(road, walk), spread
+    assert all(0.6 < t < 5.0 for t in spread[synth.TERRAIN]), spread
+    assert terrain > 1.2 * max(road, walk), spread
+
+
+def test_terrain_roughness_spans_mown_lawns_to_rough_grass():
+    """Each surface draws its roughness: some as smooth as the real sample's lawn, some as rough as
+    KITTI-360's grass, never outside the documented range."""
+    rng = np.random.default_rng(3)
+    draws = np.array([terrain_roughness(rng) for _ in range(2000)])
+    lo, hi = TERRAIN_ROUGHNESS
+    assert lo <= draws.min() and draws.max() <= hi
+    assert np.mean(draws < 0.009) > 0.2 and np.mean(draws > 0.025) > 0.1
 
 
 def test_class_mix_follows_the_published_statistics(sequence):
@@ -321,21 +335,62 @@ def test_ground_is_at_minus_173_under_the_sensor(sequence):
         assert 0.03 < np.median(above) < 0.3
 
 
-def test_every_class_in_every_scan(sequence):
-    for scan in sequence:
+def _held(frame: int) -> set[int]:
+    """The classes scan ``frame`` of the fixture's sequence must hold: all but the rare thing
+    classes its street drew as absent."""
+    w = _compose(np.random.default_rng(frame_seed(BASE_SEED, SEQUENCE, frame)))
+    return set(CLASS_RAW_IDS) - set(w.absent)
+
+
+def test_every_class_the_street_holds_is_in_the_scan(sequence):
+    for f, scan in enumerate(sequence):
         sem, _ = _split(scan)
         present = set(np.unique(sem).tolist())
-        assert set(CLASS_RAW_IDS) <= present, sorted(set(CLASS_RAW_IDS) - present)
+        held = _held(f)
+        assert set(CLASS_RAW_IDS) - set(RARE_THING_RATES) <= held
+        assert held <= present, sorted(held - present)
+        assert not (present & (set(CLASS_RAW_IDS) - held)), "a class the street does not hold has points"
+
+
+def test_lawns_are_narrow_and_wide():
+    """Raised terrain (lawns, verges) comes 1-3 m wide and wider: the real sample's terrain beside
+    the sidewalk is a wide raised lawn, which a model that only saw narrow verges calls sidewalk."""
+    widths = []
+    for i in range(40):
+        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "98", i)))
+        for kind, _, size, *_rest in w.b.rows:
+            sem = _rest[2]
+            if kind == BOX and sem == synth.TERRAIN and size[2] < 1.0:  # slabs, not mounds
+                widths.append(2 * min(size[0], size[1]))
+    widths = np.array(widths)
+    assert np.mean(widths < 3.0) > 0.2 and np.mean(widths >= 3.0) > 0.2, np.percentile(widths, [10, 50, 90])
+    assert widths.max() <= 15.0 + 1e-9
+
+
+def test_rare_things_are_in_some_scans_at_their_rates():
+    """Each rare thing class is drawn per street at its rate (binomial bounds over 400 streets,
+    far wider than 4 sigma); a car is in every street."""
+    n = 400
+    held = {c: 0 for c in RARE_THING_RATES}
+    for i in range(n):
+        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "99", i)))
+        for c in held:
+            held[c] += c not in w.absent
+        assert synth.CAR not in w.absent
+    for c, p in RARE_THING_RATES.items():
+        sd = (n * p * (1 - p)) ** 0.5
+        assert abs(held[c] - n * p) < 4.5 * sd, (c, held[c], n * p)
 
 
 def test_labels_survive_the_learning_map(sequence):
-    for scan in sequence:
+    for f, scan in enumerate(sequence):
         sem, inst = _split(scan)
         learn = map_raw_to_learning(sem)
         ignored = learn == 0
         np.testing.assert_array_equal(ignored, np.isin(sem, [0, 1]))
         assert ignored.mean() < 0.04  # real: 1.9 % unlabeled, 1 % other-object
-        assert set(np.unique(learn[~ignored]).tolist()) == set(range(1, 20))
+        held = set(map_raw_to_learning(np.array(sorted(_held(f)))).tolist())
+        assert set(np.unique(learn[~ignored]).tolist()) == held
         assert set(np.unique(sem).tolist()) <= set(CLASS_RAW_IDS) | {0, 1}
 
 

@@ -13,7 +13,7 @@ The package, by concern:
   range noise, dropout and the reflectance model that gives the intensity.
 * ``objects``: vehicles, people, two-wheelers, trees, poles, signs, clutter.
 * ``street``: the street world that places them.
-* ``generate``: one scan (``generate_scan``), with every class made visible.
+* ``generate``: one scan (``generate_scan``), with every class its street holds made visible.
 * ``dataset``: per-frame seeds and the SemanticKITTI tree writer behind ``scan-synth``.
 
 Conventions (as SemanticKITTI):

@@ -1,4 +1,4 @@
-"""One scan: compose a street, cast it, make every class visible, turn the hits into points."""
+"""One scan: compose a street, cast it, make every class it holds visible, turn the hits into points."""
 
 from __future__ import annotations
 
@@ -108,7 +108,7 @@ def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -
 
 def compose_scene(seed: int) -> Scene:
     """The street scene of ``generate_scan(seed)``, before the objects that scan may add to make
-    every class visible (those depend on the ray casting). Ground-plane points are labelled by
+    every class its street holds visible (those depend on the ray casting). Ground-plane points are labelled by
     ``scene.layout``."""
     w = _compose(np.random.default_rng(seed))
     return w.b.freeze(w.salt, w.layout())
@@ -118,7 +118,8 @@ def generate_scan(seed: int) -> SynthScan:
     """A labelled synthetic scan; the same seed gives the same scan, bit for bit.
 
     Returns ``SynthScan`` with points float32[N, 4] (x, y, z metres in the sensor frame, intensity
-    in [0, 1]) and labels uint32[N]; N is 100k-130k. Every one of the 19 classes has points.
+    in [0, 1]) and labels uint32[N]; N is 100k-130k. Every stuff class and the car have points,
+    and so does each rare thing class the street holds (``street.RARE_THING_RATES``).
     """
     rng = np.random.default_rng(seed)
     w = _compose(rng)
@@ -133,11 +134,11 @@ def generate_scan(seed: int) -> SynthScan:
     scene = w.b.freeze(w.salt, None)
     caster.add(scene, range(scene.n))
 
-    # Guarantee every class (checked on rays, before dropout).
+    # Guarantee every class the street holds (checked on rays, before dropout).
     for _ in range(3):
         scene = w.b.freeze(w.salt, w.layout())
         counts = _class_ray_counts(caster, scene)
-        missing = [c for c in CLASS_RAW_IDS if counts.get(c, 0) < _MIN_RAYS]
+        missing = [c for c in CLASS_RAW_IDS if counts.get(c, 0) < _MIN_RAYS and c not in w.absent]
         if not missing:
             break
         for cls in missing:

@@ -26,7 +26,8 @@ THING_RAW_IDS: tuple[int, ...] = (CAR, BICYCLE, MOTORCYCLE, TRUCK, OTHER_VEHICLE
                                   MOTORCYCLIST)
 STUFF_RAW_IDS: tuple[int, ...] = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, BUILDING, FENCE, VEGETATION,
                                   TRUNK, TERRAIN, POLE, TRAFFIC_SIGN)
-#: Every class a scan carries (the 19 training classes), raw ids.
+#: The 19 training classes, raw ids (a scan carries the stuff classes, cars and the rare thing
+#: classes its street holds).
 CLASS_RAW_IDS: tuple[int, ...] = THING_RAW_IDS + STUFF_RAW_IDS
 
 def _u(rng: np.random.Generator, a: float, b: float) -> float:

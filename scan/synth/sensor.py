@@ -33,8 +33,20 @@ from scan.synth.scene import (
 
 N_AZIMUTH = 2048
 RANGE_NOISE_STD = 0.02
-#: Per-point height roughness of terrain (m, σ), on top of its undulation.
-TERRAIN_ROUGHNESS = 0.015
+#: Range (m, σ) of the per-point height roughness of terrain, on top of its undulation; each scan
+#: draws one value for its natural ground and one for its lawns, log-uniformly. Real terrain goes
+#: from mown lawns (the SemanticKITTI sample's: its points spread 1.2-1.3 cm within 0.5 m cells, as
+#: little as its road's near the car) to rough grass and soil (ten KITTI-360 scans: 2.8-3.7 cm). A
+#: single roughness (1.5 cm, generator versions 3 and 4) taught a model that terrain is rougher
+#: than pavement, and it called the sample's smooth lawn sidewalk; with 2 cm of noise added to the
+#: lawn's heights the same model got 77 % of it right instead of 29 %.
+TERRAIN_ROUGHNESS = (0.005, 0.035)
+
+
+def terrain_roughness(rng: np.random.Generator) -> float:
+    """One surface's per-point height roughness (m, σ), log-uniform over ``TERRAIN_ROUGHNESS``."""
+    lo, hi = TERRAIN_ROUGHNESS
+    return float(math.exp(_u(rng, math.log(lo), math.log(hi))))
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
 #: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E.
 HDL64_ELEVATIONS_DEG: np.ndarray = np.concatenate(
@@ -114,7 +126,7 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
     settlement; a plane fitted to the road at 5-15 m leaves 2-4.5 cm, real 4.6-5.0 cm), terrain's
     own undulation, and per-point roughness: a few millimetres on pavement (its texture depth is
-    0.5-3 mm), 1.5 cm on terrain (grass, soil). At fine scale real ground is smooth: within 0.5 m
+    0.5-3 mm), 0.5-3.5 cm on terrain (mown lawns to rough grass and soil: ``TERRAIN_ROUGHNESS``). At fine scale real ground is smooth: within 0.5 m
     cells real road and sidewalk points spread 0.4-1.1 cm in z, terrain 1.2-3.2 cm (the real sample
     and ten KITTI-360 scans); centimetres of per-point noise on pavement teach a model that smooth
     ground is something else (``docs/synthetic-data.md``).
@@ -123,7 +135,7 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
     dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
-    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, TERRAIN_ROUGHNESS, _u(rng, 0.002, 0.005))
+    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
     return dz
 
 
@@ -211,8 +223,11 @@ def _rough_ranges(rng: np.random.Generator, scene: Scene, ids: np.ndarray, hitp:
     dz = ground_relief(rng, hitp[gp, 0], hitp[gp, 1], sem[gp])
     t[gp] = t[gp] + np.clip(dz / np.minimum(d[gp, 2], -0.02), -3.0, 3.0)
     slab = ~gp & np.isin(sem, (SIDEWALK, TERRAIN, OTHER_GROUND)) & (np.abs(normals[:, 2]) > 0.9)
-    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(sem[slab] == TERRAIN, TERRAIN_ROUGHNESS, 0.004)
-    t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -0.5, 0.5)
+    lawn = sem[slab] == TERRAIN
+    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(rng), 0.004)
+    # Lawns are not level either: their own undulation, a little flatter than the natural ground's.
+    dz_slab += lawn * _undulation(rng, hitp[slab, 0], hitp[slab, 1], _u(rng, 0.05, 0.25), wavelength=(3.0, 15.0))
+    t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -1.5, 1.5)
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & porous
     t[leafy] += np.minimum(rng.exponential(0.12, int(leafy.sum())), 0.5)

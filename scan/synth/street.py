@@ -13,8 +13,21 @@ from scan.synth.objects import (THING_MODELS, _bx, _Builder, _bush, _car, _clutt
 from scan.synth.scene import (
     BICYCLE, BOX, BUILDING, CAR, FENCE, GROUND_Z, GroundLayout, MOTORCYCLE, MOTORCYCLIST,
     OTHER_GROUND, OTHER_VEHICLE, PARKING, PLANE, ROAD, SEM_ABSORB, SEM_GROUND, SIDEWALK, TERRAIN,
-    TRUCK, VEGETATION, _u,
+    BICYCLIST, PERSON, TRUCK, VEGETATION, _u,
 )
+
+#: The share of scans that hold each rare thing class (a car is in every scan). Real scans hold
+#: most of these classes only now and then: SemanticKITTI publishes point shares of 0.2 % for
+#: trucks and other vehicles and 0.01-0.04 % for the two-wheelers and the persons (the ``content``
+#: of ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that put every class into
+#: every scan (versions 1 to 4) taught the model that a real scan must hold them too, and it
+#: invented them. These rates keep each class in enough training scans to be learnt; with the
+#: densities below they give point shares of 1.5-7 times the published ones, not the published
+#: ones themselves, as a compromise between the prior and the number of examples.
+RARE_THING_RATES: dict[int, float] = {
+    TRUCK: 0.35, OTHER_VEHICLE: 0.35, PERSON: 0.4, BICYCLE: 0.25, MOTORCYCLE: 0.25,
+    BICYCLIST: 0.25, MOTORCYCLIST: 0.15,
+}
 
 @dataclass
 class _Side:
@@ -60,6 +73,7 @@ class _World:
     salt: int = 0
     road_refl: float = 0.2
     terrain_refl: float = 0.45
+    absent: frozenset[int] = frozenset()  # the rare thing classes this street holds none of
 
     S = 85.0
 
@@ -89,8 +103,11 @@ class _World:
 
     def place(self, model: _Model, s: float, v: float, yaw: float, margin=0.1, force=False,
               z: float | None = None) -> int | None:
-        """Put ``model`` at (s, v) turned by yaw relative to the street; None if the spot is taken."""
+        """Put ``model`` at (s, v) turned by yaw relative to the street; None if the spot is taken
+        or the model is of a class this street does not hold."""
         if abs(s) > self.S or abs(v) > self.S:
+            return None
+        if model.thing and self.absent and any(p.semantic in self.absent for p in model.parts):
             return None
         if not self.occ.place(s, v, yaw, model.half_length, model.half_width, margin, force):
             return None
@@ -174,6 +191,12 @@ def _compose_road(w: _World) -> None:
                     s += _u(rng, 8, 20)
 
 
+def _verge_width(rng: np.random.Generator) -> float:
+    """Width (m) of a lawn or verge along the sidewalk: often narrow, but wide ones are common in
+    real streets, and a model that only saw narrow ones takes a wide raised lawn for a sidewalk."""
+    return _u(rng, 1.0, 3.0) if rng.random() < 0.55 else _u(rng, 3.0, 9.0)
+
+
 def _compose_sides(w: _World) -> None:
     rng = w.rng
     kinds = [str(rng.choice(["buildings", "gardens", "open"], p=[0.4, 0.3, 0.3])) for _ in range(2)]
@@ -199,14 +222,14 @@ def _compose_sides(w: _World) -> None:
         gr = None
         grass_first = grass[i] and rng.random() < 0.6
         if grass_first:
-            g = _u(rng, 1.0, 3.0)
+            g = _verge_width(rng)
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         sw = _u(rng, 2.2, 5.5)
         swb = _band(pos, pos + sgn * sw)
         pos += sgn * sw
         if grass[i] and not grass_first:
-            g = _u(rng, 1.0, 3.0)
+            g = _verge_width(rng)
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
@@ -355,6 +378,10 @@ def _gardens(w: _World, sd: _Side, a: float, b: float) -> None:
 
 def _open(w: _World, sd: _Side, a: float, b: float) -> None:
     rng = w.rng
+    if rng.random() < 0.6:  # a wide lawn at about the sidewalk's height before the natural ground
+        width = _u(rng, 3.0, 15.0)
+        w.raised_box(a, b, sd.front, sd.out(sd.front, width), sd.curb + _u(rng, -0.1, 0.3), TERRAIN,
+                     _u(rng, 0.31, 0.45), 0.08)
     if rng.random() < 0.4:
         _fence(w, a, b, sd.out(sd.front, _u(rng, 0.5, 3.0)))
     for _ in range(int(rng.poisson((b - a) / 6))):
@@ -533,18 +560,19 @@ def _group(w: _World, sc: float, vc: float, n: int) -> int:
 
 
 def _guaranteed(w: _World) -> None:
-    """One of each thing class close to the sensor (placed first, so that the spot is free)."""
+    """One of each thing class the street holds close to the sensor (placed first, so that the
+    spot is free)."""
     rng = w.rng
     near = lambda: float(rng.choice([-1, 1])) * _u(rng, 7.0, 30.0)  # noqa: E731
-    for _ in range(20):
+    for _ in range(20 if PERSON not in w.absent else 0):
         sd = w.sides[int(rng.integers(0, 2))]
         if _group(w, near(), _sidewalk_spot(w, sd), int(rng.integers(3, 7))) >= 2:
             break
-    for _ in range(20):
+    for _ in range(20 if BICYCLIST not in w.absent else 0):
         if _a_bicyclist(w, near()) is not None:
             break
     for cls in (TRUCK, OTHER_VEHICLE, MOTORCYCLIST, CAR):
-        for _ in range(20):
+        for _ in range(20 if cls not in w.absent else 0):
             v, d = w.lanes[int(rng.integers(0, len(w.lanes)))]
             m = THING_MODELS[cls](rng)
             s = float(rng.choice([-1, 1])) * _u(rng, 7.0 + m.half_length, 30.0 + m.half_length)
@@ -552,7 +580,7 @@ def _guaranteed(w: _World) -> None:
                        (0.0 if d > 0 else math.pi) + float(rng.normal(0, 0.02)), margin=0.8) is not None:
                 break
     for cls in (BICYCLE, MOTORCYCLE):
-        for _ in range(20):
+        for _ in range(20 if cls not in w.absent else 0):
             sd = w.sides[int(rng.integers(0, 2))]
             v = sd.out(sd.curb_v, 0.6)
             if w.place(THING_MODELS[cls](rng), near(), v, _u(rng, -0.3, 0.3) + (math.pi if rng.random() < 0.5
@@ -567,6 +595,7 @@ def _guaranteed(w: _World) -> None:
 def _compose(rng: np.random.Generator) -> _World:
     w = _World(rng=rng, heading=float(rng.normal(0, 0.05)))
     w.salt = int(rng.integers(0, 2**62))
+    w.absent = frozenset(c for c, p in RARE_THING_RATES.items() if rng.random() >= p)
     # The ego vehicle, with room ahead and behind it in its lane.
     w.occ.place(-0.5, 0.0, 0.0, 5.5, 1.0, force=True)
     _compose_road(w)
