@@ -108,8 +108,8 @@ def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -
 
 def compose_scene(seed: int) -> Scene:
     """The street scene of ``generate_scan(seed)``, before the objects that scan may add to make
-    every class its street holds visible (those depend on the ray casting). Ground-plane points are labelled by
-    ``scene.layout``."""
+    every class its street holds visible (those depend on the ray casting). Ground-plane points are
+    labelled by ``scene.layout``."""
     w = _compose(np.random.default_rng(seed))
     return w.b.freeze(w.salt, w.layout())
 

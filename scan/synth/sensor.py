@@ -8,8 +8,8 @@ against real scans, see ``docs/synthetic-data.md``):
   origin (upper block ~0.2 m, lower ~0.15 m, as HDL-64E calibration files give) and intensity gain:
   seen from the origin, a laser's elevation then varies with range, as in real scans.
 * **Blind zone.** The car body hides everything within ~2.5 m of the sensor.
-* **Rough ground.** Pavement has millimetre texture and centimetre micro-relief; terrain is
-  rougher and banked.
+* **Rough ground.** Pavement has millimetre texture and centimetre micro-relief; terrain, from
+  mown lawns to rough grass, undulates and is banked.
 * **Reflectance.** Intensity = material reflectivity (a per-point log-normal spread per class) x
   incidence term (``cos^k``, k per material: glossy paint and metal fall off fast, rough ground
   hardly) x range fall-off (flat near the car) x laser gain, plus noise, quantised to 0.01 as the
@@ -47,6 +47,8 @@ def terrain_roughness(rng: np.random.Generator) -> float:
     """One surface's per-point height roughness (m, σ), log-uniform over ``TERRAIN_ROUGHNESS``."""
     lo, hi = TERRAIN_ROUGHNESS
     return float(math.exp(_u(rng, math.log(lo), math.log(hi))))
+
+
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
 #: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E.
 HDL64_ELEVATIONS_DEG: np.ndarray = np.concatenate(
@@ -126,10 +128,11 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
     settlement; a plane fitted to the road at 5-15 m leaves 2-4.5 cm, real 4.6-5.0 cm), terrain's
     own undulation, and per-point roughness: a few millimetres on pavement (its texture depth is
-    0.5-3 mm), 0.5-3.5 cm on terrain (mown lawns to rough grass and soil: ``TERRAIN_ROUGHNESS``). At fine scale real ground is smooth: within 0.5 m
-    cells real road and sidewalk points spread 0.4-1.1 cm in z, terrain 1.2-3.2 cm (the real sample
-    and ten KITTI-360 scans); centimetres of per-point noise on pavement teach a model that smooth
-    ground is something else (``docs/synthetic-data.md``).
+    0.5-3 mm), 0.5-3.5 cm on terrain (mown lawns to rough grass and soil, ``TERRAIN_ROUGHNESS``).
+    At fine scale real ground is smooth: within 0.5 m cells real road and sidewalk points spread
+    0.4-1.1 cm in z, terrain 1.2-3.7 cm (the real sample and ten KITTI-360 scans); centimetres of
+    per-point noise on pavement teach a model that smooth ground is something else
+    (``docs/synthetic-data.md``).
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
     dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
