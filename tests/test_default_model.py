@@ -76,7 +76,7 @@ def test_model_card_figures_are_those_of_the_evaluation_json() -> None:
                 assert key == "kitti360_sample" and col.startswith("pq"), (label, col)
                 continue
             assert cell == f"{100 * result[col]:.1f}", (label, col, cell, result[col])
-    assert ev["synthetic_heldout"]["num_scans"] == 20
+    assert ev["synthetic_heldout"]["num_scans"] == 40
 
 
 def test_default_model_parity_with_its_torch_weights() -> None:
