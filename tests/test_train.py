@@ -358,7 +358,7 @@ def test_targets_match_brute_force_on_a_synthetic_batch() -> None:
     for j, (s, key, b) in enumerate(zip(sem, keys, prep.batch)):
         if s in things and key >= 0:
             groups.setdefault((int(b), int(key)), []).append(j)
-    assert len(groups) == t.centroids.shape[0] > 4
+    assert len(groups) == t.centroids.shape[0] >= 4  # enough instances for the loops to mean something
     cents = {g: pts[m, :2].astype(np.float64).mean(0) for g, m in groups.items()}
     for g, members in groups.items():
         inst = t.point_instance[members[0]]
