@@ -22,8 +22,8 @@ from scan.synth.scene import (
 #: of ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that put every class into
 #: every scan (versions 1 to 4) taught the model that a real scan must hold them too, and it
 #: invented them. These rates keep each class in enough training scans to be learnt; with the
-#: densities below they give point shares of 1.5-7 times the published ones, not the published
-#: ones themselves, as a compromise between the prior and the number of examples.
+#: densities below they give point shares of half to ten times the published ones (40 held-out
+#: scans), a compromise between the prior and the number of examples.
 RARE_THING_RATES: dict[int, float] = {
     TRUCK: 0.35, OTHER_VEHICLE: 0.35, PERSON: 0.4, BICYCLE: 0.25, MOTORCYCLE: 0.25,
     BICYCLIST: 0.25, MOTORCYCLIST: 0.15,
