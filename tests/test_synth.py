@@ -357,12 +357,10 @@ def test_lawns_are_narrow_and_wide():
     the sidewalk is a wide raised lawn, which a model that only saw narrow verges calls sidewalk."""
     widths = []
     for i in range(40):
-        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "98", i)))
-        for kind, _, size, *_rest in w.b.rows:
-            sem = _rest[2]
-            if kind == BOX and sem == synth.TERRAIN and size[2] < 1.0:  # slabs, not mounds
-                widths.append(2 * min(size[0], size[1]))
-    widths = np.array(widths)
+        scene = compose_scene(frame_seed(BASE_SEED, "98", i))
+        slab = (scene.kind == BOX) & (scene.semantic == synth.TERRAIN) & (scene.size[:, 2] < 1.0)  # not mounds
+        widths.append(2 * scene.size[slab, :2].min(axis=1))
+    widths = np.concatenate(widths)
     assert np.mean(widths < 3.0) > 0.2 and np.mean(widths >= 3.0) > 0.2, np.percentile(widths, [10, 50, 90])
     assert widths.max() <= 15.0 + 1e-9
 

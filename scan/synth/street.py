@@ -559,20 +559,26 @@ def _group(w: _World, sc: float, vc: float, n: int) -> int:
     return placed
 
 
+def _tries(w: _World, cls: int) -> int:
+    """Spots to try for the guaranteed thing of class ``cls``: none when the street holds no such
+    thing (``_World.place`` would refuse every one)."""
+    return 0 if cls in w.absent else 20
+
+
 def _guaranteed(w: _World) -> None:
     """One of each thing class the street holds close to the sensor (placed first, so that the
     spot is free)."""
     rng = w.rng
     near = lambda: float(rng.choice([-1, 1])) * _u(rng, 7.0, 30.0)  # noqa: E731
-    for _ in range(20 if PERSON not in w.absent else 0):
+    for _ in range(_tries(w, PERSON)):
         sd = w.sides[int(rng.integers(0, 2))]
         if _group(w, near(), _sidewalk_spot(w, sd), int(rng.integers(3, 7))) >= 2:
             break
-    for _ in range(20 if BICYCLIST not in w.absent else 0):
+    for _ in range(_tries(w, BICYCLIST)):
         if _a_bicyclist(w, near()) is not None:
             break
     for cls in (TRUCK, OTHER_VEHICLE, MOTORCYCLIST, CAR):
-        for _ in range(20 if cls not in w.absent else 0):
+        for _ in range(_tries(w, cls)):
             v, d = w.lanes[int(rng.integers(0, len(w.lanes)))]
             m = THING_MODELS[cls](rng)
             s = float(rng.choice([-1, 1])) * _u(rng, 7.0 + m.half_length, 30.0 + m.half_length)
@@ -580,7 +586,7 @@ def _guaranteed(w: _World) -> None:
                        (0.0 if d > 0 else math.pi) + float(rng.normal(0, 0.02)), margin=0.8) is not None:
                 break
     for cls in (BICYCLE, MOTORCYCLE):
-        for _ in range(20 if cls not in w.absent else 0):
+        for _ in range(_tries(w, cls)):
             sd = w.sides[int(rng.integers(0, 2))]
             v = sd.out(sd.curb_v, 0.6)
             if w.place(THING_MODELS[cls](rng), near(), v, _u(rng, -0.3, 0.3) + (math.pi if rng.random() < 0.5
