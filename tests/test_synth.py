@@ -36,7 +36,9 @@ from scan.synth import (
     surface_normals,
 )
 from scan.synth.sensor import TERRAIN_ROUGHNESS, terrain_roughness
-from scan.synth.street import RARE_THING_RATES, _compose
+from scan.synth.objects import RETRO_SIGN_SHARE
+from scan.synth.sensor import RETRO_REFLECTIVITY
+from scan.synth.street import RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, _compose
 from scan.synth_cli import main
 
 BASE_SEED = 7
@@ -234,13 +236,14 @@ def test_the_car_body_hides_the_near_returns(sequence):
 
 def test_intensity_is_quantised_with_real_zero_fractions(sequence):
     """Intensities are multiples of 0.01 as in the KITTI files; about 8.5 % of real points are 0
-    (45 % of car points), and road intensity falls with range."""
+    (31-58 % of car points on the real sets; a dark car returns almost nothing, and three frames
+    hold few cars, so the bound is wide), and road intensity falls with range."""
     p = np.concatenate([s.points for s in sequence])
     sem = np.concatenate([_split(s)[0] for s in sequence])
     i = p[:, 3].astype(np.float64)
     np.testing.assert_allclose(i * 100, np.round(i * 100), atol=1e-3)
     assert 0.03 <= np.mean(i == 0) <= 0.15
-    assert 0.2 <= np.mean(i[sem == synth.CAR] == 0) <= 0.8
+    assert 0.2 <= np.mean(i[sem == synth.CAR] == 0) <= 0.85
     r = np.hypot(p[:, 0], p[:, 1])
     road = sem == synth.ROAD
     assert i[road & (r > 20)].mean() < 0.8 * i[road & (r < 10)].mean()
@@ -319,13 +322,13 @@ def test_ground_is_at_minus_173_under_the_sensor(sequence):
         p = scan.points
         near = (sem == synth.ROAD) & (np.hypot(p[:, 0], p[:, 1]) < 6.0)
         assert near.sum() > 1000
-        z = p[near, 2]
-        # (the street may slope a few degrees against the sensor)
-        assert abs(np.median(z) + 1.73) < 0.1
-        assert np.percentile(np.abs(z + 1.73), 95) < 0.4
-        # Sidewalks are a curb above the road.
-        # Sidewalks are a curb above the road (measured against the plane of the road: the street
-        # may slope against the sensor).
+        # The street may slope a few degrees against the sensor, and the road is mostly on one
+        # side of it, so the height under the sensor is read off the plane of the near road.
+        a = np.c_[p[near, 0], p[near, 1], np.ones(int(near.sum()))].astype(np.float64)
+        coef, *_ = np.linalg.lstsq(a, p[near, 2].astype(np.float64), rcond=None)
+        assert abs(coef[2] + 1.73) < 0.1
+        assert np.percentile(np.abs(p[near, 2] - a @ coef), 95) < 0.3
+        # Sidewalks are a curb above the road (measured against the plane of the road).
         r = np.hypot(p[:, 0], p[:, 1])
         road = (sem == synth.ROAD) & (r < 15.0)
         a = np.c_[p[road, 0], p[road, 1], np.ones(int(road.sum()))]
@@ -363,6 +366,45 @@ def test_lawns_are_narrow_and_wide():
     widths = np.concatenate(widths)
     assert np.mean(widths < 3.0) > 0.2 and np.mean(widths >= 3.0) > 0.2, np.percentile(widths, [10, 50, 90])
     assert widths.max() <= 15.0 + 1e-9
+
+
+def _ground_reflectivities(scene: Scene) -> tuple[float, float]:
+    """(road, sidewalk) mean reflectivity of a composed street: its asphalt rectangle and its
+    sidewalk slabs (one value per street each)."""
+    lay = scene.layout
+    road = np.unique(lay.reflectivity[(lay.semantic == synth.ROAD) & (lay.only_over < 0)])
+    sw = np.unique(scene.reflectivity[(scene.kind == BOX) & (scene.semantic == synth.SIDEWALK)])
+    assert road.size == 1 and sw.size == 1, (road, sw)
+    return float(road[0]), float(sw[0])
+
+
+def test_road_and_sidewalk_reflectivities_overlap():
+    """Intensity alone does not tell road from sidewalk: in some streets the asphalt is brighter
+    than the sidewalk, though on average it is darker (as on the real sets)."""
+    draws = np.array([_ground_reflectivities(compose_scene(frame_seed(BASE_SEED, "97", i)))
+                      for i in range(80)])
+    road, sw = draws[:, 0], draws[:, 1]
+    assert ROAD_REFLECTIVITY[0] <= road.min() and road.max() <= ROAD_REFLECTIVITY[1]
+    assert SIDEWALK_REFLECTIVITY[0] <= sw.min() and sw.max() <= SIDEWALK_REFLECTIVITY[1]
+    assert 0.03 < np.mean(road > sw) < 0.4, np.mean(road > sw)
+    assert road.mean() < sw.mean() - 0.05
+
+
+def test_signs_are_mostly_not_retro_reflective_and_some_are_low_boards():
+    """Sign faces are retro-reflective at RETRO_SIGN_SHARE, backs never; boards on two posts, over
+    0.9 m wide, put some sign faces below 1.5 m. Counted on the primitives of 60 composed streets."""
+    faces, low_boards = [], 0
+    for i in range(60):
+        scene = compose_scene(frame_seed(BASE_SEED, "96", i))
+        sign = scene.semantic == synth.TRAFFIC_SIGN
+        faces.append(scene.reflectivity[sign])
+        board = sign & (scene.size[:, 1] > 0.45)  # half width: single signs are at most 0.45 m
+        low_boards += int(np.sum(board & (scene.center[:, 2] - scene.size[:, 2] - synth.GROUND_Z < 1.5)))
+    refl = np.concatenate(faces)
+    retro = np.mean(refl >= RETRO_REFLECTIVITY)
+    # Each sign has a face and a back: about half of the plates are faces, half of those retro.
+    assert abs(retro - RETRO_SIGN_SHARE / 2) < 0.1, retro
+    assert low_boards > 5
 
 
 def test_rare_things_are_in_some_scans_at_their_rates():

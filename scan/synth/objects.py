@@ -363,18 +363,32 @@ def _lamp(rng) -> _Model:
     if rng.random() < 0.25:  # a sign on the lamp post
         z = _u(rng, 2.2, 3.0)
         hh, hw = _u(rng, 0.5, 0.8), _u(rng, 0.28, 0.42)
-        parts.append(_bx(0.0, 0.14, z, z + hh, hw, 0.01, TRAFFIC_SIGN, _u(rng, 0.75, 0.98)))
-        parts.append(_bx(0.0, 0.12, z, z + hh, hw, 0.01, TRAFFIC_SIGN, _u(rng, 0.2, 0.4)))
+        face, back = _sign_faces(rng)
+        parts.append(_bx(0.0, 0.14, z, z + hh, hw, 0.01, TRAFFIC_SIGN, face))
+        parts.append(_bx(0.0, 0.12, z, z + hh, hw, 0.01, TRAFFIC_SIGN, back))
     return _Model(tuple(parts), r + 0.05, r + 0.05, False)
 
 
+#: Share of signs whose face is retro-reflective (version 6; 1.0 before). Real sign points are far
+#: darker than a field of retro-reflective faces: mean intensity 0.40 on the SemanticKITTI sample
+#: and 0.26 on KITTI-360, a fifth of them exactly 0, against 0.66 and 3 % for version 5. Signs
+#: are seen from behind and edge-on, and street-name plates, boards and old faces are not
+#: retro-reflective.
+RETRO_SIGN_SHARE = 0.5
+
+
+def _sign_faces(rng) -> tuple[float, float]:
+    """Reflectivities of a sign's face and of its plain metal back."""
+    face = _u(rng, 0.75, 0.99) if rng.random() < RETRO_SIGN_SHARE else _u(rng, 0.2, 0.6)
+    return face, _u(rng, 0.05, 0.35)
+
+
 def _sign(rng) -> _Model:
-    h, r = _u(rng, 2.0, 3.2), _u(rng, 0.03, 0.05)
+    h, r = _u(rng, 1.8, 3.2), _u(rng, 0.03, 0.05)
     parts = [_cy(0, 0, 0.0, h, r, POLE, _u(rng, 0.2, 0.4))]
     z = h
     for _ in range(1 if rng.random() < 0.6 else 2):
-        # Retroreflective face towards +x, a plain metal back behind it.
-        refl, back = _u(rng, 0.75, 0.99), _u(rng, 0.2, 0.4)
+        refl, back = _sign_faces(rng)  # the face towards +x, the back behind it
         half = _u(rng, 0.28, 0.45)
         if rng.random() < 0.5:
             parts.append(_el(0.065, 0, z - half, 0.012, half, half, TRAFFIC_SIGN, refl))
@@ -384,6 +398,18 @@ def _sign(rng) -> _Model:
             parts.append(_bx(0.045, 0, z - 2 * half, z, 0.01, half, TRAFFIC_SIGN, back))
         z -= 2 * half + 0.08
     return _Model(tuple(parts), 0.1, 0.1, False)
+
+
+def _sign_board(rng) -> _Model:
+    """A direction or information board on two posts: 0.8-2.2 m wide, 0.5-1.3 m tall, its lower
+    edge 0.5-2.0 m up (SemanticKITTI labels boards as traffic-sign; version 6)."""
+    w, hb, z0 = _u(rng, 0.8, 2.2), _u(rng, 0.5, 1.3), _u(rng, 0.5, 2.0)
+    face, back = _sign_faces(rng)
+    r, post_refl = _u(rng, 0.03, 0.05), _u(rng, 0.2, 0.4)
+    parts = [_cy(0, sy * (w / 2 - 0.1), 0.0, z0 + hb, r, POLE, post_refl) for sy in (1, -1)]
+    parts.append(_bx(0.065, 0, z0, z0 + hb, 0.01, w / 2, TRAFFIC_SIGN, face))
+    parts.append(_bx(0.045, 0, z0, z0 + hb, 0.01, w / 2, TRAFFIC_SIGN, back))
+    return _Model(tuple(parts), 0.1, w / 2, False)
 
 
 def _clutter(rng) -> _Model:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scan.synth.objects import (THING_MODELS, _bx, _Builder, _bush, _car, _clutter, _el, _lamp, _Model, _motorcycle,
-                                _motorcyclist, _Occupancy, _other_vehicle, _person, _sign, _tree, _truck,
+                                _motorcyclist, _Occupancy, _other_vehicle, _person, _sign, _sign_board, _tree, _truck,
                                 _bicycle, _bicyclist)
 from scan.synth.scene import (
     BICYCLE, BOX, BUILDING, CAR, FENCE, GROUND_Z, GroundLayout, MOTORCYCLE, MOTORCYCLIST,
@@ -28,6 +28,14 @@ RARE_THING_RATES: dict[int, float] = {
     TRUCK: 0.35, OTHER_VEHICLE: 0.35, PERSON: 0.4, BICYCLE: 0.25, MOTORCYCLE: 0.25,
     BICYCLIST: 0.25, MOTORCYCLIST: 0.15,
 }
+
+#: Ranges of the per-street mean reflectivity of asphalt and of sidewalks (version 6). The real
+#: sets' per-class means are road 0.20 / 0.23 and sidewalk 0.30 / 0.29 (SemanticKITTI sample /
+#: KITTI-360); up to version 5 the two ranges met at 0.29-0.30, and the model learnt to call any
+#: bright flat ground a sidewalk. Overlapping ranges keep the means and make the curb and the
+#: layout the cue that always holds.
+ROAD_REFLECTIVITY: tuple[float, float] = (0.14, 0.32)
+SIDEWALK_REFLECTIVITY: tuple[float, float] = (0.22, 0.43)
 
 @dataclass
 class _Side:
@@ -151,7 +159,7 @@ def _compose_road(w: _World) -> None:
     vl = max(v for v, _ in w.lanes) + lane / 2 + (_u(rng, 0.3, 1.6) if rng.random() < 0.5 else 0.0)
     w.road = (vr, vl)
     S = w.S
-    road_refl = w.road_refl = _u(rng, 0.16, 0.30)
+    road_refl = w.road_refl = _u(rng, *ROAD_REFLECTIVITY)
     w.terrain_refl = _u(rng, 0.31, 0.45)
     # Cross street.
     if rng.random() < 0.35:
@@ -233,7 +241,7 @@ def _compose_sides(w: _World) -> None:
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
-    refl_sw = _u(rng, 0.29, 0.40)
+    refl_sw = _u(rng, *SIDEWALK_REFLECTIVITY)
     refl_pk = w.road_refl + _u(rng, 0.08, 0.16)  # paving stones: brighter than asphalt
     refl_t = _u(rng, 0.31, 0.45)
     for sd in w.sides:
@@ -425,6 +433,10 @@ def _furniture(w: _World) -> None:
                 s += _u(rng, 20, 38)
             for _ in range(int(rng.poisson(0.025 * (b - a)))):
                 w.place(_sign(rng), _u(rng, a, b), sd.out(sd.curb_v, 0.3), _u(rng, -math.pi, math.pi))
+            for _ in range(int(rng.poisson(0.004 * (b - a)))):  # boards face the traffic, either way
+                board = _sign_board(rng)
+                w.place(board, _u(rng, a, b), sd.out(sd.curb_v, 0.3 + board.half_width),
+                        _u(rng, -0.4, 0.4) + (math.pi if rng.random() < 0.5 else 0.0))
             if sd.grass:
                 s = a + _u(rng, 0, 8)
                 while s < b:
