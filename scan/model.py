@@ -249,7 +249,8 @@ def orthogonal_gaussian(nb_rows: int, nb_columns: int, generator: torch.Generato
 FAVOR_EPS = 1e-4
 
 
-def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = FAVOR_EPS) -> Tensor:
+def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: float = FAVOR_EPS,
+                   segments: Tensor | None = None) -> Tensor:
     """Positive random features of the softmax kernel (FAVOR+), up to a constant: [H, M, D] → [H, M, F].
 
     ``phi(x) = exp(w·x / d^¼ - |x|² / (2 √d) - max) + eps`` with Performer's stabiliser: the max of
@@ -258,6 +259,11 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
     row, or of one head's keys, shares it, so it is left out. The scales are folded into constant
     weights and ``|x|²`` is a MatMul with a constant column: onnxruntime then makes three passes fewer
     over the features (measured: 12.0 → 9.4 ms per query/key pair at C = 64 on the real sample, 2 threads).
+
+    segments: optional one-hot float [B, M] scan membership of the rows (training batches): the
+    keys' stabiliser is then the max over each scan's own keys. The floor eps (added here, or by
+    ``linear_attention``) is relative to the stabilised features, so a max over the whole batch
+    would let one scan's keys change another scan's attention.
     """
     d = data.shape[-1]
     normalizer = d ** -0.25
@@ -268,7 +274,12 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
     else:
         # One extra -inf row keeps the reduction defined for an empty scan (Mk = 0); it never wins.
         row_max = F.pad(dash.amax(dim=-1, keepdim=True), (0, 0, 0, 1), value=float("-inf"))
-        stab = row_max.amax(dim=-2, keepdim=True)
+        if segments is None:
+            stab = row_max.amax(dim=-2, keepdim=True)
+        else:
+            member = segments.T.bool()[None]  # [1, M, B]
+            per_scan = torch.where(member, row_max[:, :-1], float("-inf")).amax(dim=-2, keepdim=True)  # [H, 1, B]
+            stab = torch.where(member, per_scan, 0.0).sum(dim=-1, keepdim=True)  # [H, M, 1]: its scan's max
     return torch.exp(dash - (diag + stab)) + eps
 
 
@@ -348,7 +359,7 @@ class FavorCrossAttention(nn.Module):
         v = self.heads_of(self.to_v, context)
         # The features' floor eps is applied inside linear_attention, on the smaller products.
         q = softmax_kernel(q, self.projection, is_query=True, eps=0.0)
-        k = softmax_kernel(k, self.projection, is_query=False, eps=0.0)
+        k = softmax_kernel(k, self.projection, is_query=False, eps=0.0, segments=segments)
         out = linear_attention(q, k, v, segments, eps=FAVOR_EPS)  # [H, Mq, D]
         return self.to_out(out.transpose(0, 1).reshape(-1, h * d))
 

@@ -501,6 +501,33 @@ def test_batched_attention_stays_within_each_scan() -> None:
     assert not torch.allclose(mixed["semantic_logits"][first], alone[0]["semantic_logits"], atol=1e-5)
 
 
+def test_batched_key_features_are_those_of_each_scan_alone() -> None:
+    """With segments, the keys' stabiliser is each scan's own max: the features of a batch are the
+    features of each scan computed alone (the oracle), and so is the attention with FAVOR's floor.
+    The keys of the second scan are scaled so that its max is far above the first scan's."""
+    g = torch.Generator().manual_seed(7)
+    proj = orthogonal_gaussian(16, 8, g).double()
+    ka, kb = torch.randn(2, 30, 8, generator=g).double(), 4.0 * torch.randn(2, 20, 8, generator=g).double()
+    qa, qb = torch.randn(2, 30, 8, generator=g).double(), torch.randn(2, 20, 8, generator=g).double()
+    va, vb = torch.randn(2, 30, 8, generator=g).double(), torch.randn(2, 20, 8, generator=g).double()
+    segments = torch.zeros(2, 50, dtype=torch.float64)
+    segments[0, :30], segments[1, 30:] = 1.0, 1.0
+    both = softmax_kernel(torch.cat([ka, kb], dim=1), proj, is_query=False, eps=0.0, segments=segments)
+    alone = torch.cat([softmax_kernel(x, proj, is_query=False, eps=0.0) for x in (ka, kb)], dim=1)
+    torch.testing.assert_close(both, alone, rtol=1e-12, atol=0.0)
+    eps = 1e-3
+    q = torch.cat([softmax_kernel(x, proj, is_query=True, eps=0.0) for x in (qa, qb)], dim=1)
+    got = linear_attention(q, both, torch.cat([va, vb], dim=1), segments, eps=eps)
+    want = torch.cat([linear_attention(softmax_kernel(x, proj, is_query=True, eps=0.0),
+                                       softmax_kernel(k, proj, is_query=False, eps=0.0), v, eps=eps)
+                      for x, k, v in ((qa, ka, va), (qb, kb, vb))], dim=1)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    # The batch's max instead (the keys alone): the first scan's attention changes.
+    pooled = softmax_kernel(torch.cat([ka, kb], dim=1), proj, is_query=False, eps=0.0)
+    mixed = linear_attention(q, pooled, torch.cat([va, vb], dim=1), segments, eps=eps)
+    assert not torch.allclose(mixed[:, :30], want[:, :30], rtol=1e-6, atol=1e-8)
+
+
 def test_features_are_redrawn_once_per_interval_of_training_steps() -> None:
     cfg = SMALL_BOX.replace(attn_redraw_interval=3)
     feeds = feeds_to_torch(preprocess(conv_scene(np.random.default_rng(62), 200), cfg).feeds)

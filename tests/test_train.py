@@ -680,5 +680,6 @@ def test_scans_of_a_batch_do_not_see_each_other() -> None:
         assert "attn_batch" in both_feeds and "attn_batch" not in alone_feeds
         both, alone = model(both_feeds), model(alone_feeds)
     n = alone["semantic_logits"].shape[0]
-    torch.testing.assert_close(both["semantic_logits"][:n], alone["semantic_logits"], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(both["offsets"][:n], alone["offsets"], rtol=1e-4, atol=1e-4)
+    # Rounding only (4e-8 here; 1.3e-4 when the attention keys' stabiliser was the batch's max).
+    torch.testing.assert_close(both["semantic_logits"][:n], alone["semantic_logits"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(both["offsets"][:n], alone["offsets"], rtol=1e-5, atol=1e-5)

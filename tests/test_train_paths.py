@@ -175,7 +175,8 @@ def _write_nuscenes(root: Path, split: str, seeds: list[int]) -> None:
         pts = np.column_stack([s.points[:, :3], np.round(s.points[:, 3] * 255), np.zeros(len(s.points))])
         write_bin(root / "samples" / f"{seed}.pcd.bin", pts.astype(np.float32), columns=5)
         cls = np.array([general.get(int(c), 0) for c in s.semantic])
-        inst = np.where((s.instance >= 0) & np.isin(cls, (17, 2)), (s.instance & 0xFFFF) % 1000, 0)
+        # The key is the SemanticKITTI label word: its instance id is the high 16 bits.
+        inst = np.where((s.instance >= 0) & np.isin(cls, (17, 2)), (s.instance >> 16) % 1000, 0)
         np.savez(root / f"{seed}_panoptic.npz", data=(cls * 1000 + inst).astype(np.uint16))
         lines.append(f"samples/{seed}.pcd.bin {seed}_panoptic.npz")
     (root / f"{split}.txt").write_text("\n".join(lines) + "\n")
@@ -206,9 +207,13 @@ def test_instance_keys_of_the_nuscenes_writer_are_what_the_reader_returns(tmp_pa
     """The writer above is what NuScenesSource reads: cars keep their instances, unknown classes drop."""
     from scan.data import NuScenesSource
 
-    _write_nuscenes(tmp_path, "train", [84])
+    _write_nuscenes(tmp_path, "train", [88])  # a tiny scan with three cars in it
     s = NuScenesSource(tmp_path / "train.txt")[0]
-    src = tiny_sample(84, stride=32)
+    src = tiny_sample(88, stride=32)
     cars = src.semantic == 1
+    assert cars.sum() > 20
     assert np.all(s.semantic[cars] == 4)  # challenge id of car
-    assert (s.instance[cars] >= 0).any()
+    assert np.all(s.instance[cars] >= 0)
+    # The same cars, split the same way (the reader's keys need not equal the source's).
+    pairs = np.unique(np.c_[src.instance[cars], s.instance[cars]], axis=0)
+    assert len(pairs) == len(np.unique(src.instance[cars])) == len(np.unique(s.instance[cars])) == 3
