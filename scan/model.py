@@ -278,7 +278,8 @@ def softmax_kernel(data: Tensor, projection: Tensor, *, is_query: bool, eps: flo
             stab = row_max.amax(dim=-2, keepdim=True)
         else:
             member = segments.T.bool()[None]  # [1, M, B]
-            per_scan = torch.where(member, row_max[:, :-1], float("-inf")).amax(dim=-2, keepdim=True)  # [H, 1, B]
+            masked = F.pad(torch.where(member, row_max[:, :-1], float("-inf")), (0, 0, 0, 1), value=float("-inf"))
+            per_scan = masked.amax(dim=-2, keepdim=True)  # [H, 1, B]; -inf for a scan without keys
             stab = torch.where(member, per_scan, 0.0).sum(dim=-1, keepdim=True)  # [H, M, 1]: its scan's max
     return torch.exp(dash - (diag + stab)) + eps
 

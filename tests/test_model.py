@@ -347,6 +347,8 @@ def test_softmax_kernel_keys_may_be_empty() -> None:
     proj = orthogonal_gaussian(8, 4, torch.Generator().manual_seed(3))
     assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=False).shape == (2, 0, 8)
     assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=True).shape == (2, 0, 8)
+    no_keys = torch.zeros(2, 0, dtype=torch.float32)  # a training batch of two scans without keys
+    assert softmax_kernel(torch.zeros(2, 0, 4), proj, is_query=False, segments=no_keys).shape == (2, 0, 8)
 
 
 # ---------------------------------------------------------------------------------------------
