@@ -36,6 +36,8 @@ RARE_THING_RATES: dict[int, float] = {
 #: layout the cue that always holds.
 ROAD_REFLECTIVITY: tuple[float, float] = (0.14, 0.32)
 SIDEWALK_REFLECTIVITY: tuple[float, float] = (0.22, 0.43)
+#: The same for terrain (natural ground, lawns, verges, mounds, medians; version 4's near-range means).
+TERRAIN_REFLECTIVITY: tuple[float, float] = (0.31, 0.45)
 
 @dataclass
 class _Side:
@@ -160,7 +162,7 @@ def _compose_road(w: _World) -> None:
     w.road = (vr, vl)
     S = w.S
     road_refl = w.road_refl = _u(rng, *ROAD_REFLECTIVITY)
-    w.terrain_refl = _u(rng, 0.31, 0.45)
+    w.terrain_refl = _u(rng, *TERRAIN_REFLECTIVITY)
     # Cross street.
     if rng.random() < 0.35:
         sx = float(rng.choice([-1, 1])) * _u(rng, 10.0, 40.0)
@@ -190,7 +192,7 @@ def _compose_road(w: _World) -> None:
     if median is not None:
         sem = OTHER_GROUND if rng.random() < 0.25 else TERRAIN
         for a, b in w.intervals:
-            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, 0.31, 0.45), 0.05)
+            w.raised_box(a, b, median[0], median[1], _u(rng, 0.1, 0.16), sem, _u(rng, *TERRAIN_REFLECTIVITY), 0.05)
         if sem == TERRAIN and median[1] - median[0] > 1.6:
             for a, b in w.intervals:
                 s = a + _u(rng, 0, 10)
@@ -243,7 +245,7 @@ def _compose_sides(w: _World) -> None:
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
     refl_sw = _u(rng, *SIDEWALK_REFLECTIVITY)
     refl_pk = w.road_refl + _u(rng, 0.08, 0.16)  # paving stones: brighter than asphalt
-    refl_t = _u(rng, 0.31, 0.45)
+    refl_t = _u(rng, *TERRAIN_REFLECTIVITY)
     for sd in w.sides:
         for a, b in w.intervals:
             if sd.parking:
@@ -389,7 +391,7 @@ def _open(w: _World, sd: _Side, a: float, b: float) -> None:
     if rng.random() < 0.6:  # a wide lawn at about the sidewalk's height before the natural ground
         width = _u(rng, 3.0, 15.0)
         w.raised_box(a, b, sd.front, sd.out(sd.front, width), sd.curb + _u(rng, -0.1, 0.3), TERRAIN,
-                     _u(rng, 0.31, 0.45), 0.08)
+                     _u(rng, *TERRAIN_REFLECTIVITY), 0.08)
     if rng.random() < 0.4:
         _fence(w, a, b, sd.out(sd.front, _u(rng, 0.5, 3.0)))
     for _ in range(int(rng.poisson((b - a) / 6))):
@@ -398,7 +400,7 @@ def _open(w: _World, sd: _Side, a: float, b: float) -> None:
         w.place(_bush(rng), _u(rng, a, b), sd.out(sd.front, _u(rng, 1, 20)), 0.0)
     for _ in range(int(rng.poisson(3))):  # terrain mounds, embankments
         rx, ry = _u(rng, 3, 10), _u(rng, 2, 5)
-        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 2.5), TERRAIN, _u(rng, 0.31, 0.45), 0.08),), rx, ry,
+        m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 2.5), TERRAIN, _u(rng, *TERRAIN_REFLECTIVITY), 0.08),), rx, ry,
                    False)
         w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, ry + 1, 25)), _u(rng, -0.3, 0.3), margin=0.0,
                 force=True, z=GROUND_Z)
