@@ -36,7 +36,7 @@ from scan.synth import (
     surface_normals,
 )
 from scan.synth.sensor import TERRAIN_ROUGHNESS, terrain_roughness
-from scan.synth.objects import RETRO_SIGN_SHARE
+from scan.synth.objects import RETRO_SIGN_SHARE, STREET_TREE_CLEARANCE, STREET_TREE_RADIUS
 from scan.synth.sensor import RETRO_REFLECTIVITY
 from scan.synth.street import RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, _compose
 from scan.synth_cli import main
@@ -50,6 +50,13 @@ FRAMES = 3
 def sequence() -> list[synth.SynthScan]:
     """Frames 0..2 of sequence 00 under base seed 7, as ``scan-synth`` would make them."""
     return [generate_scan(frame_seed(BASE_SEED, SEQUENCE, f)) for f in range(FRAMES)]
+
+
+@pytest.fixture(scope="module")
+def streets() -> list[synth.SynthScan]:
+    """Twelve frames of sequence 01 under base seed 7: enough streets for the properties that rare
+    things, drawn per street (version 5 on), make a matter of chance in three."""
+    return [generate_scan(frame_seed(BASE_SEED, "01", f)) for f in range(12)]
 
 
 def _split(scan: synth.SynthScan) -> tuple[np.ndarray, np.ndarray]:
@@ -407,6 +414,38 @@ def test_signs_are_mostly_not_retro_reflective_and_some_are_low_boards():
     assert low_boards > 5
 
 
+def _trunk_clearances(scene) -> np.ndarray:
+    """Per street-tree trunk (radius above the small trees' 0.14 m): a lower bound on the height
+    of the vegetation over its axis, above the trunk's foot (metres; inf when none is over it).
+    Each canopy ellipsoid counts from its lowest point, wherever its centre is."""
+    veg = np.flatnonzero((scene.semantic == synth.VEGETATION) & (scene.kind == synth.ELLIPSOID))
+    out = []
+    for t in np.flatnonzero((scene.semantic == synth.TRUNK) & (scene.size[:, 0] > 0.14)):
+        foot = scene.center[t, 2] - scene.size[t, 2] + 0.05  # trunks start 5 cm into the ground
+        d = np.hypot(*(scene.center[veg, :2] - scene.center[t, :2]).T)
+        over = veg[d < np.maximum(scene.size[veg, 0], scene.size[veg, 1])]
+        low = scene.center[over, 2] - scene.size[over, 2]
+        out.append(low.min() - foot if low.size else np.inf)
+    return np.array(out)
+
+
+def test_street_trees_have_clear_trunks():
+    """Most street trees start their canopy 1.5 m or more above the ground, and a fair share above
+    the top beam's 2.5-3 m at 20-40 m, as on the real sample; trunks are as thick as its 0.45 m.
+    Counted on the primitives of 60 composed streets (conifers, 15 %, keep low canopies; a
+    neighbouring canopy over a trunk counts too). Version 6 had 14 % and 0 %."""
+    clear, radius = [], []
+    for i in range(60):
+        scene = compose_scene(frame_seed(BASE_SEED, "95", i))
+        clear.append(_trunk_clearances(scene))
+        radius.append(scene.size[scene.semantic == synth.TRUNK, 0])
+    clear, radius = np.concatenate(clear), np.concatenate(radius)
+    assert clear.size > 100
+    assert np.mean(clear >= STREET_TREE_CLEARANCE[0] - 0.01) > 0.65, np.mean(clear >= 1.5)
+    assert np.mean(clear >= 3.0) > 0.2, np.mean(clear >= 3.0)
+    assert radius.max() <= STREET_TREE_RADIUS[1] and np.mean(radius > 0.2) > 0.2
+
+
 def test_rare_things_are_in_some_scans_at_their_rates():
     """Each rare thing class is drawn per street at its rate (binomial bounds over 400 streets,
     far wider than 4 sigma); a car is in every street."""
@@ -434,9 +473,9 @@ def test_labels_survive_the_learning_map(sequence):
         assert set(np.unique(sem).tolist()) <= set(CLASS_RAW_IDS) | {0, 1}
 
 
-def test_instances_are_unique_per_scan_and_only_on_things(sequence):
+def test_instances_are_unique_per_scan_and_only_on_things(streets):
     fractions = []
-    for scan in sequence:
+    for scan in streets:
         sem, inst = _split(scan)
         thing = np.isin(sem, THING_RAW_IDS)
         assert (inst[thing] > 0).all()
@@ -446,10 +485,12 @@ def test_instances_are_unique_per_scan_and_only_on_things(sequence):
         np.testing.assert_array_equal(ids, np.arange(1, ids.size + 1))
         for i in ids:
             assert np.unique(sem[inst == i]).size == 1
-        assert ids.size >= len(THING_RAW_IDS)
+        # Rare things are drawn per street (version 5 on), but every street holds a seen car.
+        assert ids.size >= 1 and synth.CAR in set(sem[thing].tolist())
         fractions.append(thing.mean())
-    assert all(0.01 < f < 0.5 for f in fractions), fractions
-    assert 0.03 < float(np.mean(fractions)) < 0.35
+    # Real scans range from a car or two to crowded streets (SemanticKITTI: things 0-30 %).
+    assert all(0.0 < f < 0.5 for f in fractions), fractions
+    assert 0.02 < float(np.mean(fractions)) < 0.35  # published: about 4.8 % things
 
 
 def _min_gaps(scan: synth.SynthScan, cls: int) -> list[float]:
@@ -467,10 +508,10 @@ def _min_gaps(scan: synth.SynthScan, cls: int) -> list[float]:
     return out
 
 
-def test_the_hard_cases_of_the_paper_occur(sequence):
+def test_the_hard_cases_of_the_paper_occur(streets):
     """Cars parked bumper to bumper and pedestrians standing close together."""
-    car_gaps = [g for s in sequence for g in _min_gaps(s, synth.CAR)]
-    person_gaps = [g for s in sequence for g in _min_gaps(s, synth.PERSON)]
+    car_gaps = [g for s in streets for g in _min_gaps(s, synth.CAR)]
+    person_gaps = [g for s in streets for g in _min_gaps(s, synth.PERSON)]
     assert sum(g < 1.5 for g in car_gaps) >= 2
     assert sum(g < 0.8 for g in person_gaps) >= 2
 

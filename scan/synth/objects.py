@@ -319,10 +319,18 @@ THING_MODELS: dict[int, Callable[[np.random.Generator], _Model]] = {
 }
 
 
+#: Street trees' clear trunk: the height of the canopy's lower edge above the ground for big
+#: deciduous trees, and the trunk radius. On the SemanticKITTI sample the trunks are 0.43-0.45 m
+#: wide at 7 m, and beyond 20 m most have no vegetation within 1.5 m below the top beam (2.5-3 m
+#: up there): a bare column of trunk size must be a trunk too, not only a person or a pole.
+STREET_TREE_CLEARANCE = (1.5, 4.0)
+STREET_TREE_RADIUS = (0.12, 0.3)
+
+
 def _tree(rng, big: bool = True) -> _Model:
+    """A tree: a trunk and a canopy of one to three ellipsoids; ``big`` for a street tree."""
     conifer = rng.random() < 0.15
-    r = _u(rng, 0.1, 0.25) if big else _u(rng, 0.06, 0.14)
-    ht = _u(rng, 0.9, 2.2) if big else _u(rng, 0.8, 1.6)
+    r = _u(rng, *STREET_TREE_RADIUS) if big else _u(rng, 0.06, 0.14)
     veg = _u(rng, 0.45, 0.75)
     por = _u(rng, 0.12, 0.35)
     trunk_refl = _u(rng, 0.25, 0.45)
@@ -334,14 +342,19 @@ def _tree(rng, big: bool = True) -> _Model:
         return _Model(tuple(parts), r, r, False)
     rx = _u(rng, 1.8, 4.5) if big else _u(rng, 0.9, 1.8)
     rz = rx * _u(rng, 0.7, 1.2)
-    parts = [_cy(0, 0, -0.05, ht + rz * 0.6, r, TRUNK, trunk_refl, 0.05),
-             _el(0, 0, ht + rz * 0.85, rx, rx * _u(rng, 0.8, 1.1), rz, VEGETATION, veg, 0.1, por,
+    clear = _u(rng, *STREET_TREE_CLEARANCE) if big else _u(rng, 0.7, 1.9)
+    cz = clear + rz  # the canopy's centre; its lower edge is at ``clear``
+    parts = [_cy(0, 0, -0.05, clear + rz * 0.45, r, TRUNK, trunk_refl, 0.05),
+             _el(0, 0, cz, rx, rx * _u(rng, 0.8, 1.1), rz, VEGETATION, veg, 0.1, por,
                  _u(rng, 0, math.pi))]
     for _ in range(int(rng.integers(0, 3))):
         a = _u(rng, 0, 2 * math.pi)
         rr = rx * _u(rng, 0.5, 0.8)
-        parts.append(_el(math.cos(a) * rx * 0.6, math.sin(a) * rx * 0.6, ht + rz * _u(rng, 0.6, 1.2),
-                         rr, rr, rr * _u(rng, 0.7, 1.0), VEGETATION, veg, 0.1, por))
+        rzz = rr * _u(rng, 0.7, 1.0)
+        # A side lobe hangs no lower than the canopy: the trunk stays clear up to ``clear``.
+        z = max(cz + rz * _u(rng, -0.25, 0.35), clear + rzz)
+        parts.append(_el(math.cos(a) * rx * 0.6, math.sin(a) * rx * 0.6, z,
+                         rr, rr, rzz, VEGETATION, veg, 0.1, por))
     return _Model(tuple(parts), r, r, False)
 
 
