@@ -261,6 +261,37 @@ def test_intensity_is_quantised_with_real_zero_fractions(sequence):
     assert np.mean(i[signs] >= 0.9) > 0.04
 
 
+def _reflectance_of(sem: int, refl: float, n: int = 200_000) -> np.ndarray:
+    """Intensities float64[n] of one material at 8 m, grazing incidence (cos 0.1), laser gain 1."""
+    from scan.synth.sensor import reflectance
+    rng = np.random.default_rng(5)
+    return reflectance(rng, np.full(n, sem), np.full(n, refl), np.full(n, 0.1), np.full(n, 8.0),
+                       np.ones(n), np.zeros(n, bool))
+
+
+def test_ground_intensities_are_a_tight_hump_with_dark_road_patches():
+    """Ground spreads are linear in the reflectivity, with no bright tail: the real sets have
+    0.1-0.3 % of road points above 0.5 at 3-15 m, where version 6's log-normal road gave 6 % at
+    this reflectivity. A share of the road points are dark patches, most of which read 0 (real
+    roads: 7-9 % zeros). Hand-worked: median = refl x 0.1^0.05 (incidence); interquartile range
+    = 1.349 x spread x that median; a dark point reads about 0.03 and is dropped with chance
+    exp(-0.03 / 0.045) ~ 0.5."""
+    from scan.synth.sensor import _GROUND_SPREAD, DARK_ROAD_FACTOR, DARK_ROAD_SHARE
+    inc = 0.1 ** 0.05
+    road = _reflectance_of(synth.ROAD, 0.28)
+    lit = road[road > 0.1]  # the dark patches read under 0.1
+    assert abs(np.median(lit) - 0.28 * inc) < 0.015
+    assert np.mean(road > 0.5) < 0.002
+    dark_reading = 0.28 * inc * DARK_ROAD_FACTOR
+    assert dark_reading < 0.05
+    assert DARK_ROAD_SHARE * 0.3 < np.mean(road == 0) < DARK_ROAD_SHARE + 0.02
+    walk = _reflectance_of(synth.SIDEWALK, 0.34)
+    q25, q50, q75 = np.percentile(walk, [25, 50, 75])
+    assert abs(q50 - 0.34 * inc) < 0.01
+    assert abs((q75 - q25) - 1.349 * _GROUND_SPREAD[synth.SIDEWALK] * q50) < 0.01
+    assert np.mean(walk == 0) < 0.005
+
+
 def test_ground_is_rough_like_real_pavement(sequence):
     """Residual of a plane fitted to the road at 5-15 m: real 4.6-5.0 cm; an ideal plane gives
     under 1 cm (range noise only)."""

@@ -207,7 +207,7 @@ def test_instance_keys_of_the_nuscenes_writer_are_what_the_reader_returns(tmp_pa
     """The writer above is what NuScenesSource reads: cars keep their instances, unknown classes drop."""
     from scan.data import NuScenesSource
 
-    _write_nuscenes(tmp_path, "train", [88])  # a tiny scan with three cars in it
+    _write_nuscenes(tmp_path, "train", [88])  # a tiny scan with several cars in it
     s = NuScenesSource(tmp_path / "train.txt")[0]
     src = tiny_sample(88, stride=32)
     cars = src.semantic == 1
@@ -216,4 +216,5 @@ def test_instance_keys_of_the_nuscenes_writer_are_what_the_reader_returns(tmp_pa
     assert np.all(s.instance[cars] >= 0)
     # The same cars, split the same way (the reader's keys need not equal the source's).
     pairs = np.unique(np.c_[src.instance[cars], s.instance[cars]], axis=0)
-    assert len(pairs) == len(np.unique(src.instance[cars])) == len(np.unique(s.instance[cars])) == 3
+    n_cars = len(np.unique(src.instance[cars]))
+    assert len(pairs) == n_cars == len(np.unique(s.instance[cars])) and n_cars >= 2

@@ -10,7 +10,8 @@ against real scans, see ``docs/synthetic-data.md``):
 * **Blind zone.** The car body hides everything within ~2.5 m of the sensor.
 * **Rough ground.** Pavement has millimetre texture and centimetre micro-relief; terrain, from
   mown lawns to rough grass, undulates and is banked.
-* **Reflectance.** Intensity = material reflectivity (a per-point log-normal spread per class) x
+* **Reflectance.** Intensity = material reflectivity (a per-point spread per class: log-normal,
+  linear on the ground, whose real intensities have no bright tail, plus dark road patches) x
   incidence term (``cos^k``, k per material: glossy paint and metal fall off fast, rough ground
   hardly) x range fall-off (flat near the car) x laser gain, plus noise, quantised to 0.01 as the
   KITTI files are: dark or glossy surfaces return exactly 0, retro-reflectors (sign faces, plates,
@@ -70,6 +71,18 @@ _MATERIAL: dict[int, tuple[float, float]] = {
     PERSON: (0.4, 0.5), BICYCLIST: (0.45, 0.6), MOTORCYCLIST: (0.45, 0.8),
 }
 _DEFAULT_MATERIAL = (0.4, 0.5)
+#: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``, with these
+#: spreads in place of the log-normal ones above. Real ground intensities are a tight hump with a
+#: dark tail and hardly any bright points: at 3-15 m the two real sets give, per scan, a road
+#: median of 0.23-0.27 with an interquartile range of 0.12 and 0.1-0.3 % of points above 0.5,
+#: sidewalks 0.31-0.32 with 0.06-0.07, terrain 0.35-0.36 with 0.09-0.11. A log-normal road spread
+#: puts a bright tail above and the bulk below the real road, next to the synthetic sidewalk.
+#: The laser gains add the rest of the spread.
+_GROUND_SPREAD: dict[int, float] = {ROAD: 0.35, PARKING: 0.25, SIDEWALK: 0.1, OTHER_GROUND: 0.2, TERRAIN: 0.22}
+#: Share of road points that hit a dark patch (tar seams, repairs, wet or oily asphalt) at this
+#: fraction of the street's reflectivity: most of them fall under the reporting threshold. The real
+#: roads have 7-9 % of exact zeros at 3-15 m, sidewalks 2 %.
+DARK_ROAD_SHARE, DARK_ROAD_FACTOR = 0.08, 0.12
 #: Reflectivity from which a surface is a retro-reflector: no incidence fall-off.
 RETRO_REFLECTIVITY = 0.75
 
@@ -166,7 +179,13 @@ def reflectance(rng: np.random.Generator, sem: np.ndarray, refl: np.ndarray, cos
     for c, (sd, kk) in _MATERIAL.items():
         m = sem == c
         spread[m], k[m] = sd, kk
-    rho = refl * np.exp(rng.normal(0.0, 1.0, sem.shape) * spread - spread**2 / 2)
+    noise = rng.normal(0.0, 1.0, sem.shape)
+    rho = refl * np.exp(noise * spread - spread**2 / 2)
+    for c, sd in _GROUND_SPREAD.items():
+        m = sem == c
+        rho[m] = refl[m] * np.maximum(1.0 + sd * noise[m], 0.05)
+    dark = (sem == ROAD) & (rng.random(sem.shape) < DARK_ROAD_SHARE)
+    rho[dark] *= DARK_ROAD_FACTOR
     retro = refl >= RETRO_REFLECTIVITY
     inc = np.where(retro, 1.0, np.clip(cos_inc, 1e-3, 1.0) ** k)
     # A retro-reflector's return is orders of magnitude above a diffuse one's and saturates the

@@ -29,15 +29,17 @@ RARE_THING_RATES: dict[int, float] = {
     BICYCLIST: 0.25, MOTORCYCLIST: 0.15,
 }
 
-#: Ranges of the per-street mean reflectivity of asphalt and of sidewalks (version 6). The real
-#: sets' per-class means are road 0.20 / 0.23 and sidewalk 0.30 / 0.29 (SemanticKITTI sample /
-#: KITTI-360); up to version 5 the two ranges met at 0.29-0.30, and the model learnt to call any
-#: bright flat ground a sidewalk. Overlapping ranges keep the means and make the curb and the
-#: layout the cue that always holds.
-ROAD_REFLECTIVITY: tuple[float, float] = (0.14, 0.32)
-SIDEWALK_REFLECTIVITY: tuple[float, float] = (0.22, 0.43)
-#: The same for terrain (natural ground, lawns, verges, mounds, medians; version 4's near-range means).
-TERRAIN_REFLECTIVITY: tuple[float, float] = (0.31, 0.45)
+#: Ranges of the per-street mean reflectivity of asphalt and of sidewalks. They overlap, so that
+#: the curb and the layout, not the intensity, are the cue that always holds (a model trained on
+#: ranges that only met called any bright flat ground a sidewalk). With the ground's linear
+#: spread (``scan.synth.sensor``) they give per-scan medians at 3-15 m of road 0.235 and sidewalk
+#: 0.31, against 0.23 / 0.27 and 0.32 / 0.31 on the real sets (SemanticKITTI sample / KITTI-360).
+ROAD_REFLECTIVITY: tuple[float, float] = (0.18, 0.36)
+SIDEWALK_REFLECTIVITY: tuple[float, float] = (0.25, 0.44)
+#: The same for terrain (natural ground, lawns, verges, mounds, medians): median 0.34, real 0.36 / 0.35.
+TERRAIN_REFLECTIVITY: tuple[float, float] = (0.32, 0.46)
+#: Share of streets with a centre line; edge lines are in half as many, drawn on their own.
+MARKED_STREET_SHARE = 0.4
 
 @dataclass
 class _Side:
@@ -175,9 +177,11 @@ def _compose_road(w: _World) -> None:
     if w.cross:
         sx, hw, _ = w.cross
         w.rect(sx - hw, sx + hw, -S, S, ROAD, road_refl)
-    # Markings (road id; bright paint).
+    # Markings (road id; bright paint), in some streets only: residential streets often have none,
+    # and the real sets have 0.1-0.3 % of road points above 0.5 at 3-15 m (version 6: 3-5 %).
     paint = _u(rng, 0.55, 0.85)
-    for i in range(len(w.lanes) - 1):
+    centre_line = rng.random() < MARKED_STREET_SHARE
+    for i in range(len(w.lanes) - 1 if centre_line else 0):
         (va, da), (vb, db) = w.lanes[i], w.lanes[i + 1]
         vm = (va + vb) / 2 if median is None or not (va < median[0] < vb) else None
         if vm is None:
@@ -186,7 +190,7 @@ def _compose_road(w: _World) -> None:
             w.rect(-S, S, vm - 0.06, vm + 0.06, ROAD, paint, ROAD)
         else:
             w.rect(-S, S, vm - 0.06, vm + 0.06, ROAD, paint, ROAD, period=9.0, duty=3.0)
-    if rng.random() < 0.6:
+    if rng.random() < MARKED_STREET_SHARE / 2:
         for v in (vr + 0.25, vl - 0.25):
             w.rect(-S, S, v - 0.06, v + 0.06, ROAD, paint, ROAD)
     if median is not None:
