@@ -35,9 +35,11 @@ from scan.synth import (
     generate_scan,
     surface_normals,
 )
-from scan.synth.sensor import TERRAIN_ROUGHNESS, terrain_roughness
 from scan.synth.objects import RETRO_SIGN_SHARE, STREET_TREE_CLEARANCE, STREET_TREE_RADIUS
-from scan.synth.sensor import RETRO_REFLECTIVITY
+from scan.synth.sensor import (
+    _MATERIAL, DARK_ROAD_FACTOR, DARK_ROAD_SHARE, RETRO_REFLECTIVITY, TERRAIN_ROUGHNESS, reflectance,
+    terrain_roughness,
+)
 from scan.synth.street import RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, _compose
 from scan.synth_cli import main
 
@@ -263,7 +265,6 @@ def test_intensity_is_quantised_with_real_zero_fractions(sequence):
 
 def _reflectance_of(sem: int, refl: float, n: int = 200_000) -> np.ndarray:
     """Intensities float64[n] of one material at 8 m, grazing incidence (cos 0.1), laser gain 1."""
-    from scan.synth.sensor import reflectance
     rng = np.random.default_rng(5)
     return reflectance(rng, np.full(n, sem), np.full(n, refl), np.full(n, 0.1), np.full(n, 8.0),
                        np.ones(n), np.zeros(n, bool))
@@ -276,7 +277,6 @@ def test_ground_intensities_are_a_tight_hump_with_dark_road_patches():
     roads: 7-9 % zeros). Hand-worked: median = refl x 0.1^0.05 (incidence); interquartile range
     = 1.349 x spread x that median; a dark point reads about 0.03 and is dropped with chance
     exp(-0.03 / 0.045) ~ 0.5."""
-    from scan.synth.sensor import _GROUND_SPREAD, DARK_ROAD_FACTOR, DARK_ROAD_SHARE
     inc = 0.1 ** 0.05
     road = _reflectance_of(synth.ROAD, 0.28)
     lit = road[road > 0.1]  # the dark patches read under 0.1
@@ -288,7 +288,7 @@ def test_ground_intensities_are_a_tight_hump_with_dark_road_patches():
     walk = _reflectance_of(synth.SIDEWALK, 0.34)
     q25, q50, q75 = np.percentile(walk, [25, 50, 75])
     assert abs(q50 - 0.34 * inc) < 0.01
-    assert abs((q75 - q25) - 1.349 * _GROUND_SPREAD[synth.SIDEWALK] * q50) < 0.01
+    assert abs((q75 - q25) - 1.349 * _MATERIAL[synth.SIDEWALK][0] * q50) < 0.01
     assert np.mean(walk == 0) < 0.005
 
 

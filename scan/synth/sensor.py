@@ -59,26 +59,26 @@ HDL64_ELEVATIONS_DEG.setflags(write=False)
 #: Reported intensities are multiples of this (the KITTI files hold 0.00, 0.01, ..., 0.99).
 INTENSITY_STEP = 0.01
 
-#: Per class: (log-normal spread of the per-point reflectivity, incidence exponent k).
+#: Per class: (spread of the per-point reflectivity, incidence exponent k). The spread is
+#: log-normal, except for the ``_LINEAR_SPREAD`` classes.
 # The ground classes' k is near 0: rough pavement and grass scatter back at grazing incidence, and
 # real HDL-64E intensities of road, sidewalk and terrain are the same at 4-10 m and 10-20 m
 # (incidence 70-85 degrees), where even cos^0.25 takes a quarter off.
 _MATERIAL: dict[int, tuple[float, float]] = {
-    ROAD: (0.55, 0.05), PARKING: (0.4, 0.05), SIDEWALK: (0.3, 0.05), OTHER_GROUND: (0.35, 0.05),
-    TERRAIN: (0.3, 0.05), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
+    ROAD: (0.35, 0.05), PARKING: (0.25, 0.05), SIDEWALK: (0.1, 0.05), OTHER_GROUND: (0.2, 0.05),
+    TERRAIN: (0.22, 0.05), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
     FENCE: (0.5, 0.6), POLE: (0.6, 1.5), TRAFFIC_SIGN: (0.5, 0.8), CAR: (0.6, 1.5),
     TRUCK: (0.5, 1.2), OTHER_VEHICLE: (0.5, 1.2), BICYCLE: (0.6, 1.0), MOTORCYCLE: (0.6, 1.5),
     PERSON: (0.4, 0.5), BICYCLIST: (0.45, 0.6), MOTORCYCLIST: (0.45, 0.8),
 }
 _DEFAULT_MATERIAL = (0.4, 0.5)
-#: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``, with these
-#: spreads in place of the log-normal ones above. Real ground intensities are a tight hump with a
+#: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``. Real ground intensities are a tight hump with a
 #: dark tail and hardly any bright points: at 3-15 m the two real sets give, per scan, a road
 #: median of 0.23-0.27 with an interquartile range of 0.12 and 0.1-0.3 % of points above 0.5,
 #: sidewalks 0.31-0.32 with 0.06-0.07, terrain 0.35-0.36 with 0.09-0.11. A log-normal road spread
 #: puts a bright tail above and the bulk below the real road, next to the synthetic sidewalk.
 #: The laser gains add the rest of the spread.
-_GROUND_SPREAD: dict[int, float] = {ROAD: 0.35, PARKING: 0.25, SIDEWALK: 0.1, OTHER_GROUND: 0.2, TERRAIN: 0.22}
+_LINEAR_SPREAD = frozenset({ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAIN})
 #: Share of road points that hit a dark patch (tar seams, repairs, wet or oily asphalt) at this
 #: fraction of the street's reflectivity: most of them fall under the reporting threshold. The real
 #: roads have 7-9 % of exact zeros at 3-15 m, sidewalks 2 %.
@@ -176,14 +176,13 @@ def reflectance(rng: np.random.Generator, sem: np.ndarray, refl: np.ndarray, cos
     """
     spread = np.full(sem.shape, _DEFAULT_MATERIAL[0])
     k = np.full(sem.shape, _DEFAULT_MATERIAL[1])
+    linear = np.zeros(sem.shape, dtype=bool)
     for c, (sd, kk) in _MATERIAL.items():
         m = sem == c
         spread[m], k[m] = sd, kk
+        linear[m] = c in _LINEAR_SPREAD
     noise = rng.normal(0.0, 1.0, sem.shape)
-    rho = refl * np.exp(noise * spread - spread**2 / 2)
-    for c, sd in _GROUND_SPREAD.items():
-        m = sem == c
-        rho[m] = refl[m] * np.maximum(1.0 + sd * noise[m], 0.05)
+    rho = refl * np.where(linear, np.maximum(1.0 + spread * noise, 0.05), np.exp(noise * spread - spread**2 / 2))
     dark = (sem == ROAD) & (rng.random(sem.shape) < DARK_ROAD_SHARE)
     rho[dark] *= DARK_ROAD_FACTOR
     retro = refl >= RETRO_REFLECTIVITY
