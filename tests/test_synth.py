@@ -40,7 +40,8 @@ from scan.synth.sensor import (
     _MATERIAL, DARK_ROAD_FACTOR, DARK_ROAD_SHARE, RETRO_REFLECTIVITY, TERRAIN_ROUGHNESS, reflectance,
     terrain_roughness,
 )
-from scan.synth.street import RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, _compose
+from scan.synth.street import (JUNCTION_AT_CAR_SHARE, JUNCTION_SHARE, PARKING_LANE_SHARE, RARE_THING_RATES,
+                               ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, SIDEWALK_WIDTH, _compose)
 from scan.synth_cli import main
 
 BASE_SEED = 7
@@ -213,8 +214,11 @@ def test_scans_look_like_an_hdl64_scan(sequence):
         assert p[:, 3].min() >= 0.0 and p[:, 3].max() <= 1.0
         rng_ = np.linalg.norm(p[:, :3], axis=1)
         assert rng_.max() <= MAX_RANGE + 0.5 and rng_.min() > 0.05
-        el = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
-        assert el.max() < 8.0 and el.min() > -25.5  # a laser above the origin looks up at near things
+        horizontal = np.hypot(p[:, 0], p[:, 1])
+        el = np.degrees(np.arctan2(p[:, 2], horizontal))
+        # A laser 0.12-0.23 m above the origin looks up at near things (a verge tree 2.5 m beside
+        # the car: up to 10 degrees on a tilted street), not at far ones.
+        assert el[horizontal > 4.0].max() < 8.0 and el.max() < 12.0 and el.min() > -25.5
         # Some rays get no return (sky, lost packets, dropout): fewer points than 64 x 2048. An open
         # street can return 96 % of them (real scans reach 125-130k points).
         assert p.shape[0] < 0.97 * 64 * synth.N_AZIMUTH
@@ -354,6 +358,19 @@ def test_class_mix_follows_the_published_statistics(sequence):
     assert frac[synth.SIDEWALK] > frac[synth.PARKING] and frac[synth.ROAD] > frac[synth.PARKING]
 
 
+def test_parking_is_rare_and_vegetation_common_as_published(streets):
+    """SemanticKITTI publishes 1.5 % of points as parking and 26.7 % as vegetation; version 7 gave
+    about 4 % and 12 %. A street side has a parking lane at 0.4 and marks it parking at
+    PARKING_LANE_SHARE; a street without one gets one at the same share (200 composed streets)."""
+    marked = sum(any(sd.parking and sd.parking_sem == synth.PARKING for sd in w.sides)
+                 for w in (_compose(np.random.default_rng(frame_seed(BASE_SEED, "93", i))) for i in range(200)))
+    q = 1 - (1 - 0.4 * PARKING_LANE_SHARE) ** 2
+    expected = 200 * (q + (1 - q) * PARKING_LANE_SHARE)
+    assert abs(marked - expected) < 3 * math.sqrt(expected), (marked, expected)
+    sem = np.concatenate([_split(s)[0] for s in streets])
+    assert np.mean(sem == synth.PARKING) < 0.035 and np.mean(sem == synth.VEGETATION) > 0.12
+
+
 def test_ground_is_at_minus_173_under_the_sensor(sequence):
     for scan in sequence:
         sem, _ = _split(scan)
@@ -364,7 +381,8 @@ def test_ground_is_at_minus_173_under_the_sensor(sequence):
         # side of it, so the height under the sensor is read off the plane of the near road.
         a = np.c_[p[near, 0], p[near, 1], np.ones(int(near.sum()))].astype(np.float64)
         coef, *_ = np.linalg.lstsq(a, p[near, 2].astype(np.float64), rcond=None)
-        assert abs(coef[2] + 1.73) < 0.1
+        # The micro-relief (8-15 cm over 3-10 m, sensor.ground_relief) can dip under the car.
+        assert abs(coef[2] + 1.73) < 0.15
         assert np.percentile(np.abs(p[near, 2] - a @ coef), 95) < 0.3
         # Sidewalks are a curb above the road (measured against the plane of the road).
         r = np.hypot(p[:, 0], p[:, 1])
@@ -404,6 +422,35 @@ def test_lawns_are_narrow_and_wide():
     widths = np.concatenate(widths)
     assert np.mean(widths < 3.0) > 0.2 and np.mean(widths >= 3.0) > 0.2, np.percentile(widths, [10, 50, 90])
     assert widths.max() <= 15.0 + 1e-9
+
+
+def test_sidewalks_are_real_widths_and_some_junctions_are_at_the_sensor():
+    """Sidewalks are 1.5-4.5 m wide, many under 2.2 m (the real sample's are 2-2.5 m); one street
+    in five has its cross street within 8 m of the sensor. Counted on 80 composed streets."""
+    widths, at_car = [], 0
+    for i in range(80):
+        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "95", i)))
+        widths += [sd.sidewalk[1] - sd.sidewalk[0] for sd in w.sides]
+        at_car += w.cross is not None and abs(w.cross[0]) <= 8.0
+    widths = np.array(widths)
+    assert SIDEWALK_WIDTH[0] <= widths.min() and widths.max() <= SIDEWALK_WIDTH[1]
+    assert 0.1 < np.mean(widths < 2.2) < 0.5, np.percentile(widths, [10, 50, 90])
+    expected = JUNCTION_SHARE * JUNCTION_AT_CAR_SHARE * 80
+    assert abs(at_car - expected) < 3 * math.sqrt(expected), (at_car, expected)
+
+
+def test_at_a_junction_the_open_road_reaches_far_beside_the_sensor():
+    """With the cross street at the sensor, the scan holds road 10-20 m to the side within the
+    cross road's half width (beyond where any main-street sidewalk starts)."""
+    frame = next(f for f in range(200)
+                 if (w := _compose(np.random.default_rng(frame_seed(BASE_SEED, "94", f)))).cross is not None
+                 and abs(w.cross[0]) < 3.0 and w.cross[1] > 4.0)
+    scan = generate_scan(frame_seed(BASE_SEED, "94", frame))
+    sem, _ = _split(scan)
+    p = scan.points
+    beside = (np.abs(p[:, 0]) < 1.0) & (np.abs(p[:, 1]) > 10.0) & (np.abs(p[:, 1]) < 20.0) & (p[:, 2] < -1.4)
+    assert beside.sum() > 20
+    assert np.mean(sem[beside] == synth.ROAD) > 0.8, np.unique(sem[beside], return_counts=True)
 
 
 def _ground_reflectivities(scene: Scene) -> tuple[float, float]:

@@ -17,7 +17,7 @@ from scan.synth.sensor import HDL64_ELEVATIONS_DEG, N_AZIMUTH
 logger = logging.getLogger(__name__)
 
 #: Bumped whenever a seed would produce a different scan.
-SYNTH_VERSION = 7
+SYNTH_VERSION = 8
 
 
 def frame_seed(base_seed: int, sequence: str, frame: int) -> int:

@@ -40,6 +40,24 @@ SIDEWALK_REFLECTIVITY: tuple[float, float] = (0.25, 0.44)
 TERRAIN_REFLECTIVITY: tuple[float, float] = (0.32, 0.46)
 #: Share of streets with a centre line; edge lines are in half as many, drawn on their own.
 MARKED_STREET_SHARE = 0.4
+#: Share of streets with a cross street, and the share of those where the sensor is at the
+#: junction (cross street's centre 0-8 m ahead or behind). A recording car stops and turns at
+#: junctions, and both real sets show it: the SemanticKITTI sample and KITTI-360 scans are taken
+#: in or beside one, where the open asphalt reaches far to the side of the car. Versions 1-7 put
+#: every cross street 10-40 m away, and the model called the near, open cross road a sidewalk.
+JUNCTION_SHARE, JUNCTION_AT_CAR_SHARE = 0.4, 0.5
+#: Share of parking lanes (on either side, where there is one) marked parking rather than road,
+#: and the chance that a street without one gets one. SemanticKITTI publishes 1.5 % of points as
+#: parking; versions 1-7 gave 4-5 %, and the model called real road beside the curb parking.
+PARKING_LANE_SHARE = 0.2
+#: Share of street sides with buildings or gardens that have a hedge or shrubs along the back of
+#: the sidewalk, as most streets of the KITTI-360 scans do. SemanticKITTI publishes 26.7 % of
+#: points as vegetation; version 7 gave 12 %.
+FRONT_BUSHES_SHARE = 0.5
+#: Range (m) of sidewalk widths. The real sets' are 2-2.5 m (SemanticKITTI sample) and 1.5-4 m
+#: (KITTI-360), from the lateral class profiles of their ground; versions 1-7 drew 2.2-5.5 m, so
+#: a lawn 2-3 m from the curb was always sidewalk to the model.
+SIDEWALK_WIDTH: tuple[float, float] = (1.5, 4.5)
 
 @dataclass
 class _Side:
@@ -145,7 +163,10 @@ def _pieces(a: float, b: float, n: float) -> list[tuple[float, float]]:
 def _compose_road(w: _World) -> None:
     rng = w.rng
     lane = _u(rng, 2.9, 3.6)
-    kind = rng.choice(3, p=[0.55, 0.25, 0.2])
+    # Two-way, one-way and four-lane streets. SemanticKITTI is mostly residential: its published
+    # road share is 19.9 % of points, and a four-lane street in one scan in five (versions 1-7)
+    # made the synthetic road 30 %.
+    kind = rng.choice(3, p=[0.62, 0.28, 0.1])
     median = None
     if kind == 0:
         w.lanes = [(0.0, 1), (lane, -1)]
@@ -166,8 +187,9 @@ def _compose_road(w: _World) -> None:
     road_refl = w.road_refl = _u(rng, *ROAD_REFLECTIVITY)
     w.terrain_refl = _u(rng, *TERRAIN_REFLECTIVITY)
     # Cross street.
-    if rng.random() < 0.35:
-        sx = float(rng.choice([-1, 1])) * _u(rng, 10.0, 40.0)
+    if rng.random() < JUNCTION_SHARE:
+        near = rng.random() < JUNCTION_AT_CAR_SHARE
+        sx = float(rng.choice([-1, 1])) * (_u(rng, 0.0, 8.0) if near else _u(rng, 10.0, 40.0))
         w.cross = (sx, _u(rng, 3.0, 5.5), _u(rng, 1.5, 3.5))
         gx = w.cross[1] + w.cross[2]
         w.intervals = [(-S, sx - gx), (sx + gx, S)]
@@ -217,8 +239,8 @@ def _compose_sides(w: _World) -> None:
     if "open" == kinds[0] == kinds[1]:
         kinds[int(rng.integers(0, 2))] = "buildings"
     parking = [rng.random() < 0.4, rng.random() < 0.4]
-    parking_sem = [PARKING if rng.random() < 0.4 else ROAD for _ in range(2)]
-    if rng.random() < 0.4 and not any(parking[i] and parking_sem[i] == PARKING for i in range(2)):
+    parking_sem = [PARKING if rng.random() < PARKING_LANE_SHARE else ROAD for _ in range(2)]
+    if rng.random() < PARKING_LANE_SHARE and not any(parking[i] and parking_sem[i] == PARKING for i in range(2)):
         i = 0 if rng.random() < 0.7 else 1
         parking[i], parking_sem[i] = True, PARKING
     grass = [rng.random() < 0.6, rng.random() < 0.6]
@@ -239,7 +261,7 @@ def _compose_sides(w: _World) -> None:
             g = _verge_width(rng)
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
-        sw = _u(rng, 2.2, 5.5)
+        sw = _u(rng, *SIDEWALK_WIDTH)
         swb = _band(pos, pos + sgn * sw)
         pos += sgn * sw
         if grass[i] and not grass_first:
@@ -274,6 +296,8 @@ def _fill_frontage(w: _World) -> None:
         for a, b in w.intervals:
             if b - a < 4:
                 continue
+            if sd.kind != "open" and rng.random() < FRONT_BUSHES_SHARE:
+                _bush_row(w, sd, a, b)
             if sd.kind == "buildings":
                 _buildings(w, sd, a, b)
             elif sd.kind == "gardens":
@@ -291,6 +315,20 @@ def _fill_frontage(w: _World) -> None:
                     m = _tree(rng) if rng.random() < 0.6 else _bush(rng)
                     w.place(m, s_edge + sgn_s * _u(rng, 1.0, 3.0), v, 0.0)
                     v = sd.out(v, _u(rng, 6, 15))
+
+
+def _bush_row(w: _World, sd: _Side, a: float, b: float) -> None:
+    """A hedge or shrubs 1-3 m apart along the back of the sidewalk (placed before the frontage,
+    so that they take their spots first)."""
+    rng = w.rng
+    v = sd.out(sd.front, _u(rng, 0.5, 1.2))
+    if rng.random() < 0.5:
+        _hedge(w, a, b, v)
+        return
+    s = a + _u(rng, 0, 3)
+    while s < b - 1:
+        w.place(_bush(rng), s, v, _u(rng, 0, math.pi), margin=0.0)
+        s += _u(rng, 1.0, 3.0)
 
 
 def _building(w: _World, s0: float, s1: float, v_near: float, sgn: int, depth: float, height: float,
@@ -341,7 +379,9 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
         sb = max(0.0, setback + (_u(rng, -0.5, 0.5) if setback > 0 else 0.0))
         _building(w, s, s + L, sd.out(sd.front, sb), sd.sgn, _u(rng, 8, 18), _u(rng, 4, 20), _u(rng, 0.15, 0.5),
                   bays=sb > 1.6)
-        gap = 0.0 if rng.random() < 0.4 else _u(rng, 1.5, 10)
+        # Clipped at the interval's end: a hedge in the gap after the last building ran into the
+        # cross street (version 7 and before).
+        gap = min(0.0 if rng.random() < 0.4 else _u(rng, 1.5, 10), b - s - L)
         if gap > 1.5:
             r = rng.random()
             if r < 0.4:
@@ -354,9 +394,9 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
     if setback > 1.5:
         if rng.random() < 0.4:
             _fence(w, a, b, sd.out(sd.front, 0.2), _u(rng, 0.6, 1.4))
-        if rng.random() < 0.3:
+        if rng.random() < 0.5:
             _hedge(w, a, b, sd.out(sd.front, setback - 0.6))
-        for _ in range(int(rng.poisson(setback * (b - a) / 15))):
+        for _ in range(int(rng.poisson(setback * (b - a) / 8))):
             m = _bush(rng) if rng.random() < 0.7 else _tree(rng, big=False)
             w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, 0.8, setback - 0.5)), 0.0)
 
@@ -384,7 +424,7 @@ def _gardens(w: _World, sd: _Side, a: float, b: float) -> None:
         if L > 9:
             _building(w, sc - hl, sc + hl, sd.out(sd.front, setback), sd.sgn, _u(rng, 8, 12), _u(rng, 5, 10),
                       _u(rng, 0.2, 0.5))
-        for _ in range(int(rng.poisson(8.0))):
+        for _ in range(int(rng.poisson(12.0))):
             m = _tree(rng, big=rng.random() < 0.5) if rng.random() < 0.4 else _bush(rng)
             w.place(m, _u(rng, s, s + L - 3.5), sd.out(sd.front, _u(rng, 1.0, setback - 0.5)), 0.0)
         s += L
@@ -406,13 +446,16 @@ def _open(w: _World, sd: _Side, a: float, b: float) -> None:
         rx, ry = _u(rng, 3, 10), _u(rng, 2, 5)
         m = _Model((_el(0, 0, -0.3, rx, ry, _u(rng, 0.5, 2.5), TERRAIN, _u(rng, *TERRAIN_REFLECTIVITY), 0.08),), rx, ry,
                    False)
-        w.place(m, _u(rng, a, b), sd.out(sd.front, _u(rng, ry + 1, 25)), _u(rng, -0.3, 0.3), margin=0.0,
-                force=True, z=GROUND_Z)
+        mid = (a + b) / 2  # the whole mound within the interval, not on a cross street
+        w.place(m, _u(rng, min(a + rx, mid), max(b - rx, mid)), sd.out(sd.front, _u(rng, ry + 1, 25)),
+                _u(rng, -0.3, 0.3), margin=0.0, force=True, z=GROUND_Z)
     if rng.random() < 0.9:  # a wall of vegetation (wood edge)
         v = sd.out(sd.front, _u(rng, 6, 22))
         s = a
         while s < b:
             r = _u(rng, 3, 6)
+            if s + r > b:
+                break
             m = _Model((_el(0, 0, r * 0.7, r, r, r * _u(rng, 0.8, 1.4), VEGETATION, _u(rng, 0.45, 0.7), 0.1,
                             0.2),), r, r, False)
             w.place(m, s, sd.out(v, _u(rng, -2, 2)), 0.0, margin=0.0, force=True)
