@@ -40,8 +40,9 @@ from scan.synth.sensor import (
     _MATERIAL, DARK_ROAD_FACTOR, DARK_ROAD_SHARE, RETRO_REFLECTIVITY, TERRAIN_ROUGHNESS, reflectance,
     terrain_roughness,
 )
-from scan.synth.street import (JUNCTION_AT_CAR_SHARE, JUNCTION_SHARE, PARKING_LANE_SHARE, RARE_THING_RATES,
-                               ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, SIDEWALK_WIDTH, _compose)
+from scan.synth.street import (JUNCTION_AT_CAR_SHARE, JUNCTION_SHARE, PARKING_LANE_SHARE, PARKING_SIDE_SHARE,
+                               RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, SIDEWALK_WIDTH,
+                               _compose)
 from scan.synth_cli import main
 
 BASE_SEED = 7
@@ -60,6 +61,11 @@ def streets() -> list[synth.SynthScan]:
     """Twelve frames of sequence 01 under base seed 7: enough streets for the properties that rare
     things, drawn per street (version 5 on), make a matter of chance in three."""
     return [generate_scan(frame_seed(BASE_SEED, "01", f)) for f in range(12)]
+
+
+def _street(sequence: str, frame: int):
+    """The street ``scan-synth`` composes for ``frame`` of ``sequence`` under the base seed."""
+    return _compose(np.random.default_rng(frame_seed(BASE_SEED, sequence, frame)))
 
 
 def _split(scan: synth.SynthScan) -> tuple[np.ndarray, np.ndarray]:
@@ -360,11 +366,11 @@ def test_class_mix_follows_the_published_statistics(sequence):
 
 def test_parking_is_rare_and_vegetation_common_as_published(streets):
     """SemanticKITTI publishes 1.5 % of points as parking and 26.7 % as vegetation; version 7 gave
-    about 4 % and 12 %. A street side has a parking lane at 0.4 and marks it parking at
-    PARKING_LANE_SHARE; a street without one gets one at the same share (200 composed streets)."""
+    about 4 % and 12 %. A street side has a parking lane at PARKING_SIDE_SHARE and marks it
+    parking at PARKING_LANE_SHARE; a street without one gets one at the same share (200 composed streets)."""
     marked = sum(any(sd.parking and sd.parking_sem == synth.PARKING for sd in w.sides)
-                 for w in (_compose(np.random.default_rng(frame_seed(BASE_SEED, "93", i))) for i in range(200)))
-    q = 1 - (1 - 0.4 * PARKING_LANE_SHARE) ** 2
+                 for w in (_street("93", i) for i in range(200)))
+    q = 1 - (1 - PARKING_SIDE_SHARE * PARKING_LANE_SHARE) ** 2
     expected = 200 * (q + (1 - q) * PARKING_LANE_SHARE)
     assert abs(marked - expected) < 3 * math.sqrt(expected), (marked, expected)
     sem = np.concatenate([_split(s)[0] for s in streets])
@@ -397,7 +403,7 @@ def test_ground_is_at_minus_173_under_the_sensor(sequence):
 def _held(frame: int) -> set[int]:
     """The classes scan ``frame`` of the fixture's sequence must hold: all but the rare thing
     classes its street drew as absent."""
-    w = _compose(np.random.default_rng(frame_seed(BASE_SEED, SEQUENCE, frame)))
+    w = _street(SEQUENCE, frame)
     return set(CLASS_RAW_IDS) - set(w.absent)
 
 
@@ -429,7 +435,7 @@ def test_sidewalks_are_real_widths_and_some_junctions_are_at_the_sensor():
     in five has its cross street within 8 m of the sensor. Counted on 80 composed streets."""
     widths, at_car = [], 0
     for i in range(80):
-        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "95", i)))
+        w = _street("95", i)
         widths += [sd.sidewalk[1] - sd.sidewalk[0] for sd in w.sides]
         at_car += w.cross is not None and abs(w.cross[0]) <= 8.0
     widths = np.array(widths)
@@ -443,7 +449,7 @@ def test_at_a_junction_the_open_road_reaches_far_beside_the_sensor():
     """With the cross street at the sensor, the scan holds road 10-20 m to the side within the
     cross road's half width (beyond where any main-street sidewalk starts)."""
     frame = next(f for f in range(200)
-                 if (w := _compose(np.random.default_rng(frame_seed(BASE_SEED, "94", f)))).cross is not None
+                 if (w := _street("94", f)).cross is not None
                  and abs(w.cross[0]) < 3.0 and w.cross[1] > 4.0)
     scan = generate_scan(frame_seed(BASE_SEED, "94", frame))
     sem, _ = _split(scan)
@@ -530,7 +536,7 @@ def test_rare_things_are_in_some_scans_at_their_rates():
     n = 400
     held = {c: 0 for c in RARE_THING_RATES}
     for i in range(n):
-        w = _compose(np.random.default_rng(frame_seed(BASE_SEED, "99", i)))
+        w = _street("99", i)
         for c in held:
             held[c] += c not in w.absent
         assert synth.CAR not in w.absent

@@ -46,6 +46,8 @@ MARKED_STREET_SHARE = 0.4
 #: in or beside one, where the open asphalt reaches far to the side of the car. Versions 1-7 put
 #: every cross street 10-40 m away, and the model called the near, open cross road a sidewalk.
 JUNCTION_SHARE, JUNCTION_AT_CAR_SHARE = 0.4, 0.5
+#: Share of street sides with a parking lane (parked cars, marked road or parking).
+PARKING_SIDE_SHARE = 0.4
 #: Share of parking lanes (on either side, where there is one) marked parking rather than road,
 #: and the chance that a street without one gets one. SemanticKITTI publishes 1.5 % of points as
 #: parking; versions 1-7 gave 4-5 %, and the model called real road beside the curb parking.
@@ -238,7 +240,7 @@ def _compose_sides(w: _World) -> None:
     kinds = [str(rng.choice(["buildings", "gardens", "open"], p=[0.4, 0.3, 0.3])) for _ in range(2)]
     if "open" == kinds[0] == kinds[1]:
         kinds[int(rng.integers(0, 2))] = "buildings"
-    parking = [rng.random() < 0.4, rng.random() < 0.4]
+    parking = [rng.random() < PARKING_SIDE_SHARE, rng.random() < PARKING_SIDE_SHARE]
     parking_sem = [PARKING if rng.random() < PARKING_LANE_SHARE else ROAD for _ in range(2)]
     if rng.random() < PARKING_LANE_SHARE and not any(parking[i] and parking_sem[i] == PARKING for i in range(2)):
         i = 0 if rng.random() < 0.7 else 1
