@@ -387,7 +387,7 @@ def test_ground_is_at_minus_173_under_the_sensor(sequence):
         # side of it, so the height under the sensor is read off the plane of the near road.
         a = np.c_[p[near, 0], p[near, 1], np.ones(int(near.sum()))].astype(np.float64)
         coef, *_ = np.linalg.lstsq(a, p[near, 2].astype(np.float64), rcond=None)
-        # The micro-relief (8-15 cm over 3-10 m, sensor.ground_relief) can dip under the car.
+        # The micro-relief (its amplitude 8-15 cm over 3-10 m, sensor.ground_relief) can dip under the car.
         assert abs(coef[2] + 1.73) < 0.15
         assert np.percentile(np.abs(p[near, 2] - a @ coef), 95) < 0.3
         # Sidewalks are a curb above the road (measured against the plane of the road).
