@@ -1,6 +1,6 @@
 """scan-infer's option groups and the checks it makes before the first scan.
 
-The input side (issue 11: what is read, how it is checked, the memory budget) and the output side
+The input side (what is read, how it is checked, the memory budget) and the output side
 (what is written, how the scans are split up) are grouped here so ``scan.runtime.cli`` stays one
 command.
 """
@@ -151,7 +151,7 @@ def show_info(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 
 
 def output_options(f):
-    """scan-infer's output side (issue 13): what is written, and how the scans are split up."""
+    """scan-infer's output side: what is written, and how the scans are split up."""
     from .outputs import OUTPUT_FORMATS
 
     for opt in reversed([

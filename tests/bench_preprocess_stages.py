@@ -1,6 +1,6 @@
-"""Per-stage CPU time of the pre-processing, before and after issue 15, measured side by side.
+"""Per-stage CPU time of the pre-processing against its frozen oracle, measured side by side.
 
-Not a test (pytest does not collect it): a measurement script. It times the pre-#15 implementation
+Not a test (pytest does not collect it): a measurement script. It times the slower implementation
 kept as the test oracle (``oracle_preprocess.py``, beside this file) and the current
 ``scan.runtime.preprocess`` on the real sample, alternating every repeat, and prints a markdown
 table of medians (and minima) of process CPU time per stage. CPU time rather than wall time: on a

@@ -1,4 +1,4 @@
-# FROZEN ORACLE: the pre-processing as it was before issue 15 (main at 738bc6a), kept as a test
+# FROZEN ORACLE: the slower pre-processing that the current one replaced, kept as a test
 # oracle. tests/test_preprocess_oracle.py checks that scan.runtime.preprocess gives the same feeds
 # as this module, bit for bit (names, dtypes, shapes, values). Do not edit or "improve" this file:
 # its value is that it is the old, independently written implementation. Only its relative imports

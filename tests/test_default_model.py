@@ -80,7 +80,7 @@ def test_model_card_figures_are_those_of_the_evaluation_json() -> None:
 
 
 def test_default_model_parity_with_its_torch_weights() -> None:
-    """The shipped ONNX graph equals the shipped torch weights it was exported from (issue parity bar)."""
+    """The shipped ONNX graph equals the shipped torch weights it was exported from."""
     import hashlib
 
     import pytest

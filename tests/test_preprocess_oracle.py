@@ -1,4 +1,4 @@
-"""The pre-processing gives the same output as its pre-issue-15 implementation, bit for bit.
+"""The pre-processing gives the same output as its frozen oracle implementation, bit for bit.
 
 ``oracle_preprocess.py`` is a frozen copy of ``runtime/preprocess.py`` as it was before it was made
 faster. Every field of ``Prepared`` (every feed, ``in_range``, ``points_xyz``, ``batch``, the voxel
