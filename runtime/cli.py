@@ -119,7 +119,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
     from .metadata import ModelContractError
-    from .parallel import RunSettings, run_scans, shard as take_shard
+    from .parallel import RunAborted, RunSettings, run_scans, shard as take_shard
     from .predictor import Predictor
 
     if render_dir is not None:
@@ -153,26 +153,40 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
     if len(todo) < len(all_jobs):
         click.echo(f"skipping {plural(len(all_jobs) - len(todo), 'scan')} whose outputs exist")
     with progressbar(length=len(todo), label="scan-infer", quiet=quiet or len(todo) < 2, show_pos=True) as bar:
-        outcomes = run_scans(todo, settings, jobs=jobs, predictor=predictor, on_done=lambda o: bar.update(1))
+        try:
+            outcomes = run_scans(todo, settings, jobs=jobs, predictor=predictor, on_done=lambda o: bar.update(1))
+        except RunAborted as e:
+            aborted = e
+        else:
+            aborted = None
+    if aborted is not None:
+        report(aborted.outcomes, output, total=len(todo), aborted=str(aborted))
     report(outcomes, output)
 
 
-def report(outcomes: list, output: Path) -> None:
-    """Print the run's summary line, its input warnings and errors; exit 1 when a scan failed."""
-    failures = [o.error for o in outcomes if o.error is not None]
+def report(outcomes: list, output: Path, *, total: int | None = None, aborted: str | None = None) -> None:
+    """Print the run's summary line, its input warnings and errors; exit 1 when a scan failed or
+    the run was ``aborted`` (its message) after ``outcomes`` of ``total`` scans."""
+    from .inputs import warning_summary
+
+    failures = [o.error for o in outcomes if o.error is not None and not o.fatal]
     warned = [w for o in outcomes for w in o.warnings]
     times = {k: [o.timings[k] for o in outcomes if o.error is None] for k in ("preprocess", "graph", "postprocess")}
-    done = len(outcomes) - len(failures)
+    done = len(times["graph"])
     if done:
         med = {k: statistics.median(v) for k, v in times.items()}
-        n_warned = sum(1 for o in outcomes if o.warnings)
-        note = f"; {n_warned} with intensities outside the model's range" if n_warned else ""
+        note = warning_summary([o.warnings for o in outcomes])
         click.echo(f"{plural(done, 'scan')} → {output}; median ms: preprocess {med['preprocess']:.1f}, graph "
                    f"{med['graph']:.1f}, postprocess {med['postprocess']:.1f}, total {sum(med.values()):.1f}{note}")
     for w in warned:
         click.echo(f"warning: {w}", err=True)
     for f in failures:
         click.echo(f"error: {f}", err=True)
+    if aborted is not None:
+        click.echo(f"error: {aborted}", err=True)
+        click.echo(f"run ended after {len(outcomes)} of {plural(total or len(outcomes), 'scan')}: {done} written, "
+                   f"{len(failures)} failed; rerun with --skip-existing to go on", err=True)
+        sys.exit(1)
     if failures:
         click.echo(f"{len(failures)} of {plural(len(outcomes), 'scan')} failed", err=True)
         sys.exit(1)

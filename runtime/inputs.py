@@ -30,8 +30,9 @@ from .preprocess import Prepared
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_MAX_POINTS", "NONE_INTENSITY", "InputRangeError", "ScanTooLargeError",
-           "GraphRunError", "IntensityPolicy", "no_return_mask", "prepare_points", "count_voxels", "precheck_budget",
+__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_MAX_POINTS", "NONE_INTENSITY", "MIN_VISIBLE_SHARE", "InputRangeError",
+           "OutOfViewError", "ScanTooLargeError", "GraphRunError", "InputWarning", "IntensityPolicy", "no_return_mask",
+           "prepare_points", "visibility_problem", "warning_summary", "count_voxels", "precheck_budget",
            "check_budget", "check_points_budget", "graph_error"]
 
 #: Default budget of s-voxels per scan: 6x the real SemanticKITTI sample (39,785), above what a
@@ -46,6 +47,29 @@ NONE_INTENSITY = 0.28
 
 class InputRangeError(ValueError):
     """A scan whose intensities lie outside the model's declared range (strict mode)."""
+
+
+class OutOfViewError(InputRangeError):
+    """A scan the model cannot see: (nearly) no point inside its range (strict mode)."""
+
+
+class InputWarning(str):
+    """The message of an input check (names the scan); ``kind`` is "intensity" or "unseen"."""
+
+    kind: str = "intensity"
+
+    def __new__(cls, text: str, kind: str = "intensity") -> "InputWarning":
+        obj = super().__new__(cls, text)
+        obj.kind = kind
+        return obj
+
+    def __reduce__(self):  # keeps the kind across the pipe to a worker's parent
+        return (InputWarning, (str(self), self.kind))
+
+
+#: Below this share of its points in the model's range a scan counts as one the model cannot see
+#: (the real SemanticKITTI sample has 98 % in range; a scan in millimetres or with NaN intensities 0 %).
+MIN_VISIBLE_SHARE = 0.10
 
 
 class ScanTooLargeError(ValueError):
@@ -93,7 +117,7 @@ class IntensityPolicy:
         if self.strict:
             raise InputRangeError(problem)
         logger.warning("%s", problem)
-        return points, [problem]
+        return points, [InputWarning(problem, "intensity")]
 
     def check(self, intensity: np.ndarray, name: str) -> str | None:
         """None when the finite intensities lie in the declared range, else the message."""
@@ -123,6 +147,57 @@ def _suggest_scale(vmax: float, hi: float) -> float:
     if vmax <= 255.5:
         return hi / 255.0
     return hi / float(2 ** math.ceil(math.log2(vmax)))
+
+
+def _share_in_range(xyz: np.ndarray, config: ScanConfig) -> float:
+    lo, hi = np.asarray(config.range_min), np.asarray(config.range_max)
+    with np.errstate(invalid="ignore"):
+        return float(np.mean(np.all((xyz >= lo) & (xyz < hi), axis=1))) if xyz.shape[0] else 0.0
+
+
+def visibility_problem(fed: np.ndarray, in_range: int, config: ScanConfig, *, name: str) -> str | None:
+    """None when at least ``MIN_VISIBLE_SHARE`` of a scan's points reach the model, else a message
+    naming the scan and the likely cause (NaN intensities, units, no finite point, another frame).
+
+    fed: float32[N, 4] the points given to pre-processing (no-return points dropped); in_range:
+    how many of them it kept. An empty scan is not judged.
+    """
+    if fed.shape[0] == 0 or in_range >= MIN_VISIBLE_SHARE * fed.shape[0]:
+        return None
+    xyz = fed[:, :3].astype(np.float64)
+    finite = np.all(np.isfinite(xyz), axis=1)
+    n = int(finite.sum())  # NaN rows of an organised cloud are no-returns, not points to see
+    if n and in_range >= MIN_VISIBLE_SHARE * n:
+        return None
+    head = (f"{name}: the model cannot see this scan: {in_range:,} of {n:,} points "
+            f"({100 * in_range / max(n, 1):.1f} %) reach it")
+    if not n:
+        return f"{head}; no point has finite coordinates"
+    nan_intensity = finite & ~np.isfinite(fed[:, 3])
+    if config.use_intensity and nan_intensity.sum() > 0.5 * finite.sum():
+        return (f"{head}; {int(nan_intensity.sum()):,} points have a NaN intensity and are dropped. "
+                f"Feed a constant intensity with intensity='none' (scan-infer --intensity none)")
+    pts = xyz[finite]
+    dist = float(np.median(np.hypot(pts[:, 0], pts[:, 1])))
+    box = ", ".join(f"{a} {lo:g}..{hi:g}" for a, lo, hi in zip("xyz", config.range_min, config.range_max))
+    for factor, unit in ((1000, "millimetres"), (100, "centimetres")):
+        if _share_in_range(pts / factor, config) >= 0.5:
+            return (f"{head}: the median point is {dist:,.0f} units from the sensor, and divided by {factor} "
+                    f"most points fall in the model's range ({box} m). The coordinates look like {unit}; "
+                    f"convert them to metres")
+    return (f"{head}: they lie outside the model's range ({box} m; the median point is {dist:,.4g} m from the "
+            f"sensor). Are the points in the sensor's frame (origin at the sensor, z up), in metres?")
+
+
+def warning_summary(warnings: list[tuple[str, ...]]) -> str:
+    """'; N with intensities outside the model's range; M the model cannot see' for the summary line
+    (counts of scans, from each scan's warnings), '' when there are none."""
+    kinds = [{getattr(w, "kind", "intensity") for w in ws} for ws in warnings]
+    notes = [f"{k} {text}" for k, text in ((sum("intensity" in s for s in kinds), "with intensities outside the "
+                                            "model's range"), (sum("unseen" in s for s in kinds),
+                                                               "the model cannot see (points out of its range)"))
+             if k]
+    return "".join(f"; {n}" for n in notes)
 
 
 def no_return_mask(points: np.ndarray) -> np.ndarray:

@@ -4,9 +4,15 @@
 (``scan.runtime.outputs``). With ``jobs > 1`` it starts that many worker processes (``spawn``, so no
 onnxruntime thread pool is ever forked), each with its own session of ``threads`` intra-op threads
 (default: the usable cores divided by the jobs, at least 1). A scan's outputs do not depend on
-which process ran it: the same file, byte for byte. A bad scan is reported in its ``ScanOutcome``
-and the others go on. On Ctrl-C the scans not started are cancelled, the workers finish the scan
-they hold (so no file is left half written) and the KeyboardInterrupt propagates.
+which process ran it: the same file, byte for byte.
+
+One rule for a batch, in ``_process`` for one process and for the workers alike: any exception while
+reading or segmenting one scan becomes that scan's error in its ``ScanOutcome``, and the others go
+on; only a failure of the output folder or of the model (workers that cannot open it) ends the run,
+with ``RunAborted``. A worker that dies (the OOM killer's SIGKILL) is the error of the scan it held,
+and another takes its place (``scan.runtime.workers``). On Ctrl-C the scans not started are
+dropped, the workers finish the scan they hold (so no file is left half written) and the
+KeyboardInterrupt propagates.
 
 ``shard(items, k, n)`` is every n-th item from the k-th (0-based), which lets a cluster's array
 job split a dataset with no coordinator: task k of n runs ``scan-infer ... --shard k/n``.
@@ -16,19 +22,16 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Callable, Protocol, Sequence, TypeVar
 
-from .inputs import GraphRunError
+from .inputs import GraphRunError, InputRangeError, ScanTooLargeError
 from .io import ScanFileError, read_scan
 from .outputs import write_outputs
 
-__all__ = ["ScanTask", "ScanOutcome", "RunSettings", "usable_cores", "worker_threads", "parse_shard", "shard",
-           "run_scans"]
+__all__ = ["ScanTask", "ScanOutcome", "RunSettings", "RunAborted", "usable_cores", "worker_threads", "parse_shard",
+           "shard", "picture_path", "run_scans"]
 
 logger = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -45,12 +48,27 @@ class ScanTask(Protocol):
 @dataclass(frozen=True)
 class ScanOutcome:
     """What became of one scan: ``error`` (a message naming the file) or its stage ``timings`` (ms),
-    and the input checks' ``warnings`` (each naming the file)."""
+    and the input checks' ``warnings`` (``inputs.InputWarning``, each naming the file). ``fatal``:
+    the error is the run's (its outputs could not be written), not only the scan's."""
 
     task: ScanTask
     error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    fatal: bool = False
+
+
+class RunAborted(RuntimeError):
+    """The run cannot go on (output folder, model, workers); ``outcomes`` are the scans done so far."""
+
+    def __init__(self, message: str, outcomes: Sequence[ScanOutcome]) -> None:
+        super().__init__(message)
+        self.outcomes = list(outcomes)
+
+
+#: The errors the library raises for a bad scan; their messages name it and say what is wrong.
+_NAMED_ERRORS = (ScanFileError, InputRangeError, ScanTooLargeError, GraphRunError, ValueError, OSError,
+                 MemoryError)
 
 
 @dataclass(frozen=True)
@@ -108,42 +126,47 @@ def shard(items: Sequence[T], k: int, n: int) -> list[T]:
     return list(items[k::n])
 
 
+def _scan_error(task: ScanTask, e: BaseException) -> str:
+    """The message of a scan's error: the library's named errors as they are, anything else with its
+    type (a reader or post-processing bug must not end the batch, and must still say what it was)."""
+    text = str(e) or type(e).__name__
+    if not isinstance(e, _NAMED_ERRORS):
+        logger.debug("%s: unexpected error", task.scan, exc_info=e)
+        text = f"unexpected {type(e).__name__} while reading or segmenting it ({text})"
+    return text if str(task.scan) in text else f"{task.scan}: {text}"
+
+
 def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
-    """Read, segment and write one scan; scan, graph and file errors become the outcome's message."""
+    """Read, segment and write one scan: the one rule of a batch, in one process or in a worker.
+
+    Any exception while reading or segmenting the scan (or drawing its picture) becomes its
+    ``error``. An OSError while writing its outputs is the output folder's failure: the outcome is
+    ``fatal`` and the run ends. KeyboardInterrupt propagates.
+    """
     try:
         points = read_scan(task.scan, settings.input_format, allow_no_intensity=settings.allow_no_intensity)
         result = predictor(points, name=str(task.scan))
+    except Exception as e:  # noqa: BLE001 - the batch rule: whatever one scan raises is its error
+        return ScanOutcome(task, error=_scan_error(task, e))
+    try:
         write_outputs(task.out, points, result, settings.output_format, objects=settings.objects)
         if settings.render_dir is not None:
             from .viz.cli import render_for_infer
 
-            png = settings.render_dir / task.out.relative_to(settings.output_root).with_suffix(".png")
-            render_for_infer(task.scan, points, result, png, predictor.config.num_classes)
-    except (ScanFileError, ValueError, OSError, GraphRunError, MemoryError) as e:
-        text = str(e) or type(e).__name__
-        return ScanOutcome(task, error=text if str(task.scan) in text else f"{task.scan}: {text}")
+            render_for_infer(task.scan, points, result, picture_path(settings, task), predictor.config.num_classes)
+    except OSError as e:
+        where = e.filename or task.out.parent
+        return ScanOutcome(task, error=f"{where}: cannot write the outputs of {task.scan} ({e.strerror or e})",
+                           fatal=True)
+    except Exception as e:  # noqa: BLE001 - e.g. a picture that cannot be drawn: this scan's error
+        return ScanOutcome(task, error=_scan_error(task, e))
     return ScanOutcome(task, timings=dict(result.timings), warnings=tuple(result.input_warnings))
 
 
-# ----- worker processes ---------------------------------------------------------------------------
-
-_worker: tuple[object, RunSettings] | None = None
-
-
-def _init_worker(settings: RunSettings) -> None:
-    """Worker start: ignore Ctrl-C (the parent decides) and open this worker's own session."""
-    from .predictor import Predictor
-
-    global _worker
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _worker = (Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
-                         **settings.predictor_options), settings)
-
-
-def _run_in_worker(task: ScanTask) -> ScanOutcome:
-    assert _worker is not None, "worker not initialised"
-    predictor, settings = _worker
-    return _process(predictor, settings, task)
+def picture_path(settings: RunSettings, task: ScanTask) -> Path:
+    """Where ``--render`` draws a scan: its label's path below ``output_root``, under ``render_dir``, .png."""
+    assert settings.render_dir is not None and settings.output_root is not None
+    return settings.render_dir / task.out.relative_to(settings.output_root).with_suffix(".png")
 
 
 def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1, predictor=None,
@@ -151,41 +174,29 @@ def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1
     """Segment ``tasks`` and write their outputs; returns the outcomes in the order of ``tasks``.
 
     jobs: processes (1: here, with ``predictor`` if given, else a new one). on_done: called in this
-    process with each outcome as it arrives (progress). The model must load (the caller checks it):
-    a worker that cannot open it stops the run with the pool's error.
+    process with each outcome as it arrives (progress). A bad scan is its outcome's error and the
+    others go on. ``RunAborted`` (with the outcomes so far) when the run cannot go on: an output
+    folder that fails, workers that cannot open the model or keep dying (``scan.runtime.workers``).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    done: dict[int, ScanOutcome] = {}
-    if jobs == 1 or len(tasks) <= 1:
-        if predictor is None:
-            from .predictor import Predictor
+    if jobs > 1 and len(tasks) > 1:
+        from .workers import run_in_workers
 
-            predictor = Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
-                                  **settings.predictor_options)
-        for i, task in enumerate(tasks):
-            done[i] = _process(predictor, settings, task)
-            if on_done is not None:
-                on_done(done[i])
-        return [done[i] for i in range(len(tasks))]
+        jobs = min(jobs, len(tasks))
+        per = RunSettings(**{**settings.__dict__, "threads": worker_threads(jobs, settings.threads)})
+        logger.info("%d worker processes, %d intra-op threads each", jobs, per.threads)
+        return run_in_workers(tasks, per, jobs, on_done)
+    if predictor is None:
+        from .predictor import Predictor
 
-    jobs = min(jobs, len(tasks))
-    per = RunSettings(**{**settings.__dict__, "threads": worker_threads(jobs, settings.threads)})
-    logger.info("%d worker processes, %d intra-op threads each", jobs, per.threads)
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_init_worker,
-                               initargs=(per,))
-    try:
-        pending: dict[Future, int] = {pool.submit(_run_in_worker, t): i for i, t in enumerate(tasks)}
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                i = pending.pop(fut)
-                done[i] = fut.result()
-                if on_done is not None:
-                    on_done(done[i])
-    except BaseException:
-        # Ctrl-C (or a broken pool): drop what has not started; workers finish the scan they hold.
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
-    return [done[i] for i in range(len(tasks))]
+        predictor = Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
+                              **settings.predictor_options)
+    done: list[ScanOutcome] = []
+    for task in tasks:
+        done.append(_process(predictor, settings, task))
+        if on_done is not None:
+            on_done(done[-1])
+        if done[-1].fatal:
+            raise RunAborted(done[-1].error or "", done)
+    return done

@@ -31,13 +31,16 @@ from .inputs import (
     DEFAULT_MAX_VOXELS,
     GraphRunError,
     InputRangeError,
+    InputWarning,
     IntensityPolicy,
+    OutOfViewError,
     ScanTooLargeError,
     check_budget,
     check_points_budget,
     precheck_budget,
     graph_error,
     prepare_points,
+    visibility_problem,
 )
 from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
@@ -46,7 +49,7 @@ from .preprocess import Prepared, preprocess
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
-__all__ = ["Predictor", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError",
+__all__ = ["Predictor", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError", "OutOfViewError",
            "ScanTooLargeError", "default_model_path", "labels_from_outputs"]
 
 logger = logging.getLogger(__name__)
@@ -140,8 +143,9 @@ class Predictor:
     intensity_scale: factor on every scan's intensity before the checks and the model (e.g.
     1/255 for 0..255 sensors fed to a SemanticKITTI model). intensity: "as-is", or "none" to feed
     the model a constant (``inputs.NONE_INTENSITY``) whatever the scan says.
-    strict_input: intensities outside the model's declared range raise ``InputRangeError``
-    instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
+    strict_input: intensities outside the model's declared range raise ``InputRangeError``, and a
+    scan the model cannot see (fewer than ``inputs.MIN_VISIBLE_SHARE`` of its points in range: units,
+    NaN intensities, another frame) ``OutOfViewError``, instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
     points); a larger scan raises ``ScanTooLargeError`` before the graph runs.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
@@ -186,6 +190,12 @@ class Predictor:
         precheck_budget(fed, self.config, name=name, max_voxels=self.max_voxels)
         prep = preprocess(fed, self.config)
         check_budget(prep, name=name, max_voxels=self.max_voxels, max_points=self.max_points)
+        unseen = visibility_problem(fed, int(prep.in_range.shape[0]), self.config, name=name)
+        if unseen is not None:
+            if self.policy.strict:
+                raise OutOfViewError(unseen)
+            logger.warning("%s", unseen)
+            warnings = [*warnings, InputWarning(unseen, "unseen")]
         t1 = time.perf_counter()
         if prep.in_range.shape[0] == 0:
             # Nothing in range: every point is label 0; the graph has nothing to run on.
