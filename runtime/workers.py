@@ -5,7 +5,7 @@ Each worker is a ``spawn`` process (no onnxruntime thread pool is ever forked) t
 and sends the outcome back. The parent therefore always knows which scan each worker holds:
 
 * a worker that dies (SIGKILL from the kernel's out-of-memory killer, a crash in native code) is
-  the error of the scan it held, and a new worker takes its place; when workers keep dying with no
+  the error of the scan it had begun (a scan it had not yet read is handed to another worker), and a new worker takes its place; when workers keep dying with no
   scan done in between, the run ends with ``RunAborted``;
 * a worker that cannot open the model ends the run with ``RunAborted`` naming the model's error;
 * workers end with their parent: on Linux the kernel sends them SIGKILL when it dies
@@ -83,6 +83,10 @@ def _worker_main(conn: Connection, settings: RunSettings, parent_pid: int) -> No
         if msg is None:
             return
         index, task = msg
+        try:
+            conn.send(("started", index))
+        except (BrokenPipeError, OSError):
+            return
         outcome = _process(predictor, settings, task)
         try:
             conn.send(("done", index, outcome))
@@ -95,6 +99,7 @@ class _Worker:
     process: object  # multiprocessing.Process
     conn: Connection
     holds: int | None = None  # index of the task it was given and has not answered
+    started: bool = False  # it said it began that task (a task it never read is handed out again)
 
 
 def _death(exitcode: int | None) -> str:
@@ -135,7 +140,7 @@ class _Pool:
             w.conn.send((index, task))
         except (BrokenPipeError, OSError):
             return False
-        w.holds = index
+        w.holds, w.started = index, False
         return True
 
     def stop(self, *, wait_for_scans: bool) -> None:
@@ -205,7 +210,9 @@ class _Run:
         w.process.join(timeout=5)
         how = _death(w.process.exitcode)
         self.deaths += 1
-        if index is not None:
+        if index is not None and not w.started:
+            self.todo.appendleft(index)  # it died before reading the task: not that scan's fault
+        elif index is not None:
             scan = self.tasks[index].scan
             logger.warning("worker process %s died (%s) holding %s", w.process.pid, how, scan)
             self.finish(index, ScanOutcome(self.tasks[index], error=f"{scan}: the worker process segmenting it "
@@ -223,6 +230,9 @@ class _Run:
             return False
         if msg[0] == "failed":
             raise RunAborted(f"a worker process cannot open the model: {msg[1]}", self.outcomes())
+        if msg[0] == "started":
+            w.started = True
+            return True
         _, index, outcome = msg
         w.holds, self.deaths = None, 0
         self.finish(index, outcome)
@@ -252,11 +262,12 @@ class _Run:
         for w in pool.workers:
             if w.holds is None or not w.process.is_alive():
                 continue
-            if w.conn in wait([w.conn, w.process.sentinel]):
+            while w.conn in wait([w.conn, w.process.sentinel]):
                 try:
                     msg = w.conn.recv()
                 except (EOFError, OSError):
-                    continue
+                    break
                 if msg[0] == "done":
                     w.holds = None
                     self.finish(msg[1], msg[2])
+                    break
