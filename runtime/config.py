@@ -16,6 +16,14 @@ from typing import Any
 MAX_GRID_CELLS = 2 ** 48
 #: Largest top K: instance ids are below 32768 (16 bits in a .label, the sign bit kept clear).
 MAX_TOP_K = 32767
+#: Budgets of the dense tables whose size the configuration alone sets, so that no model file can
+#: ask a scan for more memory than these: the BEV grid of the centroid NMS (float32 and int64 per
+#: cell: 192 MB at this bound; the paper's is 120 x 120 = 14,400 cells), one x-line of the padded
+#: s-voxel grid, the unit of the neighbour lookup's windows (int32 per cell, three lines at least:
+#: 48 MB; the paper's is 482 x 47 = 22,654 cells), and the NMS window (passes over the BEV grid).
+MAX_BEV_CELLS = 1 << 24
+MAX_GRID_LINE_CELLS = 1 << 22
+MAX_NMS_KERNEL = 31
 
 #: Field checks by kind: (positive ints), (ints >= 0), (positive finite floats).
 _POSITIVE_INTS = ("channels", "point_in_features", "ssc_per_block", "attn_heads", "attn_dim_head", "attn_depth",
@@ -60,6 +68,24 @@ def _check_fields(c: "ScanConfig") -> None:
         raise ValueError(f"use_intensity must be true or false, got {c.use_intensity!r}")
     if not isinstance(c.thing_classes, tuple) or not all(_is_int(x) for x in c.thing_classes):
         raise ValueError(f"thing_classes must be integers, got {c.thing_classes!r}")
+
+
+def _check_dense_budgets(c: "ScanConfig") -> None:
+    """ValueError naming the fields when the configuration's dense tables exceed their budgets."""
+    if c.nms_kernel > MAX_NMS_KERNEL:
+        raise ValueError(f"nms_kernel must be at most {MAX_NMS_KERNEL}, got {c.nms_kernel}")
+    w, h = c.bev_shape
+    what = (f"range_min {list(c.range_min)}, range_max {list(c.range_max)}, voxel_size {list(c.voxel_size)} and "
+            f"block_scales {list(c.block_scales)}")
+    if w * h > MAX_BEV_CELLS:
+        raise ValueError(f"voxel_size and the range make a BEV grid of {w:,} x {h:,} = {w * h:,} cells, more than "
+                         f"the {MAX_BEV_CELLS:,} post-processing allows (the paper's: 120 x 120); {what}")
+    gx, gy, gz = c.grid_shape(1)
+    line = (gy + 2) * (gz + 2)
+    if line > MAX_GRID_LINE_CELLS:
+        raise ValueError(f"voxel_size and the range make s-voxel grid lines of {gy + 2:,} x {gz + 2:,} = {line:,} "
+                         f"cells, more than the {MAX_GRID_LINE_CELLS:,} the neighbour lookup allows (the paper's: "
+                         f"482 x 47); {what}")
 
 
 @dataclass(frozen=True)
@@ -147,6 +173,7 @@ class ScanConfig:
         if cells > MAX_GRID_CELLS:
             raise ValueError(f"voxel_size {list(self.voxel_size)} over the range makes a grid of {cells:.3g} cells, "
                              f"more than {MAX_GRID_CELLS:.3g} (voxel hash keys must fit int64)")
+        _check_dense_budgets(self)
 
     # ----- derived geometry -------------------------------------------------------------------
     @property

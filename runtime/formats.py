@@ -62,8 +62,19 @@ def _read_header(path: Path, end_of_header, magic: bytes = b"", limit: int = _MA
 # --------------------------------------------------------------------------------------------------
 
 
+#: The most bytes LZF can give per input byte: a back reference of 3 bytes copies at most 264.
+LZF_MAX_RATIO = 88
+
+
 def lzf_decompress(data: bytes, out_len: int, *, source: str = "data") -> bytes:
-    """Decompress an LZF block of known decompressed size (liblzf's format); ScanFileError if corrupt."""
+    """Decompress an LZF block of known decompressed size (liblzf's format); ScanFileError if corrupt.
+
+    A size more than ``LZF_MAX_RATIO`` times the input cannot be right and is refused before
+    anything is allocated, so a small file cannot claim gigabytes.
+    """
+    if out_len > LZF_MAX_RATIO * len(data):
+        raise ScanFileError(f"{source}: corrupt LZF data: {len(data):,} compressed bytes cannot give the "
+                            f"{out_len:,} the header says (LZF gives at most {LZF_MAX_RATIO} bytes per byte)")
     try:
         import lzf  # type: ignore[import-not-found]
     except ImportError:
@@ -136,14 +147,16 @@ def _pcd_header(path: Path, lines: list[str]) -> dict[str, list[str]]:
     return head
 
 
-def _pcd_dtype(path: Path, head: dict[str, list[str]]) -> tuple[np.dtype, int]:
-    """Structured dtype of one packed point, and the point count."""
+def _pcd_dtype(path: Path, head: dict[str, list[str]], max_point_bytes: int) -> tuple[np.dtype, int]:
+    """Structured dtype of one packed point, and the point count (a point may not exceed the file)."""
     fields, sizes, types = head["FIELDS"], head["SIZE"], head["TYPE"]
     counts = head.get("COUNT", ["1"] * len(fields))
     if not len(fields) == len(sizes) == len(types) == len(counts):
         raise ScanFileError(f"{path}: PCD header has {len(fields)} FIELDS, {len(sizes)} SIZE, {len(types)} TYPE "
                             f"and {len(counts)} COUNT entries")
-    names, formats = [], []
+    if not fields:
+        raise ScanFileError(f"{path}: PCD header lists no FIELDS")
+    names, formats, itemsize = [], [], 0
     for i, (name, size, typ, count) in enumerate(zip(fields, sizes, types, counts)):
         try:
             code = _PCD_TYPES[(typ.upper(), int(size))]
@@ -153,15 +166,29 @@ def _pcd_dtype(path: Path, head: dict[str, list[str]]) -> tuple[np.dtype, int]:
         if name == "_" or name in names:  # PCL writes "_" for padding
             name = f"_pad{i}"
         names.append(name)
+        # COUNT 0 or below means one value, as PCL's reader takes it.
         formats.append(("<" + code, (c,)) if c > 1 else "<" + code)
+        itemsize += int(size) * max(c, 1)
+    if itemsize > max_point_bytes:
+        raise ScanFileError(f"{path}: PCD header makes a point of {itemsize:,} bytes (SIZE x COUNT), more than the "
+                            f"whole file ({max_point_bytes:,} bytes)")
     dtype = np.dtype({"names": names, "formats": formats})
+    return dtype, _pcd_points(path, head)
+
+
+def _pcd_points(path: Path, head: dict[str, list[str]]) -> int:
+    """The point count: POINTS, which must equal WIDTH x HEIGHT when both are given."""
     try:
         points = int(head["POINTS"][0]) if "POINTS" in head else int(head["WIDTH"][0]) * int(head["HEIGHT"][0])
+        grid = (int(head["WIDTH"][0]), int(head["HEIGHT"][0])) if "WIDTH" in head and "HEIGHT" in head else None
     except (KeyError, ValueError, IndexError):
         raise ScanFileError(f"{path}: PCD header has no usable POINTS or WIDTH/HEIGHT") from None
     if points < 0:
         raise ScanFileError(f"{path}: PCD header says {points} points")
-    return dtype, points
+    if grid is not None and grid[0] * grid[1] != points:
+        raise ScanFileError(f"{path}: PCD header says POINTS {points}, but WIDTH {grid[0]} x HEIGHT {grid[1]} "
+                            f"= {grid[0] * grid[1]}")
+    return points
 
 
 def read_pcd(path: str | Path, *, allow_no_intensity: bool = False) -> np.ndarray:
@@ -172,7 +199,7 @@ def read_pcd(path: str | Path, *, allow_no_intensity: bool = False) -> np.ndarra
     path = Path(path)
     lines, body, raw = _read_header(path, lambda line: line.upper().startswith("DATA"))
     head = _pcd_header(path, lines)
-    dtype, n = _pcd_dtype(path, head)
+    dtype, n = _pcd_dtype(path, head, len(raw))
     mode = head["DATA"][0].lower() if head["DATA"] else ""
     if mode == "ascii":
         arr = _pcd_ascii(path, raw[body:], dtype, n)
@@ -248,21 +275,54 @@ def _ply_elements(path: Path, lines: list[str]) -> tuple[str, list[tuple[str, in
             fmt = parts[1]
         elif parts[0] == "element" and len(parts) == 3:
             try:
-                elements.append((parts[1], int(parts[2]), []))
+                count = int(parts[2])
             except ValueError:
                 raise ScanFileError(f"{path}: PLY line {line!r}: count is not an integer") from None
+            if count < 0:
+                raise ScanFileError(f"{path}: PLY line {line!r}: a negative count")
+            elements.append((parts[1], count, []))
         elif parts[0] == "property" and elements:
-            if parts[1] == "list":
-                elements[-1][2].append(None)
-            elif len(parts) == 3 and parts[1] in _PLY_TYPES:
-                elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
-            else:
-                raise ScanFileError(f"{path}: PLY line {line!r}: unknown property type")
+            _ply_property(path, line, parts, elements[-1][2])
         else:
             raise ScanFileError(f"{path}: PLY header line {line!r} not understood")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise ScanFileError(f"{path}: PLY format {fmt!r}, expected ascii, binary_little_endian or binary_big_endian")
     return fmt, elements
+
+
+def _ply_property(path: Path, line: str, parts: list[str], props: list) -> None:
+    """Append one ``property`` line's (name, numpy code), or None for a list property, to ``props``."""
+    if len(parts) >= 2 and parts[1] == "list":
+        props.append(None)
+        return
+    if len(parts) != 3 or parts[1] not in _PLY_TYPES:
+        raise ScanFileError(f"{path}: PLY line {line!r}: expected 'property TYPE NAME' with a known type")
+    if any(p is not None and p[0] == parts[2] for p in props):
+        raise ScanFileError(f"{path}: PLY line {line!r}: property {parts[2]!r} is declared twice")
+    props.append((parts[2], _PLY_TYPES[parts[1]]))
+
+
+def _check_byte_order(path: Path, arr: np.ndarray, fmt: str) -> None:
+    """ScanFileError when x, y, z read in the declared byte order are absurd (beyond 1e9 m, or
+    denormal) on most points but plausible in the other order: the header's format line is wrong."""
+    cols = [arr[k] for k in ("x", "y", "z") if k in (arr.dtype.names or ()) and arr.dtype[k].kind == "f"
+            and arr.dtype[k].itemsize > 1 and arr.dtype[k].shape == ()]
+    if not cols or arr.shape[0] == 0:
+        return
+
+    def absurd(values: np.ndarray) -> float:
+        with np.errstate(over="ignore", invalid="ignore"):
+            v = np.abs(values.astype(np.float64))
+        bad = ~np.isfinite(v) | (v > 1e9) | ((v > 0) & (v < 1e-30))
+        return float(np.mean(bad))
+
+    here = max(absurd(c) for c in cols)
+    swapped = max(absurd(c.byteswap().view(c.dtype.newbyteorder())) for c in cols)
+    if here > 0.5 and swapped < 0.05:
+        other = "binary_little_endian" if fmt == "binary_big_endian" else "binary_big_endian"
+        raise ScanFileError(f"{path}: PLY says {fmt}, but read that way {100 * here:.0f} % of the coordinates are "
+                            f"absurd (e.g. {float(cols[0][0]):.3g}); read as {other} they are plausible. The file's "
+                            f"format line is wrong")
 
 
 def read_ply(path: str | Path, *, allow_no_intensity: bool = False) -> np.ndarray:
@@ -286,6 +346,8 @@ def read_ply(path: str | Path, *, allow_no_intensity: bool = False) -> np.ndarra
     _, n, props = elements[names.index("vertex")]
     if any(p is None for p in props):
         raise ScanFileError(f"{path}: PLY 'vertex' element has a list property; not supported")
+    if not props:
+        raise ScanFileError(f"{path}: PLY 'vertex' element has no properties")
     dtype = np.dtype([(p[0], endian + p[1]) for p in props])
     if fmt == "ascii":
         text = raw[body:].decode("ascii", "replace").splitlines()[skip_rows: skip_rows + n]
@@ -304,6 +366,7 @@ def read_ply(path: str | Path, *, allow_no_intensity: bool = False) -> np.ndarra
             raise ScanFileError(f"{path}: PLY body has {len(raw) - body} bytes, {n} vertices of {dtype.itemsize} "
                                 f"bytes need {need - body}")
         arr = np.frombuffer(raw, dtype, count=n, offset=body + skip_bytes)
+        _check_byte_order(path, arr, fmt)
     return _points(arr, path, allow_no_intensity)
 
 

@@ -26,6 +26,7 @@ previous content). ``remove_stale_temps`` clears what a killed process left.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import secrets
 import zipfile
@@ -256,9 +257,10 @@ def read_bin(path: PathLike, *, columns: int = 4, check_layout: bool = True) -> 
     if columns == 4 and check_layout and _looks_like_five_columns(flat):
         raise ScanFileError(
             f"{path}: this looks like a float32 x 5 file (nuScenes: x, y, z, intensity 0-255, ring), not "
-            f"SemanticKITTI's float32 x 4: read as 5 columns its last column holds small whole numbers (ring "
-            f"indices) on every point, and as 4 it would give {flat.size // 4} misaligned points instead of "
-            f"{flat.size // 5}. Name it .pcd.bin or pass --format nuscenes (read_scan(path, 'nuscenes'))")
+            f"SemanticKITTI's float32 x 4: read as 5 columns its columns are those of points (or its last column "
+            f"holds small whole numbers, ring indices, on every point), and as 4 it would give {flat.size // 4} "
+            f"misaligned points instead of {flat.size // 5}. Name it .pcd.bin or pass --format nuscenes "
+            f"(read_scan(path, 'nuscenes'))")
     return flat.reshape(-1, columns)
 
 
@@ -276,7 +278,38 @@ def _looks_like_five_columns(flat: np.ndarray) -> bool:
     with np.errstate(invalid="ignore"):
         whole = np.all((tail == np.round(tail)) & (tail >= 0) & (tail <= 255), axis=1)
         coords_whole = float(np.mean(t[:, :3] == np.round(t[:, :3])))
-    return float(np.mean(whole)) >= 0.99 and coords_whole < 0.5
+    if float(np.mean(whole)) >= 0.99 and coords_whole < 0.5:
+        return True
+    return _columns_mixed(flat, 4) and not _columns_mixed(flat, 5)
+
+
+#: Rows of a file sampled by ``_columns_mixed`` (enough for quantiles within a percent or so).
+_MIX_SAMPLE_ROWS = 8192
+
+
+def _columns_mixed(flat: np.ndarray, columns: int) -> bool:
+    """True when every column of ``flat`` read as ``columns`` wide holds the same mixture of values.
+
+    A float32 x 5 file read as 4 columns puts x, y, z, intensity and the fifth value in turn into
+    each column (row k starts at value 4k, which walks through all five), so its four columns have
+    one distribution. A right reading has columns that differ (x spans tens of metres, z a few,
+    intensity [0, 1]). Compared on the 10th, 50th and 90th percentiles, relative to the spread of
+    all values.
+    """
+    t = flat[: flat.size // columns * columns].reshape(-1, columns)
+    step = max(1, t.shape[0] // _MIX_SAMPLE_ROWS)
+    while math.gcd(step, 20) != 1:  # a stride sharing a factor with 4 or 5 would pick fixed columns
+        step += 1
+    t = t[::step].astype(np.float64)
+    t = t[np.all(np.isfinite(t), axis=1)]
+    if t.shape[0] < 50:
+        return False
+    q = np.percentile(t, [10, 50, 90], axis=0)  # [3, columns]
+    lo, hi = np.percentile(t, [10, 90])
+    spread = hi - lo
+    if not spread > 0:
+        return False
+    return float(np.max(q.max(axis=1) - q.min(axis=1))) < 0.1 * spread
 
 
 def read_label(path: PathLike, *, num_points: int | None = None) -> np.ndarray:

@@ -121,17 +121,44 @@ def from_pointcloud2(data: bytes | bytearray | memoryview | np.ndarray | list[in
     """float32[height * width, 4] from the raw bytes of a PointCloud2 message.
 
     row_step: bytes per row (default ``width * point_step``); rows may carry padding after their
-    points. Every point is kept (NaN ones too), row by row. ValueError naming ``source`` when the
-    buffer is shorter than the layout says or a field does not fit.
+    points. Every point is kept (NaN ones too), row by row. ValueError naming ``source`` for any
+    message that cannot be read this way: a buffer shorter than the layout says, a field that does
+    not fit, data that are not bytes (a list with a value outside 0..255, a ``str``).
     """
+    try:
+        return _from_pointcloud2(data, fields, point_step=point_step, width=width, height=height, row_step=row_step,
+                                 is_bigendian=is_bigendian, intensity_field=intensity_field,
+                                 allow_no_intensity=allow_no_intensity, source=source)
+    except (TypeError, OverflowError, ValueError) as e:
+        text = str(e)
+        if text.startswith(f"{source}:"):
+            raise
+        raise ValueError(f"{source}: not a readable PointCloud2 ({type(e).__name__}: {text})") from None
+
+
+def _as_bytes(data: Any, source: str) -> np.ndarray:
+    """uint8[...] view of a message's data: bytes-like, a uint8 array, or a list of ints in 0..255."""
+    if isinstance(data, (list, tuple)):  # some Python message bindings hand the bytes over as a list of ints
+        values = np.asarray(data)
+        if values.size and (values.dtype.kind not in "iub" or values.min() < 0 or values.max() > 255):
+            raise ValueError(f"{source}: data is a list that is not bytes (values 0..255)")
+        return values.astype(np.uint8)
+    if isinstance(data, str):
+        raise ValueError(f"{source}: data is a str, expected bytes")
+    if isinstance(data, np.ndarray):
+        return data.reshape(-1).view(np.uint8)
+    return np.frombuffer(data, np.uint8)
+
+
+def _from_pointcloud2(data, fields, *, point_step, width, height, row_step, is_bigendian, intensity_field,
+                      allow_no_intensity, source) -> np.ndarray:
+    point_step, width, height = int(point_step), int(width), int(height)
     if point_step <= 0 or width < 0 or height < 0:
         raise ValueError(f"{source}: point_step {point_step}, width {width}, height {height} must be positive")
     row_step = width * point_step if row_step is None else int(row_step)
     if row_step < width * point_step:
         raise ValueError(f"{source}: row_step {row_step} < width {width} x point_step {point_step}")
-    if isinstance(data, (list, tuple)):  # some Python message bindings hand the bytes over as a list of ints
-        data = np.asarray(data, np.uint8)
-    buf = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1).view(np.uint8)
+    buf = _as_bytes(data, source)
     need = row_step * height
     if buf.size < need:
         raise ValueError(f"{source}: {buf.size} bytes of data, the layout needs {need} "

@@ -13,9 +13,9 @@ import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_errors
 
 from .config import ScanConfig
-from .metadata import (METADATA_KEY, ModelContractError, ModelMetadata, check_channels, check_graph_io,
+from .metadata import (MAX_METADATA_CHARS, METADATA_KEY, ModelContractError, ModelMetadata, check_channels, check_graph_io,
                        check_graph_shapes, parse_metadata)
-from .onnx_weights import initializer_shapes
+from .onnx_weights import initializer_shapes, metadata_sizes
 
 
 #: What onnxruntime raises for a file it cannot load or a run that fails (its own types, none
@@ -71,6 +71,21 @@ def build_session(model: str | os.PathLike | bytes, *, threads: int | None = Non
         raise ModelContractError(f"{what}: onnxruntime cannot load it ({type(e).__name__}: {e})") from e
 
 
+def check_metadata_size(path: str | os.PathLike) -> None:
+    """Refuse a file whose metadata holds a value no SCAN model needs, before onnxruntime loads it
+    (it would hold the whole value in memory several times). UTF-8 has at most 4 bytes a character,
+    so a value of more than 4 x ``MAX_METADATA_CHARS`` bytes is over the character limit."""
+    try:
+        sizes = metadata_sizes(path)
+    except (ValueError, OSError):
+        return  # not a protobuf this reader walks: onnxruntime says what is wrong with it
+    limit = 4 * MAX_METADATA_CHARS
+    for key, size in sizes.items():
+        if size > limit:
+            raise ModelContractError(f"{path}: metadata entry {key!r} is {size:,} bytes, more than the {limit:,} a "
+                                     f"SCAN model's metadata can need; not loading the file")
+
+
 @dataclass(frozen=True)
 class ScanSession:
     """An onnxruntime session on a SCAN model and what the model says about itself."""
@@ -90,6 +105,7 @@ def open_model(path: str | os.PathLike, *, threads: int | None = None, spin: boo
 
     Raises ModelContractError naming the file when it is not a SCAN model this runtime speaks.
     """
+    check_metadata_size(path)
     session = build_session(path, threads=threads, spin=spin, providers=providers, profile_prefix=profile_prefix)
     meta = parse_metadata(session.get_modelmeta().custom_metadata_map.get(METADATA_KEY), source=str(path))
     check_graph_io([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()],
