@@ -149,7 +149,8 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
                              None if render_dir is None else (output, render_dir))
     if removed:
         click.echo(f"removed {plural(removed, 'temporary file')} an interrupted run left", err=True)
-    todo = [j for j in all_jobs if not (skip_existing and outputs_done(j, fmt, output_format, objects))]
+    pictures = None if render_dir is None else (output, render_dir)
+    todo = [j for j in all_jobs if not (skip_existing and outputs_done(j, fmt, output_format, objects, pictures))]
     if len(todo) < len(all_jobs):
         click.echo(f"skipping {plural(len(all_jobs) - len(todo), 'scan')} whose outputs exist")
     with progressbar(length=len(todo), label="scan-infer", quiet=quiet or len(todo) < 2, show_pos=True) as bar:

@@ -68,12 +68,13 @@ def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, P
     ``output_format``, with ``objects`` its ``.json``, with ``pictures`` = (output root, picture
     folder) its PNG."""
     from .outputs import objects_path, output_path
+    from .parallel import picture_path
 
     files = [output_path(job.out, output_format)]
     if objects:
         files.append(objects_path(job.out))
     if pictures is not None:
-        files.append(pictures[1] / job.out.relative_to(pictures[0]).with_suffix(".png"))
+        files.append(picture_path(pictures[0], pictures[1], job.out))
     return files
 
 
@@ -92,24 +93,31 @@ def prepare_output(jobs: list, output_format: str = "label", objects: bool = Fal
     return len(remove_stale_temps(f for j in jobs for f in output_files(j, output_format, objects, pictures)))
 
 
-def outputs_done(job, fmt: str | None, output_format: str, objects: bool) -> bool:
-    """True when a job's outputs exist and are whole: a ``.label`` holds one word per point of its
-    scan, another output format's file exists, and with ``objects`` so does its ``.json``."""
-    from .io import ScanFileError, scan_point_count
-    from .outputs import objects_path, output_path
+def outputs_done(job, fmt: str | None, output_format: str, objects: bool,
+                 pictures: tuple[Path, Path] | None = None) -> bool:
+    """True when a job's outputs exist and are whole: its ``output_format`` file holds every point of
+    its scan (``outputs.output_is_whole``), with ``objects`` its ``.json`` parses, and with
+    ``pictures`` = (output root, picture folder) its PNG is a whole PNG."""
+    import json
 
-    if objects and not objects_path(job.out).exists():
-        return False
-    if output_format != "label":
-        return output_path(job.out, output_format).exists()
-    try:
-        size = job.out.stat().st_size
-    except OSError:
+    from .io import ScanFileError, scan_point_count
+    from .outputs import objects_path, output_is_whole, output_path
+
+    files = output_files(job, output_format, objects, pictures)
+    if not all(f.is_file() for f in files):
         return False
     try:
-        return size == 4 * scan_point_count(job.scan, fmt)
-    except (ScanFileError, OSError):
-        return False  # the scan itself is bad: run it, so that the error is reported
+        if objects:
+            json.loads(objects_path(job.out).read_bytes())
+        if pictures is not None:
+            with open(files[-1], "rb") as f:
+                f.seek(-12, 2)
+                if f.read() != b"\x00\x00\x00\x00IEND\xaeB`\x82":  # a PNG ends with its empty IEND chunk
+                    return False
+        n = scan_point_count(job.scan, fmt)
+    except (ScanFileError, OSError, ValueError):
+        return False  # a damaged output is redone; a bad scan is run, so that its error is reported
+    return output_is_whole(output_path(job.out, output_format), output_format, n)
 
 
 def parse_sequences(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple[str, ...]:

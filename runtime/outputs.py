@@ -37,7 +37,7 @@ from .io import atomic_write_bytes, write_label
 from .objects import SceneObject
 
 __all__ = ["OUTPUT_FORMATS", "POINT_DTYPE", "output_path", "objects_path", "point_table", "encode_npz",
-           "encode_ply", "encode_pcd", "encode_objects", "write_outputs"]
+           "encode_ply", "encode_pcd", "encode_objects", "output_is_whole", "write_outputs"]
 
 #: ``--output-format`` choices and the suffix of the file each writes.
 OUTPUT_FORMATS: dict[str, str] = {"label": ".label", "npz": ".npz", "ply": ".ply", "pcd": ".pcd"}
@@ -90,24 +90,50 @@ def encode_npz(table: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _ply_header(dtype: np.dtype, n: int) -> bytes:
+    props = "".join(f"property {_PLY_TYPES[dtype[k].str]} {k}\n" for k in dtype.names)
+    return (f"ply\nformat binary_little_endian 1.0\ncomment scan-lps panoptic prediction\n"
+            f"element vertex {n}\n{props}end_header\n").encode("ascii")
+
+
+def _pcd_header(dtype: np.dtype, n: int) -> bytes:
+    names = dtype.names
+    sizes, types = zip(*(_PCD_TYPES[dtype[k].str] for k in names))
+    return ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+            f"FIELDS {' '.join(names)}\nSIZE {' '.join(sizes)}\nTYPE {' '.join(types)}\n"
+            f"COUNT {' '.join('1' for _ in names)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+            f"POINTS {n}\nDATA binary\n").encode("ascii")
+
+
 def encode_ply(table: np.ndarray) -> bytes:
     """A ``binary_little_endian`` PLY with one ``vertex`` element, one property per field."""
-    props = "".join(f"property {_PLY_TYPES[table.dtype[k].str]} {k}\n" for k in table.dtype.names)
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment scan-lps panoptic prediction\n"
-              f"element vertex {table.shape[0]}\n{props}end_header\n")
-    return header.encode("ascii") + table.tobytes()
+    return _ply_header(table.dtype, table.shape[0]) + table.tobytes()
 
 
 def encode_pcd(table: np.ndarray) -> bytes:
     """A PCD v0.7 file, ``DATA binary`` (records packed in field order, little-endian)."""
-    names = table.dtype.names
-    sizes, types = zip(*(_PCD_TYPES[table.dtype[k].str] for k in names))
-    n = table.shape[0]
-    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
-              f"FIELDS {' '.join(names)}\nSIZE {' '.join(sizes)}\nTYPE {' '.join(types)}\n"
-              f"COUNT {' '.join('1' for _ in names)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-              f"POINTS {n}\nDATA binary\n")
-    return header.encode("ascii") + table.tobytes()
+    return _pcd_header(table.dtype, table.shape[0]) + table.tobytes()
+
+
+def output_is_whole(path: Path, fmt: str, n: int) -> bool:
+    """True when ``path`` is a whole output of format ``fmt`` for a scan of ``n`` points: a label or
+    PLY / PCD of exactly the size that encoding gives, an NPZ whose every field has ``n`` values."""
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return False
+    if fmt == "label":
+        return size == 4 * n
+    if fmt in ("ply", "pcd"):
+        header = (_ply_header if fmt == "ply" else _pcd_header)(POINT_DTYPE, n)
+        with open(path, "rb") as f:
+            head = f.read(len(header))
+        return size == len(header) + n * POINT_DTYPE.itemsize and head == header
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return sorted(npz.files) == sorted(POINT_DTYPE.names) and all(npz[k].shape == (n,) for k in npz.files)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, AttributeError):
+        return False
 
 
 def _rounded(value, digits: int):

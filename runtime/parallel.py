@@ -153,7 +153,8 @@ def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
         if settings.render_dir is not None:
             from .viz.cli import render_for_infer
 
-            render_for_infer(task.scan, points, result, picture_path(settings, task), predictor.config.num_classes)
+            png = picture_path(settings.output_root, settings.render_dir, task.out)
+            render_for_infer(task.scan, points, result, png, predictor.config.num_classes)
     except OSError as e:
         where = e.filename or task.out.parent
         return ScanOutcome(task, error=f"{where}: cannot write the outputs of {task.scan} ({e.strerror or e})",
@@ -163,10 +164,10 @@ def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
     return ScanOutcome(task, timings=dict(result.timings), warnings=tuple(result.input_warnings))
 
 
-def picture_path(settings: RunSettings, task: ScanTask) -> Path:
-    """Where ``--render`` draws a scan: its label's path below ``output_root``, under ``render_dir``, .png."""
-    assert settings.render_dir is not None and settings.output_root is not None
-    return settings.render_dir / task.out.relative_to(settings.output_root).with_suffix(".png")
+def picture_path(output_root: Path, render_dir: Path, label: Path) -> Path:
+    """Where ``--render`` draws a scan whose label is ``label``: its path below ``output_root``,
+    under ``render_dir``, .png."""
+    return render_dir / label.relative_to(output_root).with_suffix(".png")
 
 
 def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1, predictor=None,

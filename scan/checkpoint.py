@@ -72,6 +72,18 @@ def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> Path
     return atomic_write_bytes(path, data)
 
 
+#: Words of torch's own advice in its refusal (to load the file with weights_only=False, which is
+#: exactly what must not be done with a file that is refused): those lines are left out.
+_TORCH_ADVICE = ("weights_only", "weights only", "file an issue", "documentation", "pytorch.org")
+
+
+def _unpickler_detail(text: str) -> str:
+    """What torch's UnpicklingError says is wrong, without its advice to load the file unsafely."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    kept = [line for line in lines if not any(k in line.lower() for k in _TORCH_ADVICE)]
+    return "; ".join(kept)[:200] or "its pickle holds what weights-only loading refuses"
+
+
 def read_checkpoint(path: str | os.PathLike[str]) -> Any:
     """``torch.load(path, weights_only=True)`` on the CPU; CheckpointError naming the file otherwise.
 
@@ -85,11 +97,11 @@ def read_checkpoint(path: str | os.PathLike[str]) -> Any:
         with torch.serialization.safe_globals(_numpy_array_globals()):
             return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        lines = str(e).strip().splitlines()
-        detail = next((line.strip() for line in lines if "global" in line.lower()), None)
-        if detail is None:  # not a forbidden object: a file that is no pickle at all
-            raise CheckpointError(f"{path}: not a readable torch checkpoint (UnpicklingError: "
-                                  f"{(lines[0] if lines else '')[:200]})") from None
+        text = str(e)
+        detail = _unpickler_detail(text)
+        if "weights only load failed" not in text.lower() and "global" not in text.lower():
+            # not a refused object: a file that is no pickle at all
+            raise CheckpointError(f"{path}: not a readable torch checkpoint (UnpicklingError: {detail})") from None
         raise CheckpointError(
             f"{path}: refused: the file holds objects other than tensors, numbers, strings, lists and dicts, "
             f"which could run code when loaded ({detail[:200]}). Only load checkpoints made by scan-train") from None

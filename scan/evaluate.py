@@ -37,7 +37,7 @@ import numpy as np
 
 from scan.runtime.dataset import KittiFrame, kitti_frames, prediction_path
 from scan.runtime.io import ScanFileError, ScanFileNotFoundError, read_label
-from scan.runtime.labels import (DATASET_CLASSES, KITTI_SPLITS, KITTI_THING_IDS, class_tables,
+from scan.runtime.labels import (DATASET_CLASSES, KITTI_LEARNING_MAP, KITTI_SPLITS, KITTI_THING_IDS, class_tables,
                                  map_raw_to_learning)
 from scan.runtime.validate import check_array
 
@@ -301,7 +301,24 @@ def _read_scan_labels(frame: KittiFrame, predictions_root: Path) -> tuple[np.nda
             f"{pred_path}: {pred.shape[0]} predicted labels but the ground truth {frame.label_path} "
             f"has {gt.shape[0]} points"
         )
+    _check_class_ids(pred, pred_path)
     return gt, pred
+
+
+def _check_class_ids(pred: np.ndarray, path: Path) -> None:
+    """ScanFileError when a prediction holds class ids that are no SemanticKITTI raw id (the learning
+    map's keys; 0 is unlabeled): such a file was not written for this dataset, or is damaged."""
+    semantic = (pred & 0xFFFF).astype(np.int64)
+    known = np.zeros(1 << 16, bool)
+    known[list(KITTI_LEARNING_MAP)] = True
+    bad = ~known[semantic]
+    if bad.any():
+        ids = np.unique(semantic[bad])
+        raise ScanFileError(
+            f"{path}: {int(bad.sum()):,} of {pred.shape[0]:,} predicted labels have class ids that are not "
+            f"SemanticKITTI raw ids ({', '.join(str(i) for i in ids[:5])}{', …' if ids.size > 5 else ''}); "
+            "a prediction holds raw ids (the learning map's keys) in the low 16 bits of each word"
+        )
 
 
 def evaluate_kitti(

@@ -104,6 +104,32 @@ _RESUME_FIXED = ("epochs", "batch_size", "max_steps", "seed", "lr", "lr_factor",
                  "heatmap_sigma", "augment", "grad_clip", "randomise", "init_weights")
 
 
+#: The JSON type each TrainSettings field takes (None also allowed for the Optional ones).
+_SETTING_TYPES: dict[str, tuple[type, bool]] = {
+    "epochs": (int, False), "batch_size": (int, False), "max_steps": (int, True), "seed": (int, False),
+    "lr": (float, False), "lr_factor": (float, False), "pct_start": (float, False), "heatmap_sigma": (float, False),
+    "augment": (bool, False), "randomise": (bool, False), "init_weights": (str, True), "grad_clip": (float, True),
+    "checkpoint_every": (int, False), "log_every": (int, False), "workers": (int, False), "threads": (int, True),
+    "device": (str, False), "val_max_scans": (int, True)}
+
+
+def _check_setting_types(settings: "TrainSettings") -> None:
+    """ValueError naming the first field whose value has the wrong type (ints for floats are fine)."""
+    for name, (kind, optional) in _SETTING_TYPES.items():
+        v = getattr(settings, name)
+        if v is None and optional:
+            continue
+        if kind is float:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        elif kind is int:
+            ok = isinstance(v, int) and not isinstance(v, bool)
+        else:
+            ok = isinstance(v, kind)
+        if not ok:
+            want = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}[kind]
+            raise ValueError(f"{name} must be {want}{' or null' if optional else ''}, got {v!r:.60}")
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     """How to train (the model itself is described by ``ScanConfig``).
@@ -144,6 +170,9 @@ class TrainSettings:
     val_max_scans: int | None = None
 
     def __post_init__(self) -> None:
+        _check_setting_types(self)
+        if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.lr_factor) and self.lr_factor > 0):
+            raise ValueError(f"lr and lr_factor must be positive finite numbers, got {self.lr!r}, {self.lr_factor!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
         if self.max_steps is not None and self.max_steps < 1:

@@ -67,7 +67,8 @@ def check_viz(command: str = "scan-infer --render") -> None:
 def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | None, infer: bool,
          no_auto_labels: bool, output: Path | None, rrd: Path | None, extent: float, pixel: float,
          point_size: int, threads: int | None, verbose: int, quiet: bool) -> None:
-    """Draw SCAN (a SemanticKITTI .bin) from above, coloured by class, with instances and centroids.
+    """Draw SCAN (.bin, .pcd.bin, .pcd, .ply or .npy, by its name) from above, coloured by class, with
+    instances and centroids.
 
     With ground truth and a prediction: both side by side and an error view.
     """
@@ -79,11 +80,11 @@ def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | 
     if rrd is not None:
         require_extra("scan-render --rrd", "rerun", ["rerun"])
     from ..inputs import GraphRunError
-    from ..io import ScanFileError, read_bin
+    from ..io import ScanFileError, read_scan
     from .scene import Scene, labels_view, sibling_labels
 
     try:
-        points = read_bin(scan)
+        points = read_scan(scan)
         if labels is None and not no_auto_labels:
             labels = sibling_labels(scan)
         truth = labels_view(labels, points.shape[0], "ground truth") if labels is not None else None
