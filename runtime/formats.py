@@ -309,16 +309,21 @@ def _check_byte_order(path: Path, arr: np.ndarray, fmt: str) -> None:
             and arr.dtype[k].itemsize > 1 and arr.dtype[k].shape == ()]
     if not cols or arr.shape[0] == 0:
         return
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = np.all([np.isfinite(c.astype(np.float64)) for c in cols], axis=0)  # NaN rows: no returns
+    if not finite.any():
+        return
+    cols = [c[finite] for c in cols]
 
     def absurd(values: np.ndarray) -> float:
         with np.errstate(over="ignore", invalid="ignore"):
             v = np.abs(values.astype(np.float64))
-        bad = ~np.isfinite(v) | (v > 1e9) | ((v > 0) & (v < 1e-30))
-        return float(np.mean(bad))
+        return float(np.mean(~np.isfinite(v) | (v > 1e9) | ((v > 0) & (v < 1e-30))))
 
+    # Bytes in the wrong order scatter the exponents: about half the values leave [1e-30, 1e9].
     here = max(absurd(c) for c in cols)
-    swapped = max(absurd(c.byteswap().view(c.dtype.newbyteorder())) for c in cols)
-    if here > 0.5 and swapped < 0.05:
+    swapped = max(absurd(c.view(c.dtype.newbyteorder())) for c in cols)
+    if here > 0.25 and swapped < 0.05:
         other = "binary_little_endian" if fmt == "binary_big_endian" else "binary_big_endian"
         raise ScanFileError(f"{path}: PLY says {fmt}, but read that way {100 * here:.0f} % of the coordinates are "
                             f"absurd (e.g. {float(cols[0][0]):.3g}); read as {other} they are plausible. The file's "

@@ -195,3 +195,36 @@ def test_scan_train_resume_with_damaged_config_json(tmp_path, content):
     r = CliRunner().invoke(train_main, ["--out", str(run), "--resume"])
     assert r.exit_code == 1, r.output
     assert r.output.startswith("Error: ") and "config.json" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("lr", "fast", "lr must be a number, got 'fast'"),
+    ("epochs", 2.5, "epochs must be an integer"),
+    ("augment", "yes", "augment must be true or false"),
+    ("lr", -1.0, "lr and lr_factor must be positive finite numbers"),
+])
+def test_scan_train_resume_with_a_bad_setting_names_it(tmp_path, field, value, match):
+    from scan.train_cli import main as train_main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    doc = good_run_config()
+    doc["train"][field] = value
+    (run / "config.json").write_text(json.dumps(doc))
+    r = CliRunner().invoke(train_main, ["--out", str(run), "--resume"])
+    assert r.exit_code == 1 and "Traceback" not in r.output, r.output
+    assert r.output.startswith(f"Error: {run / 'config.json'}: ") and match in r.output, r.output
+
+
+def test_plain_pickle_checkpoint_is_refused_without_torchs_unsafe_advice(tmp_path):
+    import pickle
+
+    marker = tmp_path / "pwned"
+    path = tmp_path / "legacy.pt"
+    with open(path, "wb") as f:
+        pickle.dump({"model": Payload(marker)}, f)  # a plain pickle, as torch.save before zip files
+    for loader in (read_checkpoint, load_model_weights):
+        with pytest.raises(CheckpointError, match=r"legacy\.pt: refused") as e:
+            loader(path)
+        assert "weights_only" not in str(e.value) and "will likely succeed" not in str(e.value)
+    assert not marker.exists()
