@@ -170,3 +170,23 @@ def test_workers_end_when_the_parent_is_sigkilled(tmp_path, exported_small, tiny
         os.kill(p, signal.SIGKILL)
     assert not left, "every worker (and the resource tracker) ended with its parent"
     proc.communicate(timeout=30)  # nobody holds the pipes open any more
+
+
+def test_skip_existing_redoes_damaged_point_files_and_missing_pictures(tmp_path, exported_small, tiny_scans):
+    pytest.importorskip("PIL", reason="Pillow not installed: pip install 'scan-lps[viz]'")
+    src = scan_dir(tmp_path, tiny_scans[:2])
+    for fmt in ("npz", "ply", "pcd"):
+        out, pictures = tmp_path / f"out_{fmt}", tmp_path / f"pictures_{fmt}"
+        args = [src, "-m", exported_small.onnx_path, "-o", out, "-q", "--output-format", fmt, "--render", pictures]
+        assert run(*args).exit_code == 0
+        files = sorted(out.iterdir()) + sorted(pictures.iterdir())
+        good = {f: f.read_bytes() for f in files}
+        (out / f"000000.{fmt}").write_bytes(good[out / f"000000.{fmt}"][:-7])  # truncated
+        r = run(*args, "--skip-existing")
+        assert r.exit_code == 0 and "skipping 1 scan whose" in r.stdout, (fmt, r.output)
+        (pictures / "000001.png").unlink()                                     # a picture deleted
+        r = run(*args, "--skip-existing")
+        assert r.exit_code == 0 and "skipping 1 scan whose" in r.stdout, (fmt, r.output)
+        assert {f: f.read_bytes() for f in files} == good
+        r = run(*args, "--skip-existing")
+        assert "skipping 2 scans whose" in r.stdout and "→" not in r.stdout
