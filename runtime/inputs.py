@@ -10,6 +10,9 @@ Used by the ``Predictor``, so that every caller (``scan-infer``, an embedding st
   (photon counts 1..6000) read by a SemanticKITTI model (reflectance in [0, 1]) becomes intensity
   1.0 everywhere. Such a scan gets a warning naming it, its range and the way out (a scale, or
   ``intensity="none"``), or an ``InputRangeError`` in strict mode.
+* Visibility. A scan with fewer than ``MIN_VISIBLE_SHARE`` of its points in the model's range
+  (coordinates in millimetres, every intensity NaN, another frame) gets a warning naming it and
+  the likely cause, or an ``OutOfViewError`` in strict mode.
 * Budget. The graph's memory grows with the voxels (about 500 MB at peak for the real
   SemanticKITTI sample's 39,785 s-voxels, paper config). A scan over ``max_voxels`` s-voxels or
   ``max_points`` points is refused with ``ScanTooLargeError`` giving the counts, before the graph
