@@ -24,6 +24,8 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import pickletools
+import re
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +86,15 @@ def _unpickler_detail(text: str) -> str:
     return "; ".join(kept)[:200] or "its pickle holds what weights-only loading refuses"
 
 
+def _is_refusal(text: str) -> bool:
+    """Whether torch refused something a pickle may hold (a global, or a real pickle opcode such as
+    a plain pickle's FRAME) rather than failed on bytes that are no pickle."""
+    if "global" in text.lower():
+        return True
+    m = re.search(r"Unsupported operand (\d+)", text)
+    return m is not None and int(m.group(1)) < 256 and chr(int(m.group(1))) in pickletools.code2op
+
+
 def read_checkpoint(path: str | os.PathLike[str]) -> Any:
     """``torch.load(path, weights_only=True)`` on the CPU; CheckpointError naming the file otherwise.
 
@@ -97,10 +108,8 @@ def read_checkpoint(path: str | os.PathLike[str]) -> Any:
         with torch.serialization.safe_globals(_numpy_array_globals()):
             return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        text = str(e)
-        detail = _unpickler_detail(text)
-        if "weights only load failed" not in text.lower() and "global" not in text.lower():
-            # not a refused object: a file that is no pickle at all
+        detail = _unpickler_detail(str(e))
+        if not _is_refusal(str(e)):  # not a refused object: a file that is no pickle at all
             raise CheckpointError(f"{path}: not a readable torch checkpoint (UnpicklingError: {detail})") from None
         raise CheckpointError(
             f"{path}: refused: the file holds objects other than tensors, numbers, strings, lists and dicts, "

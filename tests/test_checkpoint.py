@@ -216,6 +216,7 @@ def test_scan_train_resume_with_a_bad_setting_names_it(tmp_path, field, value, m
     assert r.output.startswith(f"Error: {run / 'config.json'}: ") and match in r.output, r.output
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_plain_pickle_checkpoint_is_refused_without_torchs_unsafe_advice(tmp_path):
     import pickle
 
