@@ -161,8 +161,9 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
         else:
             aborted = None
     if aborted is not None:
-        report(aborted.outcomes, output, total=len(todo), aborted=str(aborted))
-    report(outcomes, output)
+        report(aborted.outcomes, output, total=len(todo), aborted=str(aborted))  # exits 1
+    else:
+        report(outcomes, output)
 
 
 def report(outcomes: list, output: Path, *, total: int | None = None, aborted: str | None = None) -> None:
