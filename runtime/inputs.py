@@ -70,8 +70,9 @@ class InputWarning(str):
         return (InputWarning, (str(self), self.kind))
 
 
-#: Below this share of its points in the model's range a scan counts as one the model cannot see
-#: (the real SemanticKITTI sample has 98 % in range; a scan in millimetres or with NaN intensities 0 %).
+#: Below this share of its points in the model's range a scan counts as one the model cannot see.
+#: Measured in the paper config's range: the real SemanticKITTI scan 94.5 %, the ten KITTI-360 scans
+#: 98-99 %, a nuScenes sweep 87 %, an Ouster OS1-64 scan 65 %; in millimetres or with NaN intensities 0 %.
 MIN_VISIBLE_SHARE = 0.10
 
 
