@@ -30,7 +30,8 @@ def input_options(f):
                                              "whose intensity means something else; a model trained with "
                                              "intensity does worse that way)."),
         click.option("--strict-input", is_flag=True,
-                     help="A scan whose intensities lie outside the model's range is an error, not a warning."),
+                     help="A scan whose intensities lie outside the model's range, or that the model cannot see "
+                          "(nearly no point in its range), is an error, not a warning."),
         click.option("--max-voxels", type=click.IntRange(min=1), default=DEFAULT_MAX_VOXELS, show_default=True,
                      help="Refuse a scan with more s-voxels than this (memory budget)."),
         click.option("--max-points", type=click.IntRange(min=1), default=DEFAULT_MAX_POINTS, show_default=True,
