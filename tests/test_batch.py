@@ -123,6 +123,38 @@ def test_sigkilled_workers_are_their_scans_error_and_are_replaced(tmp_path, expo
             assert read_label(o.task.out).shape == (np.fromfile(o.task.scan, np.float32).size // 4,)
 
 
+def test_workers_that_keep_dying_end_the_run_with_what_was_done():
+    """The parent's bookkeeping (``workers._Run``) with stand-in workers killed by SIGKILL: a death
+    after a worker began its scan is that scan's error, one before is handed on, and more than
+    ``MAX_DEATHS_IN_A_ROW`` deaths with no scan done in between end the run with the outcomes so far."""
+    from types import SimpleNamespace
+
+    from scan.runtime import workers
+
+    tasks = [Job(Path(f"{i}.bin"), Path(f"{i}.label")) for i in range(6)]
+    run = workers._Run(tasks, None)
+    replaced = []
+    pool = SimpleNamespace(replace=replaced.append)
+
+    def dead(holds: int, started: bool):
+        process = SimpleNamespace(join=lambda timeout=None: None, exitcode=-signal.SIGKILL, pid=1)
+        return workers._Worker(process=process, conn=None, holds=holds, started=started)
+
+    run.todo.clear()
+    run.done[0] = workers.ScanOutcome(tasks[0])
+    run.died(pool, dead(1, started=True), 1)
+    assert run.done[1].error == ("1.bin: the worker process segmenting it died (killed by SIGKILL, as the kernel's "
+                                 "out-of-memory killer does); a new worker took its place")
+    run.died(pool, dead(2, started=False), 2)
+    assert list(run.todo) == [2] and 2 not in run.done
+    run.died(pool, dead(3, started=True), 3)
+    assert len(replaced) == 3
+    keeps_dying = r"worker processes keep dying \(4 in a row, the last killed by SIGKILL"
+    with pytest.raises(RunAborted, match=keeps_dying) as e:
+        run.died(pool, dead(4, started=True), 4)
+    assert [o.task.scan.name for o in e.value.outcomes] == ["0.bin", "1.bin", "3.bin", "4.bin"]
+
+
 def _children(pid: int) -> list[int]:
     """Pids whose parent is ``pid`` (Linux /proc)."""
     kids = []
