@@ -16,6 +16,7 @@ import click
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS
 
 
 def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple[str, ...]:
@@ -36,10 +37,12 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="Scans per sequence.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Base seed; scan i of sequence XX uses scan.synth.frame_seed(seed, XX, i).")
+@click.option("--sensor", type=click.Choice(list(SENSORS), case_sensitive=False), default=DEFAULT_SENSOR,
+              show_default=True, help="The simulated LiDAR (beam table, columns, mounting height, intensity unit).")
 @verbosity_options
 @version_option("scan-synth")
-def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, verbose: int,
-         quiet: bool) -> None:
+def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, sensor: str,
+         verbose: int, quiet: bool) -> None:
     """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output)."""
     setup_logging(verbose, quiet)
     if (out is None) == (output is None):
@@ -54,7 +57,7 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
             bar.update(n - done[0])
             done[0] = n
 
-        n = write_synthetic_dataset(out, sequences, frames, seed, progress=progress)
+        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, progress=progress)
     dt = time.perf_counter() - t0
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))

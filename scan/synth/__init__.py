@@ -9,8 +9,10 @@ The package, by concern:
 
 * ``scene``: class ids, primitive kinds, the ``Scene`` and ``GroundLayout`` types, ``SynthScan``.
 * ``raycast``: analytic ray casting (the reference ``cast_rays`` and the ``RangeImageCaster``).
-* ``sensor``: the HDL-64E model: per-laser calibration, the car-body blind zone, rough ground,
-  range noise, dropout and the reflectance model that gives the intensity.
+* ``sensors``: the table of simulated LiDARs (``SENSORS``: beam elevations, columns, range,
+  mounting height, intensity unit per sensor; the HDL-64E is the default).
+* ``sensor``: the sensor model: per-laser calibration (the HDL-64E's in detail), the car-body
+  blind zone, rough ground, range noise, dropout and the reflectance model that gives the intensity.
 * ``objects``: vehicles, people, two-wheelers, trees, poles, signs, clutter.
 * ``street``: the street world that places them.
 * ``generate``: one scan (``generate_scan``), with every class its street holds made visible.
@@ -42,6 +44,7 @@ from scan.synth.scene import (
 from scan.synth.sensor import (
     HDL64_ELEVATIONS_DEG, INTENSITY_STEP, N_AZIMUTH, RANGE_NOISE_STD, LaserCalibration, draw_calibration,
 )
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec, get_sensor
 
 __all__ = [
     "SYNTH_VERSION", "check_sequences", "frame_seed", "write_synthetic_dataset", "compose_scene",
@@ -52,4 +55,5 @@ __all__ = [
     "SEM_ABSORB", "SEM_GROUND", "SENSOR_HEIGHT", "SIDEWALK", "STUFF_RAW_IDS", "TERRAIN", "THING_RAW_IDS",
     "TRAFFIC_SIGN", "TRUCK", "TRUNK", "UNLABELED", "VEGETATION", "GroundLayout", "Scene", "SynthScan",
     "HDL64_ELEVATIONS_DEG", "INTENSITY_STEP", "N_AZIMUTH", "RANGE_NOISE_STD", "LaserCalibration", "draw_calibration",
+    "DEFAULT_SENSOR", "SENSORS", "SensorSpec", "get_sensor",
 ]

@@ -11,10 +11,11 @@ from scan.synth.objects import THING_MODELS, _Builder, _bx, _Model, _sign, _tree
 from scan.synth.raycast import RangeImageCaster
 from scan.synth.scene import (
     BICYCLE, BUILDING, CLASS_RAW_IDS, FENCE, MAX_RANGE, MOTORCYCLE, OTHER_GROUND, PARKING, PERSON,
-    PLANE, POLE, ROAD, Scene, SEM_GROUND, SIDEWALK, SynthScan, TERRAIN, TRAFFIC_SIGN, TRUNK,
+    PLANE, POLE, ROAD, Scene, SEM_GROUND, SENSOR_HEIGHT, SIDEWALK, SynthScan, TERRAIN, TRAFFIC_SIGN, TRUNK,
     VEGETATION, _u,
 )
 from scan.synth.sensor import make_caster, to_points
+from scan.synth.sensors import DEFAULT_SENSOR, SensorSpec, get_sensor
 from scan.synth.street import _compose, _sidewalk_spot, _World
 
 logger = logging.getLogger(__name__)
@@ -114,23 +115,36 @@ def compose_scene(seed: int) -> Scene:
     return w.b.freeze(w.salt, w.layout())
 
 
-def generate_scan(seed: int) -> SynthScan:
-    """A labelled synthetic scan; the same seed gives the same scan, bit for bit.
+def tilt(pitch: float, roll: float) -> np.ndarray:
+    """float64[3, 3] world-from-sensor rotation of a sensor pitched and rolled (radians)."""
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    return np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
 
-    Returns ``SynthScan`` with points float32[N, 4] (x, y, z metres in the sensor frame, intensity
-    in [0, 1]) and labels uint32[N]; N is 100k-130k. Every stuff class and the car have points,
-    and so does each rare thing class the street holds (``street.RARE_THING_RATES``).
-    """
-    rng = np.random.default_rng(seed)
-    w = _compose(rng)
-    # The vehicle pitches and rolls, and real streets slope (grades of a few per cent, cross-fall):
-    # the sensor is tilted against the scene.
+
+def draw_tilt(rng: np.random.Generator) -> tuple[float, float]:
+    """(pitch, roll) radians: the vehicle pitches and rolls, and real streets slope (grades of a
+    few per cent, cross-fall), so the sensor is tilted against the scene."""
     pitch = float(np.clip(rng.normal(0.0, math.radians(1.0)), -math.radians(3.0), math.radians(3.0)))
     roll = float(np.clip(rng.normal(0.0, math.radians(0.8)), -math.radians(2.5), math.radians(2.5)))
-    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
-    world_from_sensor = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array(
-        [[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    caster, cal = make_caster(rng, world_from_sensor)
+    return pitch, roll
+
+
+def generate_scan(seed: int, sensor: str | SensorSpec = DEFAULT_SENSOR) -> SynthScan:
+    """A labelled synthetic scan of ``sensor`` (a ``sensors.SENSORS`` name or spec); the same seed
+    gives the same scan, bit for bit.
+
+    Returns ``SynthScan`` with points float32[N, 4] (x, y, z metres in the sensor frame, the
+    sensor ``spec.height_m`` above the road; intensity in the sensor's unit, for the HDL-64E KITTI
+    reflectance in [0, 1]) and labels uint32[N]; N is 100k-130k for the HDL-64E. Every stuff class
+    and the car have rays, and so does each rare thing class the street holds
+    (``street.RARE_THING_RATES``).
+    """
+    spec = sensor if isinstance(sensor, SensorSpec) else get_sensor(sensor)
+    rng = np.random.default_rng(seed)
+    w = _compose(rng)
+    world_from_sensor = tilt(*draw_tilt(rng))
+    dz = spec.height_m - SENSOR_HEIGHT
+    caster, cal = make_caster(rng, world_from_sensor, spec, height_offset=dz)
     scene = w.b.freeze(w.salt, None)
     caster.add(scene, range(scene.n))
 
@@ -151,7 +165,7 @@ def generate_scan(seed: int) -> SynthScan:
             if not ok:
                 logger.debug("seed %d: could not make class %d visible", seed, cls)
     scene = w.b.freeze(w.salt, w.layout())
-    return to_points(scene, caster, cal, rng)
+    return to_points(scene, caster, cal, rng, spec, height_offset=dz)
 
 
 def _class_ray_counts(caster: RangeImageCaster, scene: Scene) -> dict[int, int]:

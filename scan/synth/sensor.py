@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scan.synth.raycast import RangeImageCaster, surface_normals
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec
 from scan.synth.scene import (
     BICYCLE, BUILDING, CAR, FENCE, MAX_RANGE, MIN_RANGE, MOTORCYCLE, OTHER_GROUND, OTHER_VEHICLE, OUTLIER,
     PARKING, PERSON, PLANE, POLE, ROAD, SEM_ABSORB, SEM_GROUND, SIDEWALK, TERRAIN, TRAFFIC_SIGN, TRUCK,
@@ -51,10 +52,8 @@ def terrain_roughness(rng: np.random.Generator) -> float:
 
 
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
-#: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E.
-HDL64_ELEVATIONS_DEG: np.ndarray = np.concatenate(
-    [np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)]
-)
+#: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E (``sensors.SENSORS``).
+HDL64_ELEVATIONS_DEG: np.ndarray = SENSORS[DEFAULT_SENSOR].elevations_deg
 HDL64_ELEVATIONS_DEG.setflags(write=False)
 #: Reported intensities are multiples of this (the KITTI files hold 0.00, 0.01, ..., 0.99).
 INTENSITY_STEP = 0.01
@@ -89,10 +88,10 @@ RETRO_REFLECTIVITY = 0.75
 
 @dataclass(frozen=True)
 class LaserCalibration:
-    """One sensor's lasers, top first (H = 64).
+    """One sensor's lasers, top first (H beams, W columns a revolution).
 
     elevation_deg: float64[H] degrees, strictly descending. phase: float64[H] radians in
-    [0, 2 pi / N_AZIMUTH), the azimuth of each laser's first column past the scan start. z_offset:
+    [0, 2 pi / W), the azimuth of each laser's first column past the scan start. z_offset:
     float64[H] metres, the laser's height above the sensor origin. gain: float64[H] intensity factor.
     """
 
@@ -102,8 +101,10 @@ class LaserCalibration:
     gain: np.ndarray
 
 
-def draw_calibration(rng: np.random.Generator) -> LaserCalibration:
-    """A plausible HDL-64E calibration: per-laser errors around the nominal layout."""
+def draw_calibration(rng: np.random.Generator, spec: SensorSpec | None = None) -> LaserCalibration:
+    """A plausible calibration of ``spec`` (default the HDL-64E): per-laser errors around its table."""
+    if spec is not None and spec.name != DEFAULT_SENSOR:
+        return _draw_generic_calibration(rng, spec)
     h = HDL64_ELEVATIONS_DEG.size
     upper = np.arange(h) < 32
     # Errors stay below half the smallest spacing (1/3 degree), so the order of the beams holds.
@@ -114,12 +115,29 @@ def draw_calibration(rng: np.random.Generator) -> LaserCalibration:
     return LaserCalibration(el, phase, z, gain)
 
 
-def make_caster(rng: np.random.Generator, world_from_sensor: np.ndarray) -> tuple[RangeImageCaster, LaserCalibration]:
-    """The range-image caster of a freshly calibrated sensor, tilted by ``world_from_sensor``."""
-    cal = draw_calibration(rng)
-    az0 = float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / N_AZIMUTH))
-    caster = RangeImageCaster(cal.elevation_deg, az0, N_AZIMUTH, world_from_sensor, z_offsets=cal.z_offset,
-                              phases=cal.phase)
+def _draw_generic_calibration(rng: np.random.Generator, spec: SensorSpec) -> LaserCalibration:
+    """Per-laser elevation errors (``spec.elevation_error_deg``, clipped to a third of the smallest
+    beam gap so the order holds) and gains; every beam fires from the optical centre."""
+    h = spec.beams
+    lim = spec.min_spacing_deg / 3
+    el = spec.elevations_deg + np.clip(rng.normal(0.0, spec.elevation_error_deg, h), -lim, lim)
+    gain = np.exp(rng.normal(0.0, 0.12, h))
+    phase = rng.uniform(0.0, 2 * math.pi / spec.columns, h) * (1 - 1e-9)
+    return LaserCalibration(el, phase, np.zeros(h), gain)
+
+
+def make_caster(rng: np.random.Generator, world_from_sensor: np.ndarray, spec: SensorSpec | None = None,
+                cal: LaserCalibration | None = None, height_offset: float = 0.0
+                ) -> tuple[RangeImageCaster, LaserCalibration]:
+    """The range-image caster of a sensor (``spec``, default the HDL-64E), tilted by
+    ``world_from_sensor`` and raised ``height_offset`` metres along its own z (a mounting height
+    other than the scene's 1.73 m); ``cal`` reuses a calibration, else one is drawn."""
+    width = N_AZIMUTH if spec is None else spec.columns
+    if cal is None:
+        cal = draw_calibration(rng, spec)
+    az0 = float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / width))
+    z = cal.z_offset if height_offset == 0.0 else cal.z_offset + height_offset
+    caster = RangeImageCaster(cal.elevation_deg, az0, width, world_from_sensor, z_offsets=z, phases=cal.phase)
     return caster, cal
 
 
@@ -213,17 +231,19 @@ def _returning_pixels(scene: Scene, caster: RangeImageCaster, rng: np.random.Gen
     """Rows and columns (int64[M] each) of the range-image pixels that return a point.
 
     A pixel returns when it hit a non-absorbing surface within the sensor's range, its column's
-    packet was not lost (0-40 columns dropped) and it survives a 3-8 % random dropout (less when
-    that would leave fewer than ~101,000 points, as real scans hold).
+    packet was not lost (0-40 of 2048 columns dropped, as many in proportion for other widths) and
+    it survives a 3-8 % random dropout (less when that would leave fewer than ~101,000 points of
+    64 x 2048 rays, as real HDL-64E scans hold; in proportion for other sensors).
     """
     height, width = caster.ranges.shape
     ids_all = caster.ids
     keep = (ids_all >= 0) & (caster.ranges <= MAX_RANGE) & (caster.ranges >= MIN_RANGE)
     keep &= scene.semantic[np.maximum(ids_all, 0)] != SEM_ABSORB
-    keep[:, rng.choice(width, size=int(rng.integers(0, 41)), replace=False)] = False  # lost packets
+    lost = int(rng.integers(0, 1 + round(40 * width / N_AZIMUTH)))
+    keep[:, rng.choice(width, size=lost, replace=False)] = False  # lost packets
     n_hit = int(keep.sum())
     p_drop = float(rng.uniform(0.03, 0.08))
-    floor = 101_000
+    floor = 101_000 if height * width == 64 * N_AZIMUTH else 101_000 * height * width / (64 * N_AZIMUTH)
     if n_hit * (1 - p_drop) < floor:
         p_drop = max(0.0, 1.0 - floor / max(n_hit, 1))
     keep &= rng.random((height, width)) >= p_drop
@@ -271,7 +291,7 @@ def _add_outliers(rng: np.random.Generator, xyz: np.ndarray, origins: np.ndarray
     intensity[du] = np.round(rng.uniform(0.0, 0.1, du.size), 2)
 
 
-def _renumber_instances(inst: np.ndarray) -> None:
+def renumber_instances(inst: np.ndarray) -> None:
     """Renumber the instance ids > 0 of int64[M] ``inst`` 1..K in order of first appearance, in place."""
     thing = inst > 0
     if thing.any():
@@ -282,9 +302,14 @@ def _renumber_instances(inst: np.ndarray) -> None:
         inst[thing] = new[np.searchsorted(uniq, inst[thing])]
 
 
-def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng: np.random.Generator
-              ) -> SynthScan:
-    """Turn the depth buffer into noisy, labelled points (dropout, noise, intensity, outliers)."""
+def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng: np.random.Generator,
+              spec: SensorSpec | None = None, height_offset: float = 0.0, renumber: bool = True) -> SynthScan:
+    """Turn the depth buffer into noisy, labelled points (dropout, noise, intensity, outliers).
+
+    ``spec`` gives the intensity unit (default KITTI reflectance); ``height_offset`` is the one the
+    caster was made with (points are reported from the sensor origin); ``renumber`` numbers the
+    instances 1..K in order of appearance (a single scan), else the scene's ids are kept (a drive).
+    """
     rows, cols = _returning_pixels(scene, caster, rng)
     ids = caster.ids[rows, cols]
     t = caster.ranges[rows, cols]
@@ -316,10 +341,14 @@ def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng
     seen = np.hypot(sensor_xyz[:, 0], sensor_xyz[:, 1]) >= blind_radius(rng, az)
     d, o, t, sem, inst, intensity, xyz = d[seen], o[seen], t[seen], sem[seen], inst[seen], intensity[seen], xyz[seen]
     _add_outliers(rng, xyz, o, d, t, sem, inst, intensity)
-    _renumber_instances(inst)
+    if renumber:
+        renumber_instances(inst)
 
     points = np.empty((t.size, 4), dtype=np.float32)
-    points[:, :3] = xyz @ caster.rot
-    points[:, 3] = intensity
+    sensor_xyz = xyz @ caster.rot
+    if height_offset != 0.0:
+        sensor_xyz[:, 2] -= height_offset
+    points[:, :3] = sensor_xyz
+    points[:, 3] = intensity if spec is None else spec.report_intensity(intensity)
     labels = (sem.astype(np.uint32) & np.uint32(0xFFFF)) | (inst.astype(np.uint32) << np.uint32(16))
     return SynthScan(points=points, labels=labels)
