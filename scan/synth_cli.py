@@ -16,6 +16,7 @@ import click
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
+from scan.synth.dataset import write_synthetic_drives
 from scan.synth.sensors import DEFAULT_SENSOR, SENSORS
 
 
@@ -39,10 +40,14 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="Base seed; scan i of sequence XX uses scan.synth.frame_seed(seed, XX, i).")
 @click.option("--sensor", type=click.Choice(list(SENSORS), case_sensitive=False), default=DEFAULT_SENSOR,
               show_default=True, help="The simulated LiDAR (beam table, columns, mounting height, intensity unit).")
+@click.option("--drive", is_flag=True,
+              help="One drive per sequence: the sensor moves through one street at 10 Hz (0-15 m/s, with "
+                   "stops), traffic and walkers move, ids last over the drive; writes poses.txt, times.txt "
+                   "and calib.txt as SemanticKITTI does.")
 @verbosity_options
 @version_option("scan-synth")
 def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, sensor: str,
-         verbose: int, quiet: bool) -> None:
+         drive: bool, verbose: int, quiet: bool) -> None:
     """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output)."""
     setup_logging(verbose, quiet)
     if (out is None) == (output is None):
@@ -57,11 +62,13 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
             bar.update(n - done[0])
             done[0] = n
 
-        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, progress=progress)
+        write = write_synthetic_drives if drive else write_synthetic_dataset
+        n = write(out, sequences, frames, seed, sensor=sensor, progress=progress)
     dt = time.perf_counter() - t0
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))
-    click.echo(f"wrote {plural(n, 'scan')}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
+    what = f"{plural(n, 'scan')} ({plural(len(sequences), 'drive')})" if drive else plural(n, 'scan')
+    click.echo(f"wrote {what}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
 
 
 if __name__ == "__main__":  # pragma: no cover

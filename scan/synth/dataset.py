@@ -10,6 +10,9 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
+from scan.synth.drive import FRAME_DT, compose_drive
 from scan.synth.generate import generate_scan
 from scan.synth.scene import MAX_RANGE
 from scan.synth.sensors import DEFAULT_SENSOR, SensorSpec, get_sensor
@@ -34,6 +37,88 @@ def sensor_meta(spec: SensorSpec) -> dict:
     if spec.name != DEFAULT_SENSOR:
         meta.update(name=spec.name, intensity=spec.intensity, intensity_max=spec.intensity_max)
     return meta
+
+
+def drive_seed(base_seed: int, sequence: str) -> int:
+    """Seed of the drive of ``sequence`` under ``base_seed`` (stable across runs, 63 bits)."""
+    key = f"scan-synth/v{SYNTH_VERSION}/drive/{int(base_seed)}/{sequence}".encode()
+    return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") >> 1
+
+
+#: float64[4, 4] velodyne-to-camera transform written as ``Tr`` in a drive's ``calib.txt``: the
+#: axis change of KITTI (camera x right, y down, z forward) with its camera about 0.29 m ahead of
+#: and 0.05 m below the scanner. There is no camera; it only fixes the frame of ``poses.txt``.
+TR_VELO_TO_CAM = np.array([[0.0, -1.0, 0.0, -0.012], [0.0, 0.0, -1.0, -0.054], [1.0, 0.0, 0.0, -0.292],
+                           [0.0, 0.0, 0.0, 1.0]])
+#: The nominal pinhole written as P0..P3 (KITTI's focal length and centre, no baselines).
+_P_NOMINAL = np.array([[718.856, 0.0, 607.1928, 0.0], [0.0, 718.856, 185.2157, 0.0], [0.0, 0.0, 1.0, 0.0]])
+
+
+def _rows(m: np.ndarray) -> str:
+    """The first three rows of a 4x4 (or a 3x4) as one line of 12 numbers, KITTI's layout."""
+    return " ".join(f"{x:.9e}" for x in np.asarray(m, dtype=np.float64)[:3, :4].reshape(-1))
+
+
+def kitti_camera_poses(velo_poses: np.ndarray) -> np.ndarray:
+    """float64[F, 4, 4] camera-frame poses (``poses.txt``) of velodyne-frame poses float64[F, 4, 4]:
+    ``Tr @ P @ Tr^-1``, so that a point p of scan k is ``Tr^-1 @ poses[k] @ Tr @ p`` in scan 0's frame."""
+    return TR_VELO_TO_CAM @ velo_poses @ np.linalg.inv(TR_VELO_TO_CAM)
+
+
+def _write_drive_files(root: Path, velo_poses: np.ndarray, times: np.ndarray) -> None:
+    """``poses.txt``, ``times.txt`` and ``calib.txt`` of one sequence, as SemanticKITTI stores them."""
+    from scan.runtime.io import atomic_write_bytes
+
+    poses = "".join(_rows(p) + "\n" for p in kitti_camera_poses(velo_poses))
+    atomic_write_bytes(root / "poses.txt", poses.encode())
+    atomic_write_bytes(root / "times.txt", "".join(f"{t:.6e}\n" for t in times).encode())
+    calib = "".join(f"P{i}: {_rows(_P_NOMINAL)}\n" for i in range(4)) + f"Tr: {_rows(TR_VELO_TO_CAM)}\n"
+    atomic_write_bytes(root / "calib.txt", calib.encode())
+
+
+def write_synthetic_drives(out: Path, sequences: Sequence[str], frames: int, seed: int, *,
+                           sensor: str = DEFAULT_SENSOR, progress: Callable[[int], None] | None = None) -> int:
+    """Write one synthetic drive per sequence under ``out`` as a SemanticKITTI tree; returns the
+    number of scans written.
+
+    Sequence XX is ``compose_drive(drive_seed(seed, XX), frames, sensor)``: ``velodyne/`` and
+    ``labels/`` (instance ids kept over the drive), ``poses.txt``, ``times.txt``, ``calib.txt``;
+    plus ``out/synth.json``. Every file is written atomically; ``progress`` as in
+    ``write_synthetic_dataset``.
+    """
+    from scan.runtime.io import atomic_write_bytes, write_bin, write_label
+
+    spec = get_sensor(sensor)
+    seqs = check_sequences(sequences)
+    if int(frames) < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    out = Path(out)
+    done = 0
+    for seq in seqs:
+        root = out / "sequences" / seq
+        drive = compose_drive(drive_seed(seed, seq), int(frames), spec)
+        for f in range(int(frames)):
+            scan = drive.frame(f)
+            write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
+            write_label(root / "labels" / f"{f:06d}.label", scan.labels)
+            done += 1
+            if progress is not None:
+                progress(done)
+        _write_drive_files(root, drive.poses, drive.times)
+        logger.info("drive %s: %d frames, %.0f m, speed %.1f-%.1f m/s, %d moving things", seq, frames,
+                    float(np.sum(drive.speeds[:-1]) * FRAME_DT), drive.speeds.min(), drive.speeds.max(),
+                    len(drive.velocities))
+    meta = {
+        "generator": "scan.synth",
+        "version": SYNTH_VERSION,
+        "seed": int(seed),
+        "sequences": list(seqs),
+        "frames": int(frames),
+        "drive": {"rate_hz": round(1.0 / FRAME_DT), "seed": "blake2b-64('scan-synth/v{version}/drive/{seed}/{sequence}') >> 1"},
+        "sensor": sensor_meta(spec),
+    }
+    atomic_write_bytes(out / "synth.json", (json.dumps(meta, indent=2) + "\n").encode())
+    return done
 
 
 _SEQ_RE = re.compile(r"^\d\d$")

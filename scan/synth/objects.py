@@ -95,12 +95,13 @@ class _Builder:
 
 
 class _Occupancy:
-    """Ground footprints already taken, on a 0.2 m grid in the street frame (s, v in +-100 m)."""
+    """Ground footprints already taken, on a 0.2 m grid in the street frame (s, v in +-ext m)."""
 
     CELL = 0.2
     EXT = 100.0
 
-    def __init__(self) -> None:
+    def __init__(self, ext: float = EXT) -> None:
+        self.EXT = float(ext)
         n = int(2 * self.EXT / self.CELL)
         self.grid = np.zeros((n, n), dtype=bool)
 

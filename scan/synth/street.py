@@ -573,6 +573,23 @@ def _traffic(w: _World) -> None:
         _a_bicyclist(w, _u(rng, -50, 50))
 
 
+def _traffic_between(w: _World, s_lo: float, s_hi: float) -> None:
+    """Traffic, bicyclists and pedestrians between s_lo and s_hi (m along the street) at the
+    densities ``_traffic`` and ``_pedestrians`` give the +-60 m around a single scan's sensor."""
+    rng = w.rng
+    share = (s_hi - s_lo) / 120.0
+    for v, d in w.lanes:
+        for _ in range(int(rng.poisson(0.6 * share))):
+            r = rng.random()
+            m = (_car(rng) if r < 0.8 else _truck(rng) if r < 0.87 else _other_vehicle(rng) if r < 0.93
+                 else _motorcyclist(rng))
+            w.place(m, _u(rng, s_lo, s_hi), v + float(rng.normal(0, 0.2)),
+                    (0.0 if d > 0 else math.pi) + float(rng.normal(0, 0.02)), margin=1.0)
+    for _ in range(int(rng.poisson(share))):
+        _a_bicyclist(w, _u(rng, s_lo, s_hi))
+    _pedestrians(w, s_lo, s_hi, groups=rng.poisson(1.2 * share), singles=rng.poisson(2.0 * share))
+
+
 def _a_bicyclist(w: _World, s: float) -> int | None:
     rng = w.rng
     if rng.random() < 0.5:
@@ -628,11 +645,11 @@ def _tries(w: _World, cls: int) -> int:
     return 0 if cls in w.absent else 20
 
 
-def _guaranteed(w: _World) -> None:
+def _guaranteed(w: _World, s_centre: float = 0.0) -> None:
     """One of each thing class the street holds close to the sensor (placed first, so that the
-    spot is free)."""
+    spot is free), or close to ``s_centre`` on a drive's path."""
     rng = w.rng
-    near = lambda: float(rng.choice([-1, 1])) * _u(rng, 7.0, 30.0)  # noqa: E731
+    near = lambda: s_centre + float(rng.choice([-1, 1])) * _u(rng, 7.0, 30.0)  # noqa: E731
     for _ in range(_tries(w, PERSON)):
         sd = w.sides[int(rng.integers(0, 2))]
         if _group(w, near(), _sidewalk_spot(w, sd), int(rng.integers(3, 7))) >= 2:
@@ -644,7 +661,7 @@ def _guaranteed(w: _World) -> None:
         for _ in range(_tries(w, cls)):
             v, d = w.lanes[int(rng.integers(0, len(w.lanes)))]
             m = THING_MODELS[cls](rng)
-            s = float(rng.choice([-1, 1])) * _u(rng, 7.0 + m.half_length, 30.0 + m.half_length)
+            s = s_centre + float(rng.choice([-1, 1])) * _u(rng, 7.0 + m.half_length, 30.0 + m.half_length)
             if w.place(m, s, v + float(rng.normal(0, 0.2)),
                        (0.0 if d > 0 else math.pi) + float(rng.normal(0, 0.02)), margin=0.8) is not None:
                 break
@@ -661,12 +678,21 @@ def _guaranteed(w: _World) -> None:
             break
 
 
-def _compose(rng: np.random.Generator) -> _World:
+def _compose(rng: np.random.Generator, ego_path: tuple[float, float] | None = None) -> _World:
+    """The street around the sensor at the origin; with ``ego_path`` = (s0, s1), metres along the
+    street, one long enough for the sensor to drive from s0 to s1 in its lane, kept free for it."""
     w = _World(rng=rng, heading=float(rng.normal(0, 0.05)))
+    if ego_path is not None:
+        w.S = _World.S + max(abs(ego_path[0]), abs(ego_path[1]))
+        w.occ = _Occupancy(w.S + 15.0)
     w.salt = int(rng.integers(0, 2**62))
     w.absent = frozenset(c for c, p in RARE_THING_RATES.items() if rng.random() >= p)
-    # The ego vehicle, with room ahead and behind it in its lane.
-    w.occ.place(-0.5, 0.0, 0.0, 5.5, 1.0, force=True)
+    # The ego vehicle, with room ahead and behind it in its lane (over its whole path on a drive).
+    if ego_path is None:
+        w.occ.place(-0.5, 0.0, 0.0, 5.5, 1.0, force=True)
+    else:
+        w.occ.place((ego_path[0] + ego_path[1]) / 2 - 0.5, 0.0, 0.0, (ego_path[1] - ego_path[0]) / 2 + 5.5, 1.0,
+                    force=True)
     _compose_road(w)
     _compose_sides(w)
     _fill_frontage(w)

@@ -1,0 +1,247 @@
+"""Synthetic drives: the sensor moves through one street world at 10 Hz, and the traffic moves too.
+
+A drive composes one street (``street._compose``) long enough for the whole path, with the sensor's
+lane kept free, and then scans it frame after frame with one calibrated sensor:
+
+* **The ego path.** Along its lane, with a gentle sway across it (up to 0.25 m over 40-120 m) that
+  turns the heading by up to ~2 degrees; the street itself is straight and the drive does not turn
+  into the cross street. The speed follows targets drawn every 2-5 s (a stop, a fifth of them;
+  else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive holds stops,
+  starts and cruising from 0 to 15 m/s. Pitch and roll drift slowly around the drive's own.
+* **What moves.** Cars, trucks, other vehicles and motorcyclists in a traffic lane drive along it at
+  the lane's speed (a stopped queue in a quarter of the lanes, else 3-14 m/s; one speed per lane,
+  so nobody drives through anybody); bicyclists ride along the street at 3-7 m/s; persons standing
+  alone walk along the sidewalk at 0.8-1.6 m/s (seven in ten), turned to face their way; groups
+  stand. Parked vehicles, parked two-wheelers and everything else stay put.
+* **Ids.** Every object keeps the instance id of the world in every frame (1..K over the drive,
+  not renumbered per scan).
+
+Poses follow the sensor frame of scan 0 (``DriveWorld.poses``); ``scan.synth.dataset`` writes them
+as SemanticKITTI's camera-frame ``poses.txt`` with ``calib.txt`` (``Tr``) and ``times.txt``.
+What is drawn per frame as in a single scan: the scan's start azimuth, dropout, range noise, the
+ground's micro-relief (its centimetres are not tied to the world) and the outliers. The per-scan
+class guarantee of ``generate_scan`` does not apply: the world is fixed, so a frame holds the
+classes its view of the street holds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from scan.synth.generate import draw_tilt, tilt
+from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
+                              TRUCK, GroundLayout, Scene, SynthScan, _u)
+from scan.synth.sensor import LaserCalibration, draw_calibration, make_caster, to_points
+from scan.synth.sensors import SensorSpec
+from scan.synth.street import _compose, _guaranteed, _traffic_between, _World
+
+#: Seconds between frames (10 Hz, as SemanticKITTI).
+FRAME_DT = 0.1
+#: Highest ego speed (m/s).
+MAX_SPEED = 15.0
+_VEHICLES = (CAR, TRUCK, OTHER_VEHICLE, MOTORCYCLIST)
+
+
+def ego_speeds(rng: np.random.Generator, frames: int) -> np.ndarray:
+    """float64[F] ego speed (m/s, 0..MAX_SPEED) at each frame: targets every 2-5 s, a fifth of them
+    stops, reached at 2.5 m/s^2 (3.5 m/s^2 braking) at most."""
+    v = 0.0 if rng.random() < 0.2 else _u(rng, 0.0, MAX_SPEED)
+    out = np.empty(frames)
+    target, until = v, 0.0
+    for k in range(frames):
+        t = k * FRAME_DT
+        if t >= until:
+            target = 0.0 if rng.random() < 0.2 else _u(rng, 3.0, MAX_SPEED)
+            until = t + _u(rng, 2.0, 5.0)
+        dv = target - v
+        v += float(np.clip(dv, -3.5 * FRAME_DT, 2.5 * FRAME_DT))
+        out[k] = v
+    return out
+
+
+@dataclass(frozen=True)
+class _Path:
+    """The ego's path in the street frame: s, v (float64[F], m) and its heading against the street
+    (float64[F], radians)."""
+
+    s: np.ndarray
+    v: np.ndarray
+    psi: np.ndarray
+
+
+def _ego_path(rng: np.random.Generator, speeds: np.ndarray) -> _Path:
+    """Centred on s = 0, so the middle of the drive sits where a single scan's sensor would."""
+    s = np.concatenate([[0.0], np.cumsum(speeds[:-1] * FRAME_DT)])
+    s -= s[-1] / 2
+    amp, lam, ph = _u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)
+    k = 2 * math.pi / lam
+    v = amp * np.sin(k * s + ph)
+    return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)))
+
+
+def _instance_rows(scene: Scene) -> dict[int, np.ndarray]:
+    """Row indices (int64[n]) of each thing instance's primitives."""
+    inst = scene.instance
+    return {int(i): np.nonzero(inst == i)[0] for i in np.unique(inst[inst > 0])}
+
+
+def _street_coords(w: _World, xy: np.ndarray) -> np.ndarray:
+    """float64[..., 2] street-frame (s, v) of scene-frame points xy (float64[..., 2])."""
+    c, sn = math.cos(w.heading), math.sin(w.heading)
+    return np.stack([c * xy[..., 0] + sn * xy[..., 1], -sn * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
+def _motion(w: _World, scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                         dict[int, np.ndarray]]:
+    """(centres float64[P, 3], yaws float64[P], row velocities float64[P, 3] m/s, velocity per
+    moving instance) in the scene frame; walking persons are turned to face their way."""
+    center, yaw = scene.center.copy(), scene.yaw.copy()
+    vel = np.zeros_like(center)
+    rows = _instance_rows(scene)
+    cls = {i: int(np.bincount(scene.semantic[r][scene.semantic[r] > 1]).argmax()) for i, r in rows.items()}
+    sv = {i: _street_coords(w, center[r, :2].mean(axis=0)) for i, r in rows.items()}
+    lane_speed = [0.0 if rng.random() < 0.25 else _u(rng, 3.0, 14.0) for _ in w.lanes]
+    persons = [i for i in rows if cls[i] == PERSON]
+    out: dict[int, np.ndarray] = {}
+    for i, r in rows.items():
+        s_dir, speed = 0.0, 0.0
+        if cls[i] in _VEHICLES:
+            along = (math.cos(float(yaw[r[0]]) - w.heading))
+            for (lv, d), ls in zip(w.lanes, lane_speed):
+                if abs(sv[i][1] - lv) < 0.8 and along * d > 0.9:
+                    s_dir, speed = float(d), ls
+        elif cls[i] == BICYCLIST:
+            s_dir, speed = math.copysign(1.0, math.cos(float(yaw[r[0]]) - w.heading)), _u(rng, 3.0, 7.0)
+        elif cls[i] == PERSON:
+            alone = all(np.hypot(*(sv[i] - sv[j])) > 1.5 for j in persons if j != i)
+            if alone and rng.random() < 0.7:
+                s_dir, speed = float(rng.choice([-1.0, 1.0])), _u(rng, 0.8, 1.6)
+                _face(center, yaw, r, w.heading + (0.0 if s_dir > 0 else math.pi) - float(yaw[r[0]]))
+        if speed > 0:
+            u = np.array([math.cos(w.heading), math.sin(w.heading), 0.0]) * s_dir * speed
+            vel[r] = u
+            out[i] = u
+    return center, yaw, vel, out
+
+
+def _face(center: np.ndarray, yaw: np.ndarray, rows: np.ndarray, turn: float) -> None:
+    """Turn the primitives ``rows`` by ``turn`` radians about their common centre, in place."""
+    c, s = math.cos(turn), math.sin(turn)
+    mid = center[rows, :2].mean(axis=0)
+    d = center[rows, :2] - mid
+    center[rows, 0] = mid[0] + c * d[:, 0] - s * d[:, 1]
+    center[rows, 1] = mid[1] + s * d[:, 0] + c * d[:, 1]
+    yaw[rows] += turn
+
+
+def _populate(w: _World, s0: float, s1: float) -> None:
+    """Things along the whole path as a single street has them around its sensor: the near things
+    of every class the street holds every 60 m, traffic and pedestrians past the +-60 m the street
+    fills."""
+    for c in np.arange(s0, s1 + 30.0, 60.0):
+        if abs(c) > 30.0:  # the street placed its own around 0
+            _guaranteed(w, float(c))
+    for a, b in ((s0 - 60.0, -60.0), (60.0, s1 + 60.0)):
+        if b > a:
+            _traffic_between(w, a, b)
+
+
+def _pose(x: float, y: float, yaw: float, rot: np.ndarray, dz: float) -> np.ndarray:
+    """float64[4, 4] scene-from-sensor pose: the ego at (x, y) heading yaw, its sensor tilted by
+    ``rot`` (world-from-sensor) and raised dz along its own z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    ego = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    sensor = np.eye(4)
+    sensor[:3, :3] = rot
+    sensor[:3, 3] = rot @ np.array([0.0, 0.0, dz])
+    return ego @ sensor
+
+
+@dataclass(frozen=True)
+class DriveWorld:
+    """One drive: a fixed street, the moving things' velocities and the ego's path.
+
+    poses: float64[F, 4, 4], the sensor's pose at each frame in the sensor frame of frame 0
+    (a point p of scan k is ``poses[k] @ [p, 1]`` there). times: float64[F] seconds. speeds:
+    float64[F] ego speed, m/s. velocities: instance id -> float64[3] m/s of each moving thing, in
+    the sensor frame of frame 0. ``frame(k)`` makes scan k.
+    """
+
+    spec: SensorSpec
+    seed: int
+    scene: Scene
+    center: np.ndarray
+    yaw: np.ndarray
+    row_velocity: np.ndarray
+    ego_xy_yaw: np.ndarray  # float64[F, 3] scene frame
+    ego_sv: np.ndarray  # float64[F, 2] street frame
+    tilts: np.ndarray  # float64[F, 3, 3] world-from-sensor
+    cal: LaserCalibration
+    poses: np.ndarray
+    times: np.ndarray
+    speeds: np.ndarray
+    velocities: dict[int, np.ndarray]
+
+    @property
+    def frames(self) -> int:
+        return int(self.times.size)
+
+    def scene_at(self, k: int) -> Scene:
+        """The world at frame k in the ego's level frame (the sensor's frame before its tilt)."""
+        x, y, yw = self.ego_xy_yaw[k]
+        c = self.center + self.row_velocity * self.times[k]
+        cs, sn = math.cos(yw), math.sin(yw)
+        dx, dy = c[:, 0] - x, c[:, 1] - y
+        center = np.stack([cs * dx + sn * dy, -sn * dx + cs * dy, c[:, 2]], axis=1)
+        yaw = self.yaw - yw
+        # The roof of the ego vehicle rides with it; the ground planes have no position.
+        fixed = (self.scene.semantic == SEM_ABSORB) | (self.scene.kind == PLANE)
+        center[fixed], yaw[fixed] = self.center[fixed], self.yaw[fixed]
+        lay = self.scene.layout
+        s_e, v_e = self.ego_sv[k]
+        layout = replace(lay, heading=lay.heading - yw, s0=lay.s0 - s_e, s1=lay.s1 - s_e, v0=lay.v0 - v_e,
+                         v1=lay.v1 - v_e) if isinstance(lay, GroundLayout) else None
+        return replace(self.scene, center=center, yaw=yaw, layout=layout)
+
+    def frame(self, k: int) -> SynthScan:
+        """Scan k (points in its sensor frame, labels with the drive's instance ids)."""
+        rng = np.random.default_rng([self.seed, k])
+        dz = self.spec.height_m - SENSOR_HEIGHT
+        caster, cal = make_caster(rng, self.tilts[k], self.spec, cal=self.cal, height_offset=dz)
+        scene = self.scene_at(k)
+        caster.add(scene, range(scene.n))
+        return to_points(scene, caster, cal, rng, self.spec, height_offset=dz, renumber=False)
+
+
+def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
+    """A drive of ``frames`` scans at 10 Hz of sensor ``spec`` through one street (see the module)."""
+    if int(frames) < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    rng = np.random.default_rng(seed)
+    speeds = ego_speeds(rng, int(frames))
+    path = _ego_path(rng, speeds)
+    w = _compose(rng, ego_path=(float(path.s[0]), float(path.s[-1])))
+    _populate(w, float(path.s[0]), float(path.s[-1]))
+    scene = w.b.freeze(w.salt, w.layout())
+    if scene.instance.max(initial=0) >= 1 << 16:
+        raise ValueError(f"drive seed {seed}: {scene.instance.max()} instances do not fit the label's 16 bits")
+    center, yaw, row_vel, vel = _motion(w, scene, rng)
+    xy = np.array([w.world(float(a), float(b)) for a, b in zip(path.s, path.v)])
+    ego = np.c_[xy, w.heading + path.psi]
+    pitch0, roll0 = draw_tilt(rng)
+    ph = rng.uniform(0, 2 * math.pi, 2)
+    t = np.arange(int(frames)) * FRAME_DT
+    # The body pitches and rolls slowly around the drive's tilt (road grade and cross-fall).
+    tilts = np.stack([tilt(pitch0 + math.radians(0.3) * math.sin(2 * math.pi * tk / 4.0 + ph[0]),
+                           roll0 + math.radians(0.2) * math.sin(2 * math.pi * tk / 3.0 + ph[1])) for tk in t])
+    dz = spec.height_m - SENSOR_HEIGHT
+    scene_from_sensor = np.stack([_pose(*ego[k], tilts[k], dz) for k in range(int(frames))])
+    poses = np.linalg.inv(scene_from_sensor[0]) @ scene_from_sensor
+    poses[0] = np.eye(4)
+    r0 = scene_from_sensor[0, :3, :3].T
+    return DriveWorld(spec=spec, seed=int(seed), scene=scene, center=center, yaw=yaw, row_velocity=row_vel,
+                      ego_xy_yaw=ego, ego_sv=np.c_[path.s, path.v], tilts=tilts, cal=draw_calibration(rng, spec),
+                      poses=poses, times=t, speeds=speeds, velocities={i: r0 @ v for i, v in vel.items()})
