@@ -31,6 +31,9 @@ def input_options(f):
                                              "intensity does worse that way)."),
         click.option("--strict-input", is_flag=True,
                      help="A scan whose intensities lie outside the model's range is an error, not a warning."),
+        click.option("--sensor-height", type=click.FloatRange(min=0, max=10, min_open=True, max_open=True),
+                     help="Mounting height of the sensor above the road, metres, when not the model's "
+                          "(the points are moved into its frame and back)."),
         click.option("--max-voxels", type=click.IntRange(min=1), default=DEFAULT_MAX_VOXELS, show_default=True,
                      help="Refuse a scan with more s-voxels than this (memory budget)."),
         click.option("--max-points", type=click.IntRange(min=1), default=DEFAULT_MAX_POINTS, show_default=True,
@@ -60,7 +63,7 @@ def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
     """The Predictor keyword arguments of the input-side options."""
     return dict(intensity_scale=input_side["intensity_scale"], intensity=input_side["intensity_mode"],
                 strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
-                max_points=input_side["max_points"])
+                max_points=input_side["max_points"], sensor_height=input_side["sensor_height"])
 
 
 def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, Path] | None) -> list[Path]:

@@ -43,6 +43,7 @@ from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
 from .postprocess import assemble_labels, postprocess
 from .preprocess import Prepared, preprocess
+from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
@@ -143,6 +144,9 @@ class Predictor:
     strict_input: intensities outside the model's declared range raise ``InputRangeError``
     instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
     points); a larger scan raises ``ScanTooLargeError`` before the graph runs.
+    sensor_height (m above the road) or sensor_pose (4x4 vehicle-from-sensor, the vehicle frame
+    on the road): where the sensor is, when not where the model expects it (``sensor_frame``);
+    points are moved into the model's frame and the result's coordinates back.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
@@ -150,7 +154,8 @@ class Predictor:
     def __init__(self, model_path: str | os.PathLike | None = None, *, providers: list[str] | None = None,
                  threads: int | None = None, spin: bool = True, intensity_scale: float = 1.0,
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
-                 max_points: int = DEFAULT_MAX_POINTS) -> None:
+                 max_points: int = DEFAULT_MAX_POINTS, sensor_height: float | None = None,
+                 sensor_pose: np.ndarray | None = None) -> None:
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -166,6 +171,7 @@ class Predictor:
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,
                                       strict=strict_input)
         self.max_voxels, self.max_points = int(max_voxels), int(max_points)
+        self.sensor_frame = SensorFrame.build(self.metadata.input.frame, sensor_height, sensor_pose)
         self._outputs = output_names(self.config, self.metadata.contract_version)
         logger.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
 
@@ -182,7 +188,12 @@ class Predictor:
         points = check_points(points, name=name)
         check_points_budget(points.shape[0], name=name, max_points=self.max_points)
         t0 = time.perf_counter()
+        points = self.sensor_frame.to_model(points)
         fed, rows, warnings = prepare_points(points, self.policy, name=name)
+        ground = self.sensor_frame.check_ground(points[:, :3], name)
+        if ground is not None:
+            logger.warning("%s", ground)
+            warnings = [*warnings, ground]
         precheck_budget(fed, self.config, name=name, max_voxels=self.max_voxels)
         prep = preprocess(fed, self.config)
         check_budget(prep, name=name, max_voxels=self.max_voxels, max_points=self.max_points)
@@ -197,7 +208,8 @@ class Predictor:
             except (*ORT_ERRORS, MemoryError) as e:
                 raise graph_error(e, prep, name=name) from e
         t2 = time.perf_counter()
-        result = labels_from_outputs(points.shape[0], prep, outputs, self.config, rows)
+        result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows),
+                                  self.sensor_frame)
         t3 = time.perf_counter()
         result.timings.update(preprocess=(t1 - t0) * 1e3, graph=(t2 - t1) * 1e3, postprocess=(t3 - t2) * 1e3)
         if warnings:

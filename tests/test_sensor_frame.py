@@ -1,0 +1,81 @@
+"""The sensor frame in the runtime contract: the model's mounting height, the user's, the ground check.
+
+Oracles: synthetic scans of sensors mounted at known heights (``scan-synth``'s sensor table), a
+hand-built tilted plane, and the same scan fed at its own height and lifted by a known amount.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from scan.runtime.sensor_frame import DEFAULT_MODEL_HEIGHT_M, SensorFrame, ground_height, model_height
+from scan.synth import frame_seed, generate_scan
+from scan.synth.sensors import SENSORS
+
+
+@pytest.mark.parametrize("name", ["HDL-64E", "VLP-16", "OS2-128", "Pandar128"])
+def test_ground_height_of_sensors_at_known_heights(name):
+    scan = generate_scan(frame_seed(11, "00", 0), name)
+    h = ground_height(scan.points[:, :3])
+    assert abs(h - SENSORS[name].height_m) < 0.1, (name, h)
+    lifted = scan.points[:, :3] - np.float32([0, 0, 0.6])  # the same sensor 0.6 m higher
+    assert abs(ground_height(lifted) - h - 0.6) < 0.02
+
+
+def test_ground_height_of_a_tilted_plane_under_clutter():
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-20, 20, (2, 20000))
+    z = -1.5 + 0.04 * x - 0.02 * y + rng.normal(0, 0.01, x.size)  # sloped road, 1.5 m under the sensor
+    boxes = np.c_[rng.uniform(4, 12, 5000), rng.uniform(-3, 3, 5000), rng.uniform(-1.4, 0.5, 5000)]  # a car
+    pts = np.r_[np.c_[x, y, z], boxes]
+    assert abs(ground_height(pts) - 1.5) < 0.02
+    assert ground_height(pts[:50]) is None  # too few near returns to say
+
+
+def test_sensor_frame_moves_points_and_back():
+    assert model_height(None) == DEFAULT_MODEL_HEIGHT_M == model_height({"origin": "sensor"})
+    assert SensorFrame.build({"mounting_height_m": 1.84}).identity
+    f = SensorFrame.build({"mounting_height_m": 1.73}, sensor_height=2.0)
+    pts = np.array([[1.0, 2.0, -2.0, 0.3]], dtype=np.float32)
+    np.testing.assert_allclose(f.to_model(pts), [[1.0, 2.0, -1.73, 0.3]], atol=1e-6)
+    # A pose: the sensor 1.9 m up, 1 m ahead, yawed 90 degrees (its x looks left).
+    pose = np.eye(4)
+    pose[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    pose[:3, 3] = [1.0, 0.0, 1.9]
+    g = SensorFrame.build(None, sensor_pose=pose)
+    m = g.to_model(pts)
+    np.testing.assert_allclose(m[0, :3], [1.0 - 2.0, 1.0, -2.0 + 1.9 - 1.73], atol=1e-6)
+    np.testing.assert_allclose(g.to_sensor(m[:, :3]), pts[:, :3], atol=1e-6)
+    with pytest.raises(ValueError, match="not both"):
+        SensorFrame.build(None, sensor_height=2.0, sensor_pose=pose)
+    bad = pose.copy()
+    bad[:3, :3] *= 2
+    with pytest.raises(ValueError, match="rigid"):
+        SensorFrame.build(None, sensor_pose=bad)
+    with pytest.raises(ValueError, match="sensor_height"):
+        SensorFrame.build(None, sensor_height=-1.0)
+
+
+def test_predictor_takes_the_sensor_height_and_warns_about_a_far_ground():
+    from scan.runtime import Predictor
+
+    scan = generate_scan(frame_seed(5, "08", 0)).points
+    lifted = scan.copy()
+    lifted[:, 2] -= 0.6  # mounted 2.33 m up
+    plain = Predictor()
+    told = Predictor(sensor_height=1.73 + 0.6)
+    ref = plain(scan, name="own.bin")
+    assert not any("ground" in w for w in ref.input_warnings)
+    warned = plain(lifted, name="lifted.bin")
+    (msg,) = [w for w in warned.input_warnings if "ground" in w]
+    assert msg.startswith("lifted.bin:") and "2.3" in msg and "1.73" in msg and "--sensor-height" in msg
+    got = told(lifted, name="lifted.bin")
+    assert not any("ground" in w for w in got.input_warnings)
+    assert np.mean(got.semantic == ref.semantic) > 0.995
+    # Coordinates come back in the user's frame: the same points, 0.6 m lower.
+    np.testing.assert_allclose(got.in_range_xyz[:, 2], lifted[got.in_range, 2], atol=1e-5)
+    assert math.isclose(float(np.mean(got.in_range_xyz[:, 2] - ref.in_range_xyz[:, 2])), -0.6, abs_tol=1e-4)
+    assert np.mean(warned.semantic == ref.semantic) < np.mean(got.semantic == ref.semantic)
