@@ -13,6 +13,7 @@ import click
 from .cli_options import (ctrl_c_exits_130, input_options, output_options, outputs_done, parse_sequences,
                           predictor_options, prepare_output)
 from .clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
+from .sensor_frame import GROUND_WARNING
 
 
 @dataclass(frozen=True)
@@ -165,8 +166,10 @@ def report(outcomes: list, output: Path) -> None:
     done = len(outcomes) - len(failures)
     if done:
         med = {k: statistics.median(v) for k, v in times.items()}
-        n_warned = sum(1 for o in outcomes if o.warnings)
+        n_ground = sum(1 for o in outcomes if any(GROUND_WARNING in w for w in o.warnings))
+        n_warned = sum(1 for o in outcomes if any(GROUND_WARNING not in w for w in o.warnings))
         note = f"; {n_warned} with intensities outside the model's range" if n_warned else ""
+        note += f"; {n_ground} whose ground is not at the model's mounting height" if n_ground else ""
         click.echo(f"{plural(done, 'scan')} → {output}; median ms: preprocess {med['preprocess']:.1f}, graph "
                    f"{med['graph']:.1f}, postprocess {med['postprocess']:.1f}, total {sum(med.values()):.1f}{note}")
     for w in warned:

@@ -28,6 +28,8 @@ logger = logging.getLogger(__name__)
 DEFAULT_MODEL_HEIGHT_M = 1.73
 #: How far (m) a scan's ground may lie from the model's height before it gets a warning.
 GROUND_TOLERANCE_M = 0.25
+#: The words every ground warning holds (``scan-infer`` counts those scans apart).
+GROUND_WARNING = "the ground lies"
 #: Horizontal ring (m) around the sensor the ground is read in: past the car body, near enough
 #: that the road dominates the lowest returns.
 GROUND_RING_M = (3.0, 15.0)
@@ -131,7 +133,7 @@ class SensorFrame:
         if h is None or abs(h - self.model_height_m) <= GROUND_TOLERANCE_M:
             return None
         told = "" if self.identity else " after the given sensor height/pose"
-        return (f"{name}: the ground lies {h:.2f} m below the sensor{told}, the model expects "
+        return (f"{name}: {GROUND_WARNING} {h:.2f} m below the sensor{told}, the model expects "
                 f"{self.model_height_m:.2f} m: give the sensor's mounting height (sensor_height=..., "
                 f"scan-infer --sensor-height) or its pose")
 

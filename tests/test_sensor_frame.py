@@ -79,3 +79,22 @@ def test_predictor_takes_the_sensor_height_and_warns_about_a_far_ground():
     np.testing.assert_allclose(got.in_range_xyz[:, 2], lifted[got.in_range, 2], atol=1e-5)
     assert math.isclose(float(np.mean(got.in_range_xyz[:, 2] - ref.in_range_xyz[:, 2])), -0.6, abs_tol=1e-4)
     assert np.mean(warned.semantic == ref.semantic) < np.mean(got.semantic == ref.semantic)
+
+
+def test_scan_infer_takes_sensor_height_and_counts_the_far_grounds(tmp_path):
+    from click.testing import CliRunner
+
+    from scan.runtime.cli import main
+    from scan.runtime.io import read_label, write_bin
+
+    p = generate_scan(frame_seed(5, "08", 0)).points.copy()
+    p[:, 2] -= 0.6
+    write_bin(tmp_path / "in" / "000000.bin", p)
+    r = CliRunner().invoke(main, [str(tmp_path / "in"), "-o", str(tmp_path / "a"), "-q"])
+    assert r.exit_code == 0, r.output
+    assert "1 whose ground is not at the model's mounting height" in r.output and "2.3" in r.output
+    r = CliRunner().invoke(main, [str(tmp_path / "in"), "-o", str(tmp_path / "b"), "-q", "--sensor-height", "2.33"])
+    assert r.exit_code == 0, r.output
+    assert "ground" not in r.output
+    a, b = read_label(tmp_path / "a" / "000000.label"), read_label(tmp_path / "b" / "000000.label")
+    assert a.shape == b.shape and np.mean(a != b) > 0.01  # the height changes what the model sees
