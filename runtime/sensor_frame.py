@@ -41,30 +41,35 @@ def model_height(frame: dict | None) -> float:
     return DEFAULT_MODEL_HEIGHT_M if value is None else float(value)
 
 
+def _plane(q: np.ndarray) -> np.ndarray:
+    """(a, b, c) of the least-squares plane z = a x + b y + c through q (float64[M, 3])."""
+    a = np.c_[q[:, 0], q[:, 1], np.ones(q.shape[0])]
+    return np.linalg.solve(a.T @ a + 1e-9 * np.eye(3), a.T @ q[:, 2])
+
+
 def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     """Height (m) of the sensor above the ground under it, or None when too few returns are near.
 
     xyz: float[N, 3] metres in the sensor frame (z up). Fits z = a x + b y + c to the lowest 30 %
     of the points 3-15 m away horizontally, refits on those within 0.15 m of the plane (twice),
     and returns -c. A sloped street or a tilted sensor moves the plane, not its height under the
-    sensor; walls, cars and curbs stay out of the lowest returns near the car.
+    sensor; walls, cars and curbs stay out of the lowest returns near the car. At most ~30,000
+    points are read (a stride over the scan): a plane needs no more, and the check stays at a few
+    milliseconds.
     """
-    p = np.asarray(xyz, dtype=np.float64)[:, :3]
-    p = p[np.isfinite(p).all(axis=1)]
-    r = np.hypot(p[:, 0], p[:, 1])
-    p = p[(r >= GROUND_RING_M[0]) & (r <= GROUND_RING_M[1])]
-    if p.shape[0] < min_points:
+    p = np.asarray(xyz)[:, :3]
+    p = p[:: max(1, p.shape[0] // 30_000)]
+    r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
+    lo, hi = GROUND_RING_M
+    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])].astype(np.float64)
+    if q.shape[0] < min_points:
         return None
-    p = p[:: max(1, p.shape[0] // 20_000)]  # a plane needs no more: keeps the check to a few ms
-    low = p[p[:, 2] <= np.percentile(p[:, 2], 30)]
-    a = np.c_[low[:, 0], low[:, 1], np.ones(low.shape[0])]
-    coef, *_ = np.linalg.lstsq(a, low[:, 2], rcond=None)
+    coef = _plane(q[q[:, 2] <= np.percentile(q[:, 2], 30)])
     for _ in range(2):
-        near = np.abs(np.c_[p[:, 0], p[:, 1], np.ones(p.shape[0])] @ coef - p[:, 2]) < 0.15
+        near = np.abs(q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2] - q[:, 2]) < 0.15
         if near.sum() < min_points // 2:
             break
-        q = p[near]
-        coef, *_ = np.linalg.lstsq(np.c_[q[:, 0], q[:, 1], np.ones(q.shape[0])], q[:, 2], rcond=None)
+        coef = _plane(q[near])
     return float(-coef[2])
 
 
