@@ -69,6 +69,24 @@ def test_static_things_and_buildings_line_up_through_the_poses(drive):
     assert np.median(_nn(wb[sel[1]], wa[sel[0]])) < 0.15
 
 
+def test_the_road_relief_stays_where_it_is(drive):
+    """The road's centimetre relief is the world's: under the same spot (within 0.15 m) both scans
+    give the same height to about a centimetre (a relief drawn per frame: 5-6 cm apart)."""
+    d, scans = drive
+    wa, wb = (_world(scans[k].points, d.poses[k]) for k in (A, B))
+    mid = (d.poses[A][:3, 3] + d.poses[B][:3, 3]) / 2
+    road = [((scans[k].labels & 0xFFFF) == 40) & (np.hypot(*(w[:, :2] - mid[:2]).T) < 15) for k, w in ((A, wa), (B, wb))]
+    ra, rb = wa[road[0]], wb[road[1]][::5]
+    gaps = []
+    for p in rb:
+        dd = np.hypot(ra[:, 0] - p[0], ra[:, 1] - p[1])
+        j = int(np.argmin(dd))
+        if dd[j] < 0.15:
+            gaps.append(abs(p[2] - ra[j, 2]))
+    assert len(gaps) > 500
+    assert np.median(gaps) < 0.02
+
+
 def test_ids_last_and_moving_things_move_by_speed_times_dt(drive):
     d, scans = drive
     ta, tb = _things(scans[A]), _things(scans[B])

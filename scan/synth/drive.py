@@ -19,7 +19,8 @@ lane kept free, and then scans it frame after frame with one calibrated sensor:
 Poses follow the sensor frame of scan 0 (``DriveWorld.poses``); ``scan.synth.dataset`` writes them
 as SemanticKITTI's camera-frame ``poses.txt`` with ``calib.txt`` (``Tr``) and ``times.txt``.
 What is drawn per frame as in a single scan: the scan's start azimuth, dropout, range noise, the
-ground's micro-relief (its centimetres are not tied to the world) and the outliers. The per-scan
+ground's per-point roughness and the outliers; the ground's undulation and micro-relief are the
+world's, the same in every frame. The per-scan
 class guarantee of ``generate_scan`` does not apply: the world is fixed, so a frame holds the
 classes its view of the street holds.
 """
@@ -34,7 +35,7 @@ import numpy as np
 from scan.synth.generate import draw_tilt, tilt
 from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
                               TRUCK, GroundLayout, Scene, SynthScan, _u)
-from scan.synth.sensor import LaserCalibration, draw_calibration, make_caster, to_points
+from scan.synth.sensor import GroundTie, LaserCalibration, draw_calibration, make_caster, to_points
 from scan.synth.sensors import SensorSpec
 from scan.synth.street import _compose, _guaranteed, _traffic_between, _World
 
@@ -213,7 +214,8 @@ class DriveWorld:
         caster, cal = make_caster(rng, self.tilts[k], self.spec, cal=self.cal, height_offset=dz)
         scene = self.scene_at(k)
         caster.add(scene, range(scene.n))
-        return to_points(scene, caster, cal, rng, self.spec, height_offset=dz, renumber=False)
+        tie = GroundTie(self.seed, *(float(v) for v in self.ego_xy_yaw[k]))
+        return to_points(scene, caster, cal, rng, self.spec, height_offset=dz, renumber=False, tie=tie)
 
 
 def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:

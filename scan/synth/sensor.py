@@ -153,7 +153,8 @@ def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitud
     return h
 
 
-def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray) -> np.ndarray:
+def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray,
+                  noise_rng: np.random.Generator | None = None) -> np.ndarray:
     """Height (metres) of the ground surface above the ideal plane at x, y (float64[M]) of class sem.
 
     Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
@@ -163,13 +164,16 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     At fine scale real ground is smooth: within 0.5 m cells real road and sidewalk points spread
     0.4-1.1 cm in z, terrain 1.2-3.7 cm (the real sample and ten KITTI-360 scans); centimetres of
     per-point noise on pavement teach a model that smooth ground is something else
-    (``docs/synthetic-data.md``).
+    (``docs/synthetic-data.md``). ``noise_rng`` draws the per-point roughness (default ``rng``,
+    which then draws everything): a drive keeps ``rng`` the same in every frame, so that the
+    relief stays where it is in the world.
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
     dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
     dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
-    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
+    noise = rng if noise_rng is None else noise_rng
+    dz += noise.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
     return dz
 
 
@@ -250,24 +254,47 @@ def _returning_pixels(scene: Scene, caster: RangeImageCaster, rng: np.random.Gen
     return np.nonzero(keep)
 
 
+@dataclass(frozen=True)
+class GroundTie:
+    """Ties the ground's relief to the world on a drive: the level frame of the scan sits at
+    (x, y) metres, turned by yaw radians, in the world, and ``seed`` draws the relief's shape."""
+
+    seed: int
+    x: float
+    y: float
+    yaw: float
+
+    def rng(self) -> np.random.Generator:
+        """The same generator in every frame of the drive."""
+        return np.random.default_rng([self.seed, 0x67726F756E64])
+
+    def world(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World x, y (float64[M] each) of level-frame x, y."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return self.x + c * x - s * y, self.y + s * x + c * y
+
+
 def _rough_ranges(rng: np.random.Generator, scene: Scene, ids: np.ndarray, hitp: np.ndarray, t: np.ndarray,
                   d: np.ndarray, normals: np.ndarray, sem: np.ndarray, ground: np.ndarray,
-                  porous: np.ndarray) -> np.ndarray:
+                  porous: np.ndarray, tie: GroundTie | None = None) -> np.ndarray:
     """The ranges t (float64[M], m) of the rays d (float64[M, 3]) moved by ground roughness and noise.
 
     The ground is not a perfect plane: ground-plane returns move along their ray onto a rough
     surface, level under the sensor; raised slabs (sidewalks, lawns) get their own roughness.
     Then range noise; leaves let the beam in a little before it returns. ``t`` is updated in place
-    before the noise is added; the result is a new array.
+    before the noise is added; the result is a new array. With ``tie`` the relief's shape is the
+    world's (the same in every frame of a drive); its per-point roughness is still drawn per scan.
     """
     gp = ground & (scene.kind[ids] == PLANE)
-    dz = ground_relief(rng, hitp[gp, 0], hitp[gp, 1], sem[gp])
+    shape = rng if tie is None else tie.rng()
+    gx, gy = (hitp[:, 0], hitp[:, 1]) if tie is None else tie.world(hitp[:, 0], hitp[:, 1])
+    dz = ground_relief(shape, gx[gp], gy[gp], sem[gp], noise_rng=None if tie is None else rng)
     t[gp] = t[gp] + np.clip(dz / np.minimum(d[gp, 2], -0.02), -3.0, 3.0)
     slab = ~gp & np.isin(sem, (SIDEWALK, TERRAIN, OTHER_GROUND)) & (np.abs(normals[:, 2]) > 0.9)
     lawn = sem[slab] == TERRAIN
-    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(rng), 0.004)
+    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(shape), 0.004)
     # Lawns are not level either: their own undulation, a little flatter than the natural ground's.
-    dz_slab += lawn * _undulation(rng, hitp[slab, 0], hitp[slab, 1], _u(rng, 0.05, 0.25), wavelength=(3.0, 15.0))
+    dz_slab += lawn * _undulation(shape, gx[slab], gy[slab], _u(shape, 0.05, 0.25), wavelength=(3.0, 15.0))
     t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -1.5, 1.5)
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & porous
@@ -303,12 +330,14 @@ def renumber_instances(inst: np.ndarray) -> None:
 
 
 def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng: np.random.Generator,
-              spec: SensorSpec | None = None, height_offset: float = 0.0, renumber: bool = True) -> SynthScan:
+              spec: SensorSpec | None = None, height_offset: float = 0.0, renumber: bool = True,
+              tie: GroundTie | None = None) -> SynthScan:
     """Turn the depth buffer into noisy, labelled points (dropout, noise, intensity, outliers).
 
     ``spec`` gives the intensity unit (default KITTI reflectance); ``height_offset`` is the one the
     caster was made with (points are reported from the sensor origin); ``renumber`` numbers the
-    instances 1..K in order of appearance (a single scan), else the scene's ids are kept (a drive).
+    instances 1..K in order of appearance (a single scan), else the scene's ids are kept (a drive);
+    ``tie`` keeps the ground's relief where it is in the world (a drive).
     """
     rows, cols = _returning_pixels(scene, caster, rng)
     ids = caster.ids[rows, cols]
@@ -330,7 +359,7 @@ def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng
     cos_inc = np.abs(np.sum(normals * d, axis=1))
     porous = scene.porosity[ids] > 0
     intensity = reflectance(rng, sem, refl, cos_inc, t, cal.gain[rows], porous)
-    t = _rough_ranges(rng, scene, ids, hitp, t, d, normals, sem, ground, porous)
+    t = _rough_ranges(rng, scene, ids, hitp, t, d, normals, sem, ground, porous, tie)
 
     # What the adjustments pushed past the sensor's range gives no return.
     ok = (t <= MAX_RANGE) & (t >= MIN_RANGE)
