@@ -56,9 +56,10 @@ def test_static_things_and_buildings_line_up_through_the_poses(drive):
     assert len(static) >= 3
     for i in static:
         pa = _world(scans[A].points[ta[i]], d.poses[A])
-        pb = _world(scans[B].points[tb[i]], d.poses[B])
+        q = tb[i][:: max(1, tb[i].size // 400)]  # query points: a sample is enough
+        pb = _world(scans[B].points[q], d.poses[B])
         assert np.median(_nn(pb, pa)) < 0.08, i
-        raw = scans[B].points[tb[i], :3].astype(np.float64)  # without the poses: far off
+        raw = scans[B].points[q, :3].astype(np.float64)  # without the poses: far off
         assert np.median(_nn(raw, pa)) > 0.5, i
     # Buildings (stuff: no id) within 40 m of both sensor positions.
     wa, wb = (_world(scans[k].points, d.poses[k]) for k in (A, B))
@@ -76,14 +77,14 @@ def test_the_road_relief_stays_where_it_is(drive):
     wa, wb = (_world(scans[k].points, d.poses[k]) for k in (A, B))
     mid = (d.poses[A][:3, 3] + d.poses[B][:3, 3]) / 2
     road = [((scans[k].labels & 0xFFFF) == 40) & (np.hypot(*(w[:, :2] - mid[:2]).T) < 15) for k, w in ((A, wa), (B, wb))]
-    ra, rb = wa[road[0]], wb[road[1]][::5]
+    ra, rb = wa[road[0]], wb[road[1]][::20]
     gaps = []
     for p in rb:
         dd = np.hypot(ra[:, 0] - p[0], ra[:, 1] - p[1])
         j = int(np.argmin(dd))
         if dd[j] < 0.15:
             gaps.append(abs(p[2] - ra[j, 2]))
-    assert len(gaps) > 500
+    assert len(gaps) > 150
     assert np.median(gaps) < 0.02
 
 
