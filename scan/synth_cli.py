@@ -5,6 +5,8 @@
 writes ``OUT/sequences/{00,08}/velodyne/00000{0,1,2}.bin``, the matching ``labels/*.label`` and
 ``OUT/synth.json``. ``--sequences`` takes two-digit names as ``scan-eval`` does: the flag repeated
 (``--sequences 00 --sequences 08``) or one comma-separated value (``--sequences 00,08``).
+``--sensor`` picks the simulated LiDAR (``scan.synth.sensors.SENSORS``); ``--drive`` makes one
+drive per sequence (``scan.synth.drive``) and adds its ``poses.txt``, ``times.txt`` and ``calib.txt``.
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Base seed; scan i of sequence XX uses scan.synth.frame_seed(seed, XX, i).")
 @click.option("--sensor", type=click.Choice(list(SENSORS), case_sensitive=False), default=DEFAULT_SENSOR,
-              show_default=True, help="The simulated LiDAR (beam table, columns, mounting height, intensity unit).")
+              show_default=True, metavar="NAME",
+              help=f"The simulated LiDAR (beam table, columns, mounting height, intensity unit): "
+                   f"{', '.join(SENSORS)}.")
 @click.option("--drive", is_flag=True,
               help="One drive per sequence: the sensor moves through one street at 10 Hz (0-15 m/s, with "
                    "stops), traffic and walkers move, ids last over the drive; writes poses.txt, times.txt "

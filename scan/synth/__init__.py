@@ -16,7 +16,10 @@ The package, by concern:
 * ``objects``: vehicles, people, two-wheelers, trees, poles, signs, clutter.
 * ``street``: the street world that places them.
 * ``generate``: one scan (``generate_scan``), with every class its street holds made visible.
-* ``dataset``: per-frame seeds and the SemanticKITTI tree writer behind ``scan-synth``.
+* ``drive``: drives (``compose_drive``): the sensor moves through one street at 10 Hz, traffic and
+  walkers move, instance ids last over the drive, with the sensor's poses.
+* ``dataset``: per-frame seeds and the SemanticKITTI tree writers behind ``scan-synth`` (scans, and
+  drives with ``poses.txt``, ``times.txt``, ``calib.txt``).
 
 Conventions (as SemanticKITTI):
 
@@ -32,7 +35,10 @@ Everything random comes from one ``np.random.default_rng(seed)``: a seed gives t
 bit for bit, on every run.
 """
 
-from scan.synth.dataset import SYNTH_VERSION, check_sequences, frame_seed, write_synthetic_dataset
+from scan.synth.dataset import (
+    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, write_synthetic_dataset, write_synthetic_drives,
+)
+from scan.synth.drive import DriveWorld, compose_drive
 from scan.synth.generate import compose_scene, generate_scan
 from scan.synth.raycast import RangeImageCaster, RayHits, beam_directions, cast_rays, pass_through, surface_normals
 from scan.synth.scene import (
@@ -47,7 +53,8 @@ from scan.synth.sensor import (
 from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec, get_sensor
 
 __all__ = [
-    "SYNTH_VERSION", "check_sequences", "frame_seed", "write_synthetic_dataset", "compose_scene",
+    "SYNTH_VERSION", "check_sequences", "drive_seed", "frame_seed", "write_synthetic_dataset",
+    "write_synthetic_drives", "DriveWorld", "compose_drive", "compose_scene",
     "generate_scan", "RangeImageCaster", "RayHits", "beam_directions", "cast_rays", "pass_through",
     "surface_normals", "BICYCLE", "BICYCLIST", "BOX", "BUILDING", "CAR", "CLASS_RAW_IDS", "CYLINDER",
     "ELLIPSOID", "FENCE", "GROUND_Z", "MAX_RANGE", "MIN_RANGE", "MOTORCYCLE", "MOTORCYCLIST",
