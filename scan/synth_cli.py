@@ -18,7 +18,6 @@ import click
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
-from scan.synth.dataset import write_synthetic_drives
 from scan.synth.sensors import DEFAULT_SENSOR, SENSORS
 
 
@@ -66,8 +65,7 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
             bar.update(n - done[0])
             done[0] = n
 
-        write = write_synthetic_drives if drive else write_synthetic_dataset
-        n = write(out, sequences, frames, seed, sensor=sensor, progress=progress)
+        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, drive=drive, progress=progress)
     dt = time.perf_counter() - t0
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))

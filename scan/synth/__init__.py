@@ -36,7 +36,7 @@ bit for bit, on every run.
 """
 
 from scan.synth.dataset import (
-    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, write_synthetic_dataset, write_synthetic_drives,
+    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, write_synthetic_dataset,
 )
 from scan.synth.drive import DriveWorld, compose_drive
 from scan.synth.generate import compose_scene, generate_scan
@@ -54,7 +54,7 @@ from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec, get_sensor
 
 __all__ = [
     "SYNTH_VERSION", "check_sequences", "drive_seed", "frame_seed", "write_synthetic_dataset",
-    "write_synthetic_drives", "DriveWorld", "compose_drive", "compose_scene",
+    "DriveWorld", "compose_drive", "compose_scene",
     "generate_scan", "RangeImageCaster", "RayHits", "beam_directions", "cast_rays", "pass_through",
     "surface_normals", "BICYCLE", "BICYCLIST", "BOX", "BUILDING", "CAR", "CLASS_RAW_IDS", "CYLINDER",
     "ELLIPSOID", "FENCE", "GROUND_Z", "MAX_RANGE", "MIN_RANGE", "MOTORCYCLE", "MOTORCYCLIST",

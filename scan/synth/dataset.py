@@ -7,14 +7,14 @@ import json
 import logging
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from scan.synth.drive import FRAME_DT, compose_drive
+from scan.synth.drive import FRAME_DT, DriveWorld, compose_drive
 from scan.synth.generate import generate_scan
-from scan.synth.scene import MAX_RANGE
+from scan.synth.scene import MAX_RANGE, SynthScan
 from scan.synth.sensors import DEFAULT_SENSOR, SensorSpec, get_sensor
 
 logger = logging.getLogger(__name__)
@@ -76,51 +76,6 @@ def _write_drive_files(root: Path, velo_poses: np.ndarray, times: np.ndarray) ->
     atomic_write_bytes(root / "calib.txt", calib.encode())
 
 
-def write_synthetic_drives(out: Path, sequences: Sequence[str], frames: int, seed: int, *,
-                           sensor: str = DEFAULT_SENSOR, progress: Callable[[int], None] | None = None) -> int:
-    """Write one synthetic drive per sequence under ``out`` as a SemanticKITTI tree; returns the
-    number of scans written.
-
-    Sequence XX is ``compose_drive(drive_seed(seed, XX), frames, sensor)``: ``velodyne/`` and
-    ``labels/`` (instance ids kept over the drive), ``poses.txt``, ``times.txt``, ``calib.txt``;
-    plus ``out/synth.json``. Every file is written atomically; ``progress`` as in
-    ``write_synthetic_dataset``.
-    """
-    from scan.runtime.io import atomic_write_bytes, write_bin, write_label
-
-    spec = get_sensor(sensor)
-    seqs = check_sequences(sequences)
-    if int(frames) < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    out = Path(out)
-    done = 0
-    for seq in seqs:
-        root = out / "sequences" / seq
-        drive = compose_drive(drive_seed(seed, seq), int(frames), spec)
-        for f in range(int(frames)):
-            scan = drive.frame(f)
-            write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
-            write_label(root / "labels" / f"{f:06d}.label", scan.labels)
-            done += 1
-            if progress is not None:
-                progress(done)
-        _write_drive_files(root, drive.poses, drive.times)
-        logger.info("drive %s: %d frames, %.0f m, speed %.1f-%.1f m/s, %d moving things", seq, frames,
-                    float(np.sum(drive.speeds[:-1]) * FRAME_DT), drive.speeds.min(), drive.speeds.max(),
-                    len(drive.velocities))
-    meta = {
-        "generator": "scan.synth",
-        "version": SYNTH_VERSION,
-        "seed": int(seed),
-        "sequences": list(seqs),
-        "frames": int(frames),
-        "drive": {"rate_hz": round(1.0 / FRAME_DT), "seed": "blake2b-64('scan-synth/v{version}/drive/{seed}/{sequence}') >> 1"},
-        "sensor": sensor_meta(spec),
-    }
-    atomic_write_bytes(out / "synth.json", (json.dumps(meta, indent=2) + "\n").encode())
-    return done
-
-
 _SEQ_RE = re.compile(r"^\d\d$")
 
 
@@ -138,13 +93,25 @@ def check_sequences(sequences: Sequence[str]) -> tuple[str, ...]:
     return seqs
 
 
+def _sequence_scans(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool
+                    ) -> tuple[Iterator[SynthScan], DriveWorld | None]:
+    """The scans of one sequence (made one at a time) and its drive (None for independent scans)."""
+    if not drive:
+        return (generate_scan(frame_seed(seed, seq, f), spec) for f in range(frames)), None
+    world = compose_drive(drive_seed(seed, seq), frames, spec)
+    return (world.frame(f) for f in range(frames)), world
+
+
 def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, seed: int, *,
-                            sensor: str = DEFAULT_SENSOR, progress: Callable[[int], None] | None = None) -> int:
+                            sensor: str = DEFAULT_SENSOR, drive: bool = False,
+                            progress: Callable[[int], None] | None = None) -> int:
     """Write a SemanticKITTI tree of synthetic scans under ``out``; returns the number written.
 
     Files: ``out/sequences/XX/velodyne/NNNNNN.bin`` and ``out/sequences/XX/labels/NNNNNN.label`` for
     frames 0..frames-1 of each sequence, scan = ``generate_scan(frame_seed(seed, XX, frame), sensor)``,
-    plus ``out/synth.json`` (generator version, seed, sequences, frames, sensor). Every file is
+    plus ``out/synth.json`` (generator version, seed, sequences, frames, sensor). With ``drive``
+    each sequence is one drive, ``compose_drive(drive_seed(seed, XX), frames, sensor)`` (instance
+    ids kept over it), and gets ``poses.txt``, ``times.txt`` and ``calib.txt``. Every file is
     written atomically. ``progress``, if given, is called after each scan with the number written
     so far.
     """
@@ -159,14 +126,19 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
     t0 = time.perf_counter()
     for seq in seqs:
         root = out / "sequences" / seq
-        for f in range(int(frames)):
-            scan = generate_scan(frame_seed(seed, seq, f), spec)
+        scans, world = _sequence_scans(seq, int(frames), seed, spec, drive)
+        for f, scan in enumerate(scans):
             write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
             write_label(root / "labels" / f"{f:06d}.label", scan.labels)
             done += 1
             logger.debug("wrote %s/%06d (%d points)", seq, f, scan.points.shape[0])
             if progress is not None:
                 progress(done)
+        if world is not None:
+            _write_drive_files(root, world.poses, world.times)
+            logger.info("drive %s: %.0f m at %.1f-%.1f m/s, %d moving things", seq,
+                        float(np.sum(world.speeds[:-1]) * FRAME_DT), world.speeds.min(), world.speeds.max(),
+                        len(world.velocities))
     meta = {
         "generator": "scan.synth",
         "version": SYNTH_VERSION,
@@ -176,6 +148,10 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
         "frame_seed": "blake2b-64('scan-synth/v{version}/{seed}/{sequence}/{frame}') >> 1",
         "sensor": sensor_meta(spec),
     }
+    if drive:
+        del meta["frame_seed"]
+        meta["drive"] = {"rate_hz": round(1.0 / FRAME_DT),
+                         "seed": "blake2b-64('scan-synth/v{version}/drive/{seed}/{sequence}') >> 1"}
     atomic_write_bytes(out / "synth.json", (json.dumps(meta, indent=2) + "\n").encode())
     logger.info("wrote %d synthetic scans to %s in %.1f s", done, out, time.perf_counter() - t0)
     return done
