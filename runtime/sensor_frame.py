@@ -17,12 +17,10 @@ scan and the height found.
 
 from __future__ import annotations
 
-import logging
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-
-logger = logging.getLogger(__name__)
 
 #: Mounting height (m) of a model whose metadata gives none: SemanticKITTI's HDL-64E.
 DEFAULT_MODEL_HEIGHT_M = 1.73
@@ -148,8 +146,6 @@ def result_to_sensor(result, frame: SensorFrame):
     points objects are measured on) moved from the model's frame back to the user's sensor frame."""
     if frame.identity:
         return result
-    import dataclasses
-
     c = np.asarray(result.centroids, dtype=np.float64).reshape(-1, 2)
     # Centroids are on the model's ground plane (bird's-eye view): back with z on it.
     c3 = np.c_[c, np.full(c.shape[0], -frame.model_height_m)]

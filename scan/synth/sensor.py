@@ -318,7 +318,7 @@ def _add_outliers(rng: np.random.Generator, xyz: np.ndarray, origins: np.ndarray
     intensity[du] = np.round(rng.uniform(0.0, 0.1, du.size), 2)
 
 
-def renumber_instances(inst: np.ndarray) -> None:
+def _renumber_instances(inst: np.ndarray) -> None:
     """Renumber the instance ids > 0 of int64[M] ``inst`` 1..K in order of first appearance, in place."""
     thing = inst > 0
     if thing.any():
@@ -371,7 +371,7 @@ def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng
     d, o, t, sem, inst, intensity, xyz = d[seen], o[seen], t[seen], sem[seen], inst[seen], intensity[seen], xyz[seen]
     _add_outliers(rng, xyz, o, d, t, sem, inst, intensity)
     if renumber:
-        renumber_instances(inst)
+        _renumber_instances(inst)
 
     points = np.empty((t.size, 4), dtype=np.float32)
     sensor_xyz = xyz @ caster.rot
