@@ -160,3 +160,20 @@ def test_cli_writes_a_semantickitti_sequence(tmp_path):
     # What the semantic-kitti-api does with them gives the velodyne poses back.
     np.testing.assert_allclose(np.linalg.inv(tr) @ cam @ tr, d.poses, atol=1e-8)
     assert math.isclose(abs(np.linalg.det(cam[2, :3, :3])), 1.0, rel_tol=1e-6)
+
+
+def test_a_stop_before_a_junction_stands_at_the_line_and_drives_on():
+    from scan.synth.drive import stop_before
+
+    speeds = np.r_[np.linspace(8.0, 14.0, 40), np.full(80, 14.0)]
+    out = stop_before(speeds, 70.0, 25)
+    pos = np.r_[0.0, np.cumsum(out[:-1] * FRAME_DT)]
+    standing = np.nonzero(out == 0.0)[0]
+    assert standing.size >= 25 and np.all(np.diff(standing) == 1)  # one stop, at least the wait
+    assert 68.5 <= pos[standing[0]] <= 70.0  # at the line, not past it
+    acc = np.diff(out) / FRAME_DT
+    assert acc.min() >= -3.5 - 1e-9 and acc.max() <= 2.5 + 1e-9
+    assert out[-1] > out[standing[-1]] and np.all(out <= speeds + 1e-12)
+    np.testing.assert_array_equal(out[:10], speeds[:10])  # unchanged until it must brake
+    assert stop_before(speeds, 2.0, 10) is None  # too close to brake for at 3.5 m/s^2
+    assert stop_before(np.full(20, 5.0), 500.0, 10) is None  # the drive never gets there

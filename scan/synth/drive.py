@@ -7,7 +7,8 @@ lane kept free, and then scans it frame after frame with one calibrated sensor:
   turns the heading by up to ~2 degrees; the street itself is straight and the drive does not turn
   into the cross street. The speed follows targets drawn every 2-5 s (a stop, a fifth of them;
   else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive holds stops,
-  starts and cruising from 0 to 15 m/s. Pitch and roll drift slowly around the drive's own.
+  starts and cruising from 0 to 15 m/s; most drives that reach a junction stop before it for
+  2-5 s (``JUNCTION_STOP_SHARE``). Pitch and roll drift slowly around the drive's own.
 * **What moves.** Cars, trucks, other vehicles and motorcyclists in a traffic lane drive along it at
   the lane's speed (a stopped queue in a quarter of the lanes, else 3-14 m/s; one speed per lane,
   so nobody drives through anybody); bicyclists ride along the street at 3-7 m/s; persons standing
@@ -63,24 +64,74 @@ def ego_speeds(rng: np.random.Generator, frames: int) -> np.ndarray:
     return out
 
 
+#: Share of drives crossing a junction that stop before it (at a red light or a stop sign), with
+#: the car's front 0.5-2 m before the cross street's sidewalk, for 2-5 s.
+JUNCTION_STOP_SHARE = 0.6
+
+
+def stop_before(speeds: np.ndarray, dist: float, wait: int) -> np.ndarray | None:
+    """The speeds float64[F] (m/s) of a drive that follows ``speeds`` until it must brake to stand
+    ``dist`` metres from where it starts, stands ``wait`` frames, then speeds up at 2.5 m/s^2 back
+    to ``speeds``; None when the drive does not reach the stop or cannot brake for it at 3.5 m/s^2."""
+    out = speeds.astype(np.float64).copy()
+    pos, k = 0.0, 0
+    while k < out.size and out[k] ** 2 < 2 * 2.0 * max(dist - pos - out[k] * FRAME_DT, 1e-9):
+        pos += out[k] * FRAME_DT
+        k += 1
+    if k == out.size or dist - pos <= 0:
+        return None
+    room = max(dist - pos - out[k] * FRAME_DT, 0.5)
+    a = out[k] ** 2 / (2 * room)
+    if a > 3.5:
+        return None
+    v = out[k]
+    while k < out.size and v > 0:
+        out[k] = v
+        v = max(v - a * FRAME_DT, 0.0)
+        k += 1
+    stand = min(k + wait, out.size)
+    out[k:stand] = 0.0
+    for j in range(stand, out.size):
+        out[j] = min(out[j - 1] + 2.5 * FRAME_DT, speeds[j])
+    return out
+
+
 @dataclass(frozen=True)
 class _Path:
     """The ego's path in the street frame: s, v (float64[F], m) and its heading against the street
-    (float64[F], radians)."""
+    (float64[F], radians); sway: (amplitude m, wavelength m, phase) of its sway across the lane."""
 
     s: np.ndarray
     v: np.ndarray
     psi: np.ndarray
+    sway: tuple[float, float, float]
 
 
-def _ego_path(rng: np.random.Generator, speeds: np.ndarray) -> _Path:
-    """Centred on s = 0, so the middle of the drive sits where a single scan's sensor would."""
+def _ego_path(speeds: np.ndarray, sway: tuple[float, float, float], s0: float | None = None) -> _Path:
+    """From s0 along the street at ``speeds``; centred on s = 0 when s0 is None, so that the middle
+    of the drive sits where a single scan's sensor would."""
     s = np.concatenate([[0.0], np.cumsum(speeds[:-1] * FRAME_DT)])
-    s -= s[-1] / 2
-    amp, lam, ph = _u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)
+    s = s - s[-1] / 2 if s0 is None else s + s0
+    amp, lam, ph = sway
     k = 2 * math.pi / lam
     v = amp * np.sin(k * s + ph)
-    return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)))
+    return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)), sway)
+
+
+def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path) -> tuple[np.ndarray, _Path]:
+    """The speeds and path of a drive that stops before the junction its path crosses
+    (``JUNCTION_STOP_SHARE`` of them); unchanged otherwise."""
+    if w.cross is None or rng.random() >= JUNCTION_STOP_SHARE:
+        return speeds, path
+    sx, hw, sww = w.cross
+    line = sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
+    wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
+    if not path.s[0] + 3.0 < line < path.s[-1]:
+        return speeds, path
+    stopped = stop_before(speeds, line - float(path.s[0]), wait)
+    if stopped is None:
+        return speeds, path
+    return stopped, _ego_path(stopped, path.sway, float(path.s[0]))
 
 
 def _instance_rows(scene: Scene) -> dict[int, np.ndarray]:
@@ -224,13 +275,14 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
         raise ValueError(f"frames must be >= 1, got {frames}")
     rng = np.random.default_rng(seed)
     speeds = ego_speeds(rng, int(frames))
-    path = _ego_path(rng, speeds)
+    path = _ego_path(speeds, (_u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)))
     w = _compose(rng, ego_path=(float(path.s[0]), float(path.s[-1])))
     _populate(w, float(path.s[0]), float(path.s[-1]))
     scene = w.b.freeze(w.salt, w.layout())
     if scene.instance.max(initial=0) >= 1 << 16:
         raise ValueError(f"drive seed {seed}: {scene.instance.max()} instances do not fit the label's 16 bits")
     center, yaw, row_vel, vel = _motion(w, scene, rng)
+    speeds, path = _junction_stop(w, rng, speeds, path)
     xy = np.array([w.world(float(a), float(b)) for a, b in zip(path.s, path.v)])
     ego = np.c_[xy, w.heading + path.psi]
     pitch0, roll0 = draw_tilt(rng)
