@@ -76,7 +76,8 @@ def test_the_road_relief_stays_where_it_is(drive):
     d, scans = drive
     wa, wb = (_world(scans[k].points, d.poses[k]) for k in (A, B))
     mid = (d.poses[A][:3, 3] + d.poses[B][:3, 3]) / 2
-    road = [((scans[k].labels & 0xFFFF) == 40) & (np.hypot(*(w[:, :2] - mid[:2]).T) < 15) for k, w in ((A, wa), (B, wb))]
+    road = [((scans[k].labels & 0xFFFF) == 40) & (np.hypot(*(w[:, :2] - mid[:2]).T) < 15)
+            for k, w in ((A, wa), (B, wb))]
     ra, rb = wa[road[0]], wb[road[1]][::20]
     gaps = []
     for p in rb:

@@ -80,7 +80,7 @@ def _uniform(top: float, bottom: float, n: int) -> tuple[float, ...]:
 
 
 # An upper block of 32 lasers at ~1/3 degree and a lower block of 32 at ~1/2 degree (+2 to -24.9
-# degrees, HDL-64E S2 user manual); the exact values are the generator's since its first version.
+# degrees, HDL-64E S2 user manual); the exact values are the generator's: its scans depend on them bit for bit.
 _HDL64 = tuple(float(x) for x in np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)]))
 # HDL-32E user's manual, "Laser firing sequence" table (DSR vertical angles): -30.67 to +10.67 in
 # steps of 1.33 (the manual's rounded values).
