@@ -57,7 +57,7 @@ class OutOfViewError(InputRangeError):
 
 
 class InputWarning(str):
-    """The message of an input check (names the scan); ``kind`` is "intensity" or "unseen"."""
+    """The message of an input check (names the scan); ``kind`` is "intensity", "unseen" or "ground"."""
 
     kind: str = "intensity"
 
@@ -197,10 +197,10 @@ def warning_summary(warnings: list[tuple[str, ...]]) -> str:
     """'; N with intensities outside the model's range; M the model cannot see' for the summary line
     (counts of scans, from each scan's warnings), '' when there are none."""
     kinds = [{getattr(w, "kind", "intensity") for w in ws} for ws in warnings]
-    notes = [f"{k} {text}" for k, text in ((sum("intensity" in s for s in kinds), "with intensities outside the "
-                                            "model's range"), (sum("unseen" in s for s in kinds),
-                                                               "the model cannot see (points out of its range)"))
-             if k]
+    texts = (("intensity", "with intensities outside the model's range"),
+             ("unseen", "the model cannot see (points out of its range)"),
+             ("ground", "whose ground is not at the model's mounting height"))
+    notes = [f"{n} {text}" for kind, text in texts if (n := sum(kind in s for s in kinds))]
     return "".join(f"; {n}" for n in notes)
 
 

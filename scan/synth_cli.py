@@ -5,6 +5,8 @@
 writes ``OUT/sequences/{00,08}/velodyne/00000{0,1,2}.bin``, the matching ``labels/*.label`` and
 ``OUT/synth.json``. ``--sequences`` takes two-digit names as ``scan-eval`` does: the flag repeated
 (``--sequences 00 --sequences 08``) or one comma-separated value (``--sequences 00,08``).
+``--sensor`` picks the simulated LiDAR (``scan.synth.sensors.SENSORS``); ``--drive`` makes one
+drive per sequence (``scan.synth.drive``) and adds its ``poses.txt``, ``times.txt`` and ``calib.txt``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import click
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS
 
 
 def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple[str, ...]:
@@ -36,10 +39,18 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="Scans per sequence.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Base seed; scan i of sequence XX uses scan.synth.frame_seed(seed, XX, i).")
+@click.option("--sensor", type=click.Choice(list(SENSORS), case_sensitive=False), default=DEFAULT_SENSOR,
+              show_default=True, metavar="NAME",
+              help=f"The simulated LiDAR (beam table, columns, mounting height, intensity unit): "
+                   f"{', '.join(SENSORS)}.")
+@click.option("--drive", is_flag=True,
+              help="One drive per sequence: the sensor moves through one street at 10 Hz (0-15 m/s, with "
+                   "stops), traffic and walkers move, ids last over the drive; writes poses.txt, times.txt "
+                   "and calib.txt as SemanticKITTI does.")
 @verbosity_options
 @version_option("scan-synth")
-def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, verbose: int,
-         quiet: bool) -> None:
+def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, sensor: str,
+         drive: bool, verbose: int, quiet: bool) -> None:
     """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output)."""
     setup_logging(verbose, quiet)
     if (out is None) == (output is None):
@@ -54,11 +65,12 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
             bar.update(n - done[0])
             done[0] = n
 
-        n = write_synthetic_dataset(out, sequences, frames, seed, progress=progress)
+        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, drive=drive, progress=progress)
     dt = time.perf_counter() - t0
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))
-    click.echo(f"wrote {plural(n, 'scan')}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
+    what = f"{plural(n, 'scan')} ({plural(len(sequences), 'drive')})" if drive else plural(n, 'scan')
+    click.echo(f"wrote {what}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -9,12 +9,17 @@ The package, by concern:
 
 * ``scene``: class ids, primitive kinds, the ``Scene`` and ``GroundLayout`` types, ``SynthScan``.
 * ``raycast``: analytic ray casting (the reference ``cast_rays`` and the ``RangeImageCaster``).
-* ``sensor``: the HDL-64E model: per-laser calibration, the car-body blind zone, rough ground,
-  range noise, dropout and the reflectance model that gives the intensity.
+* ``sensors``: the table of simulated LiDARs (``SENSORS``: beam elevations, columns, range,
+  mounting height, intensity unit per sensor; the HDL-64E is the default).
+* ``sensor``: the sensor model: per-laser calibration (the HDL-64E's in detail), the car-body
+  blind zone, rough ground, range noise, dropout and the reflectance model that gives the intensity.
 * ``objects``: vehicles, people, two-wheelers, trees, poles, signs, clutter.
 * ``street``: the street world that places them.
 * ``generate``: one scan (``generate_scan``), with every class its street holds made visible.
-* ``dataset``: per-frame seeds and the SemanticKITTI tree writer behind ``scan-synth``.
+* ``drive``: drives (``compose_drive``): the sensor moves through one street at 10 Hz, traffic and
+  walkers move, instance ids last over the drive, with the sensor's poses.
+* ``dataset``: per-frame seeds and the SemanticKITTI tree writers behind ``scan-synth`` (scans, and
+  drives with ``poses.txt``, ``times.txt``, ``calib.txt``).
 
 Conventions (as SemanticKITTI):
 
@@ -30,7 +35,10 @@ Everything random comes from one ``np.random.default_rng(seed)``: a seed gives t
 bit for bit, on every run.
 """
 
-from scan.synth.dataset import SYNTH_VERSION, check_sequences, frame_seed, write_synthetic_dataset
+from scan.synth.dataset import (
+    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, write_synthetic_dataset,
+)
+from scan.synth.drive import DriveWorld, compose_drive
 from scan.synth.generate import compose_scene, generate_scan
 from scan.synth.raycast import RangeImageCaster, RayHits, beam_directions, cast_rays, pass_through, surface_normals
 from scan.synth.scene import (
@@ -42,9 +50,11 @@ from scan.synth.scene import (
 from scan.synth.sensor import (
     HDL64_ELEVATIONS_DEG, INTENSITY_STEP, N_AZIMUTH, RANGE_NOISE_STD, LaserCalibration, draw_calibration,
 )
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec, get_sensor
 
 __all__ = [
-    "SYNTH_VERSION", "check_sequences", "frame_seed", "write_synthetic_dataset", "compose_scene",
+    "SYNTH_VERSION", "check_sequences", "drive_seed", "frame_seed", "write_synthetic_dataset",
+    "DriveWorld", "compose_drive", "compose_scene",
     "generate_scan", "RangeImageCaster", "RayHits", "beam_directions", "cast_rays", "pass_through",
     "surface_normals", "BICYCLE", "BICYCLIST", "BOX", "BUILDING", "CAR", "CLASS_RAW_IDS", "CYLINDER",
     "ELLIPSOID", "FENCE", "GROUND_Z", "MAX_RANGE", "MIN_RANGE", "MOTORCYCLE", "MOTORCYCLIST",
@@ -52,4 +62,5 @@ __all__ = [
     "SEM_ABSORB", "SEM_GROUND", "SENSOR_HEIGHT", "SIDEWALK", "STUFF_RAW_IDS", "TERRAIN", "THING_RAW_IDS",
     "TRAFFIC_SIGN", "TRUCK", "TRUNK", "UNLABELED", "VEGETATION", "GroundLayout", "Scene", "SynthScan",
     "HDL64_ELEVATIONS_DEG", "INTENSITY_STEP", "N_AZIMUTH", "RANGE_NOISE_STD", "LaserCalibration", "draw_calibration",
+    "DEFAULT_SENSOR", "SENSORS", "SensorSpec", "get_sensor",
 ]

@@ -7,12 +7,15 @@ import json
 import logging
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+import numpy as np
+
+from scan.synth.drive import FRAME_DT, DriveWorld, compose_drive
 from scan.synth.generate import generate_scan
-from scan.synth.scene import MAX_RANGE, SENSOR_HEIGHT
-from scan.synth.sensor import HDL64_ELEVATIONS_DEG, N_AZIMUTH
+from scan.synth.scene import MAX_RANGE, SynthScan
+from scan.synth.sensors import DEFAULT_SENSOR, SensorSpec, get_sensor
 
 logger = logging.getLogger(__name__)
 
@@ -24,6 +27,53 @@ def frame_seed(base_seed: int, sequence: str, frame: int) -> int:
     """Seed of scan ``frame`` of ``sequence`` under ``base_seed`` (stable across runs, 63 bits)."""
     key = f"scan-synth/v{SYNTH_VERSION}/{int(base_seed)}/{sequence}/{int(frame)}".encode()
     return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") >> 1
+
+
+def sensor_meta(spec: SensorSpec) -> dict:
+    """The ``sensor`` entry of ``synth.json``: beams, columns, height, the range returns are cut at;
+    the name and intensity unit for every sensor but the default (whose entry predates the table)."""
+    meta: dict = {"beams": spec.beams, "azimuth_steps": spec.columns, "height_m": spec.height_m,
+                  "max_range_m": MAX_RANGE}
+    if spec.name != DEFAULT_SENSOR:
+        meta.update(name=spec.name, intensity=spec.intensity, intensity_max=spec.intensity_max)
+    return meta
+
+
+def drive_seed(base_seed: int, sequence: str) -> int:
+    """Seed of the drive of ``sequence`` under ``base_seed`` (stable across runs, 63 bits)."""
+    key = f"scan-synth/v{SYNTH_VERSION}/drive/{int(base_seed)}/{sequence}".encode()
+    return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") >> 1
+
+
+#: float64[4, 4] velodyne-to-camera transform written as ``Tr`` in a drive's ``calib.txt``: the
+#: axis change of KITTI (camera x right, y down, z forward) with its camera about 0.29 m ahead of
+#: and 0.05 m below the scanner. There is no camera; it only fixes the frame of ``poses.txt``.
+TR_VELO_TO_CAM = np.array([[0.0, -1.0, 0.0, -0.012], [0.0, 0.0, -1.0, -0.054], [1.0, 0.0, 0.0, -0.292],
+                           [0.0, 0.0, 0.0, 1.0]])
+#: The nominal pinhole written as P0..P3 (KITTI's focal length and centre, no baselines).
+_P_NOMINAL = np.array([[718.856, 0.0, 607.1928, 0.0], [0.0, 718.856, 185.2157, 0.0], [0.0, 0.0, 1.0, 0.0]])
+
+
+def _rows(m: np.ndarray) -> str:
+    """The first three rows of a 4x4 (or a 3x4) as one line of 12 numbers, KITTI's layout."""
+    return " ".join(f"{x:.9e}" for x in np.asarray(m, dtype=np.float64)[:3, :4].reshape(-1))
+
+
+def kitti_camera_poses(velo_poses: np.ndarray) -> np.ndarray:
+    """float64[F, 4, 4] camera-frame poses (``poses.txt``) of velodyne-frame poses float64[F, 4, 4]:
+    ``Tr @ P @ Tr^-1``, so that a point p of scan k is ``Tr^-1 @ poses[k] @ Tr @ p`` in scan 0's frame."""
+    return TR_VELO_TO_CAM @ velo_poses @ np.linalg.inv(TR_VELO_TO_CAM)
+
+
+def _write_drive_files(root: Path, velo_poses: np.ndarray, times: np.ndarray) -> None:
+    """``poses.txt``, ``times.txt`` and ``calib.txt`` of one sequence, as SemanticKITTI stores them."""
+    from scan.runtime.io import atomic_write_bytes
+
+    poses = "".join(_rows(p) + "\n" for p in kitti_camera_poses(velo_poses))
+    atomic_write_bytes(root / "poses.txt", poses.encode())
+    atomic_write_bytes(root / "times.txt", "".join(f"{t:.6e}\n" for t in times).encode())
+    calib = "".join(f"P{i}: {_rows(_P_NOMINAL)}\n" for i in range(4)) + f"Tr: {_rows(TR_VELO_TO_CAM)}\n"
+    atomic_write_bytes(root / "calib.txt", calib.encode())
 
 
 _SEQ_RE = re.compile(r"^\d\d$")
@@ -43,17 +93,31 @@ def check_sequences(sequences: Sequence[str]) -> tuple[str, ...]:
     return seqs
 
 
+def _sequence_scans(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool
+                    ) -> tuple[Iterator[SynthScan], DriveWorld | None]:
+    """The scans of one sequence (made one at a time) and its drive (None for independent scans)."""
+    if not drive:
+        return (generate_scan(frame_seed(seed, seq, f), spec) for f in range(frames)), None
+    world = compose_drive(drive_seed(seed, seq), frames, spec)
+    return (world.frame(f) for f in range(frames)), world
+
+
 def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, seed: int, *,
+                            sensor: str = DEFAULT_SENSOR, drive: bool = False,
                             progress: Callable[[int], None] | None = None) -> int:
     """Write a SemanticKITTI tree of synthetic scans under ``out``; returns the number written.
 
     Files: ``out/sequences/XX/velodyne/NNNNNN.bin`` and ``out/sequences/XX/labels/NNNNNN.label`` for
-    frames 0..frames-1 of each sequence, scan = ``generate_scan(frame_seed(seed, XX, frame))``, plus
-    ``out/synth.json`` (generator version, seed, sequences, frames). Every file is written
-    atomically. ``progress``, if given, is called after each scan with the number written so far.
+    frames 0..frames-1 of each sequence, scan = ``generate_scan(frame_seed(seed, XX, frame), sensor)``,
+    plus ``out/synth.json`` (generator version, seed, sequences, frames, sensor). With ``drive``
+    each sequence is one drive, ``compose_drive(drive_seed(seed, XX), frames, sensor)`` (instance
+    ids kept over it), and gets ``poses.txt``, ``times.txt`` and ``calib.txt``. Every file is
+    written atomically. ``progress``, if given, is called after each scan with the number written
+    so far.
     """
     from scan.runtime.io import atomic_write_bytes, write_bin, write_label
 
+    spec = get_sensor(sensor)
     seqs = check_sequences(sequences)
     if int(frames) < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
@@ -62,14 +126,19 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
     t0 = time.perf_counter()
     for seq in seqs:
         root = out / "sequences" / seq
-        for f in range(int(frames)):
-            scan = generate_scan(frame_seed(seed, seq, f))
+        scans, world = _sequence_scans(seq, int(frames), seed, spec, drive)
+        for f, scan in enumerate(scans):
             write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
             write_label(root / "labels" / f"{f:06d}.label", scan.labels)
             done += 1
             logger.debug("wrote %s/%06d (%d points)", seq, f, scan.points.shape[0])
             if progress is not None:
                 progress(done)
+        if world is not None:
+            _write_drive_files(root, world.poses, world.times)
+            logger.info("drive %s: %.0f m at %.1f-%.1f m/s, %d moving things", seq,
+                        float(np.sum(world.speeds[:-1]) * FRAME_DT), world.speeds.min(), world.speeds.max(),
+                        len(world.velocities))
     meta = {
         "generator": "scan.synth",
         "version": SYNTH_VERSION,
@@ -77,9 +146,12 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
         "sequences": list(seqs),
         "frames": int(frames),
         "frame_seed": "blake2b-64('scan-synth/v{version}/{seed}/{sequence}/{frame}') >> 1",
-        "sensor": {"beams": int(HDL64_ELEVATIONS_DEG.size), "azimuth_steps": N_AZIMUTH,
-                   "height_m": SENSOR_HEIGHT, "max_range_m": MAX_RANGE},
+        "sensor": sensor_meta(spec),
     }
+    if drive:
+        del meta["frame_seed"]
+        meta["drive"] = {"rate_hz": round(1.0 / FRAME_DT),
+                         "seed": "blake2b-64('scan-synth/v{version}/drive/{seed}/{sequence}') >> 1"}
     atomic_write_bytes(out / "synth.json", (json.dumps(meta, indent=2) + "\n").encode())
     logger.info("wrote %d synthetic scans to %s in %.1f s", done, out, time.perf_counter() - t0)
     return done

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scan.synth.raycast import RangeImageCaster, surface_normals
+from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec
 from scan.synth.scene import (
     BICYCLE, BUILDING, CAR, FENCE, MAX_RANGE, MIN_RANGE, MOTORCYCLE, OTHER_GROUND, OTHER_VEHICLE, OUTLIER,
     PARKING, PERSON, PLANE, POLE, ROAD, SEM_ABSORB, SEM_GROUND, SIDEWALK, TERRAIN, TRAFFIC_SIGN, TRUCK,
@@ -51,10 +52,8 @@ def terrain_roughness(rng: np.random.Generator) -> float:
 
 
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
-#: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E.
-HDL64_ELEVATIONS_DEG: np.ndarray = np.concatenate(
-    [np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)]
-)
+#: degree and a lower block of 32 at ~1/2 degree, like the HDL-64E (``sensors.SENSORS``).
+HDL64_ELEVATIONS_DEG: np.ndarray = SENSORS[DEFAULT_SENSOR].elevations_deg
 HDL64_ELEVATIONS_DEG.setflags(write=False)
 #: Reported intensities are multiples of this (the KITTI files hold 0.00, 0.01, ..., 0.99).
 INTENSITY_STEP = 0.01
@@ -89,10 +88,10 @@ RETRO_REFLECTIVITY = 0.75
 
 @dataclass(frozen=True)
 class LaserCalibration:
-    """One sensor's lasers, top first (H = 64).
+    """One sensor's lasers, top first (H beams, W columns a revolution).
 
     elevation_deg: float64[H] degrees, strictly descending. phase: float64[H] radians in
-    [0, 2 pi / N_AZIMUTH), the azimuth of each laser's first column past the scan start. z_offset:
+    [0, 2 pi / W), the azimuth of each laser's first column past the scan start. z_offset:
     float64[H] metres, the laser's height above the sensor origin. gain: float64[H] intensity factor.
     """
 
@@ -102,8 +101,10 @@ class LaserCalibration:
     gain: np.ndarray
 
 
-def draw_calibration(rng: np.random.Generator) -> LaserCalibration:
-    """A plausible HDL-64E calibration: per-laser errors around the nominal layout."""
+def draw_calibration(rng: np.random.Generator, spec: SensorSpec | None = None) -> LaserCalibration:
+    """A plausible calibration of ``spec`` (default the HDL-64E): per-laser errors around its table."""
+    if spec is not None and spec.name != DEFAULT_SENSOR:
+        return _draw_generic_calibration(rng, spec)
     h = HDL64_ELEVATIONS_DEG.size
     upper = np.arange(h) < 32
     # Errors stay below half the smallest spacing (1/3 degree), so the order of the beams holds.
@@ -114,12 +115,29 @@ def draw_calibration(rng: np.random.Generator) -> LaserCalibration:
     return LaserCalibration(el, phase, z, gain)
 
 
-def make_caster(rng: np.random.Generator, world_from_sensor: np.ndarray) -> tuple[RangeImageCaster, LaserCalibration]:
-    """The range-image caster of a freshly calibrated sensor, tilted by ``world_from_sensor``."""
-    cal = draw_calibration(rng)
-    az0 = float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / N_AZIMUTH))
-    caster = RangeImageCaster(cal.elevation_deg, az0, N_AZIMUTH, world_from_sensor, z_offsets=cal.z_offset,
-                              phases=cal.phase)
+def _draw_generic_calibration(rng: np.random.Generator, spec: SensorSpec) -> LaserCalibration:
+    """Per-laser elevation errors (``spec.elevation_error_deg``, clipped to a third of the smallest
+    beam gap so the order holds) and gains; every beam fires from the optical centre."""
+    h = spec.beams
+    lim = spec.min_spacing_deg / 3
+    el = spec.elevations_deg + np.clip(rng.normal(0.0, spec.elevation_error_deg, h), -lim, lim)
+    gain = np.exp(rng.normal(0.0, 0.12, h))
+    phase = rng.uniform(0.0, 2 * math.pi / spec.columns, h) * (1 - 1e-9)
+    return LaserCalibration(el, phase, np.zeros(h), gain)
+
+
+def make_caster(rng: np.random.Generator, world_from_sensor: np.ndarray, spec: SensorSpec | None = None,
+                cal: LaserCalibration | None = None, height_offset: float = 0.0
+                ) -> tuple[RangeImageCaster, LaserCalibration]:
+    """The range-image caster of a sensor (``spec``, default the HDL-64E), tilted by
+    ``world_from_sensor`` and raised ``height_offset`` metres along its own z (a mounting height
+    other than the scene's 1.73 m); ``cal`` reuses a calibration, else one is drawn."""
+    width = N_AZIMUTH if spec is None else spec.columns
+    if cal is None:
+        cal = draw_calibration(rng, spec)
+    az0 = float(rng.uniform(-math.pi, -math.pi + 2 * math.pi / width))
+    z = cal.z_offset if height_offset == 0.0 else cal.z_offset + height_offset
+    caster = RangeImageCaster(cal.elevation_deg, az0, width, world_from_sensor, z_offsets=z, phases=cal.phase)
     return caster, cal
 
 
@@ -135,7 +153,8 @@ def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitud
     return h
 
 
-def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray) -> np.ndarray:
+def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: np.ndarray,
+                  noise_rng: np.random.Generator | None = None) -> np.ndarray:
     """Height (metres) of the ground surface above the ideal plane at x, y (float64[M]) of class sem.
 
     Long undulations (a few cm over 15-60 m), micro-relief (2-4 cm over 3-10 m: patches, ruts,
@@ -145,13 +164,16 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     At fine scale real ground is smooth: within 0.5 m cells real road and sidewalk points spread
     0.4-1.1 cm in z, terrain 1.2-3.7 cm (the real sample and ten KITTI-360 scans); centimetres of
     per-point noise on pavement teach a model that smooth ground is something else
-    (``docs/synthetic-data.md``).
+    (``docs/synthetic-data.md``). ``noise_rng`` draws the per-point roughness (default ``rng``,
+    which then draws everything): a drive keeps ``rng`` the same in every frame, so that the
+    relief stays where it is in the world.
     """
     dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
     dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
     dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
-    dz += rng.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
+    noise = rng if noise_rng is None else noise_rng
+    dz += noise.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
     return dz
 
 
@@ -213,41 +235,66 @@ def _returning_pixels(scene: Scene, caster: RangeImageCaster, rng: np.random.Gen
     """Rows and columns (int64[M] each) of the range-image pixels that return a point.
 
     A pixel returns when it hit a non-absorbing surface within the sensor's range, its column's
-    packet was not lost (0-40 columns dropped) and it survives a 3-8 % random dropout (less when
-    that would leave fewer than ~101,000 points, as real scans hold).
+    packet was not lost (0-40 of 2048 columns dropped, as many in proportion for other widths) and
+    it survives a 3-8 % random dropout (less when that would leave fewer than ~101,000 points of
+    64 x 2048 rays, as real HDL-64E scans hold; in proportion for other sensors).
     """
     height, width = caster.ranges.shape
     ids_all = caster.ids
     keep = (ids_all >= 0) & (caster.ranges <= MAX_RANGE) & (caster.ranges >= MIN_RANGE)
     keep &= scene.semantic[np.maximum(ids_all, 0)] != SEM_ABSORB
-    keep[:, rng.choice(width, size=int(rng.integers(0, 41)), replace=False)] = False  # lost packets
+    lost = int(rng.integers(0, 1 + round(40 * width / N_AZIMUTH)))
+    keep[:, rng.choice(width, size=lost, replace=False)] = False  # lost packets
     n_hit = int(keep.sum())
     p_drop = float(rng.uniform(0.03, 0.08))
-    floor = 101_000
+    floor = 101_000 if height * width == 64 * N_AZIMUTH else 101_000 * height * width / (64 * N_AZIMUTH)
     if n_hit * (1 - p_drop) < floor:
         p_drop = max(0.0, 1.0 - floor / max(n_hit, 1))
     keep &= rng.random((height, width)) >= p_drop
     return np.nonzero(keep)
 
 
+@dataclass(frozen=True)
+class GroundTie:
+    """Ties the ground's relief to the world on a drive: the level frame of the scan sits at
+    (x, y) metres, turned by yaw radians, in the world, and ``seed`` draws the relief's shape."""
+
+    seed: int
+    x: float
+    y: float
+    yaw: float
+
+    def rng(self) -> np.random.Generator:
+        """The same generator in every frame of the drive."""
+        return np.random.default_rng([self.seed, 0x67726F756E64])
+
+    def world(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World x, y (float64[M] each) of level-frame x, y."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return self.x + c * x - s * y, self.y + s * x + c * y
+
+
 def _rough_ranges(rng: np.random.Generator, scene: Scene, ids: np.ndarray, hitp: np.ndarray, t: np.ndarray,
                   d: np.ndarray, normals: np.ndarray, sem: np.ndarray, ground: np.ndarray,
-                  porous: np.ndarray) -> np.ndarray:
+                  porous: np.ndarray, tie: GroundTie | None = None) -> np.ndarray:
     """The ranges t (float64[M], m) of the rays d (float64[M, 3]) moved by ground roughness and noise.
 
     The ground is not a perfect plane: ground-plane returns move along their ray onto a rough
     surface, level under the sensor; raised slabs (sidewalks, lawns) get their own roughness.
     Then range noise; leaves let the beam in a little before it returns. ``t`` is updated in place
-    before the noise is added; the result is a new array.
+    before the noise is added; the result is a new array. With ``tie`` the relief's shape is the
+    world's (the same in every frame of a drive); its per-point roughness is still drawn per scan.
     """
     gp = ground & (scene.kind[ids] == PLANE)
-    dz = ground_relief(rng, hitp[gp, 0], hitp[gp, 1], sem[gp])
+    shape = rng if tie is None else tie.rng()
+    gx, gy = (hitp[:, 0], hitp[:, 1]) if tie is None else tie.world(hitp[:, 0], hitp[:, 1])
+    dz = ground_relief(shape, gx[gp], gy[gp], sem[gp], noise_rng=None if tie is None else rng)
     t[gp] = t[gp] + np.clip(dz / np.minimum(d[gp, 2], -0.02), -3.0, 3.0)
     slab = ~gp & np.isin(sem, (SIDEWALK, TERRAIN, OTHER_GROUND)) & (np.abs(normals[:, 2]) > 0.9)
     lawn = sem[slab] == TERRAIN
-    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(rng), 0.004)
+    dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(shape), 0.004)
     # Lawns are not level either: their own undulation, a little flatter than the natural ground's.
-    dz_slab += lawn * _undulation(rng, hitp[slab, 0], hitp[slab, 1], _u(rng, 0.05, 0.25), wavelength=(3.0, 15.0))
+    dz_slab += lawn * _undulation(shape, gx[slab], gy[slab], _u(shape, 0.05, 0.25), wavelength=(3.0, 15.0))
     t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -1.5, 1.5)
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & porous
@@ -282,9 +329,16 @@ def _renumber_instances(inst: np.ndarray) -> None:
         inst[thing] = new[np.searchsorted(uniq, inst[thing])]
 
 
-def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng: np.random.Generator
-              ) -> SynthScan:
-    """Turn the depth buffer into noisy, labelled points (dropout, noise, intensity, outliers)."""
+def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng: np.random.Generator,
+              spec: SensorSpec | None = None, height_offset: float = 0.0, renumber: bool = True,
+              tie: GroundTie | None = None) -> SynthScan:
+    """Turn the depth buffer into noisy, labelled points (dropout, noise, intensity, outliers).
+
+    ``spec`` gives the intensity unit (default KITTI reflectance); ``height_offset`` is the one the
+    caster was made with (points are reported from the sensor origin); ``renumber`` numbers the
+    instances 1..K in order of appearance (a single scan), else the scene's ids are kept (a drive);
+    ``tie`` keeps the ground's relief where it is in the world (a drive).
+    """
     rows, cols = _returning_pixels(scene, caster, rng)
     ids = caster.ids[rows, cols]
     t = caster.ranges[rows, cols]
@@ -305,7 +359,7 @@ def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng
     cos_inc = np.abs(np.sum(normals * d, axis=1))
     porous = scene.porosity[ids] > 0
     intensity = reflectance(rng, sem, refl, cos_inc, t, cal.gain[rows], porous)
-    t = _rough_ranges(rng, scene, ids, hitp, t, d, normals, sem, ground, porous)
+    t = _rough_ranges(rng, scene, ids, hitp, t, d, normals, sem, ground, porous, tie)
 
     # What the adjustments pushed past the sensor's range gives no return.
     ok = (t <= MAX_RANGE) & (t >= MIN_RANGE)
@@ -316,10 +370,14 @@ def to_points(scene: Scene, caster: RangeImageCaster, cal: LaserCalibration, rng
     seen = np.hypot(sensor_xyz[:, 0], sensor_xyz[:, 1]) >= blind_radius(rng, az)
     d, o, t, sem, inst, intensity, xyz = d[seen], o[seen], t[seen], sem[seen], inst[seen], intensity[seen], xyz[seen]
     _add_outliers(rng, xyz, o, d, t, sem, inst, intensity)
-    _renumber_instances(inst)
+    if renumber:
+        _renumber_instances(inst)
 
     points = np.empty((t.size, 4), dtype=np.float32)
-    points[:, :3] = xyz @ caster.rot
-    points[:, 3] = intensity
+    sensor_xyz = xyz @ caster.rot
+    if height_offset != 0.0:
+        sensor_xyz[:, 2] -= height_offset
+    points[:, :3] = sensor_xyz
+    points[:, 3] = intensity if spec is None else spec.report_intensity(intensity)
     labels = (sem.astype(np.uint32) & np.uint32(0xFFFF)) | (inst.astype(np.uint32) << np.uint32(16))
     return SynthScan(points=points, labels=labels)
