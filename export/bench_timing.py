@@ -94,7 +94,7 @@ def torch_variant(model: Any, config: ScanConfig, threads: int) -> Variant:
             out = model({k: torch.from_numpy(v) for k, v in prep.feeds.items()})
         outputs = {k: v.numpy() for k, v in out.items()}
         t2 = time.perf_counter()
-        labels_from_outputs(points.shape[0], prep, outputs, config)
+        labels_from_outputs(points.shape[0], prep, outputs, config, fed_xyz=points)
         t3 = time.perf_counter()
         return {"preprocess": _ms(t0, t1), "graph": _ms(t1, t2), "postprocess": _ms(t2, t3)}
 

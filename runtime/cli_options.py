@@ -35,6 +35,10 @@ def input_options(f):
                      help="Refuse a scan with more s-voxels than this (memory budget)."),
         click.option("--max-points", type=click.IntRange(min=1), default=DEFAULT_MAX_POINTS, show_default=True,
                      help="Refuse a scan with more points than this (memory budget)."),
+        click.option("--min-instance-points", type=click.IntRange(min=1), default=None,
+                     help="Drop instances with fewer points [default: the model's, 40 for the bundled one]."),
+        click.option("--instance-min-score", type=click.FloatRange(0, 1), default=None,
+                     help="Drop instances whose centroid score is lower [default: the model's, 0.3]."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -60,7 +64,8 @@ def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
     """The Predictor keyword arguments of the input-side options."""
     return dict(intensity_scale=input_side["intensity_scale"], intensity=input_side["intensity_mode"],
                 strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
-                max_points=input_side["max_points"])
+                max_points=input_side["max_points"], min_instance_points=input_side["min_instance_points"],
+                instance_min_score=input_side["instance_min_score"])
 
 
 def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, Path] | None) -> list[Path]:

@@ -20,7 +20,7 @@ MAX_TOP_K = 32767
 #: Field checks by kind: (positive ints), (ints >= 0), (positive finite floats).
 _POSITIVE_INTS = ("channels", "point_in_features", "ssc_per_block", "attn_heads", "attn_dim_head", "attn_depth",
                   "attn_nb_features", "attn_ff_mult", "attn_redraw_interval", "bev_ssc_layers", "num_classes",
-                  "top_k", "nms_kernel", "max_points_per_voxel")
+                  "top_k", "nms_kernel", "max_points_per_voxel", "min_instance_points")
 _NONNEGATIVE_INTS = ("mss_ssc_layers",)
 
 
@@ -56,6 +56,12 @@ def _check_fields(c: "ScanConfig") -> None:
         raise ValueError(f"intensity_scale must be a positive finite number, got {c.intensity_scale!r}")
     if not _is_number(c.score_threshold) or not 0.0 <= c.score_threshold < 1.0:
         raise ValueError(f"score_threshold must be a number in [0, 1), got {c.score_threshold!r}")
+    if not _is_number(c.instance_min_score) or not 0.0 <= c.instance_min_score <= 1.0:
+        raise ValueError(f"instance_min_score must be a number in [0, 1], got {c.instance_min_score!r}")
+    if not _is_number(c.instance_join_radius) or c.instance_join_radius < 0:
+        raise ValueError(f"instance_join_radius must be a finite number >= 0 (metres), got {c.instance_join_radius!r}")
+    if not _is_number(c.out_of_range_radius) or c.out_of_range_radius < 0:
+        raise ValueError(f"out_of_range_radius must be a finite number >= 0 (metres), got {c.out_of_range_radius!r}")
     if not isinstance(c.use_intensity, bool):
         raise ValueError(f"use_intensity must be true or false, got {c.use_intensity!r}")
     if not isinstance(c.thing_classes, tuple) or not all(_is_int(x) for x in c.thing_classes):
@@ -113,6 +119,15 @@ class ScanConfig:
     top_k: int = 100
     score_threshold: float = 0.1
     nms_kernel: int = 3
+    #: Instances with fewer points than this, or a centroid score below ``instance_min_score``, are
+    #: dropped after grouping; their points join the nearest kept instance of their class within
+    #: ``instance_join_radius`` metres, else get instance 0 (``runtime/cleanup.py``).
+    min_instance_points: int = 40
+    instance_min_score: float = 0.3
+    instance_join_radius: float = 2.0
+    #: A point outside the voxel range takes the class of its nearest in-range point when that is
+    #: at most this many metres away (instance 0); farther ones keep class 0.
+    out_of_range_radius: float = 1.0
     #: Points that may pool into one s-voxel. Max-pooling tables are padded to powers of two up to this;
     #: a real sensor puts at most a few hundred points into 0.2 x 0.2 x 0.1 m, so this never binds on
     #: real scans, and it bounds the work an adversarial file can ask for.

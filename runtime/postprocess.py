@@ -11,7 +11,9 @@ centroid score per occupied BEV cell. This module turns them into panoptic label
    offsets and assigned to the nearest centroid; centroids that get no point are dropped and the
    others renumbered 1..K' in decreasing-score order; each instance takes the majority semantic
    class of its points; stuff points (and thing points when there is no centroid) get instance 0;
-   each point's confidence is the softmax probability of its final class.
+   each point's confidence is the softmax probability of its final class; instances under
+   ``config.min_instance_points`` points or ``config.instance_min_score`` are then dropped
+   (``cleanup.filter_instances``).
 3. ``assemble_labels``: the packed SemanticKITTI ``.label`` words of the whole scan (points
    outside the range get 0).
 
@@ -28,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cleanup import filter_instances
 from .config import ScanConfig
 from .validate import check_array
 
@@ -451,7 +454,10 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     and the rest renumbered 1..K' in decreasing-score order. Every point of an instance takes the
     most frequent semantic class of its points (lower learning id on ties). Stuff points, and all
     points when no centroid is found, get instance 0; a thing point without instance keeps its
-    class. Instance ids stay below 32768 since top_k <= 32767. ``confidence`` is the softmax
+    class. Instances with fewer than ``config.min_instance_points`` points or a score below
+    ``config.instance_min_score`` are then dropped (``cleanup.filter_instances``: their points join
+    the nearest kept instance of their class within ``config.instance_join_radius``, else get
+    instance 0) and the rest renumbered. Instance ids stay below 32768 since top_k <= 32767. ``confidence`` is the softmax
     probability of each point's final class (after the vote, so it may be below 1 / C).
 
     semantic_argmax, semantic_probability: the graph's own argmax (int[N], 0..C-1) and softmax
@@ -487,8 +493,11 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     centroids = _cell_centres(lin[sel], config)
     before_vote = np.take(semantic, thing_idx)
     instance, kept = _assign_instances(xyz, offs, semantic, thing_idx, centroids, c)
-    logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept",
-                 xyz.shape[0], thing_idx.size, int(kept.sum()), sel.size)
+    centroids, scores = centroids[kept], heat[sel][kept]
+    instance, big = filter_instances(xyz, semantic, instance, scores, min_points=config.min_instance_points,
+                                     min_score=config.instance_min_score, join_radius=config.instance_join_radius)
+    logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept, %d of them big enough",
+                 xyz.shape[0], thing_idx.size, int(kept.sum()), sel.size, int(big.sum()))
     if given is None:
         confidence = class_confidence(logits, semantic)
     else:
@@ -496,8 +505,8 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
         changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
         confidence = given[1].copy()
         confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
-    return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[kept],
-                          scores=heat[sel][kept], confidence=confidence)
+    return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[big],
+                          scores=scores[big], confidence=confidence)
 
 
 def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray,

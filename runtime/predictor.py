@@ -41,6 +41,7 @@ from .inputs import (
 )
 from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
+from .cleanup import nearest_index
 from .postprocess import assemble_labels, postprocess
 from .preprocess import Prepared, preprocess
 from .session import ORT_ERRORS, open_model
@@ -63,7 +64,10 @@ class NoDefaultModelError(FileNotFoundError):
 class PanopticResult:
     """Panoptic labels of one scan.
 
-    semantic: int64[N] raw SemanticKITTI ids (nuScenes models: challenge ids 1..16); 0 outside the range.
+    semantic: int64[N] raw SemanticKITTI ids (nuScenes models: challenge ids 1..16); a point outside
+    the voxel range has the class of its nearest in-range point when that is within
+    ``config.out_of_range_radius`` metres, else 0; 0 for points never fed to the model
+    (non-finite, or at the no-return marker (0, 0, 0)).
     instance: int64[N] instance ids, unique in the scan, 0 for stuff and outside the range, < 32768.
     labels: uint32[N] packed words as written to ``.label`` (semantic | instance << 16).
     centroids: float32[K, 2] the centroids kept, metres (x, y); instance k + 1 belongs to row k.
@@ -105,12 +109,36 @@ def default_model_path() -> Path:
     return path
 
 
+def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared, config: ScanConfig) -> tuple[
+        np.ndarray, np.ndarray]:
+    """(int64[F'] indices into the fed points, int64[F'] their classes): the finite fed points
+    outside the voxel range with an in-range point within ``config.out_of_range_radius`` metres,
+    each with the class ``semantic`` (int64[N], of the in-range points) gives the nearest one
+    (3-D, ``cleanup.nearest_index``)."""
+    xyz = np.asarray(fed_xyz, dtype=np.float64)[:, :3]
+    outside = np.ones(xyz.shape[0], dtype=bool)
+    outside[prep.in_range] = False
+    outside &= np.isfinite(xyz).all(axis=1)
+    idx = np.flatnonzero(outside)
+    if idx.size == 0 or prep.in_range.size == 0:
+        return idx[:0], idx[:0]
+    near = nearest_index(xyz[idx], prep.points_xyz, np.asarray(config.range_min), np.asarray(config.range_max),
+                         max_distance=config.out_of_range_radius)
+    found = near >= 0
+    return idx[found], semantic[near[found]]
+
+
 def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.ndarray],
-                        config: ScanConfig, rows: np.ndarray | None = None) -> PanopticResult:
+                        config: ScanConfig, rows: np.ndarray | None = None,
+                        fed_xyz: np.ndarray | None = None) -> PanopticResult:
     """Post-process graph outputs of one scan into a ``PanopticResult`` (timings left empty).
 
     num_points: points in the original scan; prep: its pre-processing; outputs: the graph outputs.
     rows: int64 indices into the original scan of the points that were pre-processed (None: all).
+    fed_xyz: float[F, >=3], the points that were pre-processed (F = len(rows), or num_points);
+    when given, those outside the voxel range take the class of their nearest in-range point
+    when it is within ``config.out_of_range_radius`` metres, with instance 0 and confidence 0
+    (the others, and all of them when it is None, keep label 0).
     """
     # Contract v3 graphs give the argmax and its probability; v2 graphs leave them to numpy.
     post = postprocess(prep.points_xyz, outputs["semantic_logits"], outputs["offsets"], outputs["heatmap"],
@@ -121,6 +149,9 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
     kept = prep.in_range if rows is None else rows[prep.in_range]
     labels = assemble_labels(num_points, kept, semantic, post.instance)
+    if fed_xyz is not None:
+        idx, cls = _fill_out_of_range(semantic.astype(np.int64, copy=False), fed_xyz, prep, config)
+        labels[idx if rows is None else rows[idx]] = cls.astype(np.uint32)
     confidence = np.zeros(num_points, dtype=np.float32)
     confidence[kept] = post.confidence
     return PanopticResult(semantic=(labels & 0xFFFF).astype(np.int64), instance=(labels >> 16).astype(np.int64),
@@ -143,6 +174,8 @@ class Predictor:
     strict_input: intensities outside the model's declared range raise ``InputRangeError``
     instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
     points); a larger scan raises ``ScanTooLargeError`` before the graph runs.
+    min_instance_points / instance_min_score: override the model's post-processing settings
+    (``ScanConfig``): instances with fewer points, or a lower centroid score, are dropped.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
@@ -150,7 +183,8 @@ class Predictor:
     def __init__(self, model_path: str | os.PathLike | None = None, *, providers: list[str] | None = None,
                  threads: int | None = None, spin: bool = True, intensity_scale: float = 1.0,
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
-                 max_points: int = DEFAULT_MAX_POINTS) -> None:
+                 max_points: int = DEFAULT_MAX_POINTS, min_instance_points: int | None = None,
+                 instance_min_score: float | None = None) -> None:
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -161,7 +195,9 @@ class Predictor:
         opened = open_model(path, threads=threads, spin=spin, providers=providers)
         self.session = opened.session
         self.metadata: ModelMetadata = opened.metadata
-        self.config: ScanConfig = self.metadata.config
+        overrides = {k: v for k, v in (("min_instance_points", min_instance_points),
+                                       ("instance_min_score", instance_min_score)) if v is not None}
+        self.config: ScanConfig = self.metadata.config.replace(**overrides)
         self.path = path
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,
                                       strict=strict_input)
@@ -197,7 +233,7 @@ class Predictor:
             except (*ORT_ERRORS, MemoryError) as e:
                 raise graph_error(e, prep, name=name) from e
         t2 = time.perf_counter()
-        result = labels_from_outputs(points.shape[0], prep, outputs, self.config, rows)
+        result = labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed)
         t3 = time.perf_counter()
         result.timings.update(preprocess=(t1 - t0) * 1e3, graph=(t2 - t1) * 1e3, postprocess=(t3 - t2) * 1e3)
         if warnings:

@@ -1,4 +1,5 @@
-"""``scan-eval``: official-exact SemanticKITTI panoptic evaluation of a folder of predictions.
+"""``scan-eval``: official-exact SemanticKITTI panoptic evaluation of a folder of predictions
+(``--4d``: 4D panoptic LSTQ over sequences).
 
 Never imports torch (works in the lean runtime install).
 """
@@ -14,6 +15,7 @@ import click
 
 from scan.runtime.clistyle import CONTEXT, AliasOption, progressbar, setup_logging, verbosity_options, version_option
 from scan.evaluate import KITTI_MIN_POINTS, NUSCENES_MIN_POINTS, evaluate_kitti
+from scan.evaluate4d import evaluate_kitti_4d
 from scan.runtime.io import ScanFileError, atomic_write_bytes
 from scan.runtime.labels import KITTI_SPLITS
 
@@ -62,6 +64,24 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def format_table_4d(result: dict[str, Any]) -> str:
+    """The summary and per-class table of an ``evaluate_kitti_4d`` result, figures in percent."""
+    lines = [
+        f"scans: {result['num_scans']}   split: {result.get('split', '-')}   "
+        f"sequences: {' '.join(result.get('sequences', [])) or '-'}   min points: {result['min_points']}",
+        "",
+        f"{'(%)':<14}{'LSTQ':>7}{'S_assoc':>9}{'S_cls':>7}   tubes {result['num_tubes']}   "
+        f"id switches {result['id_switches']}",
+        f"{'4D panoptic':<14}{_pct(result['lstq'])} {_pct(result['s_assoc']):>8} {_pct(result['s_cls'])}",
+        "",
+        f"{'class':<16}{'assoc':>7}{'IoU':>7}{'tubes':>7}",
+    ]
+    for name, c in result["per_class"].items():
+        assoc = "-" if c["assoc"] is None else _pct(c["assoc"])
+        lines.append(f"{name:<16}{assoc:>6} {_pct(c['iou'])}{c['tubes']:>7}")
+    return "\n".join(lines)
+
+
 @click.command(context_settings=CONTEXT)
 @click.option(
     "--data", "dataset", cls=AliasOption, hidden_aliases=("--dataset",), required=True, type=click.Path(path_type=Path),
@@ -87,6 +107,11 @@ def format_table(result: dict[str, Any]) -> str:
     f"(nuScenes uses {NUSCENES_MIN_POINTS}).",
 )
 @click.option(
+    "--4d", "four_d", is_flag=True,
+    help="4D panoptic evaluation: LSTQ = sqrt(S_assoc * S_cls) over each sequence's instance ids "
+    "(from scan-infer --track); ground-truth tubes need more than --min-points points.",
+)
+@click.option(
     "-o", "--output", "json_path", cls=AliasOption, hidden_aliases=("--json",),
     type=click.Path(dir_okay=False, path_type=Path), default=None,
     help="Also write the full result (fractions in [0, 1]) to this JSON file (atomically).",
@@ -99,6 +124,7 @@ def main(
     split: str,
     sequences: tuple[str, ...],
     min_points: int,
+    four_d: bool,
     json_path: Path | None,
     verbose: int,
     quiet: bool,
@@ -106,7 +132,8 @@ def main(
     """Evaluate panoptic predictions exactly as the official SemanticKITTI evaluator does.
 
     Prints PQ, PQ†, SQ, RQ (over all, things, stuff and the classes present), mIoU and a
-    per-class table; metrics are accumulated over the whole split.
+    per-class table; metrics are accumulated over the whole split. With --4d: LSTQ, S_assoc,
+    S_cls, id switches and per-class association and IoU.
     """
     setup_logging(verbose, quiet)
     for name, path in (("--data", dataset), ("--predictions", predictions)):
@@ -114,7 +141,7 @@ def main(
             raise click.BadParameter(f"{path}: no such folder", param_hint=name)
     try:
         with contextlib.ExitStack() as stack:
-            result = evaluate_kitti(
+            result = (evaluate_kitti_4d if four_d else evaluate_kitti)(
                 dataset,
                 predictions,
                 split,
@@ -124,7 +151,7 @@ def main(
             )
     except (ScanFileError, FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from e
-    click.echo(format_table(result))
+    click.echo(format_table_4d(result) if four_d else format_table(result))
     if json_path is not None:
         try:
             atomic_write_bytes(json_path, (json.dumps(result, indent=2) + "\n").encode("utf-8"))

@@ -60,7 +60,8 @@ class ExportedModel:
 
 @pytest.fixture(scope="session")
 def exported_small(tmp_path_factory: pytest.TempPathFactory) -> ExportedModel:
-    """A random-initialised ``ScanConfig.small()`` model (torch seed 0) exported once per session."""
+    """A random-initialised ``ScanConfig.small()`` model (torch seed 0, no instance filtering)
+    exported once per session."""
     import torch
 
     from scan.export.onnx_export import export_onnx
@@ -68,7 +69,8 @@ def exported_small(tmp_path_factory: pytest.TempPathFactory) -> ExportedModel:
     from scan.runtime.config import ScanConfig
 
     torch.manual_seed(MODEL_SEED)
-    model = ScanModel(ScanConfig.small()).eval()
+    # An untrained model's instances are small and weak: keep them all, so the tests see some.
+    model = ScanModel(ScanConfig.small().replace(min_instance_points=1, instance_min_score=0.0)).eval()
     path = export_onnx(model, tmp_path_factory.mktemp("model") / "scan_small.onnx",
                        extra_metadata=SESSION_EXTRA_METADATA)
     return ExportedModel(model=model, onnx_path=path)
