@@ -39,6 +39,9 @@ class SceneObject:
     z_min and z_max). length, width, height: metres (length >= width, along yaw and across it;
     height = z_max - z_min). yaw: radians in [-pi/2, pi/2), direction of the length axis from +x
     towards +y. z_min, z_max: metres. score: heatmap score of the instance's centroid cell.
+    track_id, age, velocity: set by ``scan.runtime.tracking`` (then ``id`` is the track id too):
+    scans since the track's birth, and (vx, vy, vz) m/s; None (and left out of ``to_dict``)
+    otherwise.
     """
 
     id: int
@@ -54,12 +57,19 @@ class SceneObject:
     z_min: float
     z_max: float
     score: float
+    track_id: int | None = None
+    age: int | None = None
+    velocity: tuple[float, float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (tuples become lists)."""
+        """A JSON-ready dict (tuples become lists; the track fields only when tracked)."""
         d = asdict(self)
-        for k in ("centroid", "center"):
-            d[k] = list(d[k])
+        for k in ("centroid", "center", "velocity"):
+            if d[k] is not None:
+                d[k] = list(d[k])
+        if self.track_id is None:
+            for k in ("track_id", "age", "velocity"):
+                del d[k]
         return d
 
 

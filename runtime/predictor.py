@@ -78,6 +78,7 @@ class PanopticResult:
     class_names: output class id → name.
     timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess``.
     input_warnings: what the input checks found (e.g. intensities outside the model's range).
+    tracked_objects: set by ``tracking.Tracker.update`` (what ``objects`` returns then).
     """
 
     semantic: np.ndarray
@@ -91,10 +92,14 @@ class PanopticResult:
     class_names: Mapping[int, str] = field(repr=False)
     timings: dict[str, float] = field(default_factory=dict)
     input_warnings: tuple[str, ...] = ()
+    tracked_objects: tuple[SceneObject, ...] | None = field(default=None, repr=False)
 
     def objects(self) -> list[SceneObject]:
         """The thing instances, by increasing id: class, point count, centroid, oriented footprint
-        box with z extent and centroid score (see ``scan.runtime.objects``)."""
+        box with z extent and centroid score (see ``scan.runtime.objects``); after
+        ``tracking.Tracker.update``, the tracked objects (ids are track ids)."""
+        if self.tracked_objects is not None:
+            return list(self.tracked_objects)
         return objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], self.instance[self.in_range],
                                    self.centroid_scores, self.class_names)
 

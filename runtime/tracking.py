@@ -1,0 +1,283 @@
+"""Instance ids that last over a drive: a multi-object tracker on the objects of each scan. numpy only
+(scipy's ``linear_sum_assignment`` is used when installed, the ``tracking`` extra; a numpy
+Hungarian solver gives the same assignment otherwise).
+
+Each scan's objects (``PanopticResult.objects()``) are matched to the live tracks:
+
+* Motion prediction: every track predicts its footprint centroid (x, y) one step ahead with a
+  constant velocity. With a pose per scan (sensor → world, 4 x 4; KITTI ``poses.txt`` through
+  ``read_kitti_poses``) tracks live in the world frame, so a parked car stays put however fast
+  the sensor moves; without poses they live in the sensor frame and the ego motion is part of
+  every track's velocity.
+* Association: class-gated (an object only matches a track of its class), on the distance
+  between the object's centroid and the track's prediction, at most ``max_distance`` metres (plus
+  ``max_speed`` x dt for a track seen once, whose velocity is unknown); one-to-one with the least
+  total distance (Hungarian).
+* A matched track takes the object's position and updates its velocity (exponential smoothing);
+  an unmatched track survives ``max_misses`` scans (coasting on its velocity); an unmatched
+  object starts a track. Ids are 1, 2, 3, … in order of birth, unique over the drive up to
+  ``MAX_INSTANCE_ID`` (32767, the label's instance bits the official evaluator reads); after that
+  they restart at the lowest id no live track holds.
+
+``Tracker.update(result, pose=None, stamp=None)`` returns the result with the track ids as its
+instance ids (``labels`` too) and objects that carry ``track_id``, ``age`` and ``velocity``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .postprocess import MAX_INSTANCE_ID
+
+__all__ = ["Tracker", "Track", "assign", "hungarian", "read_kitti_poses", "read_kitti_times"]
+
+# Cost of a forbidden pair in the assignment matrix: far above any gated distance.
+_FORBIDDEN = 1e9
+
+
+@dataclass
+class Track:
+    """One tracked object. position / velocity: float64[2] metres and m/s in the tracking frame
+    (world with poses, sensor otherwise). age: scans since birth; hits: scans matched;
+    misses: scans unmatched since the last match; stamp: seconds of the last update."""
+
+    id: int
+    class_id: int
+    position: np.ndarray
+    velocity: np.ndarray
+    stamp: float
+    age: int = 0
+    hits: int = 1
+    misses: int = 0
+
+
+def hungarian(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-cost one-to-one assignment of a float[R, C] matrix (finite): (rows, cols), int64,
+    min(R, C) pairs sorted by row. Shortest augmenting paths with potentials, O(n^2 m)."""
+    c = np.asarray(cost, dtype=np.float64)
+    transposed = c.shape[0] > c.shape[1]
+    if transposed:
+        c = c.T
+    n, m = c.shape
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    u, v = np.zeros(n + 1), np.zeros(m + 1)
+    owner = np.zeros(m + 1, dtype=np.int64)  # owner[j]: row (1-based) assigned to column j; 0: none
+    for i in range(1, n + 1):
+        owner[0] = i
+        j0 = 0
+        minv = np.full(m + 1, np.inf)
+        way = np.zeros(m + 1, dtype=np.int64)
+        used = np.zeros(m + 1, dtype=bool)
+        while True:
+            used[j0] = True
+            i0 = owner[j0]
+            free = ~used[1:]
+            cur = c[i0 - 1] - u[i0] - v[1:]
+            better = free & (cur < minv[1:])
+            minv[1:][better] = cur[better]
+            way[1:][better] = j0
+            cand = np.where(free, minv[1:], np.inf)
+            j1 = int(np.argmin(cand)) + 1
+            delta = cand[j1 - 1]
+            u[owner[used]] += delta
+            v[used] -= delta
+            minv[1:][free] -= delta
+            j0 = j1
+            if owner[j0] == 0:
+                break
+        while j0:
+            j1 = way[j0]
+            owner[j0] = owner[j1]
+            j0 = j1
+    cols = np.flatnonzero(owner[1:] > 0)
+    rows = owner[1:][cols] - 1
+    if transposed:
+        rows, cols = cols, rows
+    order = np.argsort(rows)
+    return rows[order].astype(np.int64), cols[order].astype(np.int64)
+
+
+def assign(cost: np.ndarray, gate: np.ndarray, *, solver: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (rows, cols) of the minimum-cost assignment of float[R, C] ``cost`` among the pairs with
+    ``cost <= gate`` (gate broadcasts against cost); solver "scipy", "numpy" or "auto" (scipy when
+    installed). The solvers agree on the total cost; pairs beyond the gate are never returned."""
+    allowed = np.asarray(cost) <= gate
+    c = np.where(allowed, cost, _FORBIDDEN)
+    if solver not in ("auto", "scipy", "numpy"):
+        raise ValueError(f"solver must be auto, scipy or numpy, got {solver!r}")
+    rows = cols = None
+    if solver != "numpy":
+        try:
+            from scipy.optimize import linear_sum_assignment
+        except ImportError:
+            if solver == "scipy":
+                raise
+        else:
+            rows, cols = linear_sum_assignment(c)
+    if rows is None:
+        rows, cols = hungarian(c)
+    ok = allowed[rows, cols]
+    return np.asarray(rows)[ok].astype(np.int64), np.asarray(cols)[ok].astype(np.int64)
+
+
+def read_kitti_times(path: str | Path) -> np.ndarray:
+    """float64[F]: seconds of each scan from a KITTI ``times.txt`` (one number a line)."""
+    try:
+        t = np.loadtxt(path, dtype=np.float64, ndmin=1)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a KITTI times.txt (one number of seconds a line): {e}") from None
+    return t
+
+
+def _read_tr(calib: str | Path) -> np.ndarray:
+    """float64[4, 4]: the velodyne → camera transform ``Tr`` of a KITTI ``calib.txt``."""
+    for line in Path(calib).read_text().splitlines():
+        key, _, rest = line.partition(":")
+        if key.strip() == "Tr":
+            vals = np.array(rest.split(), dtype=np.float64)
+            if vals.size != 12:
+                raise ValueError(f"{calib}: Tr has {vals.size} numbers, expected 12 (3 x 4)")
+            return np.vstack([vals.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
+    raise ValueError(f"{calib}: no 'Tr:' line (the velodyne to camera transform)")
+
+
+def read_kitti_poses(poses: str | Path, calib: str | Path | None = None) -> np.ndarray:
+    """float64[F, 4, 4]: sensor → world pose of each scan from a KITTI ``poses.txt`` (12 numbers a
+    line, row-major 3 x 4, camera frame). With ``calib`` (its ``Tr``), the LiDAR poses
+    Tr^-1 · P · Tr, as SemanticKITTI defines them; without, the poses as written."""
+    try:
+        vals = np.loadtxt(poses, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{poses}: not a KITTI poses.txt: {e}") from None
+    if vals.shape[1] != 12:
+        raise ValueError(f"{poses}: {vals.shape[1]} numbers a line, expected 12 (a 3 x 4 pose)")
+    p = np.tile(np.eye(4), (vals.shape[0], 1, 1))
+    p[:, :3, :] = vals.reshape(-1, 3, 4)
+    if calib is not None:
+        tr = _read_tr(calib)
+        p = np.linalg.inv(tr)[None] @ p @ tr[None]
+    return p
+
+
+class Tracker:
+    """Tracks objects over the scans of one drive (see the module's docstring).
+
+    max_distance: metres between an object and a track's prediction for them to match.
+    max_speed: m/s an object may move between a track's first and second scan (its velocity is not
+    known yet): widens that track's gate by max_speed x dt. max_misses: scans a track survives
+    unmatched. period: seconds between scans when no stamps are given (10 Hz). smoothing: weight of
+    the newest velocity measurement. solver: the assignment ("auto", "scipy", "numpy").
+    """
+
+    def __init__(self, *, max_distance: float = 2.0, max_speed: float = 20.0, max_misses: int = 3,
+                 period: float = 0.1, smoothing: float = 0.5, solver: str = "auto") -> None:
+        if not (max_distance > 0 and max_speed >= 0 and max_misses >= 0 and period > 0 and 0 < smoothing <= 1):
+            raise ValueError("max_distance and period must be > 0, max_speed and max_misses >= 0, "
+                             f"smoothing in (0, 1]; got {max_distance}, {period}, {max_speed}, {max_misses}, "
+                             f"{smoothing}")
+        self.max_distance, self.max_speed, self.max_misses = float(max_distance), float(max_speed), int(max_misses)
+        self.period, self.smoothing, self.solver = float(period), float(smoothing), solver
+        self.tracks: list[Track] = []
+        self._next_id = 1
+        self._stamp: float | None = None
+
+    def _new_id(self) -> int:
+        """The next id: 1, 2, … up to MAX_INSTANCE_ID, then the lowest id no live track holds."""
+        if self._next_id <= MAX_INSTANCE_ID:
+            self._next_id += 1
+            return self._next_id - 1
+        live = np.zeros(MAX_INSTANCE_ID + 2, dtype=bool)
+        live[[t.id for t in self.tracks]] = True
+        live[0] = True
+        return int(np.argmin(live))
+
+    def step(self, centroids: np.ndarray, classes: np.ndarray, *, pose: np.ndarray | None = None,
+             stamp: float | None = None) -> np.ndarray:
+        """Associate one scan's objects; returns int64[D] their track ids.
+
+        centroids: float[D, >=2] metres in the sensor frame (x, y used); classes: int[D];
+        pose: float[4, 4] sensor → world, or None (sensor frame: give all scans a pose or none);
+        stamp: seconds (None: the last stamp + ``period``).
+        """
+        cls = np.asarray(classes, dtype=np.int64).reshape(-1)
+        xyz = np.asarray(centroids, dtype=np.float64)
+        xyz = xyz.reshape(cls.shape[0], xyz.shape[-1] if xyz.ndim == 2 else 2)
+        if xyz.shape[1] < 2 or not np.isfinite(xyz).all():
+            raise ValueError(f"centroids must be finite float[{cls.shape[0]}, >=2] metres, got shape {xyz.shape}")
+        if pose is not None:
+            pose = np.asarray(pose, dtype=np.float64)
+            if pose.shape != (4, 4) or not np.isfinite(pose).all():
+                raise ValueError(f"pose must be a finite 4 x 4 sensor-to-world matrix, got shape {pose.shape}")
+            pts = np.zeros((xyz.shape[0], 3))
+            pts[:, :xyz.shape[1]] = xyz[:, :3]
+            xy = (pts @ pose[:3, :3].T + pose[:3, 3])[:, :2]
+        else:
+            xy = xyz[:, :2]
+        now = (self._stamp + self.period if self._stamp is not None else 0.0) if stamp is None else float(stamp)
+        dt = self.period if self._stamp is None else max(now - self._stamp, 1e-6)
+        self._stamp = now
+        ids = np.zeros(cls.shape[0], dtype=np.int64)
+        matched_tracks: set[int] = set()
+        if self.tracks and cls.size:
+            pred = np.array([t.position + t.velocity * (now - t.stamp) for t in self.tracks])
+            cost = np.linalg.norm(xy[:, None, :] - pred[None], axis=2)
+            fresh = np.array([t.hits == 1 for t in self.tracks])
+            gate = self.max_distance + np.where(fresh, self.max_speed * dt, 0.0)[None, :]
+            same = cls[:, None] == np.array([t.class_id for t in self.tracks])[None, :]
+            rows, cols = assign(np.where(same, cost, np.inf), np.where(same, gate, -1.0), solver=self.solver)
+            for d, k in zip(rows.tolist(), cols.tolist()):
+                self._update(self.tracks[k], xy[d], now)
+                ids[d] = self.tracks[k].id
+                matched_tracks.add(k)
+        survivors = []
+        for k, t in enumerate(self.tracks):
+            if k not in matched_tracks:
+                t.misses += 1
+                t.age += 1
+            if t.misses <= self.max_misses:
+                survivors.append(t)
+        self.tracks = survivors
+        for d in np.flatnonzero(ids == 0).tolist():
+            t = Track(id=self._new_id(), class_id=int(cls[d]), position=xy[d].copy(), velocity=np.zeros(2), stamp=now)
+            self.tracks.append(t)
+            ids[d] = t.id
+        return ids
+
+    def _update(self, t: Track, xy: np.ndarray, now: float) -> None:
+        """A track matched at ``xy`` (tracking frame) at time ``now``."""
+        measured = (xy - t.position) / max(now - t.stamp, 1e-6)
+        t.velocity = measured if t.hits == 1 else (1 - self.smoothing) * t.velocity + self.smoothing * measured
+        t.position, t.stamp = xy.copy(), now
+        t.hits += 1
+        t.age += 1
+        t.misses = 0
+
+    def track(self, track_id: int) -> Track | None:
+        """The live track of ``track_id``, or None."""
+        return next((t for t in self.tracks if t.id == track_id), None)
+
+    def update(self, result, pose: np.ndarray | None = None, stamp: float | None = None):
+        """Track one ``PanopticResult``; returns a copy whose instance ids (and ``labels``) are
+        track ids and whose ``objects()`` carry ``track_id``, ``age`` and ``velocity`` (m/s, x y z
+        in the scan's sensor axes: the object's own velocity over the ground with poses, relative
+        to the sensor without)."""
+        objects = result.objects()
+        ids = self.step(np.array([o.centroid for o in objects]).reshape(-1, 3),
+                        np.array([o.class_id for o in objects], dtype=np.int64), pose=pose, stamp=stamp)
+        lut = np.zeros(int(result.instance.max(initial=0)) + 1, dtype=np.int64)
+        rot = np.eye(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, :3]
+        tracked = []
+        for o, tid in zip(objects, ids.tolist()):
+            lut[o.id] = tid
+            t = self.track(tid)
+            v = rot.T @ np.array([t.velocity[0], t.velocity[1], 0.0])
+            tracked.append(dataclasses.replace(o, id=tid, track_id=tid, age=t.age,
+                                               velocity=tuple(float(x) for x in v)))
+        instance = lut[result.instance]
+        labels = (instance.astype(np.uint32) << np.uint32(16)) | (result.labels & np.uint32(0xFFFF))
+        return dataclasses.replace(result, instance=instance, labels=labels, tracked_objects=tuple(tracked))
