@@ -137,6 +137,14 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
                            objects=objects, input_format=fmt,
                            allow_no_intensity=input_side["intensity_mode"] == "none",
                            predictor_options=predictor_options(input_side), output_root=output, render_dir=render_dir)
+    tracker = None
+    if input_side["track"]:
+        if jobs > 1 or shard is not None or skip_existing:
+            raise click.BadParameter("--track runs every scan of a sequence in order in one process: "
+                                     "drop --jobs, --shard and --skip-existing", param_hint="--track")
+        from .tracking import DriveTracker
+
+        tracker = DriveTracker()
     in_workers = jobs > 1 and len(all_jobs) > 1
     try:  # load the model here first: a bad file fails once, clearly, before any worker starts
         predictor = Predictor(model_path, threads=1 if in_workers else threads, spin=not no_spin,
@@ -153,7 +161,8 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
     if len(todo) < len(all_jobs):
         click.echo(f"skipping {plural(len(all_jobs) - len(todo), 'scan')} whose outputs exist")
     with progressbar(length=len(todo), label="scan-infer", quiet=quiet or len(todo) < 2, show_pos=True) as bar:
-        outcomes = run_scans(todo, settings, jobs=jobs, predictor=predictor, on_done=lambda o: bar.update(1))
+        outcomes = run_scans(todo, settings, jobs=jobs, predictor=predictor, on_done=lambda o: bar.update(1),
+                             tracker=tracker)
     report(outcomes, output)
 
 
@@ -167,8 +176,13 @@ def report(outcomes: list, output: Path) -> None:
         med = {k: statistics.median(v) for k, v in times.items()}
         n_warned = sum(1 for o in outcomes if o.warnings)
         note = f"; {n_warned} with intensities outside the model's range" if n_warned else ""
+        tracking = [o.timings["tracking"] for o in outcomes if o.error is None and "tracking" in o.timings]
+        if tracking:
+            med["tracking"] = statistics.median(tracking)
+        track_note = f", tracking {med['tracking']:.1f}" if tracking else ""
         click.echo(f"{plural(done, 'scan')} → {output}; median ms: preprocess {med['preprocess']:.1f}, graph "
-                   f"{med['graph']:.1f}, postprocess {med['postprocess']:.1f}, total {sum(med.values()):.1f}{note}")
+                   f"{med['graph']:.1f}, postprocess {med['postprocess']:.1f}{track_note}, total "
+                   f"{sum(med.values()):.1f}{note}")
     for w in warned:
         click.echo(f"warning: {w}", err=True)
     for f in failures:

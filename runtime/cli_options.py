@@ -39,6 +39,10 @@ def input_options(f):
                      help="Drop instances with fewer points [default: the model's, 40 for the bundled one]."),
         click.option("--instance-min-score", type=click.FloatRange(0, 1), default=None,
                      help="Drop instances whose centroid score is lower [default: the model's, 0.3]."),
+        click.option("--track", is_flag=True,
+                     help="Track objects over each sequence (scans in order; a SemanticKITTI sequence's "
+                          "poses.txt + calib.txt and times.txt when present): instance ids become track ids, "
+                          "--objects gain track_id, age and velocity."),
     ]
     for option in reversed(options):
         f = option(f)

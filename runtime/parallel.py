@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -108,11 +109,16 @@ def shard(items: Sequence[T], k: int, n: int) -> list[T]:
     return list(items[k::n])
 
 
-def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
-    """Read, segment and write one scan; scan, graph and file errors become the outcome's message."""
+def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> ScanOutcome:
+    """Read, segment (and track, with a ``tracking.DriveTracker``) and write one scan; scan, graph
+    and file errors become the outcome's message."""
     try:
         points = read_scan(task.scan, settings.input_format, allow_no_intensity=settings.allow_no_intensity)
         result = predictor(points, name=str(task.scan))
+        if tracker is not None:
+            t0 = time.perf_counter()
+            result = tracker.update(task.scan, result)
+            result.timings["tracking"] = (time.perf_counter() - t0) * 1e3
         write_outputs(task.out, points, result, settings.output_format, objects=settings.objects)
         if settings.render_dir is not None:
             from .viz.cli import render_for_infer
@@ -147,15 +153,16 @@ def _run_in_worker(task: ScanTask) -> ScanOutcome:
 
 
 def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1, predictor=None,
-              on_done: Callable[[ScanOutcome], None] | None = None) -> list[ScanOutcome]:
+              on_done: Callable[[ScanOutcome], None] | None = None, tracker=None) -> list[ScanOutcome]:
     """Segment ``tasks`` and write their outputs; returns the outcomes in the order of ``tasks``.
 
-    jobs: processes (1: here, with ``predictor`` if given, else a new one). on_done: called in this
+    jobs: processes (1: here, with ``predictor`` if given, else a new one). tracker: a
+    ``tracking.DriveTracker`` that every result goes through, in order (jobs must be 1). on_done: called in this
     process with each outcome as it arrives (progress). The model must load (the caller checks it):
     a worker that cannot open it stops the run with the pool's error.
     """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs < 1 or (tracker is not None and jobs != 1):
+        raise ValueError(f"jobs must be >= 1 (exactly 1 with a tracker), got {jobs}")
     done: dict[int, ScanOutcome] = {}
     if jobs == 1 or len(tasks) <= 1:
         if predictor is None:
@@ -164,7 +171,7 @@ def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1
             predictor = Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
                                   **settings.predictor_options)
         for i, task in enumerate(tasks):
-            done[i] = _process(predictor, settings, task)
+            done[i] = _process(predictor, settings, task, tracker)
             if on_done is not None:
                 on_done(done[i])
         return [done[i] for i in range(len(tasks))]

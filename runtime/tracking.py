@@ -33,7 +33,7 @@ import numpy as np
 
 from .postprocess import MAX_INSTANCE_ID
 
-__all__ = ["Tracker", "Track", "assign", "hungarian", "read_kitti_poses", "read_kitti_times"]
+__all__ = ["Tracker", "DriveTracker", "Track", "assign", "hungarian", "read_kitti_poses", "read_kitti_times"]
 
 # Cost of a forbidden pair in the assignment matrix: far above any gated distance.
 _FORBIDDEN = 1e9
@@ -281,3 +281,45 @@ class Tracker:
         instance = lut[result.instance]
         labels = (instance.astype(np.uint32) << np.uint32(16)) | (result.labels & np.uint32(0xFFFF))
         return dataclasses.replace(result, instance=instance, labels=labels, tracked_objects=tuple(tracked))
+
+
+class DriveTracker:
+    """One ``Tracker`` per drive for ``scan-infer --track``: scans arrive in time order, each named
+    by its file. A drive is a SemanticKITTI sequence (``sequences/XX/velodyne/NNNNNN.bin``, with
+    ``poses.txt`` and ``calib.txt`` for the world frame and ``times.txt`` for the stamps when the
+    sequence has them; frame NNNNNN is row NNNNNN) or else the folder holding the scans (sensor
+    frame, ``Tracker.period`` apart). tracker_options: ``Tracker`` keyword arguments."""
+
+    def __init__(self, **tracker_options: float) -> None:
+        self.options = tracker_options
+        self._drives: dict[Path, tuple[Tracker, np.ndarray | None, np.ndarray | None]] = {}
+
+    def _drive(self, scan: Path) -> tuple[Path, tuple[Tracker, np.ndarray | None, np.ndarray | None]]:
+        seq = scan.parent.parent if scan.parent.name == "velodyne" else scan.parent
+        if seq not in self._drives:
+            poses = times = None
+            if scan.parent.name == "velodyne" and (seq / "poses.txt").is_file():
+                calib = seq / "calib.txt"
+                poses = read_kitti_poses(seq / "poses.txt", calib if calib.is_file() else None)
+            if scan.parent.name == "velodyne" and (seq / "times.txt").is_file():
+                times = read_kitti_times(seq / "times.txt")
+            self._drives[seq] = (Tracker(**self.options), poses, times)
+        return seq, self._drives[seq]
+
+    def update(self, scan: str | Path, result):
+        """``Tracker.update`` of the scan's drive, with its pose and stamp when the drive has them."""
+        scan = Path(scan)
+        seq, (tracker, poses, times) = self._drive(scan)
+        pose = stamp = None
+        if poses is not None or times is not None:
+            stem = scan.name.split(".")[0]
+            if not stem.isdigit():
+                raise ValueError(f"{scan}: a scan of a sequence with poses.txt / times.txt must be named by "
+                                 "its frame number (NNNNNN.bin)")
+            k = int(stem)
+            for name, table in (("poses.txt", poses), ("times.txt", times)):
+                if table is not None and k >= len(table):
+                    raise ValueError(f"{seq / name}: {len(table)} rows, but scan {scan.name} is frame {k}")
+            pose = None if poses is None else poses[k]
+            stamp = None if times is None else float(times[k])
+        return tracker.update(result, pose=pose, stamp=stamp)
