@@ -13,11 +13,14 @@ predictor gives them its class.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
 
 __all__ = ["filter_instances", "nearest_index"]
+
+logger = logging.getLogger(__name__)
 
 # Query/candidate pairs per block of the brute-force searches (float32, stays in cache).
 _BLOCK_PAIRS = 1 << 18
@@ -57,6 +60,9 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
     the queries left over are searched against every point.
     """
     q = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if math.isfinite(max_distance):
+        return _grid_nearest(q, np.asarray(points).reshape(-1, 3), lo, hi, float(max_distance))
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     out = np.full(q.shape[0], -1, dtype=np.int64)
     if q.shape[0] == 0 or p.shape[0] == 0:
@@ -65,7 +71,7 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
     face = np.concatenate([lo[None] - q, q - hi[None]], axis=1).argmax(axis=1)  # faces lo_x..lo_z, hi_x..hi_z
     depth = np.concatenate([p - lo[None], hi[None] - p], axis=1)  # [N, 6]: depth under each face
     todo = np.ones(q.shape[0], dtype=bool)
-    shells = (max_distance,) if math.isfinite(max_distance) else _SHELLS
+    shells = _SHELLS
     for t in shells:
         for f in np.unique(face[todo]):
             qi = np.flatnonzero(todo & (face == f))
@@ -76,9 +82,69 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
             settled = d2 <= t * t  # a point deeper than t is farther than t: it cannot beat or tie
             out[qi[settled]] = cand[j[settled]]
             todo[qi[settled]] = False
-    if todo.any() and not math.isfinite(max_distance):
+    if todo.any():
         rest = np.flatnonzero(todo)
         out[rest] = _nearest_brute(q[rest], p)[0]
+    return out
+
+
+def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """``nearest_index`` for a finite radius: only points within ``radius`` of the box's boundary
+    can be that near an outside query; they are bucketed into cubes of side ``radius``, and each
+    query is compared with the points of the 27 cubes around its own (all its candidates)."""
+    out = np.full(q.shape[0], -1, dtype=np.int64)
+    if q.shape[0] == 0 or p.shape[0] == 0:
+        return out
+    gap = np.maximum(np.maximum(lo[None] - q, q - hi[None]), 0.0)
+    qi = np.flatnonzero((gap * gap).sum(axis=1) <= radius * radius)
+    # The shell, in the points' own dtype with a margin for its rounding; distances are float64.
+    lo_in, hi_in = (lo + radius + 1e-3).astype(p.dtype), (hi - radius - 1e-3).astype(p.dtype)
+    inner = np.ones(p.shape[0], dtype=bool)
+    for k in range(3):  # column by column: far cheaper than a [N, 3] mask and .all(axis=1)
+        col = p[:, k]
+        inner &= col > lo_in[k]
+        inner &= col < hi_in[k]
+    ci = np.flatnonzero(~inner)
+    if qi.size == 0 or ci.size == 0:
+        return out
+    size = max(radius, 1e-6)
+    origin = lo - 2 * size
+    dims = np.ceil((hi - lo) / size).astype(np.int64) + 5
+
+    def key(cells: np.ndarray) -> np.ndarray:
+        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+    pc = p[ci].astype(np.float64)
+    cc = np.clip(np.floor((pc - origin) / size).astype(np.int64), 0, dims - 1)
+    order = np.argsort(key(cc), kind="stable")
+    ci, pc = ci[order], pc[order]
+    keys, starts, counts = np.unique(key(cc[order]), return_index=True, return_counts=True)
+    qc = np.clip(np.floor((q[qi] - origin) / size).astype(np.int64), 0, dims - 1)
+    pair_q, pair_s, pair_n = [], [], []
+    for off in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
+        nk = key(np.clip(qc + off, 0, dims - 1))
+        pos = np.minimum(np.searchsorted(keys, nk), keys.size - 1)
+        hit = (keys[pos] == nk) & ((qc + off >= 0) & (qc + off < dims)).all(axis=1)
+        pair_q.append(np.flatnonzero(hit))
+        pair_s.append(starts[pos[hit]])
+        pair_n.append(counts[pos[hit]])
+    pq, ps, pn = np.concatenate(pair_q), np.concatenate(pair_s), np.concatenate(pair_n)
+    if pq.size == 0:
+        return out
+    rep_q = np.repeat(pq, pn)
+    logger.debug("nearest_index: %d queries, %d shell points, %d pairs", qi.size, ci.size, rep_q.size)
+    first = np.cumsum(pn) - pn
+    rep_k = np.repeat(ps - first, pn) + np.arange(rep_q.size)  # rows of the sorted shell
+    d2 = ((q[qi[rep_q]] - pc[rep_k]) ** 2).sum(axis=1)
+    rep_c = ci[rep_k]
+    ok = d2 <= radius * radius
+    rep_q, rep_c, d2 = rep_q[ok], rep_c[ok], d2[ok]
+    if rep_q.size == 0:
+        return out
+    # Per query: the least distance, then the lowest index (the brute force's argmin).
+    pick = np.lexsort((rep_c, d2, rep_q))
+    first_of_q = pick[np.r_[True, rep_q[pick][1:] != rep_q[pick][:-1]]]
+    out[qi[rep_q[first_of_q]]] = rep_c[first_of_q]
     return out
 
 

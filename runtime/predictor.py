@@ -120,14 +120,15 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared
     outside the voxel range with an in-range point within ``config.out_of_range_radius`` metres,
     each with the class ``semantic`` (int64[N], of the in-range points) gives the nearest one
     (3-D, ``cleanup.nearest_index``)."""
-    xyz = np.asarray(fed_xyz, dtype=np.float64)[:, :3]
-    outside = np.ones(xyz.shape[0], dtype=bool)
+    outside = np.ones(fed_xyz.shape[0], dtype=bool)
     outside[prep.in_range] = False
-    outside &= np.isfinite(xyz).all(axis=1)
     idx = np.flatnonzero(outside)
+    q = np.asarray(fed_xyz[idx, :3], dtype=np.float64)
+    finite = np.isfinite(q).all(axis=1)
+    idx, q = idx[finite], q[finite]
     if idx.size == 0 or prep.in_range.size == 0:
         return idx[:0], idx[:0]
-    near = nearest_index(xyz[idx], prep.points_xyz, np.asarray(config.range_min), np.asarray(config.range_max),
+    near = nearest_index(q, prep.points_xyz, np.asarray(config.range_min), np.asarray(config.range_max),
                          max_distance=config.out_of_range_radius)
     found = near >= 0
     return idx[found], semantic[near[found]]

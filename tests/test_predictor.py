@@ -319,7 +319,8 @@ def test_verify_parity_detects_a_mismatch(perturbed, exported_small, small_scans
 
 
 def test_result_fields(perturbed_predictor, small_scans):
-    """Packing, raw ids, instance range, stuff → 0, one class per instance, labels 0 outside the range."""
+    """Packing, raw ids, instance range, stuff → 0, one class per instance, the nearest class
+    outside the range."""
     outside = np.array([[60.0, 0, 0, 0.5], [0, 0, 3.0, 0.5], [np.nan, 1, 1, 0.5], [1, 1, 1, np.inf]], np.float32)
     points = np.concatenate([outside[:2], small_scans[0], outside[2:]])
     r = perturbed_predictor(points)
@@ -331,7 +332,16 @@ def test_result_fields(perturbed_predictor, small_scans):
     assert r.instance.min() >= 0 and r.instance.max() < 32768
     usable = in_range_mask(points, perturbed_predictor.config)
     assert not usable[[0, 1, n - 2, n - 1]].any() and usable.sum() > 0.9 * small_scans[0].shape[0]
-    assert np.all(r.labels[~usable] == 0)
+    # Outside the range: the class of the nearest in-range point within out_of_range_radius
+    # (brute force over all in-range points), instance 0, confidence 0; else label 0.
+    inside = np.flatnonzero(usable)
+    radius = perturbed_predictor.config.out_of_range_radius
+    for i in np.flatnonzero(~usable):
+        d2 = ((points[inside, :3].astype(np.float64) - points[i, :3]) ** 2).sum(axis=1)
+        j = inside[int(np.argmin(d2))] if np.isfinite(points[i, :3]).all() else None
+        want = r.semantic[j] if j is not None and d2.min() <= radius ** 2 else 0
+        assert r.labels[i] == want and r.confidence[i] == 0, (i, points[i], r.labels[i], want)
+    assert np.all(r.labels[[0, 1, n - 2, n - 1]] == 0)
     assert np.all(r.semantic[usable] != 0), "in-range points always get a class"
     learning = np.array([KITTI_LEARNING_MAP[int(s)] for s in r.semantic])
     stuff = np.isin(learning, KITTI_STUFF_IDS)
