@@ -10,6 +10,7 @@ ids, "no tracker") and through ``scan.runtime.tracking.Tracker`` with poses and 
 tracker's time is set beside the end-to-end time of each frame. Usage::
 
     python benchmarks/track_sequence.py SCAN.bin SCAN.label [--frames 30] [--speed 10] [--car-speed 5]
+    python benchmarks/track_sequence.py SCAN.bin SCAN.label --write drive/   # then scan-infer --track
 """
 
 from __future__ import annotations
@@ -46,6 +47,23 @@ def drive_frames(points: np.ndarray, labels: np.ndarray, frames: int, speed: flo
         yield sensor, labels, pose
 
 
+def write_drive(root: Path, frames) -> None:
+    """Sequence 08 of a SemanticKITTI root from ``drive_frames``; calib.txt's Tr is the identity,
+    so poses.txt holds the sensor poses themselves."""
+    seq = root / "sequences" / "08"
+    (seq / "velodyne").mkdir(parents=True, exist_ok=True)
+    (seq / "labels").mkdir(exist_ok=True)
+    poses, times = [], []
+    for k, (sensor, lab, pose) in enumerate(frames):
+        sensor.astype(np.float32).tofile(seq / "velodyne" / f"{k:06d}.bin")
+        lab.astype(np.uint32).tofile(seq / "labels" / f"{k:06d}.label")
+        poses.append(" ".join(f"{v:.9e}" for v in pose[:3].ravel()))
+        times.append(f"{0.1 * k:.6e}")
+    (seq / "poses.txt").write_text("\n".join(poses) + "\n")
+    (seq / "times.txt").write_text("\n".join(times) + "\n")
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scan", type=Path)
@@ -56,8 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--min-instance-points", type=int, default=None)
     ap.add_argument("--instance-min-score", type=float, default=None)
+    ap.add_argument("--write", type=Path, default=None,
+                    help="only write the drive as SemanticKITTI sequence 08 under this root (velodyne, labels, "
+                         "poses.txt, times.txt, calib.txt) for scan-infer --track and scan-eval --4d")
     args = ap.parse_args(argv)
     points, labels = read_scan(args.scan), read_label(args.label)
+    if args.write is not None:
+        write_drive(args.write, drive_frames(points, labels, args.frames, args.speed, args.car_speed))
+        return 0
     pred = Predictor(args.model, min_instance_points=args.min_instance_points,
                      instance_min_score=args.instance_min_score)
     runs = {"no tracker": None, "tracker, poses": Tracker(), "tracker, no poses": Tracker()}

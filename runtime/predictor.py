@@ -78,7 +78,8 @@ class PanopticResult:
     class_names: output class id → name.
     timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess``.
     input_warnings: what the input checks found (e.g. intensities outside the model's range).
-    tracked_objects: set by ``tracking.Tracker.update`` (what ``objects`` returns then).
+    tracks: set by ``tracking.Tracker.update``: track id → (the scan's own instance id, age in
+    scans, velocity (vx, vy, vz) m/s).
     """
 
     semantic: np.ndarray
@@ -92,16 +93,22 @@ class PanopticResult:
     class_names: Mapping[int, str] = field(repr=False)
     timings: dict[str, float] = field(default_factory=dict)
     input_warnings: tuple[str, ...] = ()
-    tracked_objects: tuple[SceneObject, ...] | None = field(default=None, repr=False)
+    tracks: Mapping[int, tuple[int, int, tuple[float, float, float]]] | None = field(default=None, repr=False)
 
     def objects(self) -> list[SceneObject]:
         """The thing instances, by increasing id: class, point count, centroid, oriented footprint
         box with z extent and centroid score (see ``scan.runtime.objects``); after
-        ``tracking.Tracker.update``, the tracked objects (ids are track ids)."""
-        if self.tracked_objects is not None:
-            return list(self.tracked_objects)
-        return objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], self.instance[self.in_range],
-                                   self.centroid_scores, self.class_names)
+        ``tracking.Tracker.update``, ids are track ids and the objects carry the track fields."""
+        inst = self.instance[self.in_range]
+        if self.tracks is None:
+            return objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], inst,
+                                       self.centroid_scores, self.class_names)
+        scores = np.full(max(self.tracks, default=0), np.nan, dtype=np.float32)
+        for tid, (scan_id, _, _) in self.tracks.items():
+            scores[tid - 1] = self.centroid_scores[scan_id - 1]
+        return [dataclasses.replace(o, track_id=o.id, age=self.tracks[o.id][1], velocity=self.tracks[o.id][2])
+                for o in objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], inst, scores,
+                                             self.class_names)]
 
 
 def default_model_path() -> Path:

@@ -265,22 +265,29 @@ class Tracker:
         """Track one ``PanopticResult``; returns a copy whose instance ids (and ``labels``) are
         track ids and whose ``objects()`` carry ``track_id``, ``age`` and ``velocity`` (m/s, x y z
         in the scan's sensor axes: the object's own velocity over the ground with poses, relative
-        to the sensor without)."""
-        objects = result.objects()
-        ids = self.step(np.array([o.centroid for o in objects]).reshape(-1, 3),
-                        np.array([o.class_id for o in objects], dtype=np.int64), pose=pose, stamp=stamp)
-        lut = np.zeros(int(result.instance.max(initial=0)) + 1, dtype=np.int64)
+        to the sensor without). Objects are associated on the mean of their points."""
+        inst = np.asarray(result.instance)[result.in_range]
+        xyz = np.asarray(result.in_range_xyz, dtype=np.float64)
+        k = int(inst.max(initial=0))
+        counts = np.bincount(inst, minlength=k + 1)
+        present = np.flatnonzero(counts[1:] > 0) + 1
+        cent = np.stack([np.bincount(inst, weights=xyz[:, a], minlength=k + 1) for a in range(3)], axis=1)
+        cent = cent[present] / counts[present, None]
+        first = np.zeros(k + 1, dtype=np.int64)
+        first[inst[::-1]] = np.arange(inst.size)[::-1]  # a point of each instance (one class each)
+        classes = np.asarray(result.semantic)[result.in_range][first[present]]
+        ids = self.step(cent, classes, pose=pose, stamp=stamp)
+        lut = np.zeros(int(np.asarray(result.instance).max(initial=0)) + 1, dtype=np.int64)
+        lut[present] = ids
         rot = np.eye(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, :3]
-        tracked = []
-        for o, tid in zip(objects, ids.tolist()):
-            lut[o.id] = tid
+        tracks = {}
+        for scan_id, tid in zip(present.tolist(), ids.tolist()):
             t = self.track(tid)
             v = rot.T @ np.array([t.velocity[0], t.velocity[1], 0.0])
-            tracked.append(dataclasses.replace(o, id=tid, track_id=tid, age=t.age,
-                                               velocity=tuple(float(x) for x in v)))
+            tracks[tid] = (scan_id, t.age, tuple(float(x) for x in v))
         instance = lut[result.instance]
         labels = (instance.astype(np.uint32) << np.uint32(16)) | (result.labels & np.uint32(0xFFFF))
-        return dataclasses.replace(result, instance=instance, labels=labels, tracked_objects=tuple(tracked))
+        return dataclasses.replace(result, instance=instance, labels=labels, tracks=tracks)
 
 
 class DriveTracker:
