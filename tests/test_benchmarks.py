@@ -149,3 +149,53 @@ def test_spconv_equals_our_layer(tiny_scans: list[np.ndarray]) -> None:
     cfg = ScanConfig.small()
     res = layer_comparison(preprocess(tiny_scans[0], cfg), cfg, threads=(1,), repeats=1, spin=False)
     assert res["spconv_max_abs_diff"] < 1e-4
+
+
+def test_object_quality_match_objects_is_the_brute_force() -> None:
+    from object_quality import match_objects
+
+    rng = np.random.default_rng(4)
+    n = 3000
+    gs, gi = rng.integers(1, 3, n), rng.integers(0, 8, n)
+    # predictions: the ground truth with a fifth of the points relabelled at random
+    ps, pi = gs.copy(), gi.copy()
+    flip = rng.uniform(size=n) < 0.2
+    ps[flip], pi[flip] = rng.integers(1, 3, flip.sum()), rng.integers(0, 10, flip.sum())
+    got = match_objects(ps, pi, gs, gi, (1, 2), gt_min_points=150)
+    want = {"objects": 0, "tp": 0, "gt": 0, "gt_matched": 0, "small_objects": 0}
+    matched_gt = set()
+    for c in (1, 2):
+        preds = [p for p in range(1, 10) if ((ps == c) & (pi == p)).any()]
+        gts = [g for g in range(1, 8) if ((gs == c) & (gi == g)).sum() >= 150]
+        want["objects"] += len(preds)
+        want["gt"] += len(gts)
+        want["small_objects"] += sum(((ps == c) & (pi == p)).sum() < 150 for p in preds)
+        for p in preds:
+            pm = (ps == c) & (pi == p)
+            for g in gts:
+                gm = (gs == c) & (gi == g)
+                if (pm & gm).sum() / (pm | gm).sum() >= 0.5:
+                    want["tp"] += 1
+                    matched_gt.add((c, g))
+    want["gt_matched"] = len(matched_gt)
+    assert {k: got[k] for k in want} == want
+    assert want["tp"] > 0 and want["objects"] > want["tp"]
+
+
+def test_track_sequence_drive_is_rigid_and_written_as_kitti(tmp_path) -> None:
+    from track_sequence import drive_frames, write_drive
+
+    from scan.runtime.tracking import read_kitti_poses
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-20, 20, (200, 3)), rng.uniform(0, 1, 200)].astype(np.float32)
+    labels = np.where(np.arange(200) < 50, (1 << 16) | 10, 40).astype(np.uint32)  # car id 1 (odd: moves)
+    frames = list(drive_frames(pts, labels, 3, speed=10.0, car_speed=5.0))
+    write_drive(tmp_path, iter(frames))
+    seq = tmp_path / "sequences" / "08"
+    poses = read_kitti_poses(seq / "poses.txt", seq / "calib.txt")
+    for k, (sensor, _, pose) in enumerate(frames):
+        world = sensor[:, :3] @ poses[k][:3, :3].T + poses[k][:3, 3]
+        np.testing.assert_allclose(world[50:], pts[50:, :3], atol=1e-4)  # the static points stay put
+        np.testing.assert_allclose(world[:50, 1], pts[:50, 1] + 0.5 * k, atol=1e-4)  # the car moves 5 m/s
+        np.testing.assert_array_equal(np.fromfile(seq / "labels" / f"{k:06d}.label", np.uint32), labels)
