@@ -72,13 +72,13 @@ def format_table_4d(result: dict[str, Any]) -> str:
         "",
         f"{'(%)':<14}{'LSTQ':>7}{'S_assoc':>9}{'S_cls':>7}   tubes {result['num_tubes']}   "
         f"id switches {result['id_switches']}",
-        f"{'4D panoptic':<14}{_pct(result['lstq'])} {_pct(result['s_assoc']):>8} {_pct(result['s_cls'])}",
+        f"{'4D panoptic':<14} {_pct(result['lstq'])}   {_pct(result['s_assoc'])} {_pct(result['s_cls'])}",
         "",
         f"{'class':<16}{'assoc':>7}{'IoU':>7}{'tubes':>7}",
     ]
     for name, c in result["per_class"].items():
         assoc = "-" if c["assoc"] is None else _pct(c["assoc"])
-        lines.append(f"{name:<16}{assoc:>6} {_pct(c['iou'])}{c['tubes']:>7}")
+        lines.append(f"{name:<16}{assoc:>7}{_pct(c['iou']):>7}{c['tubes']:>7}")
     return "\n".join(lines)
 
 
