@@ -22,7 +22,7 @@ __all__ = ["filter_instances", "nearest_index"]
 
 logger = logging.getLogger(__name__)
 
-# Query/candidate pairs per block of the brute-force searches (float32, stays in cache).
+# Query/candidate pairs per block of the brute-force searches (float64: 2 MiB a block).
 _BLOCK_PAIRS = 1 << 18
 # Search depths, metres, of the boundary shells ``nearest_index`` tries before the whole set.
 _SHELLS = (0.5, 2.0, 8.0)
@@ -71,8 +71,7 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
     face = np.concatenate([lo[None] - q, q - hi[None]], axis=1).argmax(axis=1)  # faces lo_x..lo_z, hi_x..hi_z
     depth = np.concatenate([p - lo[None], hi[None] - p], axis=1)  # [N, 6]: depth under each face
     todo = np.ones(q.shape[0], dtype=bool)
-    shells = _SHELLS
-    for t in shells:
+    for t in _SHELLS:
         for f in np.unique(face[todo]):
             qi = np.flatnonzero(todo & (face == f))
             cand = np.flatnonzero(depth[:, f] <= t)

@@ -457,8 +457,9 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     class. Instances with fewer than ``config.min_instance_points`` points or a score below
     ``config.instance_min_score`` are then dropped (``cleanup.filter_instances``: their points join
     the nearest kept instance of their class within ``config.instance_join_radius``, else get
-    instance 0) and the rest renumbered. Instance ids stay below 32768 since top_k <= 32767. ``confidence`` is the softmax
-    probability of each point's final class (after the vote, so it may be below 1 / C).
+    instance 0) and the rest renumbered. Instance ids stay below 32768 since top_k <= 32767.
+    ``confidence`` is the softmax probability of each point's final class (after the vote, so it
+    may be below 1 / C).
 
     semantic_argmax, semantic_probability: the graph's own argmax (int[N], 0..C-1) and softmax
     probability of it (float32[N]), contract v3's outputs; given together, they replace the numpy

@@ -4,7 +4,7 @@ Hungarian solver gives the same assignment otherwise).
 
 Each scan's objects (``PanopticResult.objects()``) are matched to the live tracks:
 
-* Motion prediction: every track predicts its footprint centroid (x, y) one step ahead with a
+* Motion prediction: every track predicts its centroid (x, y of the mean of its points) with a
   constant velocity. With a pose per scan (sensor → world, 4 x 4; KITTI ``poses.txt`` through
   ``read_kitti_poses``) tracks live in the world frame, so a parked car stays put however fast
   the sensor moves; without poses they live in the sensor frame and the ego motion is part of
