@@ -48,6 +48,9 @@ SYNTH_SEEDS = (101, 102, 103)
 MODEL_SEED = 0
 #: ``extra_metadata`` of the session model's export (test_export checks it arrives in the file).
 SESSION_EXTRA_METADATA = {"training": {"data": "none: random initialisation", "steps": 0}}
+#: The session model's post-processing: an untrained model's instances are small and weak, so the
+#: instance filter is off and the tests see some.
+SESSION_CONFIG_CHANGES = {"min_instance_points": 1, "instance_min_score": 0.0}
 
 
 @dataclass(frozen=True)
@@ -69,8 +72,7 @@ def exported_small(tmp_path_factory: pytest.TempPathFactory) -> ExportedModel:
     from scan.runtime.config import ScanConfig
 
     torch.manual_seed(MODEL_SEED)
-    # An untrained model's instances are small and weak: keep them all, so the tests see some.
-    model = ScanModel(ScanConfig.small().replace(min_instance_points=1, instance_min_score=0.0)).eval()
+    model = ScanModel(ScanConfig.small().replace(**SESSION_CONFIG_CHANGES)).eval()
     path = export_onnx(model, tmp_path_factory.mktemp("model") / "scan_small.onnx",
                        extra_metadata=SESSION_EXTRA_METADATA)
     return ExportedModel(model=model, onnx_path=path)

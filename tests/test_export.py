@@ -25,7 +25,7 @@ from scan.runtime.labels import KITTI_CLASS_NAMES, class_tables
 from scan.runtime.metadata import METADATA_KEY
 from scan.runtime.predictor import Predictor
 
-from conftest import SESSION_EXTRA_METADATA, ExportedModel
+from conftest import SESSION_CONFIG_CHANGES, SESSION_EXTRA_METADATA, ExportedModel
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,7 @@ def test_metadata(proto, exported_small):
     meta = metadata(proto)
     config = exported_small.model.config
     assert meta["contract_version"] == CONTRACT_VERSION
-    assert ScanConfig.from_dict(meta["config"]) == config == ScanConfig.small()
+    assert ScanConfig.from_dict(meta["config"]) == config == ScanConfig.small().replace(**SESSION_CONFIG_CHANGES)
     assert meta["class_tables"] == class_tables()
     assert meta["class_tables"]["names"] == list(KITTI_CLASS_NAMES)
     assert meta["package"] == {"name": "scan-lps", "version": scan.__version__}
