@@ -63,7 +63,8 @@ def _hand_made_scene() -> Sample:
 
 def test_validate_scores_perfect_predictions_one() -> None:
     sample = _hand_made_scene()
-    perfect = validate(PerfectModel(sample, SMALL), MemorySource([sample]), SMALL, torch.device("cpu"), min_points=1)
+    keep = SMALL.replace(min_instance_points=1)  # the hand-made cars have 18 points: keep them all
+    perfect = validate(PerfectModel(sample, SMALL), MemorySource([sample]), keep, torch.device("cpu"), min_points=1)
     # Averages over all 19 classes (8 things, 11 stuff); the 4 present ones score 1, the others 0.
     assert perfect["scans"] == 1
     assert perfect["pq"] == pytest.approx(4 / 19) and perfect["miou"] == pytest.approx(4 / 19)
@@ -74,7 +75,7 @@ def test_validate_scores_perfect_predictions_one() -> None:
     logits = wrong.out["semantic_logits"]
     car_one = np.flatnonzero(logits[:, 0] > 0)[:18]
     logits[car_one, 0], logits[car_one, 3] = -10.0, 10.0
-    res = validate(wrong, MemorySource([sample]), SMALL, torch.device("cpu"), min_points=1)
+    res = validate(wrong, MemorySource([sample]), keep, torch.device("cpu"), min_points=1)
     assert res["pq"] == pytest.approx(3.8 / 19) and res["pq_things"] == pytest.approx(1.8 / 8)
     assert res["miou"] == pytest.approx((36 / 54 + 3) / 19)
 
