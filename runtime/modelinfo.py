@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from .config import ScanConfig
+
 __all__ = ["read_model_metadata", "describe_model"]
 
 # Metadata sections printed as they are when present (written by newer exporters or model builds).
@@ -60,6 +62,14 @@ def describe_model(path: Path | None) -> str:
     config = raw.get("config", {})
     lines.append(f"post-processing: top_k {config.get('top_k')}, score_threshold {config.get('score_threshold')}, "
                  f"nms_kernel {config.get('nms_kernel')}")
+    try:
+        filled = ScanConfig.from_dict(config)  # fields the file lacks get the defaults, as the Predictor's do
+    except (TypeError, ValueError):
+        filled = None
+    if filled is not None:
+        lines.append(f"  instances: min_instance_points {filled.min_instance_points}, instance_min_score "
+                     f"{filled.instance_min_score}, instance_join_radius {filled.instance_join_radius} m; "
+                     f"out_of_range_radius {filled.out_of_range_radius} m")
     if "input" not in raw:
         lines.append("input: (no input section) x, y, z in metres, intensity as SemanticKITTI reflectance in [0, 1]"
                      f", scaled by config intensity_scale {raw.get('config', {}).get('intensity_scale', 1.0)}")

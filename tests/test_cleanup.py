@@ -107,3 +107,26 @@ def test_postprocess_drops_small_instances() -> None:
     assert (joined.instance == 1).all()
     low = postprocess(xyz, logits, offsets, heat, coords, cfg.replace(min_instance_points=1, instance_min_score=0.85))
     assert (low.instance[:40] == 1).all() and (low.instance[40:] == 0).all()
+
+
+def test_predictor_and_scan_infer_override_the_minimum(tmp_path, small_scans) -> None:
+    """The bundled model's defaults (40 points, score 0.3) and their overrides: no object under the
+    minimum size in the result, and none at all when the minimum exceeds every instance."""
+    from click.testing import CliRunner
+
+    from scan.runtime.cli import main
+    from scan.runtime.predictor import Predictor
+
+    default = Predictor(threads=1)
+    assert (default.config.min_instance_points, default.config.instance_min_score) == (40, 0.3)
+    objs = default(small_scans[0]).objects()
+    assert objs and min(o.num_points for o in objs) >= 40 and min(o.score for o in objs) >= 0.3
+    loose = Predictor(threads=1, min_instance_points=1, instance_min_score=0.0)(small_scans[0]).objects()
+    assert len(loose) > len(objs) and min(o.num_points for o in loose) < 40
+    with pytest.raises(ValueError, match="instance_min_score"):
+        Predictor(instance_min_score=2.0)
+    small_scans[0].tofile(tmp_path / "a.bin")
+    r = CliRunner().invoke(main, [str(tmp_path / "a.bin"), "-o", str(tmp_path / "out"),
+                                  "--min-instance-points", "100000"])
+    assert r.exit_code == 0, r.output
+    assert (np.fromfile(tmp_path / "out" / "a.label", np.uint32) >> 16).max() == 0
