@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, Sequence, TypeVar
@@ -136,8 +137,9 @@ def _scan_error(task: ScanTask, e: BaseException) -> str:
     return text if str(task.scan) in text else f"{task.scan}: {text}"
 
 
-def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
-    """Read, segment and write one scan: the one rule of a batch, in one process or in a worker.
+def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> ScanOutcome:
+    """Read, segment (and track, with a ``tracking.DriveTracker``) and write one scan: the one rule of
+    a batch, in one process or in a worker.
 
     Any exception while reading or segmenting the scan (or drawing its picture) becomes its
     ``error``. An OSError while writing its outputs is the output folder's failure: the outcome is
@@ -146,6 +148,10 @@ def _process(predictor, settings: RunSettings, task: ScanTask) -> ScanOutcome:
     try:
         points = read_scan(task.scan, settings.input_format, allow_no_intensity=settings.allow_no_intensity)
         result = predictor(points, name=str(task.scan))
+        if tracker is not None:
+            t0 = time.perf_counter()
+            result = tracker.update(task.scan, result)
+            result.timings["tracking"] = (time.perf_counter() - t0) * 1e3
     except Exception as e:  # noqa: BLE001 - the batch rule: whatever one scan raises is its error
         return ScanOutcome(task, error=_scan_error(task, e))
     try:
@@ -171,16 +177,17 @@ def picture_path(output_root: Path, render_dir: Path, label: Path) -> Path:
 
 
 def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1, predictor=None,
-              on_done: Callable[[ScanOutcome], None] | None = None) -> list[ScanOutcome]:
+              on_done: Callable[[ScanOutcome], None] | None = None, tracker=None) -> list[ScanOutcome]:
     """Segment ``tasks`` and write their outputs; returns the outcomes in the order of ``tasks``.
 
-    jobs: processes (1: here, with ``predictor`` if given, else a new one). on_done: called in this
+    jobs: processes (1: here, with ``predictor`` if given, else a new one). tracker: a
+    ``tracking.DriveTracker`` that every result goes through, in order (jobs must be 1). on_done: called in this
     process with each outcome as it arrives (progress). A bad scan is its outcome's error and the
     others go on. ``RunAborted`` (with the outcomes so far) when the run cannot go on: an output
     folder that fails, workers that cannot open the model or keep dying (``scan.runtime.workers``).
     """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs < 1 or (tracker is not None and jobs != 1):
+        raise ValueError(f"jobs must be >= 1 (exactly 1 with a tracker), got {jobs}")
     if jobs > 1 and len(tasks) > 1:
         from .workers import run_in_workers
 
@@ -195,7 +202,7 @@ def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1
                               **settings.predictor_options)
     done: list[ScanOutcome] = []
     for task in tasks:
-        done.append(_process(predictor, settings, task))
+        done.append(_process(predictor, settings, task, tracker))
         if on_done is not None:
             on_done(done[-1])
         if done[-1].fatal:
