@@ -383,9 +383,9 @@ def _lamp(rng) -> _Model:
     return _Model(tuple(parts), r + 0.05, r + 0.05, False)
 
 
-#: Share of signs whose face is retro-reflective (version 6; 1.0 before). Real sign points are far
+#: Share of signs whose face is retro-reflective. Real sign points are far
 #: darker than a field of retro-reflective faces: mean intensity 0.40 on the SemanticKITTI sample
-#: and 0.26 on KITTI-360, a fifth of them exactly 0, against 0.66 and 3 % for version 5. Signs
+#: and 0.26 on KITTI-360, a fifth of them exactly 0, against 0.66 and 3 % when every face is retro-reflective. Signs
 #: are seen from behind and edge-on, and street-name plates, boards and old faces are not
 #: retro-reflective.
 RETRO_SIGN_SHARE = 0.5
@@ -416,7 +416,7 @@ def _sign(rng) -> _Model:
 
 def _sign_board(rng) -> _Model:
     """A direction or information board on two posts: 0.8-2.2 m wide, 0.5-1.3 m tall, its lower
-    edge 0.5-2.0 m up (SemanticKITTI labels boards as traffic-sign; version 6)."""
+    edge 0.5-2.0 m up (SemanticKITTI labels boards as traffic-sign)."""
     w, hb, z0 = _u(rng, 0.8, 2.2), _u(rng, 0.5, 1.3), _u(rng, 0.5, 2.0)
     face, back = _sign_faces(rng)
     r, post_refl = _u(rng, 0.03, 0.05), _u(rng, 0.2, 0.4)

@@ -39,8 +39,8 @@ RANGE_NOISE_STD = 0.02
 #: draws one value for its natural ground and one for its lawns, log-uniformly. Real terrain goes
 #: from mown lawns (the SemanticKITTI sample's: its points spread 1.2-1.3 cm within 0.5 m cells, as
 #: little as its road's near the car) to rough grass and soil (ten KITTI-360 scans: 2.8-3.7 cm). A
-#: single roughness (1.5 cm, generator versions 3 and 4) taught a model that terrain is rougher
-#: than pavement, and it called the sample's smooth lawn sidewalk; with 2 cm of noise added to the
+#: single roughness (1.5 cm) teaches a model that terrain is rougher than pavement, and one trained
+#: so calls the sample's smooth lawn sidewalk; with 2 cm of noise added to the
 #: lawn's heights the same model got 77 % of it right instead of 29 %.
 TERRAIN_ROUGHNESS = (0.005, 0.035)
 

@@ -19,9 +19,8 @@ from scan.synth.scene import (
 #: The share of scans that hold each rare thing class (a car is in every scan). Real scans hold
 #: most of these classes only now and then: SemanticKITTI publishes point shares of 0.2 % for
 #: trucks and other vehicles and 0.01-0.04 % for the two-wheelers and the persons (the ``content``
-#: of ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that put every class into
-#: every scan (versions 1 to 4) taught the model that a real scan must hold them too, and it
-#: invented them. These rates keep each class in enough training scans to be learnt; with the
+#: of ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that puts every class into
+#: every scan teaches the model that a real scan must hold them too, and it invents them. These rates keep each class in enough training scans to be learnt; with the
 #: densities below they give point shares of half to ten times the published ones (40 held-out
 #: scans), a compromise between the prior and the number of examples.
 RARE_THING_RATES: dict[int, float] = {
@@ -43,22 +42,22 @@ MARKED_STREET_SHARE = 0.4
 #: Share of streets with a cross street, and the share of those where the sensor is at the
 #: junction (cross street's centre 0-8 m ahead or behind). A recording car stops and turns at
 #: junctions, and both real sets show it: the SemanticKITTI sample and KITTI-360 scans are taken
-#: in or beside one, where the open asphalt reaches far to the side of the car. Versions 1-7 put
-#: every cross street 10-40 m away, and the model called the near, open cross road a sidewalk.
+#: in or beside one, where the open asphalt reaches far to the side of the car. With every cross
+#: street 10-40 m away, a model calls the near, open cross road a sidewalk.
 JUNCTION_SHARE, JUNCTION_AT_CAR_SHARE = 0.4, 0.5
 #: Share of street sides with a parking lane (parked cars, marked road or parking).
 PARKING_SIDE_SHARE = 0.4
 #: Share of parking lanes (on either side, where there is one) marked parking rather than road,
 #: and the chance that a street without one gets one. SemanticKITTI publishes 1.5 % of points as
-#: parking; versions 1-7 gave 4-5 %, and the model called real road beside the curb parking.
+#: parking; at 4-5 % a model calls real road beside the curb parking.
 PARKING_LANE_SHARE = 0.2
 #: Share of street sides with buildings or gardens that have a hedge or shrubs along the back of
 #: the sidewalk, as most streets of the KITTI-360 scans do. SemanticKITTI publishes 26.7 % of
-#: points as vegetation; version 7 gave 12 %.
+#: points as vegetation; without hedges the synthetic share is 12 %.
 FRONT_BUSHES_SHARE = 0.5
 #: Range (m) of sidewalk widths. The real sets' are 2-2.5 m (SemanticKITTI sample) and 1.5-4 m
-#: (KITTI-360), from the lateral class profiles of their ground; versions 1-7 drew 2.2-5.5 m, so
-#: a lawn 2-3 m from the curb was always sidewalk to the model.
+#: (KITTI-360), from the lateral class profiles of their ground; at 2.2-5.5 m a lawn 2-3 m from
+#: the curb is always sidewalk to a model.
 SIDEWALK_WIDTH: tuple[float, float] = (1.5, 4.5)
 
 @dataclass
@@ -166,8 +165,8 @@ def _compose_road(w: _World) -> None:
     rng = w.rng
     lane = _u(rng, 2.9, 3.6)
     # Two-way, one-way and four-lane streets. SemanticKITTI is mostly residential: its published
-    # road share is 19.9 % of points, and a four-lane street in one scan in five (versions 1-7)
-    # made the synthetic road 30 %.
+    # road share is 19.9 % of points, and a four-lane street in one scan in five makes the
+    # synthetic road 30 %.
     kind = rng.choice(3, p=[0.62, 0.28, 0.1])
     median = None
     if kind == 0:
@@ -202,7 +201,7 @@ def _compose_road(w: _World) -> None:
         sx, hw, _ = w.cross
         w.rect(sx - hw, sx + hw, -S, S, ROAD, road_refl)
     # Markings (road id; bright paint), in some streets only: residential streets often have none,
-    # and the real sets have 0.1-0.3 % of road points above 0.5 at 3-15 m (version 6: 3-5 %).
+    # and the real sets have 0.1-0.3 % of road points above 0.5 at 3-15 m (markings in every street give 3-5 %).
     paint = _u(rng, 0.55, 0.85)
     centre_line = rng.random() < MARKED_STREET_SHARE
     for i in range(len(w.lanes) - 1 if centre_line else 0):
@@ -381,8 +380,8 @@ def _buildings(w: _World, sd: _Side, a: float, b: float) -> None:
         sb = max(0.0, setback + (_u(rng, -0.5, 0.5) if setback > 0 else 0.0))
         _building(w, s, s + L, sd.out(sd.front, sb), sd.sgn, _u(rng, 8, 18), _u(rng, 4, 20), _u(rng, 0.15, 0.5),
                   bays=sb > 1.6)
-        # Clipped at the interval's end: a hedge in the gap after the last building ran into the
-        # cross street (version 7 and before).
+        # Clipped at the interval's end, so a hedge in the gap after the last building stops short
+        # of the cross street.
         gap = min(0.0 if rng.random() < 0.4 else _u(rng, 1.5, 10), b - s - L)
         if gap > 1.5:
             r = rng.random()
