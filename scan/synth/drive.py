@@ -194,7 +194,7 @@ def _populate(w: _World, s0: float, s1: float) -> None:
     of every class the street holds every 60 m, traffic and pedestrians past the +-60 m the street
     fills."""
     for c in np.arange(s0, s1 + 30.0, 60.0):
-        if abs(c) > 30.0:  # the street placed its own around 0
+        if abs(c) > 30.0:  # the street placed its own near s = 0
             _guaranteed(w, float(c))
     for a, b in ((s0 - 60.0, -60.0), (60.0, s1 + 60.0)):
         if b > a:
