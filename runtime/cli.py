@@ -13,6 +13,7 @@ import click
 from .cli_options import (ctrl_c_exits_130, input_options, output_options, outputs_done, parse_sequences,
                           predictor_options, prepare_output)
 from .clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
+from .drive_cli import drive_options
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,9 @@ def collect_jobs(inputs: tuple[Path, ...], out: Path, split: str | None, fmt: st
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-m", "--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
               help="ONNX model from scan-export (default: the bundled model).")
-@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Output folder for the .label (or --output-format) files.")
+@click.option("-o", "--output", type=click.Path(path_type=Path),
+              help="Output folder for the .label (or --output-format) files; for a bag input also a "
+                   "labelled bag: NAME.mcap, or a rosbag2 folder with --output-format rosbag2.")
 @click.option("--split", type=click.Choice(["train", "valid", "test"]), is_eager=True,
               help="Treat INPUT as a SemanticKITTI root and run this split.")
 @click.option("--sequences", multiple=True, callback=parse_sequences, metavar="XX",
@@ -103,19 +105,29 @@ def collect_jobs(inputs: tuple[Path, ...], out: Path, split: str | None, fmt: st
                    "(for cores shared with other work; ~8 % slower graph).")
 @input_options
 @output_options
+@drive_options
 @verbosity_options
 @version_option("scan-infer")
 @ctrl_c_exits_130
-def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split: str | None,
+def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None, split: str | None,
          sequences: tuple[str, ...], skip_existing: bool, threads: int | None, no_spin: bool,
          output_format: str, objects: bool, render_dir: Path | None, jobs: int, shard: tuple[int, int] | None,
          verbose: int, quiet: bool, **input_side: object) -> None:
     """Write SemanticKITTI .label files (or per-point NPZ / PLY / PCD) of panoptic predictions for INPUT scans.
 
-    INPUT: scan files (.bin, .pcd.bin, .pcd, .ply, .npy), directories of them, or a SemanticKITTI
-    root (with --split or --sequences).
+    INPUT: scan files (.bin, .pcd.bin, .pcd, .ply, .npy), directories of them, a SemanticKITTI
+    root (with --split or --sequences), or one recorded drive (.mcap, .db3, a rosbag2 folder, a
+    ROS 1 .bag: its PointCloud2 messages).
     """
     setup_logging(verbose, quiet)
+    drive = _drive_input(inputs)
+    if drive is not None:
+        return _run_drive(drive, locals(), input_side)
+    if output is None:
+        raise click.UsageError("Missing option '-o' / '--output'.")
+    if output_format == "rosbag2" or input_side["realtime"]:
+        raise click.UsageError(f"{'--output-format rosbag2' if output_format == 'rosbag2' else '--realtime'} "
+                               "needs a bag input (.mcap, .db3, a rosbag2 folder, .bag)")
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
     from .metadata import ModelContractError
@@ -157,7 +169,35 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path, split:
     report(outcomes, output)
 
 
-def report(outcomes: list, output: Path) -> None:
+def _drive_input(inputs: tuple[Path, ...]) -> Path | None:
+    """The bag of a drive run (None for scan inputs); a bag mixed with other inputs is refused."""
+    from .bags import is_bag
+
+    bags = [p for p in inputs if is_bag(p)]
+    if not bags:
+        return None
+    if len(inputs) > 1:
+        raise click.UsageError("give one bag alone as INPUT (one drive per run)")
+    return bags[0]
+
+
+def _run_drive(bag: Path, params: dict, input_side: dict) -> None:
+    """Open the model once and run the drive (``scan.runtime.drive_cli``)."""
+    from .drive_cli import run_drive
+    from .metadata import ModelContractError
+    from .predictor import Predictor
+
+    logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
+    logging.getLogger("scan.runtime.stream").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
+    try:
+        predictor = Predictor(params["model_path"], threads=params["threads"], spin=not params["no_spin"],
+                              **predictor_options(input_side))
+    except (OSError, ModelContractError) as e:
+        raise click.ClickException(str(e)) from e
+    run_drive(bag, {**params, **input_side}, predictor)
+
+
+def report(outcomes: list, output: Path, unit: str = "scan") -> None:
     """Print the run's summary line, its input warnings and errors; exit 1 when a scan failed."""
     failures = [o.error for o in outcomes if o.error is not None]
     warned = [w for o in outcomes for w in o.warnings]
@@ -167,14 +207,14 @@ def report(outcomes: list, output: Path) -> None:
         med = {k: statistics.median(v) for k, v in times.items()}
         n_warned = sum(1 for o in outcomes if o.warnings)
         note = f"; {n_warned} with intensities outside the model's range" if n_warned else ""
-        click.echo(f"{plural(done, 'scan')} → {output}; median ms: preprocess {med['preprocess']:.1f}, graph "
+        click.echo(f"{plural(done, unit)} → {output}; median ms: preprocess {med['preprocess']:.1f}, graph "
                    f"{med['graph']:.1f}, postprocess {med['postprocess']:.1f}, total {sum(med.values()):.1f}{note}")
     for w in warned:
         click.echo(f"warning: {w}", err=True)
     for f in failures:
         click.echo(f"error: {f}", err=True)
     if failures:
-        click.echo(f"{len(failures)} of {plural(len(outcomes), 'scan')} failed", err=True)
+        click.echo(f"{len(failures)} of {plural(len(outcomes), unit)} failed", err=True)
         sys.exit(1)
 
 

@@ -141,8 +141,14 @@ def show_info(ctx: click.Context, param: click.Parameter, value: str | None) -> 
     """--info MODEL: print what the model file says about itself, then exit."""
     if value is None or ctx.resilient_parsing:
         return
+    from .bags import is_bag
     from .modelinfo import describe_model
 
+    if is_bag(Path(value)):
+        from .drive_cli import show_drive_info
+
+        click.echo(show_drive_info(Path(value)))
+        ctx.exit()
     try:
         click.echo(describe_model(None if value == "default" else Path(value)))
     except (OSError, ValueError) as e:
@@ -155,9 +161,10 @@ def output_options(f):
     from .outputs import OUTPUT_FORMATS
 
     for opt in reversed([
-        click.option("--output-format", type=click.Choice(list(OUTPUT_FORMATS)), default="label",
+        click.option("--output-format", type=click.Choice([*OUTPUT_FORMATS, "rosbag2"]), default="label",
                      help="label: SemanticKITTI .label words; npz, ply, pcd: x, y, z, class, instance and "
-                          "confidence per point, named like the .label (same stem)."),
+                          "confidence per point, named like the .label (same stem); rosbag2 (bag input): "
+                          "a labelled rosbag2 folder at -o."),
         click.option("--objects", is_flag=True,
                      help="Also write each scan's objects (class, points, centroid, oriented box, score) "
                           "as a JSON list, same stem, .json."),
@@ -168,9 +175,9 @@ def output_options(f):
                      help="Worker processes, each with its own session and --threads (default: cores / jobs)."),
         click.option("--shard", callback=parse_shard_option, metavar="K/N",
                      help="Run only scans K, K+N, K+2N, … of the sorted list (K counts from 0: 0/4 … 3/4)."),
-        click.option("--info", callback=show_info, expose_value=False, is_eager=True, metavar="MODEL",
+        click.option("--info", callback=show_info, expose_value=False, is_eager=True, metavar="MODEL|BAG",
                      help="Print the model's metadata (config, classes, input, training, parity) and exit; "
-                          "'default' for the bundled model."),
+                          "'default' for the bundled model. For a bag: its topics, message counts and frame ids."),
     ]):
         f = opt(f)
     return f

@@ -5,6 +5,12 @@
 writes ``OUT/sequences/{00,08}/velodyne/00000{0,1,2}.bin``, the matching ``labels/*.label`` and
 ``OUT/synth.json``. ``--sequences`` takes two-digit names as ``scan-eval`` does: the flag repeated
 (``--sequences 00 --sequences 08``) or one comma-separated value (``--sequences 00,08``).
+
+    scan-synth --bag drive.mcap --frames 20 --seed 1 --layout ouster
+    scan-synth --bag drive.bag --from OUT/sequences/08
+
+write a drive instead (``scan.synth_bag``): the scans as PointCloud2 messages at ``--rate`` Hz in a
+driver's byte layout, generated (the first of ``--sequences``) or read from a sequence folder.
 """
 
 from __future__ import annotations
@@ -36,12 +42,24 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="Scans per sequence.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Base seed; scan i of sequence XX uses scan.synth.frame_seed(seed, XX, i).")
+@click.option("--bag", type=click.Path(path_type=Path),
+              help="Write a drive instead: .mcap, .db3, ROS 1 .bag, or a rosbag2 folder (sqlite3).")
+@click.option("--from", "from_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="With --bag: the scans of this sequence folder (its velodyne/*.bin) instead of new ones.")
+@click.option("--layout", type=click.Choice(["velodyne", "ouster", "autoware"]), default="velodyne",
+              show_default=True, help="With --bag: the driver's PointCloud2 layout.")
+@click.option("--rate", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+              help="With --bag: messages per second of bag time.")
+@click.option("--topic", default="/points", show_default=True, help="With --bag: the topic.")
 @verbosity_options
 @version_option("scan-synth")
-def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, verbose: int,
+def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int,
+         bag: Path | None, from_dir: Path | None, layout: str, rate: float, topic: str, verbose: int,
          quiet: bool) -> None:
-    """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output)."""
+    """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output), or a drive (--bag)."""
     setup_logging(verbose, quiet)
+    if bag is not None:
+        return _write_bag(bag, from_dir, sequences[0], frames, seed, layout, rate, topic, quiet)
     if (out is None) == (output is None):
         raise click.UsageError("give the output folder once: OUT or -o/--output")
     out = out if out is not None else output
@@ -59,6 +77,26 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))
     click.echo(f"wrote {plural(n, 'scan')}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
+
+
+def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, seed: int, layout: str, rate: float,
+               topic: str, quiet: bool) -> None:
+    """scan-synth --bag: generated scans (or those of --from) as a drive."""
+    try:
+        from scan.synth_bag import sequence_scans, write_drive
+    except ImportError as e:
+        raise click.ClickException(str(e)) from None
+    from scan.synth import frame_seed, generate_scan
+
+    t0 = time.perf_counter()
+    try:
+        scans = (sequence_scans(from_dir) if from_dir is not None
+                 else (generate_scan(frame_seed(seed, sequence, i)).points for i in range(frames)))
+        n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
+    except (ValueError, OSError, ImportError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {plural(n, 'message')} on {topic} ({layout} layout, {rate:g} Hz) to {bag} "
+               f"in {time.perf_counter() - t0:.1f} s")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,125 @@
+"""Segmenting a recorded drive: every selected PointCloud2 message of a bag, one after the other,
+or replayed at its recorded rate through the live loop (``scan.runtime.stream``).
+
+``segment_drive`` runs the ``Predictor`` on each ``Frame`` and hands the result to a sink (per-frame
+files, or a ``LabelledBagWriter``); the input contract applies per message, and a bad message is
+that frame's ``FrameOutcome.error`` while the drive goes on. ``replay_realtime`` submits the frames
+at the pace of their bag time, as a sensor would deliver them, to a ``LatestFrameLoop``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .bags import Frame, frame_points
+from .inputs import GraphRunError
+from .outputs import write_outputs
+from .stream import LatestFrameLoop, StreamResult
+
+__all__ = ["FrameOutcome", "Sink", "file_sink", "segment_drive", "replay_realtime"]
+
+logger = logging.getLogger(__name__)
+
+#: Where a segmented frame goes: ``sink(frame, points float32[N, 4] as read, PanopticResult)``.
+Sink = Callable[[Frame, np.ndarray, Any], None]
+#: What one frame's failure can be: its layout, the input contract, the graph, the disk.
+FRAME_ERRORS = (ValueError, GraphRunError, OSError, MemoryError)
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """What became of one frame: ``error`` (a message naming it) or its stage ``timings`` (ms), and
+    the input checks' ``warnings``."""
+
+    frame: Frame
+    error: str | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+
+def file_sink(out: Path, output_format: str, objects: bool = False) -> Sink:
+    """A sink writing each frame's per-frame outputs as ``out/NNNNNN_<stamp ns>.label`` (or
+    ``output_format``'s suffix), and with ``objects`` its ``.json``."""
+
+    def sink(frame: Frame, points: np.ndarray, result: Any) -> None:
+        write_outputs(out / f"{frame.stem}.label", points, result, output_format, objects=objects)
+
+    return sink
+
+
+def _named(error: BaseException, frame: Frame) -> str:
+    text = str(error) or type(error).__name__
+    return text if text.startswith(frame.name.split(" (")[0]) else f"{frame.name}: {text}"
+
+
+def segment_drive(frames: Iterable[Frame], predictor: Any, sink: Sink, *, allow_no_intensity: bool = False,
+                  on_done: Callable[[FrameOutcome], None] | None = None) -> list[FrameOutcome]:
+    """Segment every frame in turn and give each result to ``sink``; returns the outcomes in order."""
+    outcomes = []
+    for frame in frames:
+        if frame.error is not None:
+            outcome = FrameOutcome(frame, error=frame.error)
+        else:
+            try:
+                points = frame_points(frame, allow_no_intensity=allow_no_intensity)
+                result = predictor(points, name=frame.name)
+                sink(frame, points, result)
+                outcome = FrameOutcome(frame, timings=dict(result.timings), warnings=tuple(result.input_warnings))
+            except FRAME_ERRORS as e:
+                outcome = FrameOutcome(frame, error=_named(e, frame))
+        outcomes.append(outcome)
+        if on_done is not None:
+            on_done(outcome)
+    return outcomes
+
+
+def replay_realtime(frames: Iterable[Frame], loop: LatestFrameLoop, *, allow_no_intensity: bool = False,
+                    speed: float = 1.0, on_submit: Callable[[Frame], None] | None = None) -> list[str]:
+    """Submit ``frames`` to ``loop`` at their recorded rate (bag time / ``speed``), as a sensor
+    would, each with ``stamp=(frame, points)``; returns the errors of frames that could not be
+    decoded (those are not submitted). Decoding a message is part of the caller's callback, so it
+    happens here, before the frame's submission time."""
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    errors: list[str] = []
+    t0_bag: int | None = None
+    t0_wall = 0.0
+    for frame in frames:
+        if t0_bag is None:
+            t0_bag, t0_wall = frame.log_ns, time.perf_counter()
+        try:
+            points = frame_points(frame, allow_no_intensity=allow_no_intensity)
+        except ValueError as e:
+            errors.append(_named(e, frame))
+            continue
+        delay = t0_wall + (frame.log_ns - t0_bag) / 1e9 / speed - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        loop.submit(points, stamp=(frame, points), name=frame.name)
+        if on_submit is not None:
+            on_submit(frame)
+    return errors
+
+
+def stream_sink(sink: Sink | None, errors: list[str]) -> Callable[[StreamResult], None]:
+    """An ``on_result`` for ``replay_realtime``'s loop: the frames it ran go to ``sink``; failures
+    (the model's, the sink's) are added to ``errors``."""
+
+    def on_result(out: StreamResult) -> None:
+        frame, points = out.stamp
+        if out.error is not None:
+            errors.append(out.error if out.error.startswith(frame.name.split(" (")[0]) else f"{frame.name}: {out.error}")
+            return
+        if sink is not None:
+            try:
+                sink(frame, points, out.result)
+            except FRAME_ERRORS as e:
+                errors.append(_named(e, frame))
+
+    return on_result
