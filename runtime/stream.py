@@ -96,6 +96,7 @@ class _Pending:
     stamp: Any
     submitted: float
     name: str
+    taken: float = 0.0
 
 
 class LatestFrameLoop:
@@ -134,8 +135,10 @@ class LatestFrameLoop:
         """Hand over a scan (float32[N, >=4], not modified afterwards by the caller); never blocks
         on the model. Returns its sequence number. A scan still waiting is dropped (overtaken).
         name: what the predictor's messages call it (default ``<loop name>#<seq>``)."""
-        now = time.perf_counter()
         with self._cond:
+            # Both times are read under the lock, so a scan that started before another was
+            # submitted never had that one waiting (the invariant the tests check).
+            now = time.perf_counter()
             if self._closing:
                 raise RuntimeError(f"{self.name}: submit after close")
             if self._slot is not None:
@@ -189,14 +192,15 @@ class LatestFrameLoop:
                 item, self._slot = self._slot, None
                 if item is None:
                     return None
-                if self.deadline_s is not None and time.perf_counter() - item.submitted > self.deadline_s:
+                item.taken = time.perf_counter()
+                if self.deadline_s is not None and item.taken - item.submitted > self.deadline_s:
                     self._counts["stale"] += 1
                     continue
                 self._running = True
                 return item
 
     def _run(self, item: _Pending) -> StreamResult:
-        started = time.perf_counter()
+        started = item.taken
         result, error, timings = None, None, {}
         try:
             result = self.predictor(item.points, name=item.name)
