@@ -68,10 +68,16 @@ def panoptic_cloud(points: np.ndarray, result: Any) -> np.ndarray:
     return cloud
 
 
+_SHORT_NAMES = ("builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration", "std_msgs/msg/Header",
+                "std_msgs/msg/ColorRGBA", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/PointField",
+                "sensor_msgs/msg/CompressedImage", "geometry_msgs/msg/Point", "geometry_msgs/msg/Pose",
+                "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Vector3", "visualization_msgs/msg/Marker",
+                "visualization_msgs/msg/MarkerArray", "visualization_msgs/msg/MeshFile")
+
+
 def _types(store: Any) -> dict[str, Any]:
-    return {k.rsplit("/", 1)[1]: v for k, v in store.types.items()
-            if k.split("/")[0] in ("std_msgs", "builtin_interfaces", "sensor_msgs", "geometry_msgs",
-                                   "visualization_msgs")}
+    """Short name (``PointCloud2``, ``Time``, ...) → message class of ``store``, for the types used here."""
+    return {k.rsplit("/", 1)[1]: store.types[k] for k in _SHORT_NAMES if k in store.types}
 
 
 def _header(t: dict[str, Any], stamp: int, frame_id: str) -> Any:
