@@ -9,6 +9,7 @@ machine cannot make them fail.
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 import time
 
 import numpy as np
@@ -136,3 +137,61 @@ def test_submit_from_many_threads_counts_every_frame(predictor, cloud):
     assert totals.done >= 1
     with pytest.raises(RuntimeError, match="after close"):
         loop.submit(cloud)
+
+
+def _readme_block(heading: str) -> str:
+    """The first ```python block after ``heading`` in README.md."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    after = text[text.index(heading):]
+    return after.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_readme_ros2_node_callback_with_rosbags_message_classes(tiny_scans):
+    """The README's "In a ROS 2 node" callback, run as printed with rosbags' ROS 2 message classes
+    in place of sensor_msgs' (rclpy is the only thing left out)."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    from rosbags.typesys import Stores, get_typestore
+
+    from scan.synth_bag import DRIVERS, driver_cloud
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    t = {k.rsplit("/", 1)[1]: v for k, v in store.types.items() if k.startswith(("sensor_msgs", "std_msgs",
+                                                                                     "builtin_interfaces"))}
+    published = []
+    ns = {"PointCloud2": t["PointCloud2"], "PointField": t["PointField"], "publish": published.append,
+          "as_data": lambda cloud: cloud.view(np.uint8).reshape(-1)}
+    exec(compile(_readme_block("### In a ROS 2 node"), "README.md", "exec"), ns)
+    layout = DRIVERS["velodyne"]
+    msgs = []
+    for i, scan in enumerate(tiny_scans[:2]):
+        cloud = driver_cloud(scan, "velodyne")
+        header = t["Header"](stamp=t["Time"](sec=100 + i, nanosec=7), frame_id="velodyne")
+        msgs.append(t["PointCloud2"](
+            header=header, height=1, width=len(scan), is_bigendian=False, point_step=layout.point_step,
+            row_step=layout.point_step * len(scan), is_dense=True, data=cloud.view(np.uint8).reshape(-1),
+            fields=[t["PointField"](name=n, offset=o, datatype=d, count=1) for n, o, d in layout.fields]))
+    for k, msg in enumerate(msgs):
+        ns["on_cloud"](msg)
+        while len(published) < k + 1 and ns["loop"].totals().done + ns["loop"].totals().dropped < k + 1:
+            time.sleep(0.01)
+    ns["loop"].close()
+    assert ns["loop"].totals().done == 2 and len(published) == 2
+    ref = Predictor(intensity_scale=1 / 255, threads=2)
+    for msg, out, scan in zip(msgs, published, tiny_scans):
+        back = store.deserialize_cdr(store.serialize_cdr(out, "sensor_msgs/msg/PointCloud2"),
+                                     "sensor_msgs/msg/PointCloud2")
+        assert back.header.stamp == msg.header.stamp and back.header.frame_id == "velodyne"
+        pts = np.frombuffer(bytes(back.data), np.dtype({"names": [f.name for f in back.fields],
+                                                        "formats": ["<f4"] * 4 + ["<u2", "<u4", "<f4"],
+                                                        "offsets": [f.offset for f in back.fields],
+                                                        "itemsize": back.point_step}))
+        want = ref(driver_cloud_points(scan))
+        np.testing.assert_array_equal(pts["label"], want.semantic)
+        np.testing.assert_array_equal(pts["instance"], want.instance)
+
+
+def driver_cloud_points(scan: np.ndarray) -> np.ndarray:
+    """The velodyne layout's x, y, z, intensity (reflectance x 255) of a synthetic scan."""
+    out = scan.copy()
+    out[:, 3] = scan[:, 3] * np.float32(255)
+    return out
