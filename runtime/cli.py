@@ -125,9 +125,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
         return _run_drive(drive, locals(), input_side)
     if output is None:
         raise click.UsageError("Missing option '-o' / '--output'.")
-    if output_format == "rosbag2" or input_side["realtime"]:
-        raise click.UsageError(f"{'--output-format rosbag2' if output_format == 'rosbag2' else '--realtime'} "
-                               "needs a bag input (.mcap, .db3, a rosbag2 folder, .bag)")
+    _refuse_drive_options(output_format, input_side)
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
     from .metadata import ModelContractError
@@ -179,6 +177,18 @@ def _drive_input(inputs: tuple[Path, ...]) -> Path | None:
     if len(inputs) > 1:
         raise click.UsageError("give one bag alone as INPUT (one drive per run)")
     return bags[0]
+
+
+def _refuse_drive_options(output_format: str, input_side: dict) -> None:
+    """UsageError when an option that only applies to a bag input is given with scan files."""
+    given = [flag for flag, used in (
+        ("--output-format rosbag2", output_format == "rosbag2"), ("--realtime", input_side["realtime"]),
+        ("--topic", input_side["topic"] is not None), ("--start", input_side["start_s"] is not None),
+        ("--end", input_side["end_s"] is not None), ("--every", input_side["every"] != 1),
+        ("--max-frames", input_side["max_frames"] is not None),
+        ("--deadline-ms", input_side["deadline_ms"] is not None)) if used]
+    if given:
+        raise click.UsageError(f"{', '.join(given)}: for a bag input only (.mcap, .db3, a rosbag2 folder, .bag)")
 
 
 def _run_drive(bag: Path, params: dict, input_side: dict) -> None:

@@ -371,6 +371,20 @@ def test_message_without_x_is_that_frames_error_and_an_empty_cloud_is_labelled(t
     assert widths == [40, 0, 40]
 
 
+def test_drive_options_are_refused_for_scan_files(tmp_path, exported_small, drive_scans):
+    scan = write_bin(tmp_path / "000000.bin", drive_scans[0])
+    r = run(scan, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "--realtime", "--every", 2)
+    assert r.exit_code == 2 and "--realtime, --every: for a bag input only" in r.output
+    bag = tmp_path / "d.mcap"
+    write_drive(bag, drive_scans[:1])
+    r = run(bag, scan, "-m", exported_small.onnx_path, "-o", tmp_path / "out")
+    assert r.exit_code == 2 and "give one bag alone as INPUT" in r.output
+    r = run(bag, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "--jobs", 2)
+    assert r.exit_code == 2 and "--jobs applies to scan files, not to a bag input" in r.output
+    r = run(bag, "-m", exported_small.onnx_path)
+    assert r.exit_code == 2 and "only --realtime runs without one" in r.output
+
+
 def test_scan_synth_bag_from_a_sequence_folder(tmp_path, drive_scans):
     from scan.synth_cli import main as synth
 
