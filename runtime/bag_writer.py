@@ -80,8 +80,10 @@ def _types(store: Any) -> dict[str, Any]:
     return {k.rsplit("/", 1)[1]: store.types[k] for k in _SHORT_NAMES if k in store.types}
 
 
-def _header(t: dict[str, Any], stamp: int, frame_id: str) -> Any:
-    return t["Header"](stamp=t["Time"](sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000),
+def _header(t: dict[str, Any], stamp: int, frame_id: str, seq: int = 0) -> Any:
+    """A ``std_msgs/Header`` (stamp in ns) of the store behind ``t`` (ROS 1 headers carry ``seq``)."""
+    extra = {"seq": seq} if "seq" in t["Header"].__dataclass_fields__ else {}
+    return t["Header"](**extra, stamp=t["Time"](sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000),
                        frame_id=frame_id)
 
 
@@ -241,10 +243,7 @@ class BagWriter:
 
     def header(self, stamp: int, frame_id: str, seq: int = 0) -> Any:
         """A ``std_msgs/Header`` of this bag's type store (ROS 1 headers carry ``seq``)."""
-        t = self.types
-        extra = {"seq": seq} if "seq" in t["Header"].__dataclass_fields__ else {}
-        return t["Header"](**extra, stamp=t["Time"](sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000),
-                           frame_id=frame_id)
+        return _header(self.types, stamp, frame_id, seq)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         assert self._tmp is not None
