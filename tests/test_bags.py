@@ -268,6 +268,23 @@ def test_an_existing_folder_is_not_overwritten_and_an_mcap_file_is_replaced_whol
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.mcap", "taken"]
 
 
+def test_an_interrupted_bag_leaves_nothing_and_its_leftovers_are_removed(tmp_path, drive_scans):
+    from scan.runtime.bag_writer import BagWriter, remove_stale_bag_temps
+
+    for name in ("x.mcap", "x.bag", "x_folder"):
+        with pytest.raises(KeyboardInterrupt):
+            with BagWriter(tmp_path / name) as bag:
+                bag.add_connection("/points", "sensor_msgs/msg/PointCloud2")
+                raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []
+    left = tmp_path / ".x.mcap.0123abcd.tmp"
+    (left / "x").mkdir(parents=True)
+    other = tmp_path / ".y.mcap.0123abcd.tmp"
+    other.mkdir()
+    assert remove_stale_bag_temps(tmp_path / "x.mcap") == [left]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [other.name]
+
+
 # ----- the live replay ----------------------------------------------------------------------------
 
 
