@@ -48,7 +48,9 @@ def make_bag(path: Path, frames: int, distinct: int, step: int, seed: int) -> No
 @click.option("--rate", default=20.0, show_default=True, help="Replay rate of the live loop (Hz of bag time).")
 @click.option("--seed", default=11, show_default=True)
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/drive_memory"), show_default=True)
-def main(frames: int, distinct: int, step: int, rate: float, seed: int, work: Path) -> None:
+@click.option("--only", type=click.Choice(["labels", "mcap", "live"]), multiple=True,
+              help="Run only these paths (each in a fresh process gives figures that do not share a heap).")
+def main(frames: int, distinct: int, step: int, rate: float, seed: int, work: Path, only: tuple[str, ...]) -> None:
     from scan.runtime.bag_writer import LabelledBagWriter
     from scan.runtime.bags import iter_frames
     from scan.runtime.drive import file_sink, replay_realtime, segment_drive
@@ -64,33 +66,36 @@ def main(frames: int, distinct: int, step: int, rate: float, seed: int, work: Pa
     predictor = Predictor(threads=2, intensity_scale=1 / 255)
     out: dict[str, dict] = {}
 
+    only = only or ("labels", "mcap", "live")
     samples: list[float] = []
-    t0 = time.perf_counter()
-    segment_drive(iter_frames(bag, "/points"), predictor, file_sink(work / "labels", "label"),
-                  on_done=lambda o: samples.append(rss_mb()))
-    out["scan-infer path, .label files"] = {**windows(samples), "s": time.perf_counter() - t0}
-
-    samples = []
-    t0 = time.perf_counter()
-    target = work / "result.mcap"
-    target.unlink(missing_ok=True)
-    with LabelledBagWriter(target, "/points") as writer:
-        segment_drive(iter_frames(bag, "/points"), predictor, writer.write_frame,
+    if "labels" in only:
+        t0 = time.perf_counter()
+        segment_drive(iter_frames(bag, "/points"), predictor, file_sink(work / "labels", "label"),
                       on_done=lambda o: samples.append(rss_mb()))
-    out["scan-infer path, labelled MCAP"] = {**windows(samples), "s": time.perf_counter() - t0}
-
-    samples = []
-    t0 = time.perf_counter()
-    loop = LatestFrameLoop(predictor, on_result=lambda r: None)
-    replay_realtime(iter_frames(bag, "/points"), loop, speed=rate / 10.0, on_submit=lambda f: samples.append(rss_mb()))
-    totals = loop.close()
-    out["live loop (replay)"] = {**windows(samples), "s": time.perf_counter() - t0, "done": totals.done,
-                                 "dropped": totals.dropped}
+        out["scan-infer path, .label files"] = {**windows(samples), "s": time.perf_counter() - t0}
+    if "mcap" in only:
+        samples = []
+        t0 = time.perf_counter()
+        target = work / "result.mcap"
+        target.unlink(missing_ok=True)
+        with LabelledBagWriter(target, "/points") as writer:
+            segment_drive(iter_frames(bag, "/points"), predictor, writer.write_frame,
+                          on_done=lambda o: samples.append(rss_mb()))
+        out["scan-infer path, labelled MCAP"] = {**windows(samples), "s": time.perf_counter() - t0}
+    if "live" in only:
+        samples = []
+        t0 = time.perf_counter()
+        loop = LatestFrameLoop(predictor, on_result=lambda r: None)
+        replay_realtime(iter_frames(bag, "/points"), loop, speed=rate / 10.0,
+                        on_submit=lambda f: samples.append(rss_mb()))
+        totals = loop.close()
+        out["live loop (replay)"] = {**windows(samples), "s": time.perf_counter() - t0, "done": totals.done,
+                                     "dropped": totals.dropped}
     for k, v in out.items():
         click.echo(f"{k}: peak RSS first 100 frames {v['first']:.1f} MB, last 100 {v['last']:.1f} MB "
                    f"({v['frames']} frames, {v['s']:.0f} s)" + (f", done {v['done']}, dropped {v['dropped']}"
                                                                 if "done" in v else ""))
-    (work / "memory.json").write_text(json.dumps(out, indent=1))
+    (work / f"memory_{'_'.join(only)}.json").write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

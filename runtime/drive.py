@@ -34,10 +34,13 @@ FRAME_ERRORS = (ValueError, GraphRunError, OSError, MemoryError)
 
 @dataclass(frozen=True)
 class FrameOutcome:
-    """What became of one frame: ``error`` (a message naming it) or its stage ``timings`` (ms), and
-    the input checks' ``warnings``."""
+    """What became of one frame (its ``name``, ``index`` and ``stamp_ns``; not the message, so that
+    a long drive's outcomes stay small): ``error`` (a message naming it) or its stage ``timings``
+    (ms), and the input checks' ``warnings``."""
 
-    frame: Frame
+    name: str
+    index: int
+    stamp_ns: int
     error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
@@ -63,16 +66,17 @@ def segment_drive(frames: Iterable[Frame], predictor: Any, sink: Sink, *, allow_
     """Segment every frame in turn and give each result to ``sink``; returns the outcomes in order."""
     outcomes = []
     for frame in frames:
+        ident = (frame.name, frame.index, frame.stamp_ns)
         if frame.error is not None:
-            outcome = FrameOutcome(frame, error=frame.error)
+            outcome = FrameOutcome(*ident, error=frame.error)
         else:
             try:
                 points = frame_points(frame, allow_no_intensity=allow_no_intensity)
                 result = predictor(points, name=frame.name)
                 sink(frame, points, result)
-                outcome = FrameOutcome(frame, timings=dict(result.timings), warnings=tuple(result.input_warnings))
+                outcome = FrameOutcome(*ident, timings=dict(result.timings), warnings=tuple(result.input_warnings))
             except FRAME_ERRORS as e:
-                outcome = FrameOutcome(frame, error=_named(e, frame))
+                outcome = FrameOutcome(*ident, error=_named(e, frame))
         outcomes.append(outcome)
         if on_done is not None:
             on_done(outcome)
