@@ -421,3 +421,21 @@ def test_scan_synth_bag_from_a_sequence_folder(tmp_path, drive_scans):
         pts = np.frombuffer(bytes(m.data), _fields_dtype(m))
         np.testing.assert_array_equal(pts["x"], scan[:, 0])
         np.testing.assert_array_equal(pts["intensity"], layout_points(scan, "autoware")[:, 3])
+
+
+def test_drive_memory_study_runs_every_path(tmp_path):
+    """benchmarks/drive_memory.py on a 3-frame drive: every path sees every frame; the loop's counts add up."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from drive_memory import main as study
+
+    r = CliRunner().invoke(study, ["--frames", "3", "--distinct", "1", "--step", "64", "--rate", "10",
+                                   "--work", str(tmp_path)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    got = json.loads((tmp_path / "memory_labels_mcap_live.json").read_text())
+    assert [v["frames"] for v in got.values()] == [3, 3, 3]
+    live = got["live loop (replay)"]
+    assert live["done"] + live["dropped"] == 3 and live["done"] >= 1
+    assert all(v["first"] > 0 and v["last"] > 0 for v in got.values())
+    assert len(list((tmp_path / "labels").iterdir())) == 3
