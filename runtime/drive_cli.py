@@ -118,7 +118,7 @@ def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
             else:
                 outcomes = _batch(frames, predictor, sink, allow, params["quiet"], total)
     except BagError as e:
-        raise click.ClickException(f"{e}; nothing was written") from None
+        raise click.ClickException(str(e)) from None
     if params["realtime"]:
         _report_realtime(bag, topic.topic, totals, model_ms, errors, shown)
     else:

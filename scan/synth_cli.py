@@ -59,6 +59,8 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
     """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output), or a drive (--bag)."""
     setup_logging(verbose, quiet)
     if bag is not None:
+        if out is not None or output is not None:
+            raise click.UsageError("--bag writes a drive instead of a tree: give --bag or OUT, not both")
         return _write_bag(bag, from_dir, sequences[0], frames, seed, layout, rate, topic, quiet)
     if (out is None) == (output is None):
         raise click.UsageError("give the output folder once: OUT or -o/--output")
@@ -90,9 +92,15 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
 
     t0 = time.perf_counter()
     try:
-        scans = (sequence_scans(from_dir) if from_dir is not None
-                 else (generate_scan(frame_seed(seed, sequence, i)).points for i in range(frames)))
-        n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
+        with progressbar(length=frames, label=f"synthesising {plural(frames, 'scan')}",
+                         quiet=quiet or from_dir is not None, show_pos=True) as bar:
+            def generated():
+                for i in range(frames):
+                    yield generate_scan(frame_seed(seed, sequence, i)).points
+                    bar.update(1)
+
+            scans = sequence_scans(from_dir) if from_dir is not None else generated()
+            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
     except (ValueError, OSError, ImportError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"wrote {plural(n, 'message')} on {topic} ({layout} layout, {rate:g} Hz) to {bag} "
