@@ -9,7 +9,6 @@ at the pace of their bag time, as a sensor would deliver them, to a ``LatestFram
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +21,7 @@ from .inputs import GraphRunError
 from .outputs import write_outputs
 from .stream import LatestFrameLoop, StreamResult
 
-__all__ = ["FrameOutcome", "Sink", "file_sink", "segment_drive", "replay_realtime"]
-
-logger = logging.getLogger(__name__)
+__all__ = ["FrameOutcome", "Sink", "file_sink", "segment_drive", "replay_realtime", "stream_sink"]
 
 #: Where a segmented frame goes: ``sink(frame, points float32[N, 4] as read, PanopticResult)``.
 Sink = Callable[[Frame, np.ndarray, Any], None]
@@ -56,7 +53,8 @@ def file_sink(out: Path, output_format: str, objects: bool = False) -> Sink:
     return sink
 
 
-def _named(error: BaseException, frame: Frame) -> str:
+def _named(error: BaseException | str, frame: Frame) -> str:
+    """The error's message, prefixed with the frame's name unless it already starts with it."""
     text = str(error) or type(error).__name__
     return text if text.startswith(frame.name.split(" (")[0]) else f"{frame.name}: {text}"
 
@@ -118,7 +116,7 @@ def stream_sink(sink: Sink | None, errors: list[str]) -> Callable[[StreamResult]
     def on_result(out: StreamResult) -> None:
         frame, points = out.stamp
         if out.error is not None:
-            errors.append(out.error if out.error.startswith(frame.name.split(" (")[0]) else f"{frame.name}: {out.error}")
+            errors.append(_named(out.error, frame))
             return
         if sink is not None:
             try:

@@ -145,11 +145,12 @@ def _realtime(frames, predictor, sink, allow: bool, params: dict[str, Any], tota
 
     errors: list[str] = []
     model_ms: list[float] = []
+    forward = stream_sink(sink, errors)
 
     def on_result(out) -> None:
         if out.error is None:
             model_ms.append(sum(v for k, v in out.timings.items() if k != "wait"))
-        stream_sink(sink, errors)(out)
+        forward(out)
 
     loop = LatestFrameLoop(predictor, deadline_ms=params["deadline_ms"], on_result=on_result, name="realtime")
     try:
