@@ -7,6 +7,13 @@ writes ``OUT/sequences/{00,08}/velodyne/00000{0,1,2}.bin``, the matching ``label
 (``--sequences 00 --sequences 08``) or one comma-separated value (``--sequences 00,08``).
 ``--sensor`` picks the simulated LiDAR (``scan.synth.sensors.SENSORS``); ``--drive`` makes one
 drive per sequence (``scan.synth.drive``) and adds its ``poses.txt``, ``times.txt`` and ``calib.txt``.
+
+    scan-synth --bag drive.mcap --frames 20 --seed 1 --layout ouster
+    scan-synth --bag drive.bag --from OUT/sequences/08
+
+write a drive instead (``scan.synth_bag``): the scans as PointCloud2 messages at ``--rate`` Hz in a
+driver's byte layout, generated (the first of ``--sequences``, with ``--sensor`` and ``--drive``) or
+read from a sequence folder.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
@@ -47,12 +55,26 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="One drive per sequence: the sensor moves through one street at 10 Hz (0-15 m/s, with "
                    "stops), traffic and walkers move, ids last over the drive; writes poses.txt, times.txt "
                    "and calib.txt as SemanticKITTI does.")
+@click.option("--bag", type=click.Path(path_type=Path),
+              help="Write a drive instead: .mcap, .db3, ROS 1 .bag, or a rosbag2 folder (sqlite3).")
+@click.option("--from", "from_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="With --bag: the scans of this sequence folder (its velodyne/*.bin) instead of new ones.")
+@click.option("--layout", type=click.Choice(["velodyne", "ouster", "autoware"]), default="velodyne",
+              show_default=True, help="With --bag: the driver's PointCloud2 layout.")
+@click.option("--rate", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+              help="With --bag: messages per second of bag time.")
+@click.option("--topic", default="/points", show_default=True, help="With --bag: the topic.")
 @verbosity_options
 @version_option("scan-synth")
 def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, sensor: str,
-         drive: bool, verbose: int, quiet: bool) -> None:
-    """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output)."""
+         drive: bool, bag: Path | None, from_dir: Path | None, layout: str, rate: float, topic: str, verbose: int,
+         quiet: bool) -> None:
+    """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output), or a drive (--bag)."""
     setup_logging(verbose, quiet)
+    if bag is not None:
+        if out is not None or output is not None:
+            raise click.UsageError("--bag writes a drive instead of a tree: give --bag or OUT, not both")
+        return _write_bag(bag, from_dir, sequences[0], frames, seed, sensor, drive, layout, rate, topic, quiet)
     if (out is None) == (output is None):
         raise click.UsageError("give the output folder once: OUT or -o/--output")
     out = out if out is not None else output
@@ -71,6 +93,41 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
                  for s in sequences for f in range(frames))
     what = f"{plural(n, 'scan')} ({plural(len(sequences), 'drive')})" if drive else plural(n, 'scan')
     click.echo(f"wrote {what}, {points:,} points, to {out} in {dt:.1f} s ({dt / max(n, 1):.2f} s per scan)")
+
+
+def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, seed: int, sensor: str, drive: bool,
+               layout: str, rate: float, topic: str, quiet: bool) -> None:
+    """scan-synth --bag: generated scans of ``sensor`` (a moving sensor with ``drive``), or those of
+    --from, as a drive."""
+    try:
+        from scan.synth_bag import sequence_scans, write_drive
+    except ImportError as e:
+        raise click.ClickException(str(e)) from None
+    from scan.synth import get_sensor, synthetic_sequence
+    from scan.synth.sensors import KITTI_INTENSITY_MAX
+
+    t0 = time.perf_counter()
+    try:
+        with progressbar(length=frames, label=f"synthesising {plural(frames, 'scan')}",
+                         quiet=quiet or from_dir is not None, show_pos=True) as bar:
+            def generated():
+                spec = get_sensor(sensor)
+                made, _ = synthetic_sequence(sequence, frames, seed, spec, drive)
+                # The bag layouts carry reflectance x 255, as the drivers report it: back from the
+                # sensor's own unit first.
+                to_reflectance = np.float32(KITTI_INTENSITY_MAX / spec.intensity_max)
+                for scan in made:
+                    points = scan.points.copy()
+                    points[:, 3] *= to_reflectance
+                    yield points
+                    bar.update(1)
+
+            scans = sequence_scans(from_dir) if from_dir is not None else generated()
+            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
+    except (ValueError, OSError, ImportError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {plural(n, 'message')} on {topic} ({layout} layout, {rate:g} Hz) to {bag} "
+               f"in {time.perf_counter() - t0:.1f} s")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -36,7 +36,7 @@ bit for bit, on every run.
 """
 
 from scan.synth.dataset import (
-    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, write_synthetic_dataset,
+    SYNTH_VERSION, check_sequences, drive_seed, frame_seed, synthetic_sequence, write_synthetic_dataset,
 )
 from scan.synth.drive import DriveWorld, compose_drive
 from scan.synth.generate import compose_scene, generate_scan
@@ -53,7 +53,7 @@ from scan.synth.sensor import (
 from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec, get_sensor
 
 __all__ = [
-    "SYNTH_VERSION", "check_sequences", "drive_seed", "frame_seed", "write_synthetic_dataset",
+    "SYNTH_VERSION", "check_sequences", "drive_seed", "frame_seed", "synthetic_sequence", "write_synthetic_dataset",
     "DriveWorld", "compose_drive", "compose_scene",
     "generate_scan", "RangeImageCaster", "RayHits", "beam_directions", "cast_rays", "pass_through",
     "surface_normals", "BICYCLE", "BICYCLIST", "BOX", "BUILDING", "CAR", "CLASS_RAW_IDS", "CYLINDER",

@@ -93,7 +93,7 @@ def check_sequences(sequences: Sequence[str]) -> tuple[str, ...]:
     return seqs
 
 
-def _sequence_scans(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool
+def synthetic_sequence(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool
                     ) -> tuple[Iterator[SynthScan], DriveWorld | None]:
     """The scans of one sequence (made one at a time) and its drive (None for independent scans)."""
     if not drive:
@@ -126,7 +126,7 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
     t0 = time.perf_counter()
     for seq in seqs:
         root = out / "sequences" / seq
-        scans, world = _sequence_scans(seq, int(frames), seed, spec, drive)
+        scans, world = synthetic_sequence(seq, int(frames), seed, spec, drive)
         for f, scan in enumerate(scans):
             write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
             write_label(root / "labels" / f"{f:06d}.label", scan.labels)
