@@ -41,6 +41,8 @@ class FrameOutcome:
     error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    #: The sink failed to write (the output folder's failure): the run ends after this frame.
+    fatal: bool = False
 
 
 def file_sink(out: Path, output_format: str, objects: bool = False) -> Sink:
@@ -68,17 +70,33 @@ def segment_drive(frames: Iterable[Frame], predictor: Any, sink: Sink, *, allow_
         if frame.error is not None:
             outcome = FrameOutcome(*ident, error=frame.error)
         else:
-            try:
-                points = frame_points(frame, allow_no_intensity=allow_no_intensity)
-                result = predictor(points, name=frame.name)
-                sink(frame, points, result)
-                outcome = FrameOutcome(*ident, timings=dict(result.timings), warnings=tuple(result.input_warnings))
-            except FRAME_ERRORS as e:
-                outcome = FrameOutcome(*ident, error=_named(e, frame))
+            outcome = _segment_frame(frame, ident, predictor, sink, allow_no_intensity)
         outcomes.append(outcome)
         if on_done is not None:
             on_done(outcome)
+        if outcome.fatal:
+            from .parallel import RunAborted
+
+            raise RunAborted(outcome.error or "", outcomes)
     return outcomes
+
+
+def _segment_frame(frame: Frame, ident: tuple, predictor: Any, sink: Sink, allow_no_intensity: bool) -> FrameOutcome:
+    """The batch rule for one frame: whatever reading or segmenting it raises is its error (an
+    unexpected exception named with its type); an OSError of the sink is the output's, and fatal."""
+    try:
+        points = frame_points(frame, allow_no_intensity=allow_no_intensity)
+        result = predictor(points, name=frame.name)
+    except FRAME_ERRORS as e:
+        return FrameOutcome(*ident, error=_named(e, frame))
+    except Exception as e:  # noqa: BLE001 - a bug on one frame must not end the drive
+        return FrameOutcome(*ident, error=_named(f"unexpected {type(e).__name__} while segmenting it ({e})", frame))
+    try:
+        sink(frame, points, result)
+    except OSError as e:
+        return FrameOutcome(*ident, error=f"{e.filename or 'output'}: cannot write the outputs of {frame.name} "
+                                          f"({e.strerror or e})", fatal=True)
+    return FrameOutcome(*ident, timings=dict(result.timings), warnings=tuple(result.input_warnings))
 
 
 def replay_realtime(frames: Iterable[Frame], loop: LatestFrameLoop, *, allow_no_intensity: bool = False,

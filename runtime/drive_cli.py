@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from .clistyle import plural, progressbar
+from .parallel import RunAborted
 
 __all__ = ["drive_options", "run_drive", "show_drive_info"]
 
@@ -119,6 +120,10 @@ def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
                 outcomes = _batch(frames, predictor, sink, allow, params["quiet"], total)
     except BagError as e:
         raise click.ClickException(str(e)) from None
+    except RunAborted as e:
+        from .cli import report
+
+        report(e.outcomes, shown, unit="frame", total=total, aborted=str(e))  # exits 1
     if params["realtime"]:
         _report_realtime(bag, topic.topic, totals, model_ms, errors, shown)
     else:

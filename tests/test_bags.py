@@ -188,8 +188,10 @@ def _check_frame(cloud, markers, label: np.ndarray, scan: np.ndarray, stamp: int
     np.testing.assert_array_equal(np.stack([pts["x"], pts["y"], pts["z"]], 1), scan[:, :3])
     np.testing.assert_array_equal(pts["label"], label & 0xFFFF)
     np.testing.assert_array_equal(pts["instance"], label >> 16)
-    # points outside the range (class 0) have confidence 0, every other point a softmax probability
-    np.testing.assert_array_equal(pts["confidence"] == 0, (label & 0xFFFF) == 0)
+    # unlabelled points (outside the range, none in range within 1 m) have confidence 0; points
+    # outside the range keep confidence 0 with their neighbour's class; the rest a softmax probability
+    assert (pts["confidence"][(label & 0xFFFF) == 0] == 0).all()
+    assert (pts["confidence"] > 0).mean() > 0.5
     assert (pts["confidence"] <= 1).all()
     m = markers.markers
     assert m[0].action == 3 and len(m) == 1 + 2 * len(objects)
