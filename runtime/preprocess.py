@@ -20,7 +20,9 @@ is read off those two without another sort of the sources or another lookup.
 from __future__ import annotations
 
 import functools
+import importlib.util
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -320,47 +322,109 @@ def sparse_align(coords: np.ndarray, factor: int, grid: tuple[int, int, int]) ->
     return coord_keys(coarse, grid)
 
 
-def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None) -> Prepared:
-    """Turn one scan (or a batch) into the graph inputs of the contract.
+#: The pre-processing paths: "numpy" (the reference, always there) and "compiled" (numba: the
+#: ``fast`` extra, the same feeds bit for bit). "auto" picks compiled when numba is installed.
+BACKENDS = ("numpy", "compiled")
 
-    points: float32[N, >=4] (x, y, z in metres, intensity in [0, 1], extra columns ignored).
-    batch: optional int64[N] scan index of each point (training batches); default all 0.
-    Points with a non-finite value or outside [range_min, range_max) are dropped (see ``in_range``).
+
+def compiled_available() -> bool:
+    """Whether the compiled path can run (numba is installed); does not import numba."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_backend(backend: str | None = "auto") -> str:
+    """The path that ``backend`` ("auto" or None, "numpy", "compiled") runs: one of ``BACKENDS``.
+
+    Raises ValueError for another name and ImportError for "compiled" without numba.
     """
-    points = check_points(points)
-    if batch is not None:
-        batch = check_array(batch, "batch", shape=(points.shape[0],), kind="integer",
-                            doc="scan index of each point").astype(np.int64, copy=False)
-        if batch.size and batch.min() < 0:
-            raise ValueError(f"batch: scan indices must be non-negative, got {int(batch.min())}")
+    if backend in (None, "auto"):
+        return "compiled" if compiled_available() else "numpy"
+    if backend not in BACKENDS:
+        raise ValueError(f"pre-processing must be one of auto, {', '.join(BACKENDS)}; got {backend!r}")
+    if backend == "compiled" and not compiled_available():
+        raise ImportError("compiled pre-processing needs numba: pip install 'scan-lps[fast]'")
+    return backend
+
+
+def _compiled() -> ModuleType:
+    """The compiled path's module, imported (and numba with it) on first use."""
+    from . import preprocess_compiled
+
+    return preprocess_compiled
+
+
+def _point_stage(points: np.ndarray, batch: np.ndarray | None, config: ScanConfig,
+                 fast: ModuleType | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, Grid]:
+    """(keep int64[N'], xyz float32[N', 3], point_features float32[N', 7], s-voxel keys int64[N'],
+    point batch int64[N'], padded s-grid) of checked points, by ``fast`` (the compiled module) or numpy."""
+    if fast is not None:
+        return fast.point_pass(points, batch, config)
     keep = crop(points, config)
     kept = np.take(points, keep, axis=0)  # ~2x faster than points[keep] for rows this short
     xyz = np.empty((keep.shape[0], 3), np.float32)
     for a in range(3):  # column by column: ~5x faster than copying the [N, 3] slice at once
         xyz[:, a] = kept[:, a]
     point_batch = np.zeros(keep.shape[0], np.int64) if batch is None else batch[keep]
-    feeds: dict[str, np.ndarray] = {"point_features": point_features(xyz, kept[:, 3], config)}
+    keys, padded = point_keys(xyz, None if batch is None else point_batch, config)
+    return keep, xyz, point_features(xyz, kept[:, 3], config), keys, point_batch, padded
+
+
+def _grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables, fast: ModuleType | None) -> VoxelGrid:
+    """``build_grid`` by ``fast`` (the compiled module) or numpy."""
+    if fast is None:
+        return build_grid(keys, padded, kmap, pool)
+    return VoxelGrid(*fast.build_grid(keys, padded, kmap, pool, pair_chunk_size))
+
+
+def _coarse(coords: np.ndarray, factor: int, grid: tuple[int, int, int], fast: ModuleType | None,
+            *, flatten: bool = False) -> tuple[np.ndarray, Grid]:
+    """Keys and padded grid of the coarse cells of int64[M, 4] voxels (the BEV cells with ``flatten``)."""
+    if fast is not None:
+        return fast.coarse_keys(coords, factor, grid, flatten=flatten)
+    if not flatten:
+        return sparse_align(coords, factor, grid)
+    flattened = coords.copy()
+    flattened[:, 3] = 0
+    return coord_keys(flattened, grid)
+
+
+def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None,
+               backend: str | None = "auto") -> Prepared:
+    """Turn one scan (or a batch) into the graph inputs of the contract.
+
+    points: float32[N, >=4] (x, y, z in metres, intensity in [0, 1], extra columns ignored).
+    batch: optional int64[N] scan index of each point (training batches); default all 0.
+    backend: "auto" (compiled when numba is installed), "numpy" or "compiled" (``resolve_backend``);
+    both give the same output bit for bit.
+    Points with a non-finite value or outside [range_min, range_max) are dropped (see ``in_range``).
+    """
+    fast = _compiled() if resolve_backend(backend) == "compiled" else None
+    points = check_points(points)
+    if batch is not None:
+        batch = check_array(batch, "batch", shape=(points.shape[0],), kind="integer",
+                            doc="scan index of each point").astype(np.int64, copy=False)
+        if batch.size and batch.min() < 0:
+            raise ValueError(f"batch: scan indices must be non-negative, got {int(batch.min())}")
+    keep, xyz, features, keys, point_batch, padded = _point_stage(points, batch, config, fast)
+    feeds: dict[str, np.ndarray] = {"point_features": features}
 
     scales = config.scales
     grids: list[VoxelGrid] = []
     for k, sc in enumerate(scales):
         if k == 0:
-            keys, padded = point_keys(xyz, None if batch is None else point_batch, config)
             pool = points_pool(config)
         else:
-            keys, padded = sparse_align(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc))
+            keys, padded = _coarse(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc), fast)
             pool = chain_pool(config, k)
-        grids.append(build_grid(keys, padded, kernel_map(k), pool))
+        grids.append(_grid(keys, padded, kernel_map(k), pool, fast))
         feeds.update(grids[-1].feeds)
         p2v = grids[-1].source_rows if k == 0 else np.take(grids[-1].source_rows, feeds[point_to_voxel(k - 1)])
         feeds[point_to_voxel(k)] = p2v
 
     last = grids[-1].coords
     last_grid = config.grid_shape(scales[-1])
-    flattened = last.copy()
-    flattened[:, 3] = 0
-    keys, padded = coord_keys(flattened, (last_grid[0], last_grid[1], 1))
-    bev = build_grid(keys, padded, kernel_map(BEV), bev_pool(config))
+    keys, padded = _coarse(last, 1, (last_grid[0], last_grid[1], 1), fast, flatten=True)
+    bev = _grid(keys, padded, kernel_map(BEV), bev_pool(config), fast)
     feeds.update(bev.feeds)
     feeds["attn_coords"] = last[:, 1:].astype(np.float32)
 
