@@ -37,7 +37,7 @@ from scan.runtime.clistyle import CONTEXT, AliasOption, require_extra, setup_log
 from scan.runtime.config import ScanConfig
 from scan.runtime.metadata import ModelContractError
 from scan.runtime.predictor import Predictor
-from scan.runtime.preprocess import Prepared, preprocess
+from scan.runtime.preprocess import Prepared, compiled_available, preprocess
 from scan.runtime.validate import check_points
 
 from .bench_timing import (
@@ -135,19 +135,20 @@ def _scan_info(points: np.ndarray, prep: Prepared, scan_path: str | None) -> dic
             "voxels": [int(c.shape[0]) for c in prep.voxel_coords], "bev_cells": int(prep.bev_coords.shape[0])}
 
 
-def _peak_rss(points: np.ndarray, scan_path: str | None, model_path: Path, threads: int) -> dict[str, Any]:
+def _peak_rss(points: np.ndarray, scan_path: str | None, model_path: Path, threads: int,
+              pre_processing: str = "auto") -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="scan-bench-scan-") as tmp:
         if scan_path is None:
             from scan.runtime.io import write_bin
 
             scan_path = str(write_bin(Path(tmp) / "scan.bin", np.ascontiguousarray(points[:, :4])))
-        return peak_rss_mb(scan_path, model_path, threads)
+        return peak_rss_mb(scan_path, model_path, threads, pre_processing)
 
 
 def run_benchmark(points: np.ndarray, model_path: str | Path, *, threads: Sequence[int] = (1, 2),
                   repeats: int = 10, warmup: int = 2, torch_module: Any = None, torch_weights: str | None = None,
                   scaling_repeats: int | None = None, scan_path: str | Path | None = None,
-                  passive: bool = False) -> dict[str, Any]:
+                  passive: bool = False, pre_processing: str = "auto") -> dict[str, Any]:
     """Measure everything ``scan-bench`` reports on one scan; returns the JSON document (a dict).
 
     points: float32[N, >=4] (x, y, z metres, intensity). model_path: a SCAN ONNX file.
@@ -156,18 +157,27 @@ def run_benchmark(points: np.ndarray, model_path: str | Path, *, threads: Sequen
     memory measurement (None: written to a temporary file). passive: sessions without idle spinning
     and no idle gaps (torch's OpenMP policy is the environment's: see ``passive_openmp``); by
     default the sessions spin as the Predictor's do and every timed run starts after ``SPIN_IDLE_S``
-    of sleep. Top-level figures are medians at ``headline_threads(threads)`` threads.
+    of sleep. pre_processing: the Predictor's path ("auto", "numpy", "compiled"); when both paths
+    are installed, the other one runs too at the headline thread count (``onnxruntime-<path>``).
+    Top-level figures are medians at ``headline_threads(threads)`` threads.
     """
     points = check_points(points)
     threads = _checked_threads(threads, repeats, warmup)
     main_t, model_path = headline_threads(threads), Path(model_path)
     idle_s = 0.0 if passive else SPIN_IDLE_S
-    predictors = {t: Predictor(model_path, threads=t, spin=not passive) for t in threads}
-    config = predictors[main_t].config
-    prep = preprocess(points, config)
+    predictors = {t: Predictor(model_path, threads=t, spin=not passive, pre_processing=pre_processing)
+                  for t in threads}
+    config, ran = predictors[main_t].config, predictors[main_t].pre_processing
+    prep = preprocess(points, config, backend=ran)
     if prep.in_range.shape[0] == 0:
         raise ValueError("the scan has no point inside the model's range; nothing to benchmark")
     variants = [predictor_variant(predictors[t], t) for t in threads]
+    other = {"numpy": "compiled", "compiled": "numpy"}[ran]
+    if other == "numpy" or compiled_available():
+        variants.append(predictor_variant(Predictor(model_path, threads=main_t, spin=not passive,
+                                                    pre_processing=other), main_t, f"onnxruntime-{other}"))
+    else:
+        other = None
     if torch_module is not None:
         variants += [torch_variant(torch_module, config, t) for t in threads]
     logger.info("timing %s: %d warm-up + %d repeats", ", ".join(v.key for v in variants), warmup, repeats)
@@ -181,10 +191,13 @@ def run_benchmark(points: np.ndarray, model_path: str | Path, *, threads: Sequen
         if torch_threads is not None:
             sys.modules["torch"].set_num_threads(torch_threads)
     logger.info("peak memory of a scan-infer process")
-    rss = _peak_rss(points, None if scan_path is None else str(scan_path), model_path, main_t)
+    rss = _peak_rss(points, None if scan_path is None else str(scan_path), model_path, main_t, ran)
+    rss_other = None if other is None else _peak_rss(points, None if scan_path is None else str(scan_path),
+                                                     model_path, main_t, other)
     by_threads = _by_threads(samples)
     return {
         **_headline(by_threads, main_t),
+        "pre_processing": _paths(by_threads[str(main_t)], ran, other, rss, rss_other),
         "peak_rss_mb": rss["mb"],
         "threads": main_t,
         "scan": _scan_info(points, prep, None if scan_path is None else str(scan_path)),
@@ -197,6 +210,23 @@ def run_benchmark(points: np.ndarray, model_path: str | Path, *, threads: Sequen
         "peak_rss": rss,
         "machine": machine_info(),
     }
+
+
+def _paths(head: dict[str, Any], ran: str, other: str | None, rss: dict[str, Any],
+           rss_other: dict[str, Any] | None) -> dict[str, Any]:
+    """The two pre-processing paths side by side at the headline thread count: per path its
+    pre-processing and end-to-end medians (ms), pre + post share and scan-infer peak RSS (MB)."""
+
+    def figures(stats: dict[str, Any], mb: float) -> dict[str, float]:
+        pre, post, e2e = (stats[s]["median"] for s in ("preprocess", "postprocess", "end_to_end"))
+        return {"preprocess_ms": pre, "end_to_end_ms": e2e, "prepost_fraction": (pre + post) / e2e,
+                "peak_rss_mb": mb}
+
+    out: dict[str, Any] = {"ran": ran, "compared": other, ran: figures(head["onnxruntime"], rss["mb"])}
+    if other is not None:
+        out[other] = figures(head[f"onnxruntime-{other}"], rss_other["mb"])
+        out["speedup"] = out["numpy"]["preprocess_ms"] / out["compiled"]["preprocess_ms"]
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -224,7 +254,8 @@ def _header_lines(res: dict[str, Any]) -> list[str]:
 
 def _stage_lines(res: dict[str, Any]) -> list[str]:
     threads = list(map(str, res["settings"]["threads"]))
-    cols = [(t, b) for t in threads for b in ("onnxruntime", "torch") if b in res["by_threads"][t]]
+    cols = [(t, b) for t in threads for b in res["by_threads"][t]
+            if b in ("onnxruntime", "torch") or b.startswith("onnxruntime-")]
     lines = [f"{'stage':<14}" + "".join(f"{b + '@' + t:>22}" for t, b in cols)]
     for stage in ("preprocess", "graph", "postprocess", "end_to_end"):
         cells = [res["by_threads"][t][b][stage] for t, b in cols]
@@ -256,6 +287,15 @@ def _scaling_lines(s: dict[str, Any]) -> list[str]:
 def format_report(res: dict[str, Any]) -> str:
     """The human-readable table of a ``run_benchmark`` result."""
     lines = _header_lines(res) + _stage_lines(res) + _scaling_lines(res["scaling"])
+    pp = res.get("pre_processing")
+    if pp is not None and pp["compared"] is not None:
+        c, n = pp["compiled"], pp["numpy"]
+        lines.append(f"pre-processing on {res['machine']['cpu']} @{res['threads']} threads: compiled "
+                     f"{c['preprocess_ms']:.1f} ms, numpy {n['preprocess_ms']:.1f} ms ({pp['speedup']:.2f}x); "
+                     f"pre+post {c['prepost_fraction']:.1%} vs {n['prepost_fraction']:.1%} of end to end; "
+                     f"peak RSS {c['peak_rss_mb']:.0f} vs {n['peak_rss_mb']:.0f} MB; the headline ran {pp['ran']}")
+    elif pp is not None:
+        lines.append(f"pre-processing: {pp['ran']} only (pip install 'scan-lps[fast]' adds the compiled path)")
     lines.append(f"headline @{res['threads']} threads: end-to-end {res['end_to_end_ms']:.1f} ms (pre "
                  f"{res['preprocess_ms']:.1f}, graph {res['graph_ms']:.1f}, post {res['postprocess_ms']:.1f}; "
                  f"pre+post {res['prepost_fraction']:.1%}), torch eager {_f(res['torch_eager_ms'])} ms, speedup "
@@ -301,13 +341,17 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
               help="Idle threads sleep at once on both sides (onnxruntime allow_spinning=0, "
                    "OMP_WAIT_POLICY=PASSIVE): for a loaded machine. Default: both spin as their libraries "
                    "do, with a pause before each timed run.")
+@click.option("--pre-processing", "pre_processing", type=click.Choice(["auto", "numpy", "compiled"]),
+              default="auto", show_default=True,
+              help="The Predictor's pre-processing path (auto: compiled when numba is installed); with both "
+                   "installed the other path is timed beside it.")
 @click.option("-o", "--output", "json_path", cls=AliasOption, hidden_aliases=("--json",),
               type=click.Path(dir_okay=False, path_type=Path), help="Write the results to this JSON file.")
 @verbosity_options
 @version_option("scan-bench")
 def main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int, warmup: int,
          threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool, passive: bool,
-         json_path: Path | None, verbose: int, quiet: bool) -> None:
+         pre_processing: str, json_path: Path | None, verbose: int, quiet: bool) -> None:
     """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin; default: a synthetic scan).
 
     Measures the runtime at each --threads count against the torch eager forward of the same model,
@@ -326,7 +370,7 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         bench_log.propagate = False
     try:
         _main(scan_file, model_path, preset, seed, repeats, warmup, threads, scaling_repeats, no_torch,
-              json_path, passive)
+              json_path, passive, pre_processing)
     finally:
         if handler is not None:
             bench_log.removeHandler(handler)
@@ -395,7 +439,7 @@ def _torch_twin(model_path: Path, seed: int) -> Any:
 
 def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int,
           warmup: int, threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool,
-          json_path: Path | None, passive: bool = False) -> None:
+          json_path: Path | None, passive: bool = False, pre_processing: str = "auto") -> None:
     if not no_torch and passive:
         passive_openmp()
     elif not no_torch:
@@ -415,7 +459,9 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
         try:
             res = run_benchmark(points, model_path, threads=threads, repeats=repeats, warmup=warmup,
                                 torch_module=module, torch_weights=weights, scaling_repeats=scaling_repeats,
-                                scan_path=scan_file, passive=passive)
+                                scan_path=scan_file, passive=passive, pre_processing=pre_processing)
+        except ImportError as e:  # --pre-processing compiled without numba
+            raise click.ClickException(str(e)) from e
         except ModelContractError as e:
             raise click.ClickException(str(e)) from e
         except ValueError as e:

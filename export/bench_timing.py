@@ -68,13 +68,14 @@ class Variant:
         return f"{self.backend}@{self.threads}"
 
 
-def predictor_variant(predictor: Predictor, threads: int) -> Variant:
-    """The runtime as users run it: ``predictor(points)``, timed by its own ``timings``."""
+def predictor_variant(predictor: Predictor, threads: int, backend: str = "onnxruntime") -> Variant:
+    """The runtime as users run it: ``predictor(points)``, timed by its own ``timings``; ``backend``
+    names the variant (``onnxruntime``, or ``onnxruntime-numpy`` for the other pre-processing path)."""
 
     def run(points: np.ndarray) -> dict[str, float]:
         return dict(predictor(points).timings)
 
-    return Variant("onnxruntime", threads, run)
+    return Variant(backend, threads, run)
 
 
 def torch_variant(model: Any, config: ScanConfig, threads: int) -> Variant:
@@ -235,7 +236,8 @@ finally:
 """
 
 
-def peak_rss_mb(scan_path: str | os.PathLike, model_path: str | os.PathLike, threads: int) -> dict[str, Any]:
+def peak_rss_mb(scan_path: str | os.PathLike, model_path: str | os.PathLike, threads: int,
+                pre_processing: str = "auto") -> dict[str, Any]:
     """Peak resident memory (MB = 1e6 bytes) of a ``scan-infer`` process segmenting one scan.
 
     The child reports its own ``VmHWM``. Its rusage ``ru_maxrss`` would not do: Linux carries the
@@ -244,7 +246,8 @@ def peak_rss_mb(scan_path: str | os.PathLike, model_path: str | os.PathLike, thr
     """
     with tempfile.TemporaryDirectory(prefix="scan-bench-infer-") as tmp:
         hwm_file = Path(tmp) / "vmhwm.txt"
-        args = [str(scan_path), "-m", str(model_path), "-o", str(Path(tmp) / "labels"), "--threads", str(threads), "-q"]
+        args = [str(scan_path), "-m", str(model_path), "-o", str(Path(tmp) / "labels"), "--threads", str(threads),
+                "--pre-processing", pre_processing, "-q"]
         with open(Path(tmp) / "stderr.txt", "w+") as err:
             proc = subprocess.Popen([sys.executable, "-c", _RSS_CHILD, str(hwm_file), *args],
                                     stdout=subprocess.DEVNULL, stderr=err)
@@ -258,7 +261,7 @@ def peak_rss_mb(scan_path: str | os.PathLike, model_path: str | os.PathLike, thr
         except (OSError, ValueError):
             kib, source = usage.ru_maxrss, "ru_maxrss (upper bound: includes the parent's pages before exec)"
     return {"mb": kib * 1024 / 1e6, "source": source,
-            "command": f"scan-infer SCAN.bin -m MODEL -o OUT --threads {threads} -q"}
+            "command": f"scan-infer SCAN.bin -m MODEL -o OUT --threads {threads} --pre-processing {pre_processing} -q"}
 
 
 def passive_openmp() -> str | None:

@@ -35,10 +35,23 @@ def input_options(f):
                      help="Refuse a scan with more s-voxels than this (memory budget)."),
         click.option("--max-points", type=click.IntRange(min=1), default=DEFAULT_MAX_POINTS, show_default=True,
                      help="Refuse a scan with more points than this (memory budget)."),
+        click.option("--pre-processing", "pre_processing", type=click.Choice(["auto", "numpy", "compiled"]),
+                     default="auto", show_default=True, callback=check_pre_processing,
+                     help="auto: compiled (numba, pip install 'scan-lps[fast]') when installed, else numpy; "
+                          "both give the same labels."),
     ]
     for option in reversed(options):
         f = option(f)
     return f
+
+
+def check_pre_processing(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """--pre-processing compiled needs numba: a usage error naming the extra when it is missing."""
+    from .preprocess import compiled_available
+
+    if value == "compiled" and not compiled_available():
+        raise click.BadParameter("the compiled path needs numba: pip install 'scan-lps[fast]'", ctx=ctx, param=param)
+    return value
 
 
 def ctrl_c_exits_130(f):
@@ -60,7 +73,7 @@ def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
     """The Predictor keyword arguments of the input-side options."""
     return dict(intensity_scale=input_side["intensity_scale"], intensity=input_side["intensity_mode"],
                 strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
-                max_points=input_side["max_points"])
+                max_points=input_side["max_points"], pre_processing=input_side["pre_processing"])
 
 
 def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, Path] | None) -> list[Path]:

@@ -66,4 +66,7 @@ def describe_model(path: Path | None) -> str:
     for key, title in _OPTIONAL_SECTIONS:
         if key in raw:
             lines += _block(title, raw[key])
+    from .preprocess import describe_backend
+
+    lines.append(describe_backend())
     return "\n".join(lines)

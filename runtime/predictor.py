@@ -42,7 +42,7 @@ from .inputs import (
 from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
 from .postprocess import assemble_labels, postprocess
-from .preprocess import Prepared, preprocess
+from .preprocess import Prepared, preprocess, resolve_backend
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
@@ -142,7 +142,9 @@ class Predictor:
     the model a constant (``inputs.NONE_INTENSITY``) whatever the scan says.
     strict_input: intensities outside the model's declared range raise ``InputRangeError``
     instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
-    points); a larger scan raises ``ScanTooLargeError`` before the graph runs.
+    points); a larger scan raises ``ScanTooLargeError`` before the graph runs. pre_processing:
+    "auto" (the compiled path when numba is installed, the ``fast`` extra), "numpy" or "compiled";
+    both give the same feeds bit for bit. ``self.pre_processing`` says which one runs.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
@@ -150,7 +152,7 @@ class Predictor:
     def __init__(self, model_path: str | os.PathLike | None = None, *, providers: list[str] | None = None,
                  threads: int | None = None, spin: bool = True, intensity_scale: float = 1.0,
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
-                 max_points: int = DEFAULT_MAX_POINTS) -> None:
+                 max_points: int = DEFAULT_MAX_POINTS, pre_processing: str = "auto") -> None:
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -158,6 +160,7 @@ class Predictor:
             raise ValueError(f"threads must be >= 1, got {threads}")
         if max_voxels < 1 or max_points < 1:
             raise ValueError(f"max_voxels and max_points must be >= 1, got {max_voxels}, {max_points}")
+        self.pre_processing = resolve_backend(pre_processing)
         opened = open_model(path, threads=threads, spin=spin, providers=providers)
         self.session = opened.session
         self.metadata: ModelMetadata = opened.metadata
@@ -167,7 +170,12 @@ class Predictor:
                                       strict=strict_input)
         self.max_voxels, self.max_points = int(max_voxels), int(max_points)
         self._outputs = output_names(self.config, self.metadata.contract_version)
-        logger.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
+        if self.pre_processing == "compiled":
+            from .preprocess_compiled import warm_up
+
+            warm_up(self.config)  # loads (or compiles) the kernels here rather than in the first scan
+        logger.info("loaded %s (contract v%d, C=%d), %s pre-processing", path, self.metadata.contract_version,
+                    self.config.channels, self.pre_processing)
 
     def run_graph(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run the graph on contract feeds; returns the named outputs."""
@@ -184,7 +192,7 @@ class Predictor:
         t0 = time.perf_counter()
         fed, rows, warnings = prepare_points(points, self.policy, name=name)
         precheck_budget(fed, self.config, name=name, max_voxels=self.max_voxels)
-        prep = preprocess(fed, self.config)
+        prep = preprocess(fed, self.config, backend=self.pre_processing)
         check_budget(prep, name=name, max_voxels=self.max_voxels, max_points=self.max_points)
         t1 = time.perf_counter()
         if prep.in_range.shape[0] == 0:

@@ -346,6 +346,20 @@ def resolve_backend(backend: str | None = "auto") -> str:
     return backend
 
 
+def describe_backend(backend: str | None = "auto") -> str:
+    """One line saying which pre-processing path ``backend`` runs here, e.g. for ``--info``."""
+    try:
+        name = resolve_backend(backend)
+    except ImportError as e:
+        return f"pre-processing: {backend} is not available ({e})"
+    if name == "compiled":
+        from importlib.metadata import version
+
+        return f"pre-processing: compiled (numba {version('numba')}); --pre-processing numpy runs the reference"
+    hint = "" if compiled_available() else " (pip install 'scan-lps[fast]' adds the compiled path)"
+    return f"pre-processing: numpy{hint}"
+
+
 def _compiled() -> ModuleType:
     """The compiled path's module, imported (and numba with it) on first use."""
     from . import preprocess_compiled

@@ -100,8 +100,9 @@ def _points_pass(points, keep, lo32, lo64, vs32, vs64, centre, half, intensity_s
             feats[r, 4 + a] = out2[r]
     for r in range(m):
         t = points[keep[r], 3] * intensity_scale
-        t = t if t > 0 else np.float32(0.0)
-        feats[r, 3] = (t if t < 1 else np.float32(1.0)) if use_intensity else np.float32(0.0)
+        # np.clip's order of tests: -0.0 stays -0.0.
+        t = np.float32(0.0) if t < 0 else t
+        feats[r, 3] = (np.float32(1.0) if t > 1 else t) if use_intensity else np.float32(0.0)
     keys = np.empty(m, np.int64)
     pbatch = np.zeros(m, np.int64)
     cells = np.int64(dims[0]) * dims[1] * dims[2]
@@ -637,3 +638,13 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     feeds[pool.order] = pool_rows
     source_rows, coords = _rows_and_coords(uniq, sources, runs, order, rank, np.asarray(padded.dims, np.int64))
     return coords, source_rows, feeds
+
+
+def warm_up(config: ScanConfig) -> None:
+    """Load every kernel (from numba's cache, or compile it) by pre-processing a few points."""
+    from .preprocess import preprocess
+
+    lo, hi = np.asarray(config.range_min, np.float32), np.asarray(config.range_max, np.float32)
+    rng = np.random.default_rng(0)
+    xyz = lo + (hi - lo) * rng.uniform(0.45, 0.55, (64, 3)).astype(np.float32)
+    preprocess(np.concatenate([xyz, np.full((64, 1), 0.5, np.float32)], axis=1), config, backend="compiled")

@@ -1,0 +1,133 @@
+"""The compiled pre-processing (numba, the ``fast`` extra) gives the numpy path's output, bit for bit.
+
+The numpy path is the reference (itself checked against the frozen oracle in
+``test_preprocess_oracle.py``): every field of ``Prepared``, every feed's name, order, dtype, shape
+and bytes, on the same corpus: the real sample in both presets, synthetic scans, empty and
+one-point scans, voxels over 1,024 points, points on cell faces, NaN and infinities, batches; and
+on both neighbour lookups (column masks and the merge that large grids fall back to).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba", reason="numba is not installed (pip install 'scan-lps[fast]'): no compiled path")
+
+from test_preprocess_oracle import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
+
+from scan.runtime import preprocess_compiled  # noqa: E402
+from scan.runtime.config import ScanConfig  # noqa: E402
+from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
+from scan.runtime.voxel_hash import group_keys  # noqa: E402
+
+
+def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = None) -> Prepared:
+    """Run both paths on the same input and compare them; return the compiled path's output."""
+    got = preprocess(points, config, batch=batch, backend="compiled")
+    assert_same(got, preprocess(points, config, batch=batch, backend="numpy"))
+    return got
+
+
+@pytest.fixture(params=["columns", "merge"])
+def lookup(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Both neighbour lookups: column masks (the default) and the merge (no column table)."""
+    if request.param == "merge":
+        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_LINES", 0)
+    return request.param
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_real_scan_matches_numpy(real_scan: np.ndarray, name: str, lookup: str) -> None:
+    prep = check(real_scan, CONFIGS[name])
+    assert prep.voxel_coords[0].shape[0] > 30000
+
+
+def test_synthetic_scans_match_numpy(synth_scans: list[np.ndarray]) -> None:
+    for s in synth_scans:
+        check(s, SMALL)
+
+
+def test_intensity_variants_match_numpy(small_scans: list[np.ndarray]) -> None:
+    """No intensity, a scale, and intensities of -0.0, 0, 1 and beyond (the clip's edges)."""
+    pts = small_scans[0].copy()
+    pts[:6, 3] = [-0.0, 0.0, 1.0, np.nextafter(np.float32(1), np.float32(2)), -3.0, 300.0]
+    assert not check(pts, SMALL.replace(use_intensity=False)).feeds["point_features"][:, 3].any()
+    check(pts, SMALL.replace(intensity_scale=1 / 255))
+    check(pts, SMALL)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_empty_and_one_point_scans_match_numpy(name: str, lookup: str) -> None:
+    config = CONFIGS[name]
+    check(np.zeros((0, 4), np.float32), config)
+    check(np.array([[100.0, 0.0, 0.0, 0.5]], np.float32), config)
+    assert check(np.array([[1.0, 2.0, -1.0, 0.5]], np.float32), config).voxel_coords[0].shape == (1, 4)
+
+
+def test_crowded_voxels_match_numpy() -> None:
+    assert check(crowded_scan(np.random.default_rng(7)), SMALL).feeds["pool_pts_10"].shape[0] == 2
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_points_on_cell_faces_and_non_finite_match_numpy(name: str, lookup: str) -> None:
+    config = CONFIGS[name]
+    pts = face_points(config, np.random.default_rng(11))
+    assert 0 < check(pts, config).in_range.shape[0] < pts.shape[0]
+
+
+def test_small_box_and_extra_columns_match_numpy() -> None:
+    """A one-window grid, float64 input with a fifth column, and a grid whose z has one cell."""
+    box = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 2.4))
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(0, 4.8, (3000, 3)) * [1, 1, 0.5], rng.uniform(0, 1, (3000, 2))], axis=1)
+    check(pts, box)
+    check(face_points(box, rng, 300), box)
+    flat = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(4.8, 4.8, 0.1), voxel_size=(0.2, 0.2, 0.1))
+    check(pts.astype(np.float32) * [1, 1, 0.01, 1, 1], flat)
+
+
+def test_batches_match_numpy(small_scans: list[np.ndarray], lookup: str) -> None:
+    rng = np.random.default_rng(5)
+    two = np.concatenate(small_scans[:2])
+    check(two, SMALL, np.repeat(np.arange(2), [len(s) for s in small_scans[:2]]))
+    parts = ([s[rng.permutation(len(s))[:1500]] for s in small_scans] * 3)[:8]
+    ids = np.repeat([0, 1, 2, 3, 5, 6, 7, 9], [len(p) for p in parts])  # with unused ids
+    check(np.concatenate(parts), PAPER, ids)
+    # A batch whose last scans keep no point (they are out of range): the padded grid's scan count.
+    far = np.array([[500.0, 0.0, 0.0, 0.5]] * 3, np.float32)
+    check(np.concatenate([small_scans[0], far]), SMALL, np.repeat([0, 4], [len(small_scans[0]), 3]))
+
+
+def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
+    """The radix sort groups like ``group_keys`` (sources by key, in index order within a key),
+    also for keys too wide to pack with their index (the sorting fallback)."""
+    rng = np.random.default_rng(2)
+    for cells, n in ((7, 50), (1 << 20, 5000), (1 << 40, 3000), (1 << 61, 100)):
+        keys = rng.integers(0, cells, n) if cells > 1000 else rng.integers(0, cells, n)
+        keys[: n // 3] = keys[n // 3: 2 * (n // 3)]  # many duplicates
+        want = group_keys(keys, cells)
+        got = preprocess_compiled._grouped(keys, cells)
+        for g, w in zip(got, (want.keys, want.sources, want.runs)):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
+
+
+def test_backend_names() -> None:
+    assert resolve_backend("auto") == "compiled"
+    assert resolve_backend(None) == "compiled"
+    assert resolve_backend("numpy") == "numpy"
+    with pytest.raises(ValueError, match="pre-processing must be one of"):
+        resolve_backend("fast")
+
+
+def test_plain_import_does_not_load_numba() -> None:
+    """``import scan.runtime`` and building a numpy-path Predictor stay free of numba."""
+    code = ("import sys, scan.runtime; from scan.runtime.predictor import Predictor; "
+            "from scan.runtime.preprocess import preprocess; import numpy as np; "
+            "preprocess(np.zeros((3, 4), np.float32) + 1, Predictor.__init__.__globals__['ScanConfig'].small(), "
+            "backend='numpy'); print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
