@@ -419,6 +419,8 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
                             doc="scan index of each point").astype(np.int64, copy=False)
         if batch.size and batch.min() < 0:
             raise ValueError(f"batch: scan indices must be non-negative, got {int(batch.min())}")
+    if fast is not None:
+        fast.begin_scan()
     keep, xyz, features, keys, point_batch, padded = _point_stage(points, batch, config, fast)
     feeds: dict[str, np.ndarray] = {"point_features": features}
 
@@ -432,8 +434,11 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
             pool = chain_pool(config, k)
         grids.append(_grid(keys, padded, kernel_map(k), pool, fast))
         feeds.update(grids[-1].feeds)
-        p2v = grids[-1].source_rows if k == 0 else np.take(grids[-1].source_rows, feeds[point_to_voxel(k - 1)])
-        feeds[point_to_voxel(k)] = p2v
+        if k == 0:
+            feeds[point_to_voxel(k)] = grids[-1].source_rows
+        else:
+            take = np.take if fast is None else fast.gather
+            feeds[point_to_voxel(k)] = take(grids[-1].source_rows, feeds[point_to_voxel(k - 1)])
 
     last = grids[-1].coords
     last_grid = config.grid_shape(scales[-1])

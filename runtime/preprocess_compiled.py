@@ -23,10 +23,13 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
+import threading
 import warnings
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
@@ -42,10 +45,10 @@ def _jit(func):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", numba.NumbaWarning)
-            return numba.njit(cache=True, nogil=True)(func)
+            return numba.njit(cache=True, nogil=True, error_model="numpy")(func)
     except RuntimeError as e:  # numba found no writable cache location for this file
         logger.warning("numba cannot cache the compiled pre-processing (%s); it compiles on every start", e)
-        return numba.njit(nogil=True)(func)
+        return numba.njit(nogil=True, error_model="numpy")(func)
 
 
 @_jit
@@ -66,16 +69,16 @@ def _crop(points, lo32, hi32):  # pragma: no cover - compiled
 
 @_jit
 def _points_pass(points, keep, lo32, lo64, vs32, vs64, centre, half, intensity_scale, use_intensity,
-                 grid, dims, batch, has_batch):  # pragma: no cover - compiled
+                 grid, dims, batch, has_batch, feats):  # pragma: no cover - compiled
     """Point features and s-voxel keys of the kept points ``keep`` int64[N'] of float32[N, C].
 
-    Returns (xyz float32[N', 3], features float32[N', 7], keys int64[N'], point_batch int64[N']).
+    Writes the features float32[N', 7] into ``feats``; returns (xyz float32[N', 3], feats, keys
+    int64[N'], point_batch int64[N']).
     The float operations are ``point_features``' and ``voxel_hash.point_keys``' one by one (float32
     for the features, float64 for the keys), in loops over contiguous columns that LLVM vectorises.
     """
     m = keep.shape[0]
     xyz = np.empty((m, 3), np.float32)
-    feats = np.empty((m, 7), np.float32)
     col = np.empty(m, np.float32)
     out = np.empty(m, np.float32)
     out2 = np.empty(m, np.float32)
@@ -181,6 +184,15 @@ def _popcount(typingctx, x):  # pragma: no cover - compiled
     return types.uint64(types.uint64), codegen
 
 
+@intrinsic
+def _ctz(typingctx, x):  # pragma: no cover - compiled
+    """The number of trailing zero bits of a non-zero uint64 (LLVM's cttz)."""
+    def codegen(context, builder, signature, args):
+        return builder.cttz(args[0], ir.Constant(ir.IntType(1), 1))
+
+    return types.uint64(types.uint64), codegen
+
+
 @_jit
 def _columns(keys, gz, run_delta, lut):  # pragma: no cover - compiled
     """The z columns of sorted unique keys int64[M] and their neighbour columns.
@@ -230,82 +242,75 @@ def _columns(keys, gz, run_delta, lut):  # pragma: no cover - compiled
 
 @_jit
 def _column_counts(col_mask, voxel_col, z, near, run_valid, run_first, kk):  # pragma: no cover - compiled
-    """Neighbours of each voxel (int64[M]) and pairs by offset and neighbour count (int64[K, K + 1]:
-    entry [o, c] counts the pairs of offset o whose output voxel has c neighbours), from ``_columns``.
+    """Which offsets of each voxel have a neighbour, from ``_columns``: (bits uint32[M], bit o for
+    offset o; counts int64[M]; by_count int64[K, K + 1], entry [o, c] the pairs of offset o whose
+    output voxel has c neighbours).
 
     run_valid / run_first: int64[R], a 3-bit mask of each run's z steps (bit d + 1 for step d) and
     its first offset (a run is the offsets of one neighbour column, by z step).
     """
     m, n_runs = voxel_col.shape[0], run_valid.shape[0]
-    one = np.uint64(1)
-    counts = np.zeros(m, np.int64)
+    # The cells z - 1, z, z + 1 of a column, packed onto the run's offsets: entry [valid, cells].
+    packed = np.zeros((8, 8), np.uint32)
+    for valid in range(8):
+        for cells in range(8):
+            o, bits = 0, 0
+            for d in range(3):
+                if (valid >> d) & 1:
+                    bits |= ((cells >> d) & 1) << o
+                    o += 1
+            packed[valid, cells] = bits
+    bits_of = np.empty(m, np.uint32)
+    counts = np.empty(m, np.int64)
     by_count = np.zeros((kk, kk + 1), np.int64)
-    offs = np.empty(kk, np.int64)
     for i in range(m):
         below = np.uint64(z[i] - 1)  # the z - 1 cell: a voxel's z is >= 1 (padding)
         c = voxel_col[i]
-        n = 0
+        nb = np.uint32(0)
         for r in range(n_runs):
-            cells = np.int64(col_mask[near[c, r]] >> below)
-            valid = run_valid[r]
-            if (cells & valid) == 0:
-                continue
-            o = run_first[r]
-            for d in range(3):
-                if (valid >> d) & 1:
-                    offs[n] = o
-                    n += (cells >> d) & 1
-                    o += 1
+            cells = (col_mask[near[c, r]] >> below) & np.uint64(7)
+            nb |= packed[run_valid[r], cells] << np.uint32(run_first[r])
+        n = np.int64(_popcount(np.uint64(nb)))
+        bits_of[i] = nb
         counts[i] = n
-        for t in range(n):
-            by_count[offs[t], n] += 1
-    return counts, by_count
+        while nb:
+            by_count[np.int64(_ctz(np.uint64(nb))), n] += 1
+            nb &= nb - np.uint32(1)
+    return bits_of, counts, by_count
 
 
 @_jit
-def _column_pairs(col_start, col_mask, voxel_col, z, near, run_valid, run_first, counts, rank, cursor,
-                  product_start, row_start, n_pairs, pairs_size):  # pragma: no cover - compiled
-    """Pairs int64[pairs_size] (offset-major, by output row) and product rows int64[P] (voxel-major
+def _column_pairs(col_start, col_mask, voxel_col, z, near, bits_of, counts, rank, run_of, step_of, cursor,
+                  product_start, row_start, pairs, product):  # pragma: no cover - compiled
+    """Fill pairs int64[B * Q] (offset-major, by output row) and product rows int64[P] (voxel-major
     in the new order, each voxel's pairs by offset), visiting the voxels in key order through the
-    columns of ``_columns``.
+    columns of ``_columns`` and the offset bits of ``_column_counts``.
 
-    The new order sorts the voxels by neighbour count, ties in key order, so a pair's place is known
-    in key order: cursor int64[K, K + 1] is the next flat pair row of offset o for output voxels with
-    c neighbours, and voxel v's product rows start at product_start[c] + (rank[v] - row_start[c]) * c.
+    run_of / step_of: int64[K], each offset's run (neighbour column) and z step + 1. The new order
+    sorts the voxels by neighbour count, ties in key order, so a pair's place is known in key
+    order: cursor int64[K, K + 1] is the next flat pair row of offset o for output voxels with c
+    neighbours, and voxel v's product rows start at product_start[c] + (rank[v] - row_start[c]) * c.
     The offsets' padding is left to the caller.
     """
-    m, n_runs = voxel_col.shape[0], run_valid.shape[0]
+    m = voxel_col.shape[0]
     one = np.uint64(1)
-    pairs = np.empty(pairs_size, np.int64)
-    product = np.empty(n_pairs, np.int64)
     for v in range(m):
+        nb = bits_of[v]
         n = counts[v]
-        if n == 0:
-            continue
         w = product_start[n] + (rank[v] - row_start[n]) * n
-        below = np.uint64(z[v] - 1)
+        below = z[v] - 1
         c = voxel_col[v]
-        for r in range(n_runs):
-            j = near[c, r]
+        while nb:
+            o = np.int64(_ctz(np.uint64(nb)))
+            nb &= nb - np.uint32(1)
+            j = near[c, run_of[o]]
             mk = col_mask[j]
-            valid = run_valid[r]
-            cells = np.int64(mk >> below)
-            if (cells & valid) == 0:
-                continue
-            row = col_start[j] + np.int64(_popcount(mk & ((one << below) - one)))
-            o = run_first[r]
-            for d in range(3):
-                bit = (cells >> d) & 1
-                if (valid >> d) & 1:
-                    if bit:
-                        pos = cursor[o, n]
-                        cursor[o, n] = pos + 1
-                        pairs[pos] = rank[row]
-                        product[w] = pos
-                        w += 1
-                    o += 1
-                row += bit
-    return pairs, product
+            row = col_start[j] + np.int64(_popcount(mk & ((one << np.uint64(below + step_of[o])) - one)))
+            pos = cursor[o, n]
+            cursor[o, n] = pos + 1
+            pairs[pos] = rank[row]
+            product[w] = pos
+            w += 1
 
 
 @_jit
@@ -418,16 +423,10 @@ def _pair_tables(rows, offsets, counts, order, rank, base, chunk_ends):  # pragm
 
 
 @_jit
-def _pool(sources, runs, order, buckets):  # pragma: no cover - compiled
-    """``preprocess.pool_tables`` in two loops: (flat int64[sum_b sizes[b] * 2**b], the buckets'
-    tables one after another; sizes int64[buckets]; rows int64[D], each destination's row in the
-    concatenation of the buckets)."""
+def _pool_buckets(runs, order, buckets):  # pragma: no cover - compiled
+    """The bucket int64[D] of each destination (ceil(log2 sources), capped at ``buckets`` - 1) and
+    the destinations per bucket, int64[buckets]; destination d is group order[d] of ``runs``."""
     d_n = order.shape[0]
-    last_of = np.empty(runs.shape[0], np.int64)
-    acc = 0
-    for g in range(runs.shape[0]):
-        acc += runs[g]
-        last_of[g] = acc - 1
     b_of = np.empty(d_n, np.int64)
     sizes = np.zeros(buckets, np.int64)
     for d in range(d_n):
@@ -438,14 +437,25 @@ def _pool(sources, runs, order, buckets):  # pragma: no cover - compiled
         b = min(b, buckets - 1)
         b_of[d] = b
         sizes[b] += 1
+    return b_of, sizes
+
+
+@_jit
+def _pool(sources, runs, order, b_of, sizes, flat, rows):  # pragma: no cover - compiled
+    """``preprocess.pool_tables`` in one loop: fills ``flat`` int64[sum_b sizes[b] * 2**b], the
+    buckets' tables one after another, and ``rows`` int64[D], each destination's row in the
+    concatenation of the buckets (b_of, sizes: ``_pool_buckets``')."""
+    d_n, buckets = order.shape[0], sizes.shape[0]
+    last_of = np.empty(runs.shape[0], np.int64)
+    acc = 0
+    for g in range(runs.shape[0]):
+        acc += runs[g]
+        last_of[g] = acc - 1
     first_row = np.zeros(buckets, np.int64)
     first_flat = np.zeros(buckets, np.int64)
     for b in range(1, buckets):
         first_row[b] = first_row[b - 1] + sizes[b - 1]
         first_flat[b] = first_flat[b - 1] + sizes[b - 1] * (np.int64(1) << (b - 1))
-    total = first_flat[buckets - 1] + sizes[buckets - 1] * (np.int64(1) << (buckets - 1))
-    flat = np.empty(total, np.int64)
-    rows = np.empty(d_n, np.int64)
     for d in range(d_n):
         b = b_of[d]
         rows[d] = first_row[b]
@@ -460,22 +470,19 @@ def _pool(sources, runs, order, buckets):  # pragma: no cover - compiled
             for t in range(1, (np.int64(1) << b) + 1):
                 flat[w + t - 1] = sources[min(before + t, last)]
         first_flat[b] = w + (np.int64(1) << b)
-    return flat, sizes, rows
 
 
 @_jit
-def _rows_and_coords(keys, sources, runs, order, rank, dims):  # pragma: no cover - compiled
-    """(source_rows int64[S], each source's voxel row in the new order; coords int64[M, 4]
-    (batch, x, y, z) of the voxels in the new order, from their keys)."""
-    m, s_n = order.shape[0], sources.shape[0]
-    source_rows = np.empty(s_n, np.int64)
+def _rows_and_coords(keys, sources, runs, order, rank, dims, source_rows, coords):  # pragma: no cover - compiled
+    """Fill source_rows int64[S], each source's voxel row in the new order, and coords int64[M, 4],
+    (batch, x, y, z) of the voxels in the new order, from their keys."""
+    m = order.shape[0]
     j = 0
     for g in range(m):
         for _ in range(runs[g]):
             source_rows[sources[j]] = rank[g]
             j += 1
     gx, gy, gz = dims[0], dims[1], dims[2]
-    coords = np.empty((m, 4), np.int64)
     for r in range(m):
         key = keys[order[r]]
         column = key // gz
@@ -485,7 +492,6 @@ def _rows_and_coords(keys, sources, runs, order, rank, dims):  # pragma: no cove
         scan = line // gx
         coords[r, 1] = line - scan * gx - 1
         coords[r, 0] = scan
-    return source_rows, coords
 
 
 @_jit
@@ -499,6 +505,61 @@ def _coarse_keys(coords, factor, dims, flatten):  # pragma: no cover - compiled
         z = 0 if flatten else coords[i, 3] // factor
         keys[i] = ((coords[i, 0] * gx + coords[i, 1] // factor + 1) * gy + coords[i, 2] // factor + 1) * gz + z + 1
     return keys
+
+
+class _Arena:
+    """This thread's memory for one scan's feeds, reused by a later scan once nothing refers to it.
+
+    Each scan's feeds are views into one block (``take``); ``begin`` starts a scan in the same
+    block when no view of it is alive any more (the caller dropped the last scan's feeds), else in
+    a new one. Fresh memory costs a page fault per 4 KiB page on first touch (on the VMs measured,
+    about as much as the pre-processing itself), and the allocator hands large blocks back to the
+    system after every scan; a block a scan fits in and that stays is faulted in once.
+    """
+
+    def __init__(self) -> None:
+        self.block = np.empty(0, np.uint8)
+        self.used = 0
+        self.wanted = 0
+
+    def begin(self) -> None:
+        """Start a scan: reuse the block if nothing else refers to it and the last scan fitted."""
+        # References: this attribute and getrefcount's own argument. Any view of the block is a third.
+        if sys.getrefcount(self.block) > 2 or self.block.shape[0] < self.wanted:
+            self.block = np.empty(max(self.wanted, self.block.shape[0]), np.uint8)
+        self.used = 0
+        self.wanted = 0
+
+    def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
+        a plain array when the block is full, and the next scan gets a block that fits)."""
+        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        start = -(-self.used // 64) * 64
+        self.wanted = max(self.wanted, start + nbytes)
+        if start + nbytes > self.block.shape[0]:
+            return np.empty(shape, dtype)
+        self.used = start + nbytes
+        return self.block[start: start + nbytes].view(dtype).reshape(shape)
+
+
+_local = threading.local()
+
+
+def _arena() -> _Arena:
+    arena = getattr(_local, "arena", None)
+    if arena is None:
+        arena = _local.arena = _Arena()
+    return arena
+
+
+def begin_scan() -> None:
+    """Start the feeds of a scan in this thread's arena (``_Arena.begin``)."""
+    _arena().begin()
+
+
+def gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``np.take(table, rows)`` of int64 arrays into the scan's arena."""
+    return np.take(table, rows, out=_arena().take(rows.shape, table.dtype), mode="clip")
 
 
 def point_pass(points: np.ndarray, batch: np.ndarray | None,
@@ -517,7 +578,8 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
         points, keep, lo32, np.asarray(config.range_min, np.float64), vs32,
         np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
         np.float32(config.intensity_scale), bool(config.use_intensity), np.asarray(grid, np.int64),
-        np.asarray(dims, np.int64), np.zeros(0, np.int64) if batch is None else batch, batch is not None)
+        np.asarray(dims, np.int64), np.zeros(0, np.int64) if batch is None else batch, batch is not None,
+        _arena().take((keep.shape[0], 7), np.float32))
     # The padded grid counts the scans up to the last one that kept a point, as the numpy path's.
     scans = int(pbatch.max()) + 1 if batch is not None and keep.shape[0] else 1
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
@@ -563,7 +625,10 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
     steps[:, : len(offsets[0])] = offsets
     col_delta = steps[:, 0] * dims[1] + steps[:, 1]
     col_first = np.flatnonzero(np.diff(col_delta, prepend=col_delta[0] - 1) != 0)
+    if k > 32:
+        raise ValueError(f"compiled pre-processing: at most 32 kernel offsets, got {k}")
     out = {"delta": delta, "run_first": run_first, "run_len": np.diff(run_first, append=k),
+           "run_of": np.cumsum(np.diff(col_delta, prepend=col_delta[0] - 1) != 0) - 1, "step_of": steps[:, 2] + 1,
            "col_delta": col_delta[col_first], "col_first": col_first,
            "col_valid": np.add.reduceat(np.left_shift(1, steps[:, 2] + 1), col_first).astype(np.int64)}
     for v in out.values():
@@ -591,7 +656,7 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
         return pairs, q, chunks, product, hist, order, rank
     lut = _scratch_grid("columns", lines, np.int32, -1)
     col = _columns(uniq, gz, runs["col_delta"], lut)
-    counts, by_count = _column_counts(col[1], col[2], col[3], col[4], runs["col_valid"], runs["col_first"], k)
+    bits_of, counts, by_count = _column_counts(col[1], col[2], col[3], col[4], runs["col_valid"], runs["col_first"], k)
     order, rank, hist = _count_order(counts, k)
     per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
@@ -603,8 +668,9 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     cursor = np.cumsum(by_count, axis=1) - by_count + base[:, None]
     row_start = np.cumsum(hist) - hist
     product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
-    pairs, product = _column_pairs(*col, runs["col_valid"], runs["col_first"], counts, rank, cursor,
-                                   product_start, row_start, n_pairs, int(chunk_ends[-1]))
+    pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
+    _column_pairs(*col, bits_of, counts, rank, runs["run_of"], runs["step_of"], cursor, product_start, row_start,
+                  pairs, product)
     _pad_chunks(pairs, base, per_offset, chunk_ends)
     return pairs, q, chunks, product, hist, order, rank
 
@@ -629,14 +695,19 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
         n = int(hist[j]) * j
         feeds[kmap.buckets[j - 1]] = product[start: start + n].reshape(-1, j)
         start += n
-    flat, sizes, pool_rows = _pool(sources, runs, order, len(pool.buckets))
+    b_of, sizes = _pool_buckets(runs, order, len(pool.buckets))
+    flat = _arena().take((int(np.sum(sizes << np.arange(len(pool.buckets)))),), np.int64)
+    pool_rows = _arena().take((order.shape[0],), np.int64)
+    _pool(sources, runs, order, b_of, sizes, flat, pool_rows)
     start = 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
         feeds[name] = flat[start: start + n].reshape(-1, 1 << b)
         start += n
     feeds[pool.order] = pool_rows
-    source_rows, coords = _rows_and_coords(uniq, sources, runs, order, rank, np.asarray(padded.dims, np.int64))
+    source_rows = _arena().take((sources.shape[0],), np.int64)
+    coords = _arena().take((order.shape[0], 4), np.int64)
+    _rows_and_coords(uniq, sources, runs, order, rank, np.asarray(padded.dims, np.int64), source_rows, coords)
     return coords, source_rows, feeds
 
 

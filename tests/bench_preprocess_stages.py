@@ -1,9 +1,10 @@
-"""Per-stage CPU time of the pre-processing, before and after issue 15, measured side by side.
+"""Per-stage CPU time of the pre-processing, two implementations measured side by side.
 
-Not a test (pytest does not collect it): a measurement script. It times the pre-#15 implementation
-kept as the test oracle (``oracle_preprocess.py``, beside this file) and the current
-``scan.runtime.preprocess`` on the real sample, alternating every repeat, and prints a markdown
-table of medians (and minima) of process CPU time per stage. CPU time rather than wall time: on a
+Not a test (pytest does not collect it): a measurement script. By default it times the
+implementation kept as the test oracle (``oracle_preprocess.py``, beside this file) against the
+current numpy path of ``scan.runtime.preprocess``; ``--compare compiled`` times the numpy path
+against the compiled one (numba). It runs both on the real sample, alternating every repeat, and
+prints a markdown table of medians (and minima) of process CPU time per stage. CPU time rather than wall time: on a
 shared machine it leaves out the time other processes hold the core (it still includes their
 cache pressure).
 
@@ -11,7 +12,10 @@ A stage's time is exclusive (time inside a nested timed function counts for the 
 is the driver's own work (taking the kept points, source → voxel rows, reordering coordinates,
 ordering the feeds).
 
-    python tests/bench_preprocess_stages.py [--config small|paper] [--repeats 20] [SCAN.bin]
+    python tests/bench_preprocess_stages.py [--config small|paper] [--repeats 20] [--compare oracle|compiled] [SCAN.bin]
+
+The compiled path's stages: its point pass computes the s-voxel keys with the features (counted
+under "crop + point features"); the column masks of a grid count as its lookup.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import oracle_preprocess as before  # noqa: E402
 from conftest import REAL_SCAN  # noqa: E402
 
 from scan.runtime import preprocess as after  # noqa: E402
+from scan.runtime import preprocess as numpy_path  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
 from scan.runtime.io import read_bin  # noqa: E402
 
@@ -51,6 +56,13 @@ STAGES: dict[str, dict[str, list[str]]] = {
         "neighbour counts, lookups, reorder": ["neighbour_table", "count_order"],
         "kernel maps": ["conv_tables"],
         "pool tables": ["pool_tables"],
+    },
+    "compiled": {
+        "crop + point features": ["_crop", "_points_pass"],
+        "voxel keys, sort, unique": ["_grouped", "_coarse_keys", "_rows_and_coords"],
+        "neighbour counts, lookups, reorder": ["_columns", "_column_counts", "_count_order", "_neighbours_merge"],
+        "kernel maps": ["_column_pairs", "_pad_chunks", "_pair_tables"],
+        "pool tables": ["_pool"],
     },
 }
 
@@ -83,33 +95,48 @@ def main() -> None:
     parser.add_argument("scan", nargs="?", default=str(REAL_SCAN))
     parser.add_argument("--config", choices=["small", "paper"], default="small")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--compare", choices=["oracle", "compiled"], default="oracle",
+                        help="oracle: the frozen oracle vs the numpy path; compiled: the numpy path vs numba's")
     args = parser.parse_args()
     points = read_bin(args.scan)
     config = ScanConfig.preset(args.config)
-    sides = {"before": before, "after": after}
+    if args.compare == "compiled":
+        from scan.runtime import preprocess_compiled
+
+        sides = {"before": numpy_path, "compiled": preprocess_compiled}
+        run = {"before": functools.partial(numpy_path.preprocess, backend="numpy"),
+               "compiled": functools.partial(numpy_path.preprocess, backend="compiled")}
+        stages = {"before": STAGES["after"], "compiled": STAGES["compiled"]}
+        header = ("numpy", "compiled")
+    else:
+        sides = {"before": before, "after": after}
+        run = {"before": before.preprocess, "after": functools.partial(after.preprocess, backend="numpy")}
+        stages = STAGES
+        header = ("before (pre-#15)", "after")
     for side, module in sides.items():
-        for stage, names in STAGES[side].items():
+        for stage, names in stages[side].items():
             for name in names:
                 _timed(module, name, (side, stage))
     rows: dict[str, dict[str, list[float]]] = {side: collections.defaultdict(list) for side in sides}
-    for _ in range(3):  # warm-up: scratch windows, caches
-        for module in sides.values():
-            module.preprocess(points, config)
+    for _ in range(3):  # warm-up: scratch windows, caches, compiled kernels
+        for side in sides:
+            run[side](points, config)
     for _ in range(args.repeats):
-        for side, module in sides.items():
+        for side in sides:
             _spent.clear()
             start = time.process_time()
-            module.preprocess(points, config)
+            run[side](points, config)
             total = time.process_time() - start
-            for stage in STAGES[side]:
+            for stage in stages[side]:
                 rows[side][stage].append(_spent[(side, stage)] * 1e3)
             rows[side]["rest"].append((total - sum(_spent.values())) * 1e3)
             rows[side]["total"].append(total * 1e3)
     print(f"{args.scan}: {len(points)} points, config {args.config}, {args.repeats} alternating repeats; "
           "CPU ms, median (min)")
-    print("| stage | before (pre-#15) | after | before / after |\n|---|---|---|---|")
+    first, second = list(sides)
+    print(f"| stage | {header[0]} | {header[1]} | {header[0].split()[0]} / {header[1]} |\n|---|---|---|---|")
     for stage in [*STAGES["before"], "rest", "total"]:
-        b, a = np.array(rows["before"][stage]), np.array(rows["after"][stage])
+        b, a = np.array(rows[first][stage]), np.array(rows[second][stage])
         print(f"| {stage} | {np.median(b):.1f} ({b.min():.1f}) | {np.median(a):.1f} ({a.min():.1f}) "
               f"| {np.median(b) / np.median(a):.2f}× |")
 
