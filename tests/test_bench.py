@@ -19,7 +19,7 @@ from scan.export.bench import main
 from scan.export.bench_timing import SPIN_IDLE_S, Variant, predictor_variant, replicate_scan, time_stages
 from scan.runtime.config import ScanConfig
 from scan.runtime.io import write_bin
-from scan.runtime.preprocess import preprocess
+from scan.runtime.preprocess import compiled_available, preprocess, resolve_backend
 from scan.runtime.session import session_options
 
 TOP_LEVEL = ("end_to_end_ms", "preprocess_ms", "graph_ms", "postprocess_ms", "torch_eager_ms",
@@ -74,16 +74,27 @@ def test_bench_json(tmp_path: Path, exported_small: Any, tiny_scans: list[np.nda
     assert "Predictor" in doc["formulation"]["onnx"]
 
     # Per thread count: stats ordered, end-to-end spans pre + graph + post of the same run.
+    # With both pre-processing paths installed, the other one runs beside the headline's at 2 threads.
+    pp = doc["pre_processing"]
+    assert pp["ran"] == resolve_backend("auto")
+    other = {"numpy": "compiled", "compiled": "numpy"}[pp["ran"]] if compiled_available() else None
+    assert pp["compared"] == other
     for t in ("1", "2"):
         rec = doc["by_threads"][t]
-        assert set(rec) == {"onnxruntime"}
-        st = rec["onnxruntime"]
-        for stage in STAGES:
-            _check_stats(st[stage], repeats)
-        parts = [st[s] for s in ("preprocess", "graph", "postprocess")]
-        assert st["end_to_end"]["min"] >= sum(p["min"] for p in parts) * (1 - 1e-9)
-        assert st["end_to_end"]["max"] <= sum(p["max"] for p in parts) * (1 + 1e-9)
+        assert set(rec) == ({"onnxruntime"} if t == "1" or other is None else {"onnxruntime", f"onnxruntime-{other}"})
+        for st in rec.values():
+            for stage in STAGES:
+                _check_stats(st[stage], repeats)
+            parts = [st[s] for s in ("preprocess", "graph", "postprocess")]
+            assert st["end_to_end"]["min"] >= sum(p["min"] for p in parts) * (1 - 1e-9)
+            assert st["end_to_end"]["max"] <= sum(p["max"] for p in parts) * (1 + 1e-9)
     assert 0 < doc["prepost_fraction"] < 1
+    if other is not None:
+        for path in ("numpy", "compiled"):
+            assert _positive(pp[path]["preprocess_ms"]) and 0 < pp[path]["prepost_fraction"] < 1
+            assert _positive(pp[path]["peak_rss_mb"])
+        assert pp["speedup"] == pytest.approx(pp["numpy"]["preprocess_ms"] / pp["compiled"]["preprocess_ms"])
+        assert f"pre-processing on {doc['machine']['cpu']}" in report
 
     # The scan's sizes, against the pre-processing run here.
     prep = preprocess(scan, config)
@@ -115,7 +126,8 @@ def test_bench_torch_comparison(tmp_path: Path, exported_small: Any, tiny_scans:
     assert doc["settings"]["wait"] == "passive" and doc["settings"]["idle_s"] == 0
     assert "without idle spinning" in doc["settings"]["timing"]
     rec = doc["by_threads"]["1"]
-    assert set(rec) == {"onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch", "speedup_per_repeat"}
+    assert set(rec) - {"onnxruntime-numpy", "onnxruntime-compiled"} == {
+        "onnxruntime", "torch", "speedup_vs_torch", "graph_speedup_vs_torch", "speedup_per_repeat"}
     per = rec["speedup_per_repeat"]
     assert per["n"] == rec["torch"]["end_to_end"]["n"] and per["min"] <= per["median"] <= per["max"]
     # Every per-repeat ratio lies within the extremes of the two sides' times.
