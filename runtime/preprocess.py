@@ -15,6 +15,10 @@ Every grid is built the same way: its sources (the points, or the finer grid's v
 by key with one sort, its neighbours are looked up once in key order (``voxel_hash.neighbour_table``)
 and everything else (the count order, the kernel maps, the pooling tables, the source → voxel rows)
 is read off those two without another sort of the sources or another lookup.
+
+This module is the reference. With numba installed (the ``fast`` extra) ``preprocess`` runs
+``preprocess_compiled``'s kernels instead, which give the same output bit for bit; ``backend``
+chooses.
 """
 
 from __future__ import annotations

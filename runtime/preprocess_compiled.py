@@ -4,14 +4,21 @@ Imported only when the compiled path runs (``preprocess(..., backend="compiled")
 ``import scan.runtime`` never loads numba. The numpy path stays the reference: the tests run this
 module against it on the whole oracle corpus.
 
-Per grid the numpy path makes about forty passes over memory; here each grid is four loops:
+Per grid the numpy path makes about forty passes over memory; here each grid is a few loops
+(``docs/preprocessing.md`` has the design and the figures):
 
 1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``);
-2. one merge of the sorted keys against themselves shifted by each kernel offset's key delta (a
-   pointer per offset that only moves forward, so no hash table and no dense window), which gives
-   the neighbours of every voxel, their counts and a counting sort into the contract's order;
-3. one pass over the voxels in that order that writes the pair chunks and the bucket tables;
-4. one pass over the destinations that writes the pooling tables.
+2. a uint64 occupancy mask per z column of the grid, so that a neighbour's row is its column's
+   first row plus a popcount (``_columns``), and one pass that gives each voxel a bit per offset
+   with a neighbour and its count (``_column_counts``); a counting sort of the counts is the
+   contract's order;
+3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
+   read off cursors per (offset, count) (``_column_pairs``);
+4. one loop each for the pooling tables, the source rows and the coordinates.
+
+A grid whose columns are too tall or too many for the masks uses a merge of the sorted keys
+instead (``_neighbours_merge``, ``_pair_tables``). A scan's feeds are views into a per-thread
+block that later scans reuse once nothing refers to them (``_Arena``).
 
 Every kernel is single-threaded (the cores belong to the graph) and releases the GIL, so a
 ``Predictor`` called from several threads pre-processes scans in parallel. Compiled code is cached
