@@ -516,9 +516,9 @@ def test_scratch_is_one_window_on_the_paper_grid() -> None:
     pts[:, 2] = rng.uniform(-2.5, 1.0, len(pts))
     pts[:, 3] = 0.5
 
-    def run() -> dict[str, int]:
-        preprocess(pts, cfg)
-        preprocess(np.concatenate([pts, pts]), cfg, batch=np.repeat([0, 1], len(pts)))
+    def run() -> dict[str, int]:  # the numpy path's lookup windows (the compiled path has none)
+        preprocess(pts, cfg, backend="numpy")
+        preprocess(np.concatenate([pts, pts]), cfg, batch=np.repeat([0, 1], len(pts)), backend="numpy")
         assert_scratch_restored()
         return {"rows": voxel_hash._scratch.rows.shape[0]}
 

@@ -22,6 +22,7 @@ from test_preprocess_oracle import CONFIGS, PAPER, SMALL, assert_same, crowded_s
 from scan.runtime import preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
 from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
+from scan.runtime import voxel_hash  # noqa: E402
 from scan.runtime.voxel_hash import group_keys  # noqa: E402
 
 
@@ -100,6 +101,8 @@ def test_batches_match_numpy(small_scans: list[np.ndarray], lookup: str) -> None
     # A batch whose last scans keep no point (they are out of range): the padded grid's scan count.
     far = np.array([[500.0, 0.0, 0.0, 0.5]] * 3, np.float32)
     check(np.concatenate([small_scans[0], far]), SMALL, np.repeat([0, 4], [len(small_scans[0]), 3]))
+    columns = getattr(voxel_hash._scratch, "columns", None)  # the column table is left all -1
+    assert columns is None or bool((columns == -1).all())
 
 
 def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
@@ -131,3 +134,23 @@ def test_plain_import_does_not_load_numba() -> None:
             "backend='numpy'); print('numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None:
+    """A scan's feeds live in a block that later scans reuse only once nothing refers to them: kept
+    feeds stay the numpy path's, and dropped ones give their block to the next scan."""
+    a, b = small_scans[0], small_scans[1]
+    kept = preprocess(a, SMALL, backend="compiled")
+    for scan in (b, a[::-1], b):
+        preprocess(scan, SMALL, backend="compiled")
+    assert_same(kept, preprocess(a, SMALL, backend="numpy"))
+    del kept
+    arena = preprocess_compiled._arena()
+    block = id(arena.block)  # the id only: a reference would keep the block in use
+    again = preprocess(b, SMALL, backend="compiled")  # the last scan's feeds were dropped: its block
+    assert id(arena.block) == block and again.feeds["point_features"].base is arena.block
+    assert_same(again, preprocess(b, SMALL, backend="numpy"))
+    newer = preprocess(a, SMALL, backend="compiled")  # ``again`` is kept: a new block
+    assert id(arena.block) != block
+    assert_same(again, preprocess(b, SMALL, backend="numpy"))
+    assert_same(newer, preprocess(a, SMALL, backend="numpy"))
