@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import sys
 import threading
 import warnings
@@ -540,7 +541,7 @@ class _Arena:
     def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
         a plain array when the block is full, and the next scan gets a block that fits)."""
-        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         start = -(-self.used // 64) * 64
         self.wanted = max(self.wanted, start + nbytes)
         if start + nbytes > self.block.shape[0]:
