@@ -543,10 +543,10 @@ class _Arena:
         a plain array when the block is full, and the next scan gets a block that fits)."""
         nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         start = -(-self.used // 64) * 64
-        self.wanted = max(self.wanted, start + nbytes)
+        # ``used`` counts what the scan asked for, also past the block's end, so ``wanted`` is its need.
+        self.used = self.wanted = start + nbytes
         if start + nbytes > self.block.shape[0]:
             return np.empty(shape, dtype)
-        self.used = start + nbytes
         return self.block[start: start + nbytes].view(dtype).reshape(shape)
 
 

@@ -154,3 +154,23 @@ def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None
     assert id(arena.block) != block
     assert_same(again, preprocess(b, SMALL, backend="numpy"))
     assert_same(newer, preprocess(a, SMALL, backend="numpy"))
+
+
+def test_no_writable_cache_compiles_in_memory(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    """Where numba finds no writable cache folder (its RuntimeError at decoration), the kernels are
+    compiled without the cache, with a warning, and give the same results."""
+    import numba
+
+    real = numba.njit
+
+    def no_cache(*args, **kwargs):
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function: no locator available")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", no_cache)
+    kernel = preprocess_compiled._jit(preprocess_compiled._count_order.py_func)
+    assert "compiles on every start" in caplog.text
+    counts = np.array([3, 0, 3, 1, 0], np.int64)
+    order, rank, hist = kernel(counts, 3)
+    assert order.tolist() == [1, 4, 3, 0, 2] and rank.tolist() == [3, 0, 4, 2, 1] and hist.tolist() == [2, 1, 0, 2]
