@@ -47,10 +47,23 @@ def input_options(f):
                      help="Track objects over each sequence (scans in order; a SemanticKITTI sequence's "
                           "poses.txt + calib.txt and times.txt when present): instance ids become track ids, "
                           "--objects gain track_id, age and velocity."),
+        click.option("--pre-processing", "pre_processing", type=click.Choice(["auto", "numpy", "compiled"]),
+                     default="auto", show_default=True, callback=check_pre_processing,
+                     help="auto: compiled (numba, pip install 'scan-lps[fast]') when installed, else numpy; "
+                          "both give the same labels."),
     ]
     for option in reversed(options):
         f = option(f)
     return f
+
+
+def check_pre_processing(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """--pre-processing compiled needs numba: a usage error naming the extra when it is missing."""
+    from .preprocess import compiled_available
+
+    if value == "compiled" and not compiled_available():
+        raise click.BadParameter("the compiled path needs numba: pip install 'scan-lps[fast]'", ctx=ctx, param=param)
+    return value
 
 
 def ctrl_c_exits_130(f):
@@ -74,7 +87,8 @@ def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
                 strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
                 max_points=input_side["max_points"], sensor_height=input_side["sensor_height"],
                 min_instance_points=input_side["min_instance_points"],
-                instance_min_score=input_side["instance_min_score"])
+                instance_min_score=input_side["instance_min_score"],
+                pre_processing=input_side["pre_processing"])
 
 
 def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, Path] | None) -> list[Path]:

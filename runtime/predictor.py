@@ -46,7 +46,7 @@ from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
 from .cleanup import nearest_index
 from .postprocess import assemble_labels, postprocess
-from .preprocess import Prepared, preprocess
+from .preprocess import Prepared, preprocess, resolve_backend
 from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
@@ -197,6 +197,8 @@ class Predictor:
     points are moved into the model's frame and the result's coordinates back.
     min_instance_points / instance_min_score: override the model's post-processing settings
     (``ScanConfig``): instances with fewer points, or a lower centroid score, are dropped.
+    pre_processing: "auto" (the compiled path when numba is installed, the ``fast`` extra), "numpy"
+    or "compiled"; both give the same feeds bit for bit. ``self.pre_processing`` says which one runs.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
@@ -206,7 +208,7 @@ class Predictor:
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
                  max_points: int = DEFAULT_MAX_POINTS, sensor_height: float | None = None,
                  sensor_pose: np.ndarray | None = None, min_instance_points: int | None = None,
-                 instance_min_score: float | None = None) -> None:
+                 instance_min_score: float | None = None, pre_processing: str = "auto") -> None:
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -214,6 +216,7 @@ class Predictor:
             raise ValueError(f"threads must be >= 1, got {threads}")
         if max_voxels < 1 or max_points < 1:
             raise ValueError(f"max_voxels and max_points must be >= 1, got {max_voxels}, {max_points}")
+        self.pre_processing = resolve_backend(pre_processing)
         opened = open_model(path, threads=threads, spin=spin, providers=providers)
         self.session = opened.session
         self.metadata: ModelMetadata = opened.metadata
@@ -226,7 +229,12 @@ class Predictor:
         self.max_voxels, self.max_points = int(max_voxels), int(max_points)
         self.sensor_frame = SensorFrame.build(self.metadata.input.frame, sensor_height, sensor_pose)
         self._outputs = output_names(self.config, self.metadata.contract_version)
-        logger.info("loaded %s (contract v%d, C=%d)", path, self.metadata.contract_version, self.config.channels)
+        if self.pre_processing == "compiled":
+            from .preprocess_compiled import warm_up
+
+            warm_up(self.config)  # loads (or compiles) the kernels here rather than in the first scan
+        logger.info("loaded %s (contract v%d, C=%d), %s pre-processing", path, self.metadata.contract_version,
+                    self.config.channels, self.pre_processing)
 
     def run_graph(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run the graph on contract feeds; returns the named outputs."""
@@ -248,7 +256,7 @@ class Predictor:
             logger.warning("%s", ground)
             warnings = [*warnings, InputWarning(ground, "ground")]
         precheck_budget(fed, self.config, name=name, max_voxels=self.max_voxels)
-        prep = preprocess(fed, self.config)
+        prep = preprocess(fed, self.config, backend=self.pre_processing)
         check_budget(prep, name=name, max_voxels=self.max_voxels, max_points=self.max_points)
         unseen = visibility_problem(fed, int(prep.in_range.shape[0]), self.config, name=name)
         if unseen is not None:
