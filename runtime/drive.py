@@ -90,6 +90,9 @@ def _segment_frame(frame: Frame, ident: tuple, predictor: Any, sink: Sink, allow
     except FRAME_ERRORS as e:
         return FrameOutcome(*ident, error=_named(e, frame))
     except Exception as e:  # noqa: BLE001 - a bug on one frame must not end the drive
+        from .parallel import raise_if_interrupted
+
+        raise_if_interrupted(e)
         return FrameOutcome(*ident, error=_named(f"unexpected {type(e).__name__} while segmenting it ({e})", frame))
     try:
         sink(frame, points, result)

@@ -127,6 +127,16 @@ def shard(items: Sequence[T], k: int, n: int) -> list[T]:
     return list(items[k::n])
 
 
+def raise_if_interrupted(e: BaseException) -> None:
+    """Re-raise the KeyboardInterrupt behind ``e``: a Ctrl-C that lands inside compiled code (a numba
+    kernel) comes out as a SystemError whose cause is the interrupt, and must still stop the run."""
+    seen = e
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            raise KeyboardInterrupt from e
+        seen = seen.__cause__ or seen.__context__
+
+
 def _scan_error(task: ScanTask, e: BaseException) -> str:
     """The message of a scan's error: the library's named errors as they are, anything else with its
     type (a reader or post-processing bug must not end the batch, and must still say what it was)."""
@@ -153,6 +163,7 @@ def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> 
             result = tracker.update(task.scan, result)
             result.timings["tracking"] = (time.perf_counter() - t0) * 1e3
     except Exception as e:  # noqa: BLE001 - the batch rule: whatever one scan raises is its error
+        raise_if_interrupted(e)
         return ScanOutcome(task, error=_scan_error(task, e))
     try:
         write_outputs(task.out, points, result, settings.output_format, objects=settings.objects)

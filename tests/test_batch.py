@@ -62,6 +62,28 @@ def test_an_unexpected_exception_is_named_with_its_type(tmp_path, exported_small
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000000.label", "000002.label"]
 
 
+def test_ctrl_c_inside_compiled_code_still_stops_the_run(tmp_path, exported_small, tiny_scans, monkeypatch):
+    """A KeyboardInterrupt raised inside a numba kernel reaches Python as a SystemError caused by
+    it; the batch rule must not turn that into one scan's error."""
+    from scan.runtime import parallel
+
+    src = scan_dir(tmp_path, tiny_scans)
+    real = parallel.read_scan
+
+    def interrupted(path, *a, **k):
+        if path.name == "000001.bin":
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as e:
+                raise SystemError("CPUDispatcher(<function _columns>) returned a result with an exception set") from e
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(parallel, "read_scan", interrupted)
+    r = run(src, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "-q")
+    assert r.exit_code == 130, r.output
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000000.label"]
+
+
 def test_output_folder_failure_ends_the_run_with_a_summary(tmp_path, exported_small, tiny_scans, monkeypatch):
     from scan.runtime import outputs
 
