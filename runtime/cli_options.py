@@ -147,7 +147,9 @@ def show_info(ctx: click.Context, param: click.Parameter, value: str | None) -> 
     from .modelinfo import describe_model
 
     try:
-        click.echo(describe_model(None if value == "default" else Path(value)))
+        from .predictor import resolve_model_path
+
+        click.echo(describe_model(resolve_model_path(value)))
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from e
     ctx.exit()
@@ -173,7 +175,7 @@ def output_options(f):
                      help="Run only scans K, K+N, K+2N, … of the sorted list (K counts from 0: 0/4 … 3/4)."),
         click.option("--info", callback=show_info, expose_value=False, is_eager=True, metavar="MODEL",
                      help="Print the model's metadata (config, classes, input, training, parity) and exit; "
-                          "'default' for the bundled model."),
+                          "'default' or 'geometry' for a bundled model."),
     ]):
         f = opt(f)
     return f

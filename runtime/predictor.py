@@ -48,12 +48,16 @@ from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
 __all__ = ["Predictor", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError",
-           "ScanTooLargeError", "default_model_path", "labels_from_outputs"]
+           "ScanTooLargeError", "BUNDLED_MODELS", "bundled_model_path", "default_model_path",
+           "labels_from_outputs", "resolve_model_path"]
 
 logger = logging.getLogger(__name__)
 
 #: File name of the bundled default model inside the ``scan.models`` package.
 DEFAULT_MODEL_NAME = "scan_default.onnx"
+#: The bundled models by the name ``Predictor(NAME)`` and ``scan-infer -m NAME`` take: the default
+#: (HDL-64E, KITTI reflectance) and the geometry model (x, y, z only, several spinning LiDARs).
+BUNDLED_MODELS: dict[str, str] = {"default": DEFAULT_MODEL_NAME, "geometry": "scan_geometry.onnx"}
 
 
 class NoDefaultModelError(FileNotFoundError):
@@ -96,13 +100,32 @@ class PanopticResult:
                                    self.centroid_scores, self.class_names)
 
 
-def default_model_path() -> Path:
-    """Path of the bundled default model; raises NoDefaultModelError when none is installed."""
-    path = Path(str(resources.files("scan.models") / DEFAULT_MODEL_NAME))
+def bundled_model_path(name: str = "default") -> Path:
+    """Path of the bundled model ``name`` (a key of ``BUNDLED_MODELS``); raises NoDefaultModelError
+    when it is not installed and ValueError for an unknown name."""
+    if name not in BUNDLED_MODELS:
+        raise ValueError(f"no bundled model is called {name!r}; known: {', '.join(BUNDLED_MODELS)}")
+    path = Path(str(resources.files("scan.models") / BUNDLED_MODELS[name]))
     if not path.is_file():
         raise NoDefaultModelError(
-            f"no default model is installed ({path} does not exist); pass a model file exported "
+            f"no {name} model is installed ({path} does not exist); pass a model file exported "
             "with scan-export, e.g. Predictor('model.onnx') or scan-infer -m model.onnx")
+    return path
+
+
+def default_model_path() -> Path:
+    """Path of the bundled default model; raises NoDefaultModelError when none is installed."""
+    return bundled_model_path("default")
+
+
+def resolve_model_path(model: str | os.PathLike | None) -> Path:
+    """The model file ``model`` names: None is the bundled default, a name of ``BUNDLED_MODELS``
+    that is not a file in the working folder is that bundled model, anything else a path."""
+    if model is None:
+        return default_model_path()
+    path = Path(model)
+    if str(model) in BUNDLED_MODELS and not path.exists():
+        return bundled_model_path(str(model))
     return path
 
 
@@ -133,7 +156,8 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
 class Predictor:
     """SCAN panoptic segmentation of LiDAR scans with onnxruntime.
 
-    model_path: an ONNX file made by ``scan-export``; None means the bundled default model.
+    model_path: an ONNX file made by ``scan-export``, or the name of a bundled model
+    (``BUNDLED_MODELS``: "default", "geometry"); None means the bundled default model.
     providers: onnxruntime execution providers (default CPU).
     threads: intra-op threads (default: onnxruntime's choice, all cores).
     spin: let idle worker threads spin (onnxruntime's default: fastest on cores of its own); False
@@ -156,7 +180,7 @@ class Predictor:
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
                  max_points: int = DEFAULT_MAX_POINTS, sensor_height: float | None = None,
                  sensor_pose: np.ndarray | None = None) -> None:
-        path = Path(model_path) if model_path is not None else default_model_path()
+        path = resolve_model_path(model_path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
         if threads is not None and threads < 1:

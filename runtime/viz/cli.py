@@ -50,7 +50,8 @@ def check_viz(command: str = "scan-infer --render") -> None:
                    "sequences/XX/labels/NAME.label for sequences/XX/velodyne/NAME.bin, when it exists).")
 @click.option("--pred", type=click.Path(dir_okay=False, path_type=Path), help="Predicted .label file of SCAN.")
 @click.option("-m", "--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
-              help="Run this ONNX model for the prediction (implies --infer).")
+              help="Run this ONNX model, or a bundled one by name (default, geometry), for the prediction "
+                   "(implies --infer).")
 @click.option("--infer", is_flag=True,
               help="Run the model (bundled unless -m) for the prediction; the default when neither "
                    "--pred nor ground truth is given.")
