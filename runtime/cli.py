@@ -87,7 +87,8 @@ def collect_jobs(inputs: tuple[Path, ...], out: Path, split: str | None, fmt: st
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-m", "--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
               help="ONNX model from scan-export, or a bundled model by name: 'default' (HDL-64E with KITTI "
-                   "reflectance) or 'geometry' (x, y, z only; other spinning LiDARs)  [default: default]")
+                   "reflectance) or 'geometry' (x, y, z only, other spinning LiDARs; when installed)  "
+                   "[default: default]")
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Output folder for the .label (or --output-format) files.")
 @click.option("--split", type=click.Choice(["train", "valid", "test"]), is_eager=True,
