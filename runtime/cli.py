@@ -87,7 +87,9 @@ def collect_jobs(inputs: tuple[Path, ...], out: Path, split: str | None, fmt: st
 @click.command(context_settings=CONTEXT)
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-m", "--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
-              help="ONNX model from scan-export (default: the bundled model).")
+              help="ONNX model from scan-export, or a bundled model by name: 'default' (HDL-64E with KITTI "
+                   "reflectance) or 'geometry' (x, y, z only, other spinning LiDARs; when installed)  "
+                   "[default: default]")
 @click.option("-o", "--output", type=click.Path(path_type=Path),
               help="Output folder for the .label (or --output-format) files; for a bag input also a "
                    "labelled bag: NAME.mcap, or a rosbag2 folder with --output-format rosbag2.")
