@@ -56,10 +56,10 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     milliseconds.
     """
     p = np.asarray(xyz)[:, :3]
-    p = p[:: max(1, p.shape[0] // 30_000)]
+    p = p[:: max(1, p.shape[0] // 30_000)].astype(np.float64)  # float32 squares of far points overflow
     r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
     lo, hi = GROUND_RING_M
-    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])].astype(np.float64)
+    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])]
     if q.shape[0] < min_points:
         return None
     coef = _plane(q[q[:, 2] <= np.percentile(q[:, 2], 30)])

@@ -9,6 +9,8 @@ on both neighbour lookups (column masks and the merge that large grids fall back
 
 from __future__ import annotations
 
+import logging
+
 import subprocess
 import sys
 
@@ -169,6 +171,8 @@ def test_no_writable_cache_compiles_in_memory(monkeypatch: pytest.MonkeyPatch, c
         return real(*args, **kwargs)
 
     monkeypatch.setattr(numba, "njit", no_cache)
+    # An earlier CLI test may have left the root logger at ERROR (-q); this logger's own level holds.
+    caplog.set_level(logging.WARNING, logger=preprocess_compiled.logger.name)
     kernel = preprocess_compiled._jit(preprocess_compiled._count_order.py_func)
     assert "compiles on every start" in caplog.text
     counts = np.array([3, 0, 3, 1, 0], np.int64)
