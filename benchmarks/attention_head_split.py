@@ -6,7 +6,10 @@ difference and the graph times, interleaved::
 
     python benchmarks/attention_head_split.py paper SCAN.bin
 """
-import sys, time, numpy as np, torch
+import sys
+import time
+import numpy as np
+import torch
 from scan.model import ScanModel, FavorCrossAttention
 from scan.runtime.config import ScanConfig
 from scan.export.onnx_export import export_onnx
@@ -34,7 +37,10 @@ t = {k: [] for k in ps}
 for r in range(12):
     for k in (("old", "new") if r % 2 else ("new", "old")):
         time.sleep(0.1)
-        t0 = time.perf_counter(); ps[k].run_graph(prep.feeds); t[k].append((time.perf_counter() - t0) * 1e3)
-for k in t: print(k, "median ms", np.median(t[k][2:]), "min", min(t[k][2:]))
+        t0 = time.perf_counter()
+        ps[k].run_graph(prep.feeds)
+        t[k].append((time.perf_counter() - t0) * 1e3)
+for k in t:
+    print(k, "median ms", np.median(t[k][2:]), "min", min(t[k][2:]))
 ratios = [a / b for a, b in zip(t["new"][2:], t["old"][2:])]
 print("new/old per repeat median", np.median(ratios))

@@ -125,7 +125,7 @@ def layer_comparison(prep: Prepared, config: ScanConfig, *, threads: Sequence[in
         for t in sorted(set(threads) | {1}):
             sess = build_session(model, threads=t, spin=spin)
             got = sess.run(None, ort_feeds)[0]
-            out[f"onnxruntime_ms_{t}"] = median_ms(lambda: sess.run(None, ort_feeds), repeats, idle_s)
+            out[f"onnxruntime_ms_{t}"] = median_ms(lambda s=sess: s.run(None, ort_feeds), repeats, idle_s)
             out["onnxruntime_max_abs_diff_vs_torch"] = float(np.abs(got - ours.numpy()).max())
         out.update(_spconv(conv, x, prep, config, ours, repeats, idle_s))
     finally:

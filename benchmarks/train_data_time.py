@@ -40,10 +40,10 @@ def main() -> None:
         for path in paths:
             inner = []
 
-            def timed(*a, _path=path, **k):
+            def timed(*a, _path=path, _inner=inner, **k):
                 t = time.perf_counter()
                 out = original(*a, backend=_path, **k)
-                inner.append(time.perf_counter() - t)
+                _inner.append(time.perf_counter() - t)
                 return out
 
             data.preprocess = timed

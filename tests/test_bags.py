@@ -246,7 +246,7 @@ def test_labelled_bag_reads_back_with_rosbags_and_mcap(tmp_path, exported_small,
         return
     with open(mcap_file, "rb") as f:
         decoded: dict[str, list] = {"/points/panoptic": [], "/points/objects": []}
-        for schema, channel, message, msg in mcap_reader.make_reader(
+        for _schema, channel, message, msg in mcap_reader.make_reader(
                 f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             decoded[channel.topic].append(msg)
             assert message.log_time == START_NS + (len(decoded[channel.topic]) - 1) * PERIOD_NS

@@ -194,7 +194,7 @@ def test_track_sequence_drive_is_rigid_and_written_as_kitti(tmp_path) -> None:
     write_drive(tmp_path, iter(frames))
     seq = tmp_path / "sequences" / "08"
     poses = read_kitti_poses(seq / "poses.txt", seq / "calib.txt")
-    for k, (sensor, _, pose) in enumerate(frames):
+    for k, (sensor, _, _pose) in enumerate(frames):
         world = sensor[:, :3] @ poses[k][:3, :3].T + poses[k][:3, 3]
         np.testing.assert_allclose(world[50:], pts[50:, :3], atol=1e-4)  # the static points stay put
         np.testing.assert_allclose(world[:50, 1], pts[:50, 1] + 0.5 * k, atol=1e-4)  # the car moves 5 m/s

@@ -96,7 +96,10 @@ def test_postprocess_drops_small_instances() -> None:
     logits[:, 0] = 5.0  # car
     offsets = np.zeros((43, 2), np.float32)
     w, h = cfg.bev_shape
-    cell = lambda x, y: [int((x - cfg.range_min[0]) / cfg.bev_cell[0]), int((y - cfg.range_min[1]) / cfg.bev_cell[1])]
+
+    def cell(x, y):
+        return [int((x - cfg.range_min[0]) / cfg.bev_cell[0]), int((y - cfg.range_min[1]) / cfg.bev_cell[1])]
+
     coords = np.array([cell(0, 0), cell(10, 0)])
     heat = np.array([0.9, 0.8], np.float32)
     out = postprocess(xyz, logits, offsets, heat, coords, cfg)

@@ -119,8 +119,8 @@ def test_scan_export_quiets_torch_deprecation_warnings_and_exporter_notices(monk
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             quiet_export_warnings()
-            warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", FutureWarning)
-            warnings.warn("a real problem", RuntimeWarning)
+            warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", FutureWarning, stacklevel=2)
+            warnings.warn("a real problem", RuntimeWarning, stacklevel=2)
         assert [str(w.message) for w in caught] == ["a real problem"]
         assert not logging.getLogger("torch.onnx._internal.exporter._registration").isEnabledFor(logging.WARNING)
     finally:

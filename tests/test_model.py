@@ -110,13 +110,13 @@ def densify(coords: np.ndarray, feats: torch.Tensor, grid: tuple[int, ...], batc
     """[batches, C, *grid] with ``feats`` [M, C] at (batch, *site) ``coords`` and zeros elsewhere."""
     dense = torch.zeros((batches, feats.shape[1]) + tuple(grid), dtype=feats.dtype)
     idx = tuple(torch.from_numpy(coords[:, a]) for a in range(coords.shape[1]))
-    dense[idx[0], :, *idx[1:]] = feats
+    dense[(idx[0], slice(None), *idx[1:])] = feats  # a starred index is Python 3.11+
     return dense
 
 
 def read_sites(dense: torch.Tensor, coords: np.ndarray) -> torch.Tensor:
     idx = tuple(torch.from_numpy(coords[:, a]) for a in range(coords.shape[1]))
-    return dense[idx[0], :, *idx[1:]]
+    return dense[(idx[0], slice(None), *idx[1:])]
 
 
 @pytest.fixture(scope="module")

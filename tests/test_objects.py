@@ -46,7 +46,7 @@ def test_rotated_box_is_recovered(yaw):
 def test_box_without_its_corners_is_no_larger_than_any_other_orientation():
     """Brute-force oracle: the bounding box at 20,000 angles is never smaller (to the sweep's step)."""
     rng = np.random.default_rng(3)
-    for trial in range(5):
+    for _trial in range(5):
         pts = rng.normal(size=(60, 2)) * rng.uniform(0.5, 3, 2) + rng.uniform(-20, 20, 2)
         cx, cy, length, width, yaw = min_area_rect(pts)
         th = np.linspace(0, math.pi / 2, 20_000, endpoint=False)

@@ -97,8 +97,8 @@ def test_organised_cloud_with_row_padding_and_nan_rows():
     got = from_pointcloud2_msg(msg)
     assert got.shape == (h * w, 4)
     import array  # rclpy hands the data over as array.array('B'), other bindings as a list of ints
-    for data in (array.array("B", data), list(data)):
-        np.testing.assert_array_equal(from_pointcloud2_msg(SimpleNamespace(**{**vars(msg), "data": data})), got)
+    for wrapped in (array.array("B", data), list(data)):
+        np.testing.assert_array_equal(from_pointcloud2_msg(SimpleNamespace(**{**vars(msg), "data": wrapped})), got)
     want = expected(rows)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     np.testing.assert_array_equal(got[~np.isnan(want[:, 0])], want[~np.isnan(want[:, 0])])

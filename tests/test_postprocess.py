@@ -84,7 +84,7 @@ def oracle_postprocess(xyz, logits, offsets, heat, coords, cfg, top_k, threshold
         instance[i] = new_id[j]
         members.setdefault(j, []).append(i)
     out_sem = list(semantic)
-    for j, pts in members.items():
+    for _j, pts in members.items():
         count = {}
         for i in pts:
             count[semantic[i]] = count.get(semantic[i], 0) + 1

@@ -53,7 +53,7 @@ def test_occluded_object_comes_back(gap: int, same: bool) -> None:
     max_misses (3) scans, near where its velocity put it."""
     tr = Tracker(max_misses=3)
     first = [int(tr.step(np.array([(0.5 * t, 3.0)]), np.array([CAR]))[0]) for t in range(5)]
-    for t in range(5, 5 + gap):
+    for _t in range(5, 5 + gap):
         assert tr.step(np.zeros((0, 2)), np.zeros(0, np.int64)).size == 0
     back = int(tr.step(np.array([(0.5 * (5 + gap), 3.0)]), np.array([CAR]))[0])
     assert first == [1] * 5

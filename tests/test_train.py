@@ -131,6 +131,11 @@ def test_semantic_focal_loss_matches_loop() -> None:
     assert float(got) == pytest.approx(sum(terms) / len(terms), rel=1e-12)
 
 
+def jaccard_loss(fg: set[int], mis: set[int]) -> float:
+    """The Jaccard loss |mis| / |fg ∪ mis| of the class's points ``fg`` when the points ``mis`` are mispredicted."""
+    return len(mis) / len(fg | mis) if mis else 0.0
+
+
 def _lovasz_oracle(probs: np.ndarray, target: np.ndarray) -> float:
     """The Lovász extension of the Jaccard loss, evaluated from its definition (sets, no cumsum trick)."""
     keep = target > 0
@@ -142,14 +147,10 @@ def _lovasz_oracle(probs: np.ndarray, target: np.ndarray) -> float:
             continue
         m = [abs((1.0 if i in fg else 0.0) - probs[i, c]) for i in range(len(labels))]
         order = sorted(range(len(m)), key=lambda i: -m[i])
-
-        def jaccard_loss(mis: set[int]) -> float:
-            return len(mis) / len(fg | mis) if mis else 0.0
-
         value, prefix, prev = 0.0, set(), 0.0
         for i in order:
             prefix.add(i)
-            cur = jaccard_loss(prefix)
+            cur = jaccard_loss(fg, prefix)
             value += m[i] * (cur - prev)
             prev = cur
         losses.append(value)
@@ -284,7 +285,7 @@ def test_targets_of_two_hand_made_cars() -> None:
     for c in t.centroids:
         ij = (int((c[0] - lo) // cell), int((c[1] - lo) // cell))
         peak_cells.add(ij)
-    for row, (b, ix, iy) in enumerate(prep.bev_coords):
+    for row, (_b, ix, iy) in enumerate(prep.bev_coords):
         if (ix, iy) in peak_cells:
             assert t.heatmap[row] == 1.0
             continue
@@ -525,8 +526,8 @@ def test_resume_gives_bitwise_the_same_parameters(tmp_path: Path) -> None:
     ca = load_training_checkpoint(tmp_path / "full" / "checkpoint.pt")
     cb = load_training_checkpoint(tmp_path / "part" / "checkpoint.pt")
     assert ca["attention"]["train_steps"] == cb["attention"]["train_steps"] == 4
-    ra = [json.loads(l) for l in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
-    rb = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    ra = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    rb = [json.loads(line) for line in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rb] == [1, 2, 3, 4]
     assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
     assert [r["lr"] for r in ra] == [r["lr"] for r in rb]
@@ -541,7 +542,7 @@ def test_training_follows_the_papers_one_cycle_schedule(tmp_path: Path) -> None:
     src = MemorySource([tiny_sample(24, stride=128)])
     res = train(SMALL, TrainSettings(epochs=10, batch_size=1, seed=0, threads=1), src, tmp_path / "run")
     assert res.total_steps == 10  # one step per epoch
-    lrs = [json.loads(l)["lr"] for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lrs = [json.loads(line)["lr"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert lrs[0] == pytest.approx(0.003)  # initial lr 0.003 ...
     assert max(lrs) == pytest.approx(0.03) and int(np.argmax(lrs)) == 3  # ... tenfold at 40 % ...
     assert all(a > b for a, b in zip(lrs[3:], lrs[4:])) and lrs[-1] < 0.003  # ... then decaying
@@ -575,7 +576,7 @@ def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
         assert torch.equal(s0[k], s1[k]), k
         changed += not torch.equal(s0[k], init[k])
     assert changed > len(s0) // 2
-    records = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2]  # rank 0 alone writes
     ckpt = load_training_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["world_size"] == 2
@@ -592,7 +593,7 @@ def test_torchrun_cli_two_ranks(tmp_path: Path) -> None:
            "--threads", "1"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]
-    records = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2]
     assert load_training_checkpoint(tmp_path / "run" / "checkpoint.pt")["world_size"] == 2
 
@@ -610,7 +611,7 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     res = CliRunner().invoke(main, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "done: step 2/2" in res.output
-    recs = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    recs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     train_recs = [r for r in recs if r["type"] == "train"]
     assert [r["step"] for r in train_recs] == [1, 2]
     for r in train_recs:
