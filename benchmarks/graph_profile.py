@@ -253,7 +253,8 @@ def format_profile(p: dict[str, Any], sgemm_gflops: float, *, top_ops: int = 12)
              f"{p['model_run_ms']:.1f} ms, node total {p['node_total_ms']:.1f} ms",
              f"{'op type':<22}{'ms':>9}{'share':>8}{'nodes':>7}"]
     lines += [f"{r['op_type']:<22}{r['ms']:>9.2f}{r['fraction']:>8.1%}{r['nodes']:>7}" for r in p["op_types"][:top_ops]]
-    lines += ["", f"{'SubMConv layer':<22}{'grid':<10}{'sites':>8}{'pairs':>10}{'GFLOP':>8}{'ms':>9}{'GFLOP/s':>9}{'share':>8}"]
+    lines += ["", f"{'SubMConv layer':<22}{'grid':<10}{'sites':>8}{'pairs':>10}{'GFLOP':>8}{'ms':>9}"
+                  f"{'GFLOP/s':>9}{'share':>8}"]
     for r in p["layers"]:
         gf = "—" if r["useful_gflops"] is None else f"{r['useful_gflops']:.1f}"
         lines.append(f"{r['layer']:<22}{r['grid']:<10}{r['sites']:>8}{r['neighbour_pairs']:>10}"
@@ -272,9 +273,11 @@ def format_profile(p: dict[str, Any], sgemm_gflops: float, *, top_ops: int = 12)
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("scan_file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("-m", "--model", "model_path", required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-m", "--model", "model_path", required=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True)
-@click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True, help="Profiled runs after one warm-up.")
+@click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Profiled runs after one warm-up.")
 @click.option("--passive", is_flag=True, help="Idle threads sleep at once (allow_spinning=0).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path))
 def main(scan_file: Path, model_path: Path, threads: int, runs: int, passive: bool, json_path: Path | None) -> None:

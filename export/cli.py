@@ -27,12 +27,15 @@ def quiet_export_warnings() -> None:
 
 
 @click.command(context_settings=CONTEXT)
-@click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint with its config: scan-train's checkpoint.pt or a weights file such as models/scan_default.pt.")
+@click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path),
+              help="Checkpoint with its config: scan-train's checkpoint.pt or a weights file such as "
+                   "models/scan_default.pt.")
 @click.option("--random-init", is_flag=True, help="Export a randomly initialised model (for tests and benchmarks).")
 @click.option("--config", "preset", type=click.Choice(["paper", "small"]), default="paper", show_default=True,
               help="Config preset for --random-init.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of --random-init.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="ONNX file to write.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="ONNX file to write.")
 @click.option("--verify", is_flag=True, help="Fail unless torch and onnxruntime agree within the parity tolerances.")
 @click.option("--verify-scan", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
               help="A real .bin scan to include in --verify (repeatable).")
@@ -64,7 +67,8 @@ def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, out
     else:
         torch.manual_seed(seed)
         model, sha = ScanModel(ScanConfig.preset(preset)).eval(), None
-    click.echo(f"exporting {'checkpoint ' + str(checkpoint) if checkpoint else 'random init (' + preset + ')'} → {output}")
+    source = f"checkpoint {checkpoint}" if checkpoint else f"random init ({preset})"
+    click.echo(f"exporting {source} → {output}")
     try:
         export_onnx(model, output, checkpoint_sha256=sha)
     except (RuntimeError, ValueError, OSError, onnx.checker.ValidationError) as e:

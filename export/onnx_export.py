@@ -212,7 +212,8 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[ScanModel, str]:
     return model.eval(), file_sha256(path)
 
 
-def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None,
+                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON metadata written into the model file (``extra`` adds or replaces top-level entries)."""
     return {
         "contract_version": CONTRACT_VERSION,
@@ -363,7 +364,8 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
         with torch.no_grad():
             t_out = model({k: torch.from_numpy(v) for k, v in prep.feeds.items()})
         t_out = {k: v.numpy() for k, v in t_out.items()}
-        worst["logits"] = max(worst["logits"], float(np.abs(ort_out["semantic_logits"] - t_out["semantic_logits"]).max()))
+        worst["logits"] = max(worst["logits"],
+                              float(np.abs(ort_out["semantic_logits"] - t_out["semantic_logits"]).max()))
         worst["offsets"] = max(worst["offsets"], float(np.abs(ort_out["offsets"] - t_out["offsets"]).max()))
         if ort_out["heatmap"].size:
             worst["heatmap"] = max(worst["heatmap"], float(np.abs(ort_out["heatmap"] - t_out["heatmap"]).max()))

@@ -115,7 +115,8 @@ def _marker(t: dict[str, Any], header: Any, ns: str, ident: int, kind: int, acti
         lifetime=t["Duration"](sec=0, nanosec=0), frame_locked=False, points=[], colors=[], texture_resource="",
         texture=t["CompressedImage"](header=t["Header"](stamp=t["Time"](sec=0, nanosec=0), frame_id=""),
                                      format="", data=np.zeros(0, np.uint8)),
-        uv_coordinates=[], text=text, mesh_resource="", mesh_file=t["MeshFile"](filename="", data=np.zeros(0, np.uint8)),
+        uv_coordinates=[], text=text, mesh_resource="",
+        mesh_file=t["MeshFile"](filename="", data=np.zeros(0, np.uint8)),
         mesh_use_embedded_materials=False)
 
 

@@ -173,7 +173,8 @@ def _report_realtime(bag: Path, topic: str, totals: Any, model_ms: list[float], 
     click.echo(f"realtime replay of {bag} {topic}: model median {med} ms a frame"
                + (f"; {plural(totals.done, 'frame')} → {output}" if output is not None else ""))
     head = ("frames in", "done", "dropped", "stale", "failed", "latency p50 ms", "p95 ms", "max ms")
-    row = (totals.frames_in, totals.done, totals.dropped, totals.dropped_stale, len(errors), f"{totals.latency_p50_ms:.0f}", f"{totals.latency_p95_ms:.0f}", f"{totals.latency_max_ms:.0f}")
+    row = (totals.frames_in, totals.done, totals.dropped, totals.dropped_stale, len(errors),
+           f"{totals.latency_p50_ms:.0f}", f"{totals.latency_p95_ms:.0f}", f"{totals.latency_max_ms:.0f}")
     widths = [max(len(h), len(str(v))) for h, v in zip(head, row)]
     click.echo("  ".join(h.rjust(w) for h, w in zip(head, widths)))
     click.echo("  ".join(str(v).rjust(w) for v, w in zip(row, widths)))

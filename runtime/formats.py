@@ -36,7 +36,8 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
-def _read_header(path: Path, end_of_header, magic: bytes = b"", limit: int = _MAX_HEADER) -> tuple[list[str], int, bytes]:
+def _read_header(path: Path, end_of_header, magic: bytes = b"",
+                 limit: int = _MAX_HEADER) -> tuple[list[str], int, bytes]:
     """Header lines, the byte offset of the body and the whole file (bytes)."""
     file_size(path)
     try:
@@ -243,7 +244,8 @@ def _pcd_compressed(path: Path, body: bytes, dtype: np.dtype, n: int) -> np.ndar
         raise ScanFileError(f"{path}: PCD binary_compressed holds {usize} bytes, {n} points of {dtype.itemsize} "
                             f"bytes need {n * dtype.itemsize}")
     if csize > len(body) - 8:
-        raise ScanFileError(f"{path}: PCD binary_compressed says {csize} compressed bytes, the file has {len(body) - 8}")
+        raise ScanFileError(f"{path}: PCD binary_compressed says {csize} compressed bytes, "
+                            f"the file has {len(body) - 8}")
     data = lzf_decompress(body[8:8 + csize], usize, source=str(path)) if usize else b""
     out = np.zeros(n, dtype)
     pos = 0

@@ -132,7 +132,8 @@ def _check_postprocess(raw: dict[str, Any], config: ScanConfig, source: str) -> 
         raise _fail(source, "postprocess", f"expected an object, got {type(post).__name__}")
     for key in ("top_k", "score_threshold", "nms_kernel"):
         if key in post and post[key] != getattr(config, key):
-            raise _fail(source, f"postprocess.{key}", f"{post[key]!r} differs from config.{key} {getattr(config, key)!r}")
+            raise _fail(source, f"postprocess.{key}",
+                        f"{post[key]!r} differs from config.{key} {getattr(config, key)!r}")
 
 
 def _check_class_tables(raw: dict[str, Any], config: ScanConfig, source: str) -> None:
@@ -143,7 +144,8 @@ def _check_class_tables(raw: dict[str, Any], config: ScanConfig, source: str) ->
     if not isinstance(tables, dict):
         raise _fail(source, "class_tables", f"expected an object, got {type(tables).__name__}")
     names = tables.get("names")
-    if not isinstance(names, list) or not all(isinstance(n, str) for n in names) or len(names) != config.num_classes + 1:
+    if (not isinstance(names, list) or not all(isinstance(n, str) for n in names)
+            or len(names) != config.num_classes + 1):
         got = len(names) if isinstance(names, list) else type(names).__name__
         raise _fail(source, "class_tables.names", f"expected {config.num_classes + 1} names (learning ids "
                                                   f"0..{config.num_classes}), got {got}")
@@ -172,8 +174,9 @@ def _parse_input(raw: dict[str, Any], config: ScanConfig, source: str) -> InputS
     if kind == "none":
         rng_t = None
     else:
-        if (not isinstance(rng, list) or len(rng) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                                  and math.isfinite(v) for v in rng) or rng[1] <= rng[0]):
+        if (not isinstance(rng, list) or len(rng) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in rng)
+                or rng[1] <= rng[0]):
             raise _fail(source, "input.intensity_range", f"expected [lo, hi] finite with hi > lo, got {rng!r:.60}")
         rng_t = (float(rng[0]), float(rng[1]))
     if kind == "none" and config.use_intensity:

@@ -78,7 +78,8 @@ def from_structured(array: np.ndarray, *, intensity_field: str | None = None, al
         raise ValueError(f"{source}: no field {missing} (fields: {list(names)})")
     inten = _intensity_name(index, intensity_field)
     if inten is None and not allow_no_intensity:
-        what = f"no field {intensity_field!r}" if intensity_field else f"no intensity field (looked for {list(INTENSITY_NAMES)})"
+        what = (f"no field {intensity_field!r}" if intensity_field
+                else f"no intensity field (looked for {list(INTENSITY_NAMES)})")
         raise ValueError(f"{source}: {what}; fields: {list(names)}. Run with intensity 'none' to feed a constant")
     flat = arr.reshape(-1)
     out = np.zeros((flat.shape[0], 4), np.float32)
@@ -114,9 +115,9 @@ def pointcloud2_dtype(fields: Sequence[Any], point_step: int, *, is_bigendian: b
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": int(point_step)})
 
 
-def from_pointcloud2(data: bytes | bytearray | memoryview | np.ndarray | list[int], fields: Sequence[Any], *, point_step: int,
-                     width: int, height: int = 1, row_step: int | None = None, is_bigendian: bool = False,
-                     intensity_field: str | None = None, allow_no_intensity: bool = False,
+def from_pointcloud2(data: bytes | bytearray | memoryview | np.ndarray | list[int], fields: Sequence[Any], *,
+                     point_step: int, width: int, height: int = 1, row_step: int | None = None,
+                     is_bigendian: bool = False, intensity_field: str | None = None, allow_no_intensity: bool = False,
                      source: str = "PointCloud2") -> np.ndarray:
     """float32[height * width, 4] from the raw bytes of a PointCloud2 message.
 

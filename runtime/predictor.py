@@ -190,8 +190,9 @@ class Predictor:
     the model a constant (``inputs.NONE_INTENSITY``) whatever the scan says.
     strict_input: intensities outside the model's declared range raise ``InputRangeError``, and a
     scan the model cannot see (fewer than ``inputs.MIN_VISIBLE_SHARE`` of its points in range: units,
-    NaN intensities, another frame) ``OutOfViewError``, instead of a warning. max_voxels / max_points: memory budget per scan (s-voxels / in-range
-    points); a larger scan raises ``ScanTooLargeError`` before the graph runs.
+    NaN intensities, another frame) ``OutOfViewError``, instead of a warning.
+    max_voxels / max_points: memory budget per scan (s-voxels / in-range points); a larger scan
+    raises ``ScanTooLargeError`` before the graph runs.
     sensor_height (m above the road) or sensor_pose (4x4 vehicle-from-sensor, the vehicle frame
     on the road): where the sensor is, when not where the model expects it (``sensor_frame``);
     points are moved into the model's frame and the result's coordinates back.

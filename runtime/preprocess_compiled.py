@@ -593,7 +593,8 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
 
 
-def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *, flatten: bool = False) -> tuple[np.ndarray, Grid]:
+def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
+                flatten: bool = False) -> tuple[np.ndarray, Grid]:
     """Keys int64[M] of the cells of ``grid`` (GX, GY, GZ) holding (batch, x, y, z) int64[M, 4]
     voxels floored by ``factor`` (z dropped with ``flatten``), and the padded grid, as
     ``preprocess.sparse_align`` and ``voxel_hash.coord_keys`` give them."""

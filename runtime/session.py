@@ -13,8 +13,8 @@ import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_errors
 
 from .config import ScanConfig
-from .metadata import (MAX_METADATA_CHARS, METADATA_KEY, ModelContractError, ModelMetadata, check_channels, check_graph_io,
-                       check_graph_shapes, parse_metadata)
+from .metadata import (MAX_METADATA_CHARS, METADATA_KEY, ModelContractError, ModelMetadata, check_channels,
+                       check_graph_io, check_graph_shapes, parse_metadata)
 from .onnx_weights import initializer_shapes, metadata_sizes
 
 

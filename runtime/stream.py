@@ -159,9 +159,11 @@ class LatestFrameLoop:
         with self._cond:
             c = dict(self._counts)
             lat = np.asarray(self._latencies, np.float64)
-            waiting, running, frames_in, top = int(self._slot is not None), int(self._running), self._seq, self._max_latency
+            waiting, running = int(self._slot is not None), int(self._running)
+            frames_in, top = self._seq, self._max_latency
         p50, p95 = (float(np.percentile(lat, 50)), float(np.percentile(lat, 95))) if lat.size else (float("nan"),) * 2
-        return StreamTotals(frames_in, c["done"], c["failed"], c["overtaken"], c["stale"], waiting, running, p50, p95, top)
+        return StreamTotals(frames_in, c["done"], c["failed"], c["overtaken"], c["stale"], waiting, running,
+                            p50, p95, top)
 
     def close(self, *, drain: bool = True, timeout: float | None = None) -> StreamTotals:
         """Stop the worker: with ``drain`` after the waiting scan (if any) ran, else dropping it

@@ -5,8 +5,9 @@ Each worker is a ``spawn`` process (no onnxruntime thread pool is ever forked) t
 and sends the outcome back. The parent therefore always knows which scan each worker holds:
 
 * a worker that dies (SIGKILL from the kernel's out-of-memory killer, a crash in native code) is
-  the error of the scan it had begun (a scan it had not yet read is handed to another worker), and a new worker takes its place; when workers keep dying with no
-  scan done in between, the run ends with ``RunAborted``;
+  the error of the scan it had begun (a scan it had not yet read is handed to another worker),
+  and a new worker takes its place; when workers keep dying with no scan done in between, the run
+  ends with ``RunAborted``;
 * a worker that cannot open the model ends the run with ``RunAborted`` naming the model's error;
 * workers end with their parent: on Linux the kernel sends them SIGKILL when it dies
   (``prctl(PR_SET_PDEATHSIG)``); elsewhere a thread of the worker watches its parent's pid.

@@ -135,7 +135,8 @@ def _state_dict_of(ckpt: Any, path: Path, *, bare_ok: bool) -> dict[str, torch.T
         state = ckpt
     else:
         raise CheckpointError(f"{path}: not a SCAN checkpoint (expected a dict with 'model' and 'config')")
-    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
         raise CheckpointError(f"{path}: its 'model' entry is not a state dict of named tensors")
     return {k.removeprefix("module."): v for k, v in state.items()}
 

@@ -24,7 +24,8 @@ from typing import Any, Callable
 
 import click
 
-from scan.runtime.clistyle import CONTEXT, AliasOption, plural, require_extra, setup_logging, verbosity_options, version_option
+from scan.runtime.clistyle import (CONTEXT, AliasOption, plural, require_extra, setup_logging, verbosity_options,
+                                   version_option)
 from scan.runtime.config import ScanConfig
 from scan.runtime.io import ScanFileError
 

@@ -229,7 +229,8 @@ def test_bench_exports_a_preset(tmp_path: Path, tiny_scans: list[np.ndarray]) ->
     scan_path = write_bin(tmp_path / "scan.bin", tiny_scans[2])
     out = tmp_path / "bench.json"
     res = CliRunner().invoke(main, [str(scan_path), "--config", "small", "--threads", "1", "--repeats", "1",
-                                    "--warmup", "0", "--scaling-repeats", "1", "--json", str(out)], catch_exceptions=False)
+                                    "--warmup", "0", "--scaling-repeats", "1", "--json", str(out)],
+                            catch_exceptions=False)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     assert doc["model"]["exported_preset"] == "small"

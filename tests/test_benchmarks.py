@@ -102,7 +102,8 @@ def test_matmul_flop_of_a_profiled_graph_equals_a_hand_count(tmp_path: Path) -> 
     model.ir_version = 9
     session = build_session(model.SerializeToString(), threads=1, profile_prefix=str(tmp_path / "p"), spin=False)
     feeds = {"x": rng.standard_normal((40, 6)).astype(np.float32), "b": rng.standard_normal((40, 3)).astype(np.float32),
-             "p": rng.standard_normal((4, 7, 2)).astype(np.float32), "q": rng.standard_normal((4, 2, 9)).astype(np.float32)}
+             "p": rng.standard_normal((4, 7, 2)).astype(np.float32),
+             "q": rng.standard_normal((4, 2, 9)).astype(np.float32)}
     for _ in range(2):
         session.run(None, feeds)
     prof = parse_profile(json.loads(Path(session.end_profiling()).read_text()), skip_runs=1)

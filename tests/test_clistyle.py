@@ -68,7 +68,8 @@ def test_require_extra_names_the_extra(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda m, *a: None if m in ("torch", "onnx") else real(m, *a))
     with pytest.raises(click.ClickException) as e:
         require_extra("scan-export", "export", ["torch", "onnx", "json"])
-    assert e.value.message == "scan-export needs torch and onnx, which are not installed: pip install 'scan-lps[export]'"
+    assert e.value.message == ("scan-export needs torch and onnx, which are not installed: "
+                               "pip install 'scan-lps[export]'")
 
 
 @pytest.mark.parametrize("name, args, who, extra, module", [

@@ -190,7 +190,8 @@ def test_pure_python_lzf_hand_worked_stream():
 
 @pytest.mark.parametrize("text, byte_order", [(True, "="), (False, "<"), (False, ">")])
 def test_ply_written_by_plyfile(tmp_path, text, byte_order):
-    plyfile = pytest.importorskip("plyfile", reason="plyfile not installed: pip install plyfile (oracle for the PLY reader)")
+    plyfile = pytest.importorskip("plyfile",
+                                  reason="plyfile not installed: pip install plyfile (oracle for the PLY reader)")
     pts = cloud(333)
     vertex = np.zeros(len(pts), [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("intensity", "f8")])
     for i, a in enumerate("xyz"):

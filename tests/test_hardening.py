@@ -238,7 +238,8 @@ def test_scan_render_reads_a_pcd_as_its_points(tmp_path, tiny_scans):
 
     pts = tiny_scans[0]
     pcd = tmp_path / "s.pcd"
-    pcd.write_bytes((PCD_HEAD + f"COUNT 1 1 1 1\nPOINTS {len(pts)}\nDATA binary\n").encode() + pts.astype("<f4").tobytes())
+    pcd.write_bytes((PCD_HEAD + f"COUNT 1 1 1 1\nPOINTS {len(pts)}\nDATA binary\n").encode()
+                    + pts.astype("<f4").tobytes())
     labels = write_label(tmp_path / "s.label", np.full(len(pts), 40, np.uint32))
     r = CliRunner().invoke(render_main, [str(pcd), "--pred", str(labels), "-o", str(tmp_path / "pcd.png"), "-q"],
                            catch_exceptions=False)

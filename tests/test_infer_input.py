@@ -106,7 +106,8 @@ def test_over_budget_and_graph_failures_are_that_scans_error(tmp_path, exported_
         write_bin(src / f"{i:06d}.bin", s)
     r = run(src, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "-q", "--max-voxels", 1000)
     assert r.exit_code == 1 and "3 of 3 scans failed" in r.stderr
-    assert re.search(r"error: .*000001\.bin: [\d,]+ points in range in [\d,]+ s-voxels: over the budget of max_voxels=1,000", r.stderr)
+    assert re.search(r"error: .*000001\.bin: [\d,]+ points in range in [\d,]+ s-voxels: "
+                     r"over the budget of max_voxels=1,000", r.stderr)
     real_run = Predictor.run_graph
     calls = []
 
@@ -159,7 +160,8 @@ def test_unwritable_output_fails_before_any_scan(tmp_path, exported_small, tiny_
     blocker.write_text("a file where the output folder's parent should be")
     calls = []
     real = predictor_module.Predictor.__call__
-    monkeypatch.setattr(predictor_module.Predictor, "__call__", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    monkeypatch.setattr(predictor_module.Predictor, "__call__",
+                        lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
     r = run(scan, "-m", exported_small.onnx_path, "-o", blocker / "out", "-q")
     assert r.exit_code == 1 and "cannot write there" in r.output and "nothing was segmented" in r.output
     assert calls == [], "no scan is segmented"

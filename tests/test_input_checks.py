@@ -295,7 +295,8 @@ def test_input_section_by_intensity_convention():
         meta = {"contract_version": 2, "config": cfg.to_dict(), "input": input_section(cfg)}
         spec = parse_metadata(json.dumps(meta), source="m.onnx").input
         assert spec.intensity == input_section(cfg)["intensity"]
-    meta = {"contract_version": 2, "config": ScanConfig().to_dict(), "input": input_section(ScanConfig(use_intensity=False))}
+    meta = {"contract_version": 2, "config": ScanConfig().to_dict(),
+            "input": input_section(ScanConfig(use_intensity=False))}
     with pytest.raises(ModelContractError, match="'input.intensity': 'none' but config.use_intensity is true"):
         parse_metadata(json.dumps(meta), source="m.onnx")
 

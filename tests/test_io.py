@@ -293,7 +293,8 @@ def test_bin_wrong_size(tmp_path: Path) -> None:
 def test_pcd_wrong_size(tmp_path: Path) -> None:
     path = tmp_path / "s.pcd.bin"
     path.write_bytes(b"\0" * 32)  # a whole number of KITTI points, but not of nuScenes ones
-    with pytest.raises(ScanFileError, match=re.escape(f"{path}: size 32 bytes is not a whole number of 20-byte points (float32 x 5)")):
+    with pytest.raises(ScanFileError, match=re.escape(f"{path}: size 32 bytes is not a whole number "
+                                                      "of 20-byte points (float32 x 5)")):
         read_nuscenes_pcd(path)
 
 
@@ -317,7 +318,8 @@ def test_directory_instead_of_file(tmp_path: Path) -> None:
 def test_label_wrong_size_and_count(tmp_path: Path) -> None:
     path = tmp_path / "000000.label"
     path.write_bytes(b"\0" * 10)
-    with pytest.raises(ScanFileError, match=re.escape(f"{path}: size 10 bytes is not a whole number of 4-byte labels (uint32)")):
+    with pytest.raises(ScanFileError, match=re.escape(f"{path}: size 10 bytes is not a whole number "
+                                                      "of 4-byte labels (uint32)")):
         read_label(path)
     write_label(path, np.zeros(7, np.uint32))
     with pytest.raises(ScanFileError) as e:
@@ -331,7 +333,8 @@ def test_lidarseg_count_and_range(tmp_path: Path) -> None:
     path.write_bytes(bytes([0, 5, 31, 32, 200]))
     with pytest.raises(ScanFileError, match=re.escape(f"{path}: 5 labels but the scan has 4 points")):
         read_nuscenes_lidarseg(path, num_points=4)
-    with pytest.raises(ScanFileError, match=re.escape(f"{path}: 2 labels exceed the general class range 0..31 (largest 200)")):
+    with pytest.raises(ScanFileError,
+                       match=re.escape(f"{path}: 2 labels exceed the general class range 0..31 (largest 200)")):
         read_nuscenes_lidarseg(path)
 
 
@@ -358,7 +361,8 @@ def test_panoptic_bad_files(tmp_path: Path) -> None:
 
     big_class = tmp_path / "class_panoptic.npz"
     np.savez(big_class, data=np.array([40001, 5], np.uint16))
-    with pytest.raises(ScanFileError, match=re.escape(f"{big_class}: 1 labels have a general class above 31 (largest label 40001, class 40)")):
+    with pytest.raises(ScanFileError, match=re.escape(f"{big_class}: 1 labels have a general class above 31 "
+                                                      "(largest label 40001, class 40)")):
         read_nuscenes_panoptic(big_class)
 
     not_zip = tmp_path / "garbage_panoptic.npz"
@@ -448,7 +452,8 @@ def _make_tree(root: Path) -> None:
 def test_kitti_frames_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _make_tree(tmp_path)
     frames = kitti_frames(tmp_path)
-    assert [(f.sequence, f.frame) for f in frames] == [("00", "000000"), ("00", "000001"), ("00", "000002"), ("08", "000000")]
+    assert [(f.sequence, f.frame) for f in frames] == [("00", "000000"), ("00", "000001"), ("00", "000002"),
+                                                       ("08", "000000")]
     seqs = tmp_path / "sequences"
     assert frames[0] == KittiFrame("00", "000000", seqs / "00/velodyne/000000.bin", seqs / "00/labels/000000.label")
     assert frames[1].label_path is None

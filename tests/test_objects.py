@@ -75,7 +75,8 @@ def test_convex_hull_against_brute_force():
         edge = b - a
         turn = edge[:, 0] * np.roll(edge, -1, 0)[:, 1] - edge[:, 1] * np.roll(edge, -1, 0)[:, 0]
         assert (turn > 0).all()
-        side = edge[None, :, 0] * (pts[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (pts[:, None, 0] - a[None, :, 0])
+        side = (edge[None, :, 0] * (pts[:, None, 1] - a[None, :, 1])
+                - edge[None, :, 1] * (pts[:, None, 0] - a[None, :, 0]))
         assert (side >= -1e-12).all()
         assert all((np.abs(pts - h).sum(1) == 0).any() for h in hull)
         # extreme points in many directions are hull vertices

@@ -120,7 +120,8 @@ def test_cli_objects_json(tmp_path, exported_small, tiny_scans, results):
         assert [o["id"] for o in got] == [o["id"] for o in want]
         for g, w in zip(got, want):
             assert g.keys() == w.keys()
-            assert (g["class_id"], g["class_name"], g["num_points"]) == (w["class_id"], w["class_name"], w["num_points"])
+            assert ((g["class_id"], g["class_name"], g["num_points"])
+                    == (w["class_id"], w["class_name"], w["num_points"]))
             assert g["centroid"] == pytest.approx(w["centroid"], abs=1e-6)
             assert g["yaw"] == pytest.approx(w["yaw"], abs=1e-6)
 

@@ -60,7 +60,8 @@ LAYOUTS = {
                 PointField("ring", 26, U16), PointField("ambient", 28, U16), PointField("range", 32, U32)], 48, 5939),
     # Hesai: x y z intensity float32, timestamp float64, ring uint16: packed 26 bytes.
     "hesai": ([PointField("x", 0, F32), PointField("y", 4, F32), PointField("z", 8, F32),
-               PointField("intensity", 12, F32), PointField("timestamp", 16, F64), PointField("ring", 24, U16)], 26, 255),
+               PointField("intensity", 12, F32), PointField("timestamp", 16, F64), PointField("ring", 24, U16)],
+              26, 255),
     # Livox ROS driver (PointXYZRTL-style): x y z intensity float32, tag uint8, line uint8, timestamp float64: 26 bytes.
     "livox": ([PointField("x", 0, F32), PointField("y", 4, F32), PointField("z", 8, F32),
                PointField("intensity", 12, F32), PointField("tag", 16, U8), PointField("line", 17, U8),

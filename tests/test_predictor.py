@@ -229,9 +229,10 @@ def perturbed(exported_small: ExportedModel, small_scans: list[np.ndarray],
     """The session model perturbed so that instances form, in torch and (same weights) in ONNX.
 
     ``bev_out.bias`` = +2 lifts every heatmap cell far above the threshold, so the NMS peaks become
-    centroids; its weights are scaled up so those peaks are distinct. The random semantic head is near-constant (one class wins everywhere, usually a stuff
-    class); its last layer is scaled by 30 and its bias set to centre each logit on a scan, so the
-    per-point variations pick the class and things and stuff mix.
+    centroids; its weights are scaled up so those peaks are distinct. The random semantic head is
+    near-constant (one class wins everywhere, usually a stuff class); its last layer is scaled by 30
+    and its bias set to centre each logit on a scan, so the per-point variations pick the class and
+    things and stuff mix.
     """
     model = copy.deepcopy(exported_small.model).eval()
     head = model.semantic_head[1]

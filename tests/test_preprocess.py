@@ -689,7 +689,8 @@ def test_group_keys_match_dict(cells: int) -> None:
 @pytest.mark.parametrize("kind", ["3d", "2d", "partial"])
 def test_neighbour_table_matches_dict(kind: str, lookup: str, monkeypatch: pytest.MonkeyPatch) -> None:
     use_lookup(lookup, monkeypatch, line=9 * 7)
-    offsets = {"3d": NEIGHBOURS_3D, "2d": NEIGHBOURS_2D, "partial": [(1, 0, 0), (0, -1, 1), (-1, -1, -1), (0, 0, 1)]}[kind]
+    offsets = {"3d": NEIGHBOURS_3D, "2d": NEIGHBOURS_2D,
+               "partial": [(1, 0, 0), (0, -1, 1), (-1, -1, -1), (0, 0, 1)]}[kind]
     grid = (6, 7, 1) if kind == "2d" else (6, 7, 5)
     rng = np.random.default_rng(13)
     raw = {(int(rng.integers(0, 2)),) + tuple(int(v) for v in rng.integers(0, grid)) for _ in range(300)}

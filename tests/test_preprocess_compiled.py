@@ -156,7 +156,8 @@ def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None
     assert_same(newer, preprocess(a, SMALL, backend="numpy"))
 
 
-def test_no_writable_cache_compiles_in_memory(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+def test_no_writable_cache_compiles_in_memory(monkeypatch: pytest.MonkeyPatch,
+                                              caplog: pytest.LogCaptureFixture) -> None:
     """Where numba finds no writable cache folder (its RuntimeError at decoration), the kernels are
     compiled without the cache, with a warning, and give the same results."""
     import numba

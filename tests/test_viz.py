@@ -260,7 +260,8 @@ def test_scan_render_side_by_side_with_ground_truth_found_beside_the_scan(tmp_pa
     fig = render(xyz, [view([10, 10, 0, 40]), view([10, 40, 40, 40])], grid=GRID, point_size=1)
     assert img.shape[:2] == (fig.image.height, fig.image.width)
     assert at(img, fig, 0, -6.25, 2.75) == CAR and at(img, fig, 1, -6.25, 2.75) == ROAD
-    assert at(img, fig, 2, -6.25, 2.75) == ERROR_RGB["wrong"] and at(img, fig, 2, -12.25, -12.25) == ERROR_RGB["correct"]
+    assert at(img, fig, 2, -6.25, 2.75) == ERROR_RGB["wrong"]
+    assert at(img, fig, 2, -12.25, -12.25) == ERROR_RGB["correct"]
     assert sorted(p.name for p in out.parent.iterdir()) == ["scan.png"]  # no temporary file left
 
 

@@ -55,7 +55,8 @@ def check_viz(command: str = "scan-infer --render") -> None:
               help="Run the model (bundled unless -m) for the prediction; the default when neither "
                    "--pred nor ground truth is given.")
 @click.option("--no-auto-labels", is_flag=True, help="Do not look for ground truth beside SCAN.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="PNG to write; needs pip install 'scan-lps[viz]'.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="PNG to write; needs pip install 'scan-lps[viz]'.")
 @click.option("--rrd", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a rerun recording (open it with: rerun FILE); needs pip install 'scan-lps[rerun]'.")
 @click.option("--extent", type=click.FloatRange(min=1.0), default=48.0, help="Metres shown each side of the sensor.")

@@ -69,7 +69,8 @@ def _log_view(rec: Any, rr: Any, root: str, xyz: np.ndarray, view: View, dataset
 
 def _blueprint(rrb: Any, roots: list[str]) -> Any:
     """Class views side by side (instances hidden) and the last labelling's instances."""
-    views = [rrb.Spatial3DView(origin=f"/{r}", name=r.replace("_", " "), contents=["+ $origin/**", "- $origin/instances"])
+    views = [rrb.Spatial3DView(origin=f"/{r}", name=r.replace("_", " "),
+                               contents=["+ $origin/**", "- $origin/instances"])
              for r in roots]
     last = roots[-1]
     views.append(rrb.Spatial3DView(origin=f"/{last}", name=f"{last.replace('_', ' ')} instances",

@@ -71,12 +71,12 @@ _MATERIAL: dict[int, tuple[float, float]] = {
     PERSON: (0.4, 0.5), BICYCLIST: (0.45, 0.6), MOTORCYCLIST: (0.45, 0.8),
 }
 _DEFAULT_MATERIAL = (0.4, 0.5)
-#: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``. Real ground intensities are a tight hump with a
-#: dark tail and hardly any bright points: at 3-15 m the two real sets give, per scan, a road
-#: median of 0.23-0.27 with an interquartile range of 0.12 and 0.1-0.3 % of points above 0.5,
-#: sidewalks 0.31-0.32 with 0.06-0.07, terrain 0.35-0.36 with 0.09-0.11. A log-normal road spread
-#: puts a bright tail above and the bulk below the real road, next to the synthetic sidewalk.
-#: The laser gains add the rest of the spread.
+#: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``. Real ground
+#: intensities are a tight hump with a dark tail and hardly any bright points: at 3-15 m the two
+#: real sets give, per scan, a road median of 0.23-0.27 with an interquartile range of 0.12 and
+#: 0.1-0.3 % of points above 0.5, sidewalks 0.31-0.32 with 0.06-0.07, terrain 0.35-0.36 with
+#: 0.09-0.11. A log-normal road spread puts a bright tail above and the bulk below the real road,
+#: next to the synthetic sidewalk. The laser gains add the rest of the spread.
 _LINEAR_SPREAD = frozenset({ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAIN})
 #: Share of road points that hit a dark patch (tar seams, repairs, wet or oily asphalt) at this
 #: fraction of the street's reflectivity: most of them fall under the reporting threshold. The real

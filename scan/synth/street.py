@@ -16,13 +16,14 @@ from scan.synth.scene import (
     BICYCLIST, PERSON, TRUCK, VEGETATION, _u,
 )
 
-#: The share of scans that hold each rare thing class (a car is in every scan). Real scans hold
-#: most of these classes only now and then: SemanticKITTI publishes point shares of 0.2 % for
-#: trucks and other vehicles and 0.01-0.04 % for the two-wheelers and the persons (the ``content``
-#: of ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that puts every class into
-#: every scan teaches the model that a real scan must hold them too, and it invents them. These rates keep each class in enough training scans to be learnt; with the
-#: densities below they give point shares of half to ten times the published ones (40 held-out
-#: scans), a compromise between the prior and the number of examples.
+#: The share of scans that hold each rare thing class (a car is in every scan). Real scans hold most
+#: of these classes only now and then: SemanticKITTI publishes point shares of 0.2 % for trucks and
+#: other vehicles and 0.01-0.04 % for the two-wheelers and the persons (the ``content`` of
+#: ``semantic-kitti.yaml``), against 4.3 % for cars. A generator that puts every class into every
+#: scan teaches the model that a real scan must hold them too, and it invents them. These rates keep
+#: each class in enough training scans to be learnt; with the densities below they give point shares
+#: of half to ten times the published ones (40 held-out scans), a compromise between the prior and
+#: the number of examples.
 RARE_THING_RATES: dict[int, float] = {
     TRUCK: 0.35, OTHER_VEHICLE: 0.35, PERSON: 0.4, BICYCLE: 0.25, MOTORCYCLE: 0.25,
     BICYCLIST: 0.25, MOTORCYCLIST: 0.15,
