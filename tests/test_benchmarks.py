@@ -102,7 +102,8 @@ def test_matmul_flop_of_a_profiled_graph_equals_a_hand_count(tmp_path: Path) -> 
     model.ir_version = 9
     session = build_session(model.SerializeToString(), threads=1, profile_prefix=str(tmp_path / "p"), spin=False)
     feeds = {"x": rng.standard_normal((40, 6)).astype(np.float32), "b": rng.standard_normal((40, 3)).astype(np.float32),
-             "p": rng.standard_normal((4, 7, 2)).astype(np.float32), "q": rng.standard_normal((4, 2, 9)).astype(np.float32)}
+             "p": rng.standard_normal((4, 7, 2)).astype(np.float32),
+             "q": rng.standard_normal((4, 2, 9)).astype(np.float32)}
     for _ in range(2):
         session.run(None, feeds)
     prof = parse_profile(json.loads(Path(session.end_profiling()).read_text()), skip_runs=1)
@@ -194,7 +195,7 @@ def test_track_sequence_drive_is_rigid_and_written_as_kitti(tmp_path) -> None:
     write_drive(tmp_path, iter(frames))
     seq = tmp_path / "sequences" / "08"
     poses = read_kitti_poses(seq / "poses.txt", seq / "calib.txt")
-    for k, (sensor, _, pose) in enumerate(frames):
+    for k, (sensor, _, _pose) in enumerate(frames):
         world = sensor[:, :3] @ poses[k][:3, :3].T + poses[k][:3, 3]
         np.testing.assert_allclose(world[50:], pts[50:, :3], atol=1e-4)  # the static points stay put
         np.testing.assert_allclose(world[:50, 1], pts[:50, 1] + 0.5 * k, atol=1e-4)  # the car moves 5 m/s

@@ -68,7 +68,8 @@ def test_require_extra_names_the_extra(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda m, *a: None if m in ("torch", "onnx") else real(m, *a))
     with pytest.raises(click.ClickException) as e:
         require_extra("scan-export", "export", ["torch", "onnx", "json"])
-    assert e.value.message == "scan-export needs torch and onnx, which are not installed: pip install 'scan-lps[export]'"
+    assert e.value.message == ("scan-export needs torch and onnx, which are not installed: "
+                               "pip install 'scan-lps[export]'")
 
 
 @pytest.mark.parametrize("name, args, who, extra, module", [
@@ -119,8 +120,8 @@ def test_scan_export_quiets_torch_deprecation_warnings_and_exporter_notices(monk
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             quiet_export_warnings()
-            warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", FutureWarning)
-            warnings.warn("a real problem", RuntimeWarning)
+            warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", FutureWarning, stacklevel=2)
+            warnings.warn("a real problem", RuntimeWarning, stacklevel=2)
         assert [str(w.message) for w in caught] == ["a real problem"]
         assert not logging.getLogger("torch.onnx._internal.exporter._registration").isEnabledFor(logging.WARNING)
     finally:

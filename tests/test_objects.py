@@ -46,7 +46,7 @@ def test_rotated_box_is_recovered(yaw):
 def test_box_without_its_corners_is_no_larger_than_any_other_orientation():
     """Brute-force oracle: the bounding box at 20,000 angles is never smaller (to the sweep's step)."""
     rng = np.random.default_rng(3)
-    for trial in range(5):
+    for _trial in range(5):
         pts = rng.normal(size=(60, 2)) * rng.uniform(0.5, 3, 2) + rng.uniform(-20, 20, 2)
         cx, cy, length, width, yaw = min_area_rect(pts)
         th = np.linspace(0, math.pi / 2, 20_000, endpoint=False)
@@ -75,7 +75,8 @@ def test_convex_hull_against_brute_force():
         edge = b - a
         turn = edge[:, 0] * np.roll(edge, -1, 0)[:, 1] - edge[:, 1] * np.roll(edge, -1, 0)[:, 0]
         assert (turn > 0).all()
-        side = edge[None, :, 0] * (pts[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (pts[:, None, 0] - a[None, :, 0])
+        side = (edge[None, :, 0] * (pts[:, None, 1] - a[None, :, 1])
+                - edge[None, :, 1] * (pts[:, None, 0] - a[None, :, 0]))
         assert (side >= -1e-12).all()
         assert all((np.abs(pts - h).sum(1) == 0).any() for h in hull)
         # extreme points in many directions are hull vertices

@@ -60,7 +60,8 @@ LAYOUTS = {
                 PointField("ring", 26, U16), PointField("ambient", 28, U16), PointField("range", 32, U32)], 48, 5939),
     # Hesai: x y z intensity float32, timestamp float64, ring uint16: packed 26 bytes.
     "hesai": ([PointField("x", 0, F32), PointField("y", 4, F32), PointField("z", 8, F32),
-               PointField("intensity", 12, F32), PointField("timestamp", 16, F64), PointField("ring", 24, U16)], 26, 255),
+               PointField("intensity", 12, F32), PointField("timestamp", 16, F64), PointField("ring", 24, U16)],
+              26, 255),
     # Livox ROS driver (PointXYZRTL-style): x y z intensity float32, tag uint8, line uint8, timestamp float64: 26 bytes.
     "livox": ([PointField("x", 0, F32), PointField("y", 4, F32), PointField("z", 8, F32),
                PointField("intensity", 12, F32), PointField("tag", 16, U8), PointField("line", 17, U8),
@@ -97,8 +98,8 @@ def test_organised_cloud_with_row_padding_and_nan_rows():
     got = from_pointcloud2_msg(msg)
     assert got.shape == (h * w, 4)
     import array  # rclpy hands the data over as array.array('B'), other bindings as a list of ints
-    for data in (array.array("B", data), list(data)):
-        np.testing.assert_array_equal(from_pointcloud2_msg(SimpleNamespace(**{**vars(msg), "data": data})), got)
+    for wrapped in (array.array("B", data), list(data)):
+        np.testing.assert_array_equal(from_pointcloud2_msg(SimpleNamespace(**{**vars(msg), "data": wrapped})), got)
     want = expected(rows)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     np.testing.assert_array_equal(got[~np.isnan(want[:, 0])], want[~np.isnan(want[:, 0])])
