@@ -13,6 +13,6 @@ SEQS=$(ls "$OUT/data/sequences" | paste -sd, -)
 scan-infer "$OUT/data" --sequences "$SEQS" -o "$OUT/pred_scan"
 scan-infer "$OUT/data" --sequences "$SEQS" --track -o "$OUT/pred_track"
 for p in pred_scan pred_track; do
-  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train --4d -o "$OUT/$p.4d.json" | head -5
-  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train -o "$OUT/$p.json" | head -8
+  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train --4d -o "$OUT/$p.4d.json" > "$OUT/$p.4d.txt"
+  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train -o "$OUT/$p.json" > "$OUT/$p.txt"
 done
