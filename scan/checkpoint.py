@@ -74,7 +74,7 @@ def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> Path
     return atomic_write_bytes(path, data)
 
 
-#: Words of torch's own advice in its refusal (to load the file with weights_only=False, which is
+#: Words of torch's own advice in its refusal (to load the file with the unsafe unpickler, which is
 #: exactly what must not be done with a file that is refused): those lines are left out.
 _TORCH_ADVICE = ("weights_only", "weights only", "file an issue", "documentation", "pytorch.org")
 
