@@ -56,7 +56,8 @@ def _refuse_scan_options(params: dict[str, Any]) -> None:
     for flag, bad in (("--jobs", params["jobs"] > 1), ("--shard", params["shard"] is not None),
                       ("--split / --sequences", params["split"] is not None or params["sequences"]),
                       ("--skip-existing", params["skip_existing"]), ("--render", params["render_dir"] is not None),
-                      ("--format", params["input_format"] is not None)):
+                      ("--format", params["input_format"] is not None),
+                      ("--track", params.get("track", False))):
         if bad:
             raise click.UsageError(f"{flag} applies to scan files, not to a bag input")
 
