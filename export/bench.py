@@ -33,7 +33,8 @@ from typing import Any
 import click
 import numpy as np
 
-from scan.runtime.clistyle import CONTEXT, AliasOption, require_extra, setup_logging, verbosity_options, version_option
+from scan.runtime.clistyle import (CONTEXT, AliasOption, require_extra, scan_format_option, setup_logging,
+                                   verbosity_options, version_option)
 from scan.runtime.config import ScanConfig
 from scan.runtime.metadata import ModelContractError
 from scan.runtime.predictor import Predictor
@@ -137,10 +138,10 @@ def _scan_info(points: np.ndarray, prep: Prepared, scan_path: str | None) -> dic
 
 def _peak_rss(points: np.ndarray, scan_path: str | None, model_path: Path, threads: int,
               pre_processing: str = "auto") -> dict[str, Any]:
-    with tempfile.TemporaryDirectory(prefix="scan-bench-scan-") as tmp:
-        if scan_path is None:
-            from scan.runtime.io import write_bin
+    from scan.runtime.io import scan_format_for, write_bin
 
+    with tempfile.TemporaryDirectory(prefix="scan-bench-scan-") as tmp:
+        if scan_path is None or scan_format_for(scan_path) is None:  # scan-infer reads a file by its name
             scan_path = str(write_bin(Path(tmp) / "scan.bin", np.ascontiguousarray(points[:, :4])))
         return peak_rss_mb(scan_path, model_path, threads, pre_processing)
 
@@ -347,12 +348,14 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
                    "installed the other path is timed beside it.")
 @click.option("-o", "--output", "json_path", cls=AliasOption, hidden_aliases=("--json",),
               type=click.Path(dir_okay=False, path_type=Path), help="Write the results to this JSON file.")
+@scan_format_option("Format of SCAN_FILE")
 @verbosity_options
 @version_option("scan-bench")
 def main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int, warmup: int,
          threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool, passive: bool,
-         pre_processing: str, json_path: Path | None, verbose: int, quiet: bool) -> None:
-    """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin; default: a synthetic scan).
+         pre_processing: str, json_path: Path | None, input_format: str | None, verbose: int, quiet: bool) -> None:
+    """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin, .pcd.bin, .pcd, .ply or
+    .npy, by its name or --format; default: a synthetic scan).
 
     Measures the runtime at each --threads count against the torch eager forward of the same model,
     the growth of time with 1x, 2x and 4x the points, and the peak memory of scan-infer.
@@ -370,7 +373,7 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         bench_log.propagate = False
     try:
         _main(scan_file, model_path, preset, seed, repeats, warmup, threads, scaling_repeats, no_torch,
-              json_path, passive, pre_processing)
+              json_path, passive, pre_processing, input_format=input_format)
     finally:
         if handler is not None:
             bench_log.removeHandler(handler)
@@ -393,8 +396,9 @@ def _model_path(model_path: Path | None, preset: str | None) -> Path | None:
     return model_path
 
 
-def _points(scan_file: Path | None) -> np.ndarray:
-    from scan.runtime.io import ScanFileError, read_bin
+def _points(scan_file: Path | None, input_format: str | None = None) -> np.ndarray:
+    """float32[N, 4] of SCAN_FILE through the reader table (``input_format`` or its name), else a synthetic scan."""
+    from scan.runtime.io import ScanFileError, read_scan
 
     if scan_file is None:
         from scan.synth import generate_scan
@@ -402,7 +406,7 @@ def _points(scan_file: Path | None) -> np.ndarray:
         logger.info("no scan given: generating scan.synth.generate_scan(seed=0)")
         return generate_scan(seed=0).points
     try:
-        return read_bin(scan_file)
+        return read_scan(scan_file, input_format)
     except ScanFileError as e:
         raise click.ClickException(str(e)) from e
 
@@ -439,13 +443,14 @@ def _torch_twin(model_path: Path, seed: int) -> Any:
 
 def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int,
           warmup: int, threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool,
-          json_path: Path | None, passive: bool = False, pre_processing: str = "auto") -> None:
+          json_path: Path | None, passive: bool = False, pre_processing: str = "auto", *,
+          input_format: str | None = None) -> None:
     if not no_torch and passive:
         passive_openmp()
     elif not no_torch:
         check_spinning_openmp()
     model_path = _model_path(model_path, preset)
-    points = _points(scan_file)
+    points = _points(scan_file, input_format)
     with tempfile.TemporaryDirectory(prefix="scan-bench-") as tmp:
         module, weights = None, None
         if preset is not None:

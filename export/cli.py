@@ -10,7 +10,8 @@ from pathlib import Path
 
 import click
 
-from scan.runtime.clistyle import CONTEXT, require_extra, setup_logging, verbosity_options, version_option
+from scan.runtime.clistyle import (CONTEXT, require_extra, scan_format_option, setup_logging, verbosity_options,
+                                   version_option)
 
 
 def quiet_export_warnings() -> None:
@@ -38,11 +39,12 @@ def quiet_export_warnings() -> None:
               help="ONNX file to write.")
 @click.option("--verify", is_flag=True, help="Fail unless torch and onnxruntime agree within the parity tolerances.")
 @click.option("--verify-scan", type=click.Path(exists=True, dir_okay=False, path_type=Path), multiple=True,
-              help="A real .bin scan to include in --verify (repeatable).")
+              help="A real scan to include in --verify (repeatable; .bin, .pcd.bin, .pcd, .ply or .npy).")
+@scan_format_option("Format of the --verify-scan files")
 @verbosity_options
 @version_option("scan-export", torch=True)
 def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, output: Path, verify: bool,
-         verify_scan: tuple[Path, ...], verbose: int, quiet: bool) -> None:
+         verify_scan: tuple[Path, ...], input_format: str | None, verbose: int, quiet: bool) -> None:
     """Export the SCAN inference graph (backbone, attention, the three inference heads) to ONNX."""
     setup_logging(verbose, quiet)
     require_extra("scan-export", "export", ["torch", "onnx", "onnxscript"])
@@ -54,7 +56,7 @@ def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, out
     from scan.export.onnx_export import export_onnx, load_checkpoint, verify_parity
     from scan.model import ScanModel
     from scan.runtime.config import ScanConfig
-    from scan.runtime.io import ScanFileError, read_bin
+    from scan.runtime.io import ScanFileError, read_scan
 
     if (checkpoint is None) == (not random_init):
         raise click.UsageError("give exactly one of --checkpoint CKPT or --random-init")
@@ -81,7 +83,7 @@ def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, out
         scans = [generate_scan(seed=9000 + i).points for i in range(3)]
         for p in verify_scan:
             try:
-                scans.append(read_bin(p))
+                scans.append(read_scan(p, input_format))
             except ScanFileError as e:
                 raise click.ClickException(str(e)) from e
         report = verify_parity(model, output, scans)

@@ -120,11 +120,11 @@ def _marker(t: dict[str, Any], header: Any, ns: str, ident: int, kind: int, acti
         mesh_use_embedded_materials=False)
 
 
-def _class_rgb(class_id: int, dataset: str) -> tuple[float, float, float]:
+def _class_rgb(label_id: int, dataset: str) -> tuple[float, float, float]:
     from .viz.palette import KITTI_RGB_LUT, NUSCENES_RGB_LUT
 
     lut = KITTI_RGB_LUT if dataset == "semantickitti" else NUSCENES_RGB_LUT
-    r, g, b = lut[class_id] if 0 <= class_id < len(lut) else (255, 255, 255)
+    r, g, b = lut[label_id] if 0 <= label_id < len(lut) else (255, 255, 255)
     return r / 255.0, g / 255.0, b / 255.0
 
 
@@ -135,7 +135,7 @@ def object_markers(store: Any, frame: Frame, objects: Sequence[SceneObject], dat
     header = _header(t, frame.stamp_ns, frame.frame_id)
     markers = [_marker(t, header, "", 0, _CUBE, _DELETEALL)]
     for o in objects:
-        rgb = _class_rgb(o.class_id, dataset)
+        rgb = _class_rgb(o.label_id, dataset)
         # A box of zero size (one point, or collinear points) is drawn 5 cm thick so that it shows.
         size = (max(o.length, 0.05), max(o.width, 0.05), max(o.height, 0.05))
         markers.append(_marker(t, header, "boxes", o.id, _CUBE, position=o.center, yaw=o.yaw, scale=size,

@@ -15,13 +15,11 @@ import click
 
 def input_options(f):
     """scan-infer's input-side options, grouped (what is read, how it is checked, the memory budget)."""
+    from .clistyle import scan_format_option
     from .inputs import DEFAULT_MAX_POINTS, DEFAULT_MAX_VOXELS
-    from .io import SCAN_FORMATS
 
     options = [
-        click.option("--format", "input_format", type=click.Choice(sorted(SCAN_FORMATS)),
-                     help="Input scan format (default: from each file's name: .bin SemanticKITTI, "
-                          ".pcd.bin nuScenes, .pcd, .ply, .npy)."),
+        scan_format_option(),
         click.option("--intensity-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
                      show_default=True, help="Multiply every intensity by this first (e.g. 0.00392 = 1/255 "
                                              "for 0..255 sensors and a SemanticKITTI model)."),
@@ -194,15 +192,25 @@ def show_info(ctx: click.Context, param: click.Parameter, value: str | None) -> 
     ctx.exit()
 
 
+def one_output_format(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> str:
+    """--output-format given at most once: its value ('label' when absent); a repeat is a usage error,
+    since click would otherwise keep the last value and silently drop the others."""
+    if len(value) > 1:
+        raise click.BadParameter(f"given {len(value)} times ({', '.join(value)}); a run writes one format: "
+                                 "give it once, and run again for another", ctx=ctx, param=param)
+    return value[0] if value else "label"
+
+
 def output_options(f):
     """scan-infer's output side: what is written, and how the scans are split up."""
     from .outputs import OUTPUT_FORMATS
 
     for opt in reversed([
-        click.option("--output-format", type=click.Choice([*OUTPUT_FORMATS, "rosbag2"]), default="label",
-                     help="label: SemanticKITTI .label words; npz, ply, pcd: x, y, z, class, instance and "
-                          "confidence per point, named like the .label (same stem); rosbag2 (bag input): "
-                          "a labelled rosbag2 folder at -o."),
+        click.option("--output-format", type=click.Choice([*OUTPUT_FORMATS, "rosbag2"]), multiple=True,
+                     callback=one_output_format,
+                     help="One format a run (given twice, it is refused): label: SemanticKITTI .label words "
+                          "[default]; npz, ply, pcd: x, y, z, class, instance and confidence per point, named "
+                          "like the .label (same stem); rosbag2 (bag input): a labelled rosbag2 folder at -o."),
         click.option("--objects", is_flag=True,
                      help="Also write each scan's objects (class, points, centroid, oriented box, score) "
                           "as a JSON list, same stem, .json."),

@@ -1,7 +1,8 @@
 """The one command-line style of the seven ``scan-*`` commands (click only, no torch).
 
 Every command uses ``CONTEXT`` (``-h/--help``, defaults shown), ``version_option`` (``--version``),
-``verbosity_options`` (``-v/--verbose``, ``-q/--quiet``) with ``setup_logging``, ``AliasOption``
+``verbosity_options`` (``-v/--verbose``, ``-q/--quiet``) with ``setup_logging``, ``scan_format_option``
+(``--format``, for every command that reads scans, over the one reader table), ``AliasOption``
 for an output path's ``-o/--output`` with an old spelling kept as a hidden alias, ``require_extra``
 before it needs an optional dependency, ``plural`` in its messages, and ``progressbar`` (hidden when
 quiet or when the stream is not a terminal, so a log file gets no bare label line).
@@ -17,7 +18,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import click
 
-__all__ = ["CONTEXT", "AliasOption", "version_option", "verbosity_options", "setup_logging",
+__all__ = ["CONTEXT", "AliasOption", "version_option", "verbosity_options", "setup_logging", "scan_format_option",
            "require_extra", "plural", "progressbar", "versions"]
 
 #: click context settings of every command.
@@ -64,6 +65,16 @@ def setup_logging(verbose: int, quiet: bool, *, fmt: str = "%(levelname)s %(name
         raise click.UsageError("give -v/--verbose or -q/--quiet, not both")
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
     logging.basicConfig(level=level, format=fmt, force=True)
+
+
+def scan_format_option(what: str = "Input scan format") -> Callable:
+    """``--format FORMAT`` (dest ``input_format``, None when absent): a name of
+    ``scan.runtime.io.SCAN_FORMATS``, which every command that reads scans passes to ``read_scan``."""
+    from .io import SCAN_FORMATS
+
+    suffixes = ", ".join(f"{s} {f.name}" for f in SCAN_FORMATS.values() for s in f.suffixes)
+    return click.option("--format", "input_format", type=click.Choice(sorted(SCAN_FORMATS)), default=None,
+                        help=f"{what} [default: from each file's name: {suffixes}].")
 
 
 class AliasOption(click.Option):

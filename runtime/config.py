@@ -25,6 +25,8 @@ MAX_BEV_CELLS = 1 << 24
 MAX_GRID_LINE_CELLS = 1 << 22
 MAX_NMS_KERNEL = 31
 
+#: The old name of ``ScanConfig.intensity_unit`` in saved configs (read as it; never written).
+_OLD_INTENSITY_UNIT = "intensity_scale"
 #: Field checks by kind: (positive ints), (ints >= 0), (positive finite floats).
 _POSITIVE_INTS = ("channels", "point_in_features", "ssc_per_block", "attn_heads", "attn_dim_head", "attn_depth",
                   "attn_nb_features", "attn_ff_mult", "attn_redraw_interval", "bev_ssc_layers", "num_classes",
@@ -60,8 +62,8 @@ def _check_fields(c: "ScanConfig") -> None:
                          f"got {c.point_in_features}")
     if c.top_k > MAX_TOP_K:
         raise ValueError(f"top_k must be at most {MAX_TOP_K} (instance ids are < 32768), got {c.top_k}")
-    if not _is_number(c.intensity_scale):
-        raise ValueError(f"intensity_scale must be a positive finite number, got {c.intensity_scale!r}")
+    if not _is_number(c.intensity_unit):
+        raise ValueError(f"intensity_unit must be a positive finite number, got {c.intensity_unit!r}")
     if not _is_number(c.score_threshold) or not 0.0 <= c.score_threshold < 1.0:
         raise ValueError(f"score_threshold must be a number in [0, 1), got {c.score_threshold!r}")
     if not _is_number(c.instance_min_score) or not 0.0 <= c.instance_min_score <= 1.0:
@@ -113,10 +115,11 @@ class ScanConfig:
     channels: int = 64
     #: Input features per point: x, y, z, intensity (normalised) and the offset to its s-voxel centre.
     point_in_features: int = 7
-    #: Factor on the raw intensity before it is clipped to [0, 1]: 1 for SemanticKITTI (stored in
-    #: [0, 1]), 1/255 for nuScenes (stored as 0..255). Part of the model, so a runtime fed raw sensor
-    #: values needs no dataset-specific code.
-    intensity_scale: float = 1.0
+    #: The unit of the model's intensity: the factor on the stored intensity before it is clipped to
+    #: [0, 1]: 1 for SemanticKITTI (stored in [0, 1]), 1/255 for nuScenes (stored as 0..255). Part of
+    #: the model, so a runtime fed raw sensor values needs no dataset-specific code. (A user's rescale
+    #: of a sensor's values is ``Predictor(intensity_scale=)`` / ``--intensity-scale``, applied first.)
+    intensity_unit: float = 1.0
     #: False for an intensity-free model: pre-processing feeds it a constant 0 in place of every
     #: point's intensity, in training and in the runtime alike, so it works with any sensor whatever
     #: its intensity means.
@@ -174,8 +177,8 @@ class ScanConfig:
             raise ValueError("range_max must exceed range_min on every axis")
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ValueError("nms_kernel must be an odd number >= 1")
-        if not self.intensity_scale > 0:
-            raise ValueError("intensity_scale must be positive")
+        if not self.intensity_unit > 0:
+            raise ValueError("intensity_unit must be positive")
         if self.max_points_per_voxel < 1 or self.max_points_per_voxel & (self.max_points_per_voxel - 1):
             raise ValueError("max_points_per_voxel must be a power of two")
         bad = [c for c in self.thing_classes if not 1 <= c <= self.num_classes]
@@ -252,9 +255,17 @@ class ScanConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ScanConfig":
-        """Inverse of ``to_dict``. Unknown keys are an error naming them."""
+        """Inverse of ``to_dict``. Unknown keys are an error naming them.
+
+        A saved config may spell ``intensity_unit`` by its old name, ``intensity_scale`` (checkpoints
+        and model files written before the rename): it is read as ``intensity_unit``.
+        """
         if not isinstance(d, dict):
             raise ValueError(f"a ScanConfig is a JSON object of fields, got {type(d).__name__}")
+        if _OLD_INTENSITY_UNIT in d:
+            if "intensity_unit" in d:
+                raise ValueError(f"a ScanConfig gives both intensity_unit and its old name {_OLD_INTENSITY_UNIT}")
+            d = {("intensity_unit" if k == _OLD_INTENSITY_UNIT else k): v for k, v in d.items()}
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(names))
         if unknown:

@@ -110,7 +110,7 @@ class IntensityPolicy:
             return points, []  # pre-processing feeds the intensity-free model a constant itself
         if self.mode == "none":
             out = points.copy()
-            out[:, 3] = np.float32(NONE_INTENSITY / self.config.intensity_scale)
+            out[:, 3] = np.float32(NONE_INTENSITY / self.config.intensity_unit)
             return out, []
         if self.scale != 1.0:
             points = points.copy()

@@ -253,6 +253,7 @@ def read_bin(path: PathLike, *, columns: int = 4, check_layout: bool = True) -> 
     if int(columns) != columns or columns < 1:
         raise ValueError(f"columns must be a positive integer, got {columns!r}")
     columns = int(columns)
+    _refuse_self_describing(Path(path))
     flat = _read_flat(path, np.dtype("<f4"), columns, f"points (float32 x {columns})")
     if columns == 4 and check_layout and _looks_like_five_columns(flat):
         raise ScanFileError(
@@ -262,6 +263,27 @@ def read_bin(path: PathLike, *, columns: int = 4, check_layout: bool = True) -> 
             f"misaligned points instead of {flat.size // 5}. Name it .pcd.bin or pass --format nuscenes "
             f"(read_scan(path, 'nuscenes'))")
     return flat.reshape(-1, columns)
+
+
+#: The first bytes of the self-describing formats: such a file is never raw float32 (a PCD header
+#: read as floats would become points of its text).
+_HEADER_MAGIC: tuple[tuple[bytes, str], ...] = (
+    (b"# .PCD", "pcd"), (b"VERSION", "pcd"), (b"FIELDS", "pcd"), (b"ply\n", "ply"), (b"ply\r\n", "ply"),
+    (b"\x93NUMPY", "npy"))
+
+
+def _refuse_self_describing(path: Path) -> None:
+    """ScanFileError when a file given to the raw float32 reader starts like a PCD, PLY or .npy file."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError:
+        return  # _read_flat reports a missing or unreadable file with its own message
+    for magic, fmt in _HEADER_MAGIC:
+        if head.startswith(magic):
+            raise ScanFileError(f"{path}: starts with a {fmt.upper()} header ({head[:len(magic)]!r}), so it is no raw "
+                                f"float32 scan: name it {SCAN_FORMATS[fmt].suffixes[0]} or pass --format {fmt} "
+                                f"(read_scan(path, {fmt!r}))")
 
 
 def _looks_like_five_columns(flat: np.ndarray) -> bool:

@@ -127,6 +127,14 @@ def dataset_of(num_classes: int) -> str:
     raise ValueError(f"no class tables for {num_classes} classes (SemanticKITTI 19, nuScenes 16)")
 
 
+def label_ids_of(num_classes: int) -> tuple[int, ...]:
+    """The label id (what label files and outputs write) of each learning id 0..num_classes:
+    SemanticKITTI's inverse learning map (1 car → 10), nuScenes challenge ids unchanged."""
+    if dataset_of(num_classes) == "semantickitti":
+        return tuple(KITTI_LEARNING_MAP_INV[i] for i in range(num_classes + 1))
+    return tuple(range(num_classes + 1))
+
+
 def class_tables(num_classes: int = NUM_KITTI_CLASSES) -> dict[str, object]:
     """The class tables as plain JSON-able data (written into an exported model's metadata).
 

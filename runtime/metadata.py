@@ -37,7 +37,7 @@ class InputSpec:
     intensity: "reflectance" (SemanticKITTI, [0, 1]), "nuscenes" (0..255), "scaled" (another
     range) or "none" (an intensity-free model: any intensity is ignored).
     intensity_range: (lo, hi) of the raw values the model was trained on, before the config's
-    ``intensity_scale``; None for "none".
+    ``intensity_unit``; None for "none".
     meaning: one line for people. frame: the sensor frame (origin, axes, mounting height).
     point_layout: the columns of a point, in order.
     """
@@ -51,7 +51,7 @@ class InputSpec:
 
 def input_section(config: ScanConfig) -> dict[str, Any]:
     """The ``input`` section the exporter writes for a model of ``config`` (JSON-able dict)."""
-    scale = config.intensity_scale
+    scale = config.intensity_unit
     if not config.use_intensity:
         kind, rng, meaning = "none", None, "ignored: the model was trained with a constant intensity"
     elif math.isclose(scale, 1.0):

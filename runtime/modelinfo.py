@@ -35,6 +35,25 @@ def _block(title: str, value: Any) -> list[str]:
     return [f"{title}: {json.dumps(value)}"]
 
 
+def _class_lines(tables: dict[str, Any]) -> list[str]:
+    """The classes as ``learning_id/label_id name`` (``1/10 car``): the model's number and the one its
+    label files and objects write (SemanticKITTI raw ids; nuScenes challenge ids, the same numbers)."""
+    names, dataset = tables.get("names", []), tables.get("dataset", "?")
+    # The file's own inverse learning map; a table without one (nuScenes) writes its learning ids.
+    to_label = {int(k): v for k, v in tables.get("learning_map_inv", {}).items()}
+
+    def named(ids: list[int]) -> str:
+        return ", ".join(f"{i}/{to_label.get(i, i)} {names[i]}" if 0 <= i < len(names) else str(i) for i in ids)
+
+    return [f"classes ({dataset}; learning_id/label_id name): things {named(tables.get('things', []))}",
+            f"  stuff {named(tables.get('stuff', []))}"]
+
+
+def _intensity_unit(config: dict[str, Any]) -> Any:
+    """The config's intensity unit, under its name or the old one (``ScanConfig.from_dict``)."""
+    return config.get("intensity_unit", config.get("intensity_scale", 1.0))
+
+
 def describe_model(path: Path | None) -> str:
     """Several lines: file, size, contract, package and torch versions, config, classes (things and
     stuff), post-processing, input expectations (SemanticKITTI reflectance in [0, 1] when the file
@@ -51,14 +70,7 @@ def describe_model(path: Path | None) -> str:
                  + (f"; checkpoint sha256 {raw['checkpoint_sha256']}" if raw.get("checkpoint_sha256") else
                     "; no checkpoint (random initialisation)"))
     lines += _block("config", raw.get("config", {}))
-    tables = raw.get("class_tables", {})
-    names = tables.get("names", [])
-
-    def named(ids: list[int]) -> str:
-        return ", ".join(f"{i} {names[i]}" if 0 <= i < len(names) else str(i) for i in ids)
-
-    lines.append(f"classes ({tables.get('dataset', '?')}, learning ids): things {named(tables.get('things', []))}")
-    lines.append(f"  stuff {named(tables.get('stuff', []))}")
+    lines += _class_lines(raw.get("class_tables", {}))
     config = raw.get("config", {})
     lines.append(f"post-processing: top_k {config.get('top_k')}, score_threshold {config.get('score_threshold')}, "
                  f"nms_kernel {config.get('nms_kernel')}")
@@ -72,7 +84,7 @@ def describe_model(path: Path | None) -> str:
                      f"out_of_range_radius {filled.out_of_range_radius} m")
     if "input" not in raw:
         lines.append("input: (no input section) x, y, z in metres, intensity as SemanticKITTI reflectance in [0, 1]"
-                     f", scaled by config intensity_scale {raw.get('config', {}).get('intensity_scale', 1.0)}")
+                     f", in the unit of config intensity_unit {_intensity_unit(raw.get('config', {}))}")
     for key, title in _OPTIONAL_SECTIONS:
         if key in raw:
             lines += _block(title, raw[key])

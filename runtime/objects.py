@@ -18,10 +18,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .labels import KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES, dataset_of
+from .labels import KITTI_LEARNING_MAP, KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES, dataset_of
 
 __all__ = ["SceneObject", "convex_hull", "instance_groups", "min_area_rect", "objects_from_labels",
-           "output_class_names"]
+           "output_class_names", "output_learning_ids"]
 
 # Hull vertices closer than this (metres) to the hull edge of their neighbours are dropped, so that
 # near-collinear float noise does not add edges (and candidate angles) to the calipers.
@@ -32,8 +32,9 @@ _HULL_EPS = 1e-9
 class SceneObject:
     """One instance of a scan.
 
-    id: instance id (as in ``PanopticResult.instance``). class_id / class_name: its class, the id
-    the result writes (raw SemanticKITTI id, or the nuScenes challenge id) and its name.
+    id: instance id (as in ``PanopticResult.instance``). label_id: its class as label files write it
+    (raw SemanticKITTI id, 10 = car; nuScenes challenge id); learning_id: the same class as the model
+    and ``--info`` number it (SemanticKITTI 1..19, 1 = car; nuScenes: the challenge id); class_name.
     num_points: points of the instance. centroid: (x, y, z) metres, mean of its points.
     center: (x, y, z) metres, centre of the box (footprint rectangle centre; z midway between
     z_min and z_max). length, width, height: metres (length >= width, along yaw and across it;
@@ -45,7 +46,8 @@ class SceneObject:
     """
 
     id: int
-    class_id: int
+    label_id: int
+    learning_id: int
     class_name: str
     num_points: int
     centroid: tuple[float, float, float]
@@ -163,13 +165,14 @@ def instance_groups(instance: np.ndarray) -> list[tuple[int, np.ndarray]]:
 
 def objects_from_labels(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray,
                         centroid_scores: np.ndarray,
-                        class_names: Mapping[int, str]) -> list[SceneObject]:
+                        class_names: Mapping[int, str], learning_ids: Mapping[int, int]) -> list[SceneObject]:
     """One ``SceneObject`` per instance id > 0, by increasing id.
 
-    xyz: float[N, 3] metres; semantic: int[N] output class ids (one per instance, as the
+    xyz: float[N, 3] metres; semantic: int[N] label ids (one per instance, as the
     post-processing's majority vote leaves them); instance: int[N], 0 = no instance;
-    centroid_scores: float32[K], row k the score of instance k + 1; class_names: class id → name
-    (an id it lacks gets ``"class-<id>"``).
+    centroid_scores: float32[K], row k the score of instance k + 1; class_names: label id → name
+    (an id it lacks gets ``"class-<id>"``); learning_ids: label id → learning id (0 when it lacks it:
+    ignored).
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     objects = []
@@ -181,15 +184,24 @@ def objects_from_labels(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndar
         z0, z1 = float(p[:, 2].min()), float(p[:, 2].max())
         score = float(centroid_scores[inst_id - 1]) if inst_id - 1 < len(centroid_scores) else float("nan")
         objects.append(SceneObject(
-            id=int(inst_id), class_id=cls, class_name=class_names.get(cls, f"class-{cls}"), num_points=int(n),
+            id=int(inst_id), label_id=cls, learning_id=int(learning_ids.get(cls, 0)),
+            class_name=class_names.get(cls, f"class-{cls}"), num_points=int(n),
             centroid=tuple(float(c) for c in p.mean(axis=0)), center=(cx, cy, 0.5 * (z0 + z1)),
             length=length, width=width, height=z1 - z0, yaw=yaw, z_min=z0, z_max=z1, score=score))
     return objects
 
 
 def output_class_names(num_classes: int) -> dict[int, str]:
-    """Class id → name for the ids a model of ``num_classes`` classes writes: raw SemanticKITTI ids
+    """Label id → name for the ids a model of ``num_classes`` classes writes: raw SemanticKITTI ids
     (19 classes) or nuScenes challenge ids (16)."""
     if dataset_of(num_classes) == "semantickitti":
         return dict(KITTI_RAW_NAMES)
     return dict(enumerate(NUSCENES_CLASS_NAMES))
+
+
+def output_learning_ids(num_classes: int) -> dict[int, int]:
+    """Label id → learning id for the ids a model of ``num_classes`` classes writes: SemanticKITTI raw
+    ids through the learning map (10 car → 1, 11 bicycle → 2), nuScenes challenge ids unchanged."""
+    if dataset_of(num_classes) == "semantickitti":
+        return dict(KITTI_LEARNING_MAP)
+    return {i: i for i in range(len(NUSCENES_CLASS_NAMES))}

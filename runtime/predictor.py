@@ -43,7 +43,7 @@ from .inputs import (
     visibility_problem,
 )
 from .metadata import ModelMetadata
-from .objects import SceneObject, objects_from_labels, output_class_names
+from .objects import SceneObject, objects_from_labels, output_class_names, output_learning_ids
 from .cleanup import nearest_index
 from .postprocess import assemble_labels, postprocess
 from .preprocess import Prepared, preprocess, resolve_backend
@@ -72,7 +72,7 @@ class NoDefaultModelError(FileNotFoundError):
 class PanopticResult:
     """Panoptic labels of one scan.
 
-    semantic: int64[N] raw SemanticKITTI ids (nuScenes models: challenge ids 1..16); a point outside
+    semantic: int64[N] label ids: raw SemanticKITTI ids (nuScenes models: challenge ids 1..16); a point outside
     the voxel range has the class of its nearest in-range point when that is within
     ``config.out_of_range_radius`` metres, else 0; 0 for points never fed to the model
     (non-finite, or at the no-return marker (0, 0, 0)).
@@ -83,7 +83,7 @@ class PanopticResult:
     confidence: float32[N] softmax probability of each point's class; 0 outside the range.
     in_range: int64[M] indices of the in-range points; in_range_xyz: float32[M, 3] their x, y, z
     (metres), what ``objects`` measures.
-    class_names: output class id → name.
+    class_names: label id (as ``semantic`` holds it) → name; learning_ids: label id → learning id.
     timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess``.
     input_warnings: what the input checks found (e.g. intensities outside the model's range).
     tracks: set by ``tracking.Tracker.update``: track id → (the scan's own instance id, age in
@@ -99,6 +99,7 @@ class PanopticResult:
     in_range: np.ndarray = field(repr=False)
     in_range_xyz: np.ndarray = field(repr=False)
     class_names: Mapping[int, str] = field(repr=False)
+    learning_ids: Mapping[int, int] = field(repr=False)
     timings: dict[str, float] = field(default_factory=dict)
     input_warnings: tuple[str, ...] = ()
     tracks: Mapping[int, tuple[int, int, tuple[float, float, float]]] | None = field(default=None, repr=False)
@@ -110,13 +111,13 @@ class PanopticResult:
         inst = self.instance[self.in_range]
         if self.tracks is None:
             return objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], inst,
-                                       self.centroid_scores, self.class_names)
+                                       self.centroid_scores, self.class_names, self.learning_ids)
         scores = np.full(max(self.tracks, default=0), np.nan, dtype=np.float32)
         for tid, (scan_id, _, _) in self.tracks.items():
             scores[tid - 1] = self.centroid_scores[scan_id - 1]
         return [dataclasses.replace(o, track_id=o.id, age=self.tracks[o.id][1], velocity=self.tracks[o.id][2])
                 for o in objects_from_labels(self.in_range_xyz, self.semantic[self.in_range], inst, scores,
-                                             self.class_names)]
+                                             self.class_names, self.learning_ids)]
 
 
 def bundled_model_path(name: str = "default") -> Path:
@@ -197,7 +198,8 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     return PanopticResult(semantic=(labels & 0xFFFF).astype(np.int64), instance=(labels >> 16).astype(np.int64),
                           labels=labels, centroids=post.centroids, centroid_scores=post.scores,
                           confidence=confidence, in_range=kept, in_range_xyz=prep.points_xyz,
-                          class_names=output_class_names(config.num_classes))
+                          class_names=output_class_names(config.num_classes),
+                          learning_ids=output_learning_ids(config.num_classes))
 
 
 class Predictor:

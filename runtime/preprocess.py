@@ -86,7 +86,7 @@ def crop(points: np.ndarray, config: ScanConfig) -> np.ndarray:
 def point_features(xyz: np.ndarray, intensity: np.ndarray, config: ScanConfig) -> np.ndarray:
     """The network's per-point input, float32[N, 7].
 
-    Columns: x, y, z scaled to [-1, 1] over the range; intensity times ``config.intensity_scale``,
+    Columns: x, y, z scaled to [-1, 1] over the range; intensity times ``config.intensity_unit``,
     clipped to [0, 1] (0 for every point when ``config.use_intensity`` is False); the point's
     offset from its s-voxel centre in voxel units ([-0.5, 0.5)). The paper feeds (x, y, z, intensity);
     the offset within the voxel restores the sub-voxel position that max pooling otherwise loses, as
@@ -118,7 +118,7 @@ def point_features(xyz: np.ndarray, intensity: np.ndarray, config: ScanConfig) -
     if not config.use_intensity:
         out[:, 3] = 0.0
         return out
-    np.multiply(intensity, np.float32(config.intensity_scale), out=col)
+    np.multiply(intensity, np.float32(config.intensity_unit), out=col)
     np.clip(col, 0.0, 1.0, out=col)
     out[:, 3] = col
     return out

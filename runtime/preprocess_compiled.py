@@ -76,7 +76,7 @@ def _crop(points, lo32, hi32):  # pragma: no cover - compiled
 
 
 @_jit
-def _points_pass(points, keep, lo32, lo64, vs32, vs64, centre, half, intensity_scale, use_intensity,
+def _points_pass(points, keep, lo32, lo64, vs32, vs64, centre, half, intensity_unit, use_intensity,
                  grid, dims, batch, has_batch, feats):  # pragma: no cover - compiled
     """Point features and s-voxel keys of the kept points ``keep`` int64[N'] of float32[N, C].
 
@@ -110,7 +110,7 @@ def _points_pass(points, keep, lo32, lo64, vs32, vs64, centre, half, intensity_s
             feats[r, a] = out[r]
             feats[r, 4 + a] = out2[r]
     for r in range(m):
-        t = points[keep[r], 3] * intensity_scale
+        t = points[keep[r], 3] * intensity_unit
         # np.clip's order of tests: -0.0 stays -0.0.
         t = np.float32(0.0) if t < 0 else t
         feats[r, 3] = (np.float32(1.0) if t > 1 else t) if use_intensity else np.float32(0.0)
@@ -585,7 +585,7 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     xyz, feats, keys, pbatch = _points_pass(
         points, keep, lo32, np.asarray(config.range_min, np.float64), vs32,
         np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
-        np.float32(config.intensity_scale), bool(config.use_intensity), np.asarray(grid, np.int64),
+        np.float32(config.intensity_unit), bool(config.use_intensity), np.asarray(grid, np.int64),
         np.asarray(dims, np.int64), np.zeros(0, np.int64) if batch is None else batch, batch is not None,
         _arena().take((keep.shape[0], 7), np.float32))
     # The padded grid counts the scans up to the last one that kept a point, as the numpy path's.

@@ -46,7 +46,7 @@ class Track:
     misses: scans unmatched since the last match; stamp: seconds of the last update."""
 
     id: int
-    class_id: int
+    label_id: int
     position: np.ndarray
     velocity: np.ndarray
     stamp: float
@@ -200,7 +200,7 @@ class Tracker:
              stamp: float | None = None) -> np.ndarray:
         """Associate one scan's objects; returns int64[D] their track ids.
 
-        centroids: float[D, >=2] metres in the sensor frame (x, y used); classes: int[D];
+        centroids: float[D, >=2] metres in the sensor frame (x, y used); classes: int[D] label ids;
         pose: float[4, 4] sensor → world, or None (sensor frame: give all scans a pose or none);
         stamp: seconds (None: the last stamp + ``period``).
         """
@@ -228,7 +228,7 @@ class Tracker:
             cost = np.linalg.norm(xy[:, None, :] - pred[None], axis=2)
             fresh = np.array([t.hits == 1 for t in self.tracks])
             gate = self.max_distance + np.where(fresh, self.max_speed * dt, 0.0)[None, :]
-            same = cls[:, None] == np.array([t.class_id for t in self.tracks])[None, :]
+            same = cls[:, None] == np.array([t.label_id for t in self.tracks])[None, :]
             rows, cols = assign(np.where(same, cost, np.inf), np.where(same, gate, -1.0), solver=self.solver)
             for d, k in zip(rows.tolist(), cols.tolist()):
                 self._update(self.tracks[k], xy[d], now)
@@ -243,7 +243,7 @@ class Tracker:
                 survivors.append(t)
         self.tracks = survivors
         for d in np.flatnonzero(ids == 0).tolist():
-            t = Track(id=self._new_id(), class_id=int(cls[d]), position=xy[d].copy(), velocity=np.zeros(2), stamp=now)
+            t = Track(id=self._new_id(), label_id=int(cls[d]), position=xy[d].copy(), velocity=np.zeros(2), stamp=now)
             self.tracks.append(t)
             ids[d] = t.id
         return ids

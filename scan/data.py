@@ -58,12 +58,12 @@ __all__ = [
     "BatchDataset",
     "feeds_and_targets_to_torch",
     "targets_to_torch",
-    "NUSCENES_INTENSITY_SCALE",
+    "NUSCENES_INTENSITY_UNIT",
 ]
 
-#: nuScenes stores intensity as 0..255; the model's ``intensity_scale`` maps it to [0, 1] (in
+#: nuScenes stores intensity as 0..255; the model's ``intensity_unit`` maps it to [0, 1] (in
 #: pre-processing, so the runtime applies the same factor to raw sensor values).
-NUSCENES_INTENSITY_SCALE = 1.0 / 255.0
+NUSCENES_INTENSITY_UNIT = 1.0 / 255.0
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,7 @@ class NuScenesSource:
     Semantic ids are the challenge ids 0..16; the instance key is ``semantic << 16 | instance`` (the
     devkit numbers instances with one counter per scene, so this only keeps the SemanticKITTI form),
     -1 for instance 0. Intensity stays 0..255 as stored: the nuScenes model config has
-    ``intensity_scale = 1/255`` and pre-processing applies it.
+    ``intensity_unit = 1/255`` and pre-processing applies it.
     """
 
     def __init__(self, list_file: str | os.PathLike[str], *, limit: int | None = None) -> None:
@@ -245,7 +245,7 @@ class SensorRandomisation:
     """A random change of the sensor a scan seems to come from, applied in this order.
 
     Intensity: ``zero_intensity`` replaces every intensity by 0 (a sensor whose intensity means
-    nothing to the model); otherwise i -> clip(scale * i ** gamma + N(0, noise)), and a fraction
+    nothing to the model); otherwise i -> clip(gain * i ** gamma + N(0, noise)), and a fraction
     ``intensity_dropout`` of the points report 0. Points: a fraction ``point_dropout`` is removed,
     then ``thinning`` removes a point at range r (m, horizontal) with probability
     thinning * min(r / 50, 1). Pose: the scan is tilted by ``tilt`` (radians about x, then y:
@@ -253,7 +253,7 @@ class SensorRandomisation:
     """
 
     zero_intensity: bool = False
-    intensity_scale: float = 1.0
+    intensity_gain: float = 1.0
     intensity_gamma: float = 1.0
     intensity_noise: float = 0.0
     intensity_dropout: float = 0.0
@@ -269,7 +269,7 @@ def random_sensor_randomisation(rng: np.random.Generator) -> SensorRandomisation
     u = rng.random(8)
     return SensorRandomisation(
         zero_intensity=bool(u[0] < 0.2),
-        intensity_scale=float(np.exp(rng.uniform(-0.4, 0.4))) if u[1] < 0.8 else 1.0,
+        intensity_gain=float(np.exp(rng.uniform(-0.4, 0.4))) if u[1] < 0.8 else 1.0,
         intensity_gamma=float(np.exp(rng.uniform(-0.35, 0.35))) if u[2] < 0.6 else 1.0,
         intensity_noise=float(rng.uniform(0.0, 0.05)) if u[3] < 0.5 else 0.0,
         intensity_dropout=float(rng.uniform(0.0, 0.15)) if u[4] < 0.5 else 0.0,
@@ -286,7 +286,7 @@ def apply_sensor_randomisation(sample: Sample, r: SensorRandomisation, rng: np.r
     """The randomised copy of ``sample``: labels stay aligned with the points that are kept.
 
     rng draws the per-point choices (noise, dropout); the same generator state gives the same result.
-    unit: the model's ``intensity_scale`` (1/255 for nuScenes' raw 0..255): the intensity is
+    unit: the model's ``intensity_unit`` (1/255 for nuScenes' raw 0..255): the intensity is
     randomised in the model's [0, 1] units and stored back in the file's.
     """
     p = np.array(sample.points[:, :4], dtype=np.float32, copy=True)
@@ -294,7 +294,7 @@ def apply_sensor_randomisation(sample: Sample, r: SensorRandomisation, rng: np.r
     if r.zero_intensity:
         p[:, 3] = 0.0
     else:
-        i = np.clip(p[:, 3].astype(np.float64) * unit, 0.0, None) ** r.intensity_gamma * r.intensity_scale
+        i = np.clip(p[:, 3].astype(np.float64) * unit, 0.0, None) ** r.intensity_gamma * r.intensity_gain
         if r.intensity_noise > 0:
             i = i + rng.normal(0.0, r.intensity_noise, n)
         if r.intensity_dropout > 0:
@@ -399,7 +399,7 @@ class BatchDataset(torch.utils.data.Dataset):
         s = self.source[index]
         if self.randomise:
             rng = np.random.default_rng((self.seed, self.epoch, index, 1))
-            s = apply_sensor_randomisation(s, random_sensor_randomisation(rng), rng, self.config.intensity_scale)
+            s = apply_sensor_randomisation(s, random_sensor_randomisation(rng), rng, self.config.intensity_unit)
         if not self.augment:
             return s
         aug = random_augmentation(np.random.default_rng((self.seed, self.epoch, index)))

@@ -40,6 +40,15 @@ def _pct(value: float) -> str:
     return f"{100.0 * value:6.2f}"
 
 
+#: The per-class tables name each class by both ids: the learning id (the model's, --info's) and the
+#: label id (the raw id of the .label files).
+_IDS_HEAD = "learn/label"
+
+
+def _ids(c: dict[str, Any]) -> str:
+    return f"{c['learning_id']}/{c.get('label_id', '-')}"
+
+
 def format_table(result: dict[str, Any]) -> str:
     """The summary and the per-class table of an ``evaluate_kitti`` result, figures in percent."""
     lines = [
@@ -54,11 +63,11 @@ def format_table(result: dict[str, Any]) -> str:
         f"{'present (' + str(len(result['present_classes'])) + ' classes)':<22}{_pct(result['pq_present'])} "
         f"{'':>6} {_pct(result['sq_present'])} {_pct(result['rq_present'])} {_pct(result['miou_present'])}",
         "",
-        f"{'class':<16}{'PQ':>7}{'SQ':>7}{'RQ':>7}{'IoU':>7}{'TP':>8}{'FP':>8}{'FN':>8}  present",
+        f"{'class':<16}{_IDS_HEAD:>12}{'PQ':>7}{'SQ':>7}{'RQ':>7}{'IoU':>7}{'TP':>8}{'FP':>8}{'FN':>8}  present",
     ]
     for name, c in result["per_class"].items():
         lines.append(
-            f"{name:<16}{_pct(c['pq'])} {_pct(c['sq'])} {_pct(c['rq'])} {_pct(c['iou'])}"
+            f"{name:<16}{_ids(c):>12}{_pct(c['pq'])} {_pct(c['sq'])} {_pct(c['rq'])} {_pct(c['iou'])}"
             f"{c['tp']:>8}{c['fp']:>8}{c['fn']:>8}  {'yes' if c['present'] else 'no'}"
         )
     return "\n".join(lines)
@@ -74,20 +83,28 @@ def format_table_4d(result: dict[str, Any]) -> str:
         f"id switches {result['id_switches']}",
         f"{'4D panoptic':<14} {_pct(result['lstq'])}   {_pct(result['s_assoc'])} {_pct(result['s_cls'])}",
         "",
-        f"{'class':<16}{'assoc':>7}{'IoU':>7}{'tubes':>7}",
+        f"{'class':<16}{_IDS_HEAD:>12}{'assoc':>7}{'IoU':>7}{'tubes':>7}",
     ]
     for name, c in result["per_class"].items():
         assoc = "-" if c["assoc"] is None else _pct(c["assoc"])
-        lines.append(f"{name:<16}{assoc:>7}{_pct(c['iou']):>7}{c['tubes']:>7}")
+        lines.append(f"{name:<16}{_ids(c):>12}{assoc:>7}{_pct(c['iou']):>7}{c['tubes']:>7}")
     return "\n".join(lines)
+
+
+def _refuse_dataset_option(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    """``--dataset`` names a dataset kind (scan-train's ``kitti|nuscenes``), never a folder: refuse it here."""
+    if value is not None:
+        raise click.UsageError("--dataset is scan-train's dataset kind (kitti|nuscenes); scan-eval scores a "
+                               "SemanticKITTI tree: give its folder as --data DIR", ctx=ctx)
 
 
 @click.command(context_settings=CONTEXT)
 @click.option(
-    "--data", "dataset", cls=AliasOption, hidden_aliases=("--dataset",), required=True, type=click.Path(path_type=Path),
+    "--data", "dataset", required=True, type=click.Path(path_type=Path),
     help="SemanticKITTI root holding sequences/XX/velodyne/NNNNNN.bin and labels/NNNNNN.label "
     "(every listed scan needs its label).",
 )
+@click.option("--dataset", "dataset_kind", hidden=True, expose_value=False, callback=_refuse_dataset_option)
 @click.option(
     "--predictions", "predictions", required=True, type=click.Path(path_type=Path),
     help="Prediction root holding sequences/XX/predictions/NNNNNN.label (raw ids) for every labelled frame.",

@@ -38,7 +38,7 @@ import numpy as np
 from scan.runtime.dataset import KittiFrame, kitti_frames, prediction_path
 from scan.runtime.io import ScanFileError, ScanFileNotFoundError, read_label
 from scan.runtime.labels import (DATASET_CLASSES, KITTI_LEARNING_MAP, KITTI_SPLITS, KITTI_THING_IDS, class_tables,
-                                 map_raw_to_learning)
+                                 label_ids_of, map_raw_to_learning)
 from scan.runtime.validate import check_array
 
 logger = logging.getLogger(__name__)
@@ -67,7 +67,8 @@ class PanopticEvaluator:
         min_points: smallest unmatched segment (in points) counted as FP or FN.
         class_names: names indexed by learning id (length ``num_classes + 1``); defaults to the
             names of the dataset with ``num_classes`` classes (``labels.dataset_of``: SemanticKITTI
-            19, nuScenes 16), else ``class_<id>``.
+            19, nuScenes 16), else ``class_<id>``. The result's ``per_class`` entries name both ids:
+            ``learning_id`` and, for those datasets, ``label_id`` (``labels.label_ids_of``).
 
     "Present" classes (for ``pq_present`` and ``miou_present``): an evaluated class is present when the
     split has ground-truth points of it or the prediction produced an FP segment of it (a predicted
@@ -104,6 +105,7 @@ class PanopticEvaluator:
         self.num_classes = int(num_classes)
         self.min_points = int(min_points)
         self.class_names: tuple[str, ...] = tuple(str(n) for n in class_names)
+        self.label_ids = label_ids_of(num_classes) if num_classes in DATASET_CLASSES.values() else None
         self.ignore_ids: tuple[int, ...] = tuple(sorted({int(i) for i in ignore_ids}))
         self.include: tuple[int, ...] = tuple(i for i in range(size) if i not in self.ignore_ids)
         if not self.include:
@@ -245,6 +247,7 @@ class PanopticEvaluator:
 
         per_class = {
             self.class_names[c]: {
+                **class_ids(c, self.label_ids),
                 "pq": float(pq[c]),
                 "sq": float(sq[c]),
                 "rq": float(rq[c]),
@@ -278,6 +281,15 @@ class PanopticEvaluator:
             "min_points": int(self.min_points),
             "per_class": per_class,
         }
+
+
+def class_ids(learning_id: int, label_ids: Sequence[int] | None) -> dict[str, int]:
+    """``{"learning_id": …, "label_id": …}`` of one class for a result's ``per_class`` entry
+    (``label_id`` left out when the evaluator has no label ids)."""
+    ids = {"learning_id": int(learning_id)}
+    if label_ids is not None:
+        ids["label_id"] = int(label_ids[learning_id])
+    return ids
 
 
 def _sequence_name(name: str | int) -> str:

@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from scan.evaluate import KITTI_MIN_POINTS, _read_scan_labels
+from scan.evaluate import KITTI_MIN_POINTS, _read_scan_labels, class_ids
 from scan.runtime.dataset import kitti_frames
-from scan.runtime.labels import KITTI_THING_IDS, class_tables, map_raw_to_learning
+from scan.runtime.labels import KITTI_THING_IDS, class_tables, label_ids_of, map_raw_to_learning
 from scan.runtime.validate import check_array
 
 logger = logging.getLogger(__name__)
@@ -80,6 +80,7 @@ class LSTQEvaluator:
             class_tables(num_classes)["names"] if num_classes in (16, 19) else [f"class_{i}" for i in
                                                                                  range(num_classes + 1)])
         self.class_names = tuple(str(n) for n in names)
+        self.label_ids = label_ids_of(num_classes) if num_classes in (16, 19) else None
         self._thing_lut = np.zeros(num_classes + 1, dtype=bool)
         self._thing_lut[list(self.thing_ids)] = True
         self.reset()
@@ -179,7 +180,8 @@ class LSTQEvaluator:
         n_tubes = int(tubes[list(self.thing_ids)].sum())
         s_assoc = float(aq[list(self.thing_ids)].sum() / n_tubes) if n_tubes else 0.0
         per_class = {
-            self.class_names[c]: {"assoc": float(aq[c] / tubes[c]) if tubes[c] else None,
+            self.class_names[c]: {**class_ids(c, self.label_ids),
+                                  "assoc": float(aq[c] / tubes[c]) if tubes[c] else None,
                                   "iou": float(iou[c]), "tubes": int(tubes[c])}
             for c in include
         }

@@ -54,9 +54,9 @@ def _source(dataset: str, data: Path, split: str, limit: int | None) -> Any:
 def _model_config(preset: str, dataset: str) -> ScanConfig:
     cfg = ScanConfig.preset(preset)
     if dataset == "nuscenes":
-        from scan.data import NUSCENES_INTENSITY_SCALE
+        from scan.data import NUSCENES_INTENSITY_UNIT
 
-        cfg = cfg.replace(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_scale=NUSCENES_INTENSITY_SCALE)
+        cfg = cfg.replace(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_unit=NUSCENES_INTENSITY_UNIT)
     return cfg
 
 

@@ -57,7 +57,7 @@ def test_thinning_removes_far_points_more_than_near_ones() -> None:
 
 def test_intensity_transforms_match_a_hand_computation() -> None:
     s = _sample(100)
-    out = apply_sensor_randomisation(s, SensorRandomisation(intensity_scale=1.3, intensity_gamma=0.8),
+    out = apply_sensor_randomisation(s, SensorRandomisation(intensity_gain=1.3, intensity_gamma=0.8),
                                      np.random.default_rng(0))
     expected = np.clip(s.points[:, 3].astype(np.float64) ** 0.8 * 1.3, 0, 1)
     np.testing.assert_allclose(out.points[:, 3], expected, rtol=1e-6)
@@ -67,12 +67,12 @@ def test_intensity_transforms_match_a_hand_computation() -> None:
 
 
 def test_raw_0_255_intensities_are_randomised_in_model_units() -> None:
-    """nuScenes keeps 0..255 in the sample (pre-processing applies intensity_scale = 1/255): the
+    """nuScenes keeps 0..255 in the sample (pre-processing applies intensity_unit = 1/255): the
     randomisation works in [0, 1] and stores 0..255 back, so no intensity collapses to 1."""
     s = _sample(100)
     raw = Sample(np.concatenate([s.points[:, :3], s.points[:, 3:4] * 255], axis=1).astype(np.float32),
                  s.semantic, s.instance, "raw")
-    r = SensorRandomisation(intensity_scale=1.3, intensity_gamma=0.8)
+    r = SensorRandomisation(intensity_gain=1.3, intensity_gamma=0.8)
     out = apply_sensor_randomisation(raw, r, np.random.default_rng(0), unit=1 / 255)
     expected = apply_sensor_randomisation(s, r, np.random.default_rng(0)).points[:, 3] * 255
     np.testing.assert_allclose(out.points[:, 3], expected, rtol=1e-5, atol=1e-3)
@@ -95,7 +95,7 @@ def test_tilt_and_height_move_the_scan_rigidly() -> None:
 def test_random_draws_cover_the_ranges_and_are_deterministic() -> None:
     draws = [random_sensor_randomisation(np.random.default_rng(i)) for i in range(400)]
     assert 0.13 < np.mean([d.zero_intensity for d in draws]) < 0.27
-    scales = [d.intensity_scale for d in draws]
+    scales = [d.intensity_gain for d in draws]
     assert min(scales) < 0.75 and max(scales) > 1.35
     assert random_sensor_randomisation(np.random.default_rng(7)) == random_sensor_randomisation(
         np.random.default_rng(7))

@@ -7,6 +7,7 @@ Hand-worked cases give their PQ arithmetic in comments; a brute-force oracle wri
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from collections import defaultdict
@@ -446,7 +447,7 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     data, pred = write_tree(tmp_path)
     out = tmp_path / "res" / "eval.json"
     res = CliRunner().invoke(
-        eval_main, ["--dataset", str(data), "--predictions", str(pred), "--split", "valid",
+        eval_main, ["--data", str(data), "--predictions", str(pred), "--split", "valid",
                     "--sequences", "08", "--json", str(out)],
     )
     assert res.exit_code == 0, res.output
@@ -454,13 +455,16 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
         assert text in res.output, text
     r = json.loads(out.read_text())
     check_tree_result(r)
+    # every class by both ids: learning id (the model's) and label id (the raw id of the .label)
+    assert "learn/label" in res.output and re.search(r"traffic-sign +19/81 ", res.output)
+    assert {k: r["per_class"]["car"][k] for k in ("learning_id", "label_id")} == {"learning_id": 1, "label_id": 10}
     for key in ("pq", "pq_dagger", "sq", "rq", "pq_things", "sq_things", "rq_things", "pq_stuff",
                 "sq_stuff", "rq_stuff", "miou", "pq_present", "miou_present", "num_scans", "per_class"):
         assert key in r, key
     assert [p.name for p in out.parent.iterdir()] == ["eval.json"]  # no temporary file left
 
     # --min-points 100: the 80-point missed car is no longer an FN → car RQ 1, PQ 1
-    res = CliRunner().invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred),
+    res = CliRunner().invoke(eval_main, ["--data", str(data), "--predictions", str(pred),
                                          "--min-points", "100", "--json", str(out)])
     assert res.exit_code == 0, res.output
     assert json.loads(out.read_text())["per_class"]["car"]["pq"] == 1.0
@@ -470,17 +474,26 @@ def test_cli_bad_input(tmp_path: Path) -> None:
     data, pred = write_tree(tmp_path)
     (pred / "sequences" / "08" / "predictions" / "000000.label").unlink()
     runner = CliRunner()
-    res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--json",
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred), "--json",
                                     str(tmp_path / "o.json")])
     assert res.exit_code != 0
     assert "000000.label" in res.output and "prediction missing" in res.output
     assert not (tmp_path / "o.json").exists()
-    res = runner.invoke(eval_main, ["--dataset", str(tmp_path / "nowhere"), "--predictions", str(pred)])
+    res = runner.invoke(eval_main, ["--data", str(tmp_path / "nowhere"), "--predictions", str(pred)])
     assert res.exit_code != 0 and "nowhere" in res.output
-    res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--split", "train"])
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred), "--split", "train"])
     assert res.exit_code != 0 and "no scans found" in res.output
-    res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--sequences", "00"])
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred), "--sequences", "00"])
     assert res.exit_code != 0 and "not in split" in res.output
+
+
+def test_cli_dataset_is_not_a_folder(tmp_path: Path) -> None:
+    """--dataset is scan-train's dataset kind; scan-eval refuses it by name instead of taking it as --data."""
+    data, pred = write_tree(tmp_path)
+    for value in ("nuscenes", str(data)):
+        res = CliRunner().invoke(eval_main, ["--dataset", value, "--data", str(data), "--predictions", str(pred)])
+        assert res.exit_code == 2, res.output
+        assert "dataset kind" in res.output and "--data DIR" in res.output and "no such folder" not in res.output
 
 
 def test_runs_without_torch(tmp_path: Path) -> None:
@@ -491,7 +504,7 @@ def test_runs_without_torch(tmp_path: Path) -> None:
         "sys.modules['torch'] = None\n"
         "import scan.evaluate, scan.eval_cli\n"
         "try:\n"
-        "    scan.eval_cli.main(['--dataset', sys.argv[1], '--predictions', sys.argv[2], '--json', sys.argv[3]])\n"
+        "    scan.eval_cli.main(['--data', sys.argv[1], '--predictions', sys.argv[2], '--json', sys.argv[3]])\n"
         "except SystemExit as e:\n"
         "    assert e.code in (0, None), e.code\n"
         "assert sys.modules['torch'] is None\n"

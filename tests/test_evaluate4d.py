@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -148,3 +149,5 @@ def test_cli_4d(tmp_path) -> None:
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["s_assoc"] == pytest.approx(1.0) and r["id_switches"] == 0
     assert r["s_cls"] == pytest.approx(1 / 19)
+    assert (r["per_class"]["car"]["learning_id"], r["per_class"]["car"]["label_id"]) == (1, 10)
+    assert "learn/label" in res.output and re.search(r"car +1/10 ", res.output)

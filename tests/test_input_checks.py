@@ -285,12 +285,12 @@ def test_structured_array_is_refused_with_a_pointer_to_the_adapter(predictor):
 def test_input_section_by_intensity_convention():
     from scan.runtime.metadata import input_section
 
-    nus = ScanConfig(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_scale=1 / 255)
+    nus = ScanConfig(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_unit=1 / 255)
     sec = input_section(nus)
     assert sec["intensity"] == "nuscenes" and sec["intensity_range"] == [0.0, 255.0]
     assert sec["frame"]["mounting_height_m"] == 1.84
     assert input_section(ScanConfig(use_intensity=False))["intensity"] == "none"
-    assert input_section(ScanConfig(intensity_scale=0.5))["intensity_range"] == [0.0, 2.0]
+    assert input_section(ScanConfig(intensity_unit=0.5))["intensity_range"] == [0.0, 2.0]
     for cfg in (nus, ScanConfig(use_intensity=False), ScanConfig()):
         meta = {"contract_version": 2, "config": cfg.to_dict(), "input": input_section(cfg)}
         spec = parse_metadata(json.dumps(meta), source="m.onnx").input

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from scan.runtime.config import ScanConfig
-from scan.runtime.labels import KITTI_RAW_NAMES
-from scan.runtime.objects import convex_hull, min_area_rect, objects_from_labels
+from scan.runtime.labels import KITTI_CLASS_NAMES, KITTI_RAW_NAMES
+from scan.runtime.objects import convex_hull, min_area_rect, objects_from_labels, output_learning_ids
 from scan.runtime.postprocess import class_confidence, postprocess
 
 PAPER = ScanConfig(min_instance_points=1, instance_min_score=0.0)  # the grouping step alone
@@ -110,11 +110,14 @@ def test_objects_of_a_hand_built_scene():
     semantic = np.concatenate([np.full(100, 40), np.full(len(car), 10), np.full(len(person), 30)])
     instance = np.concatenate([np.zeros(100, int), np.full(len(car), 2), np.full(len(person), 1)])
     scores = np.float32([0.8, 0.6])
-    objs = objects_from_labels(xyz, semantic, instance, scores, KITTI_RAW_NAMES)
+    objs = objects_from_labels(xyz, semantic, instance, scores, KITTI_RAW_NAMES, output_learning_ids(19))
     assert [o.id for o in objs] == [1, 2]
     p, c = objs
-    assert (p.class_id, p.class_name, p.num_points, p.score) == (30, "person", len(person), pytest.approx(0.8))
-    assert (c.class_id, c.class_name, c.num_points, c.score) == (10, "car", len(car), pytest.approx(0.6))
+    # label ids as the .label holds them (raw: 30 person, 10 car), learning ids as --info prints them (6, 1)
+    assert (p.label_id, p.learning_id, p.class_name, p.num_points, p.score) == (30, 6, "person", len(person),
+                                                                                  pytest.approx(0.8))
+    assert (c.label_id, c.learning_id, c.class_name, c.num_points, c.score) == (10, 1, "car", len(car),
+                                                                                  pytest.approx(0.6))
     # float32 coordinates: a few micrometres of rounding
     assert (c.length, c.width) == pytest.approx((4.0, 1.7), abs=1e-5)
     assert angle_diff(c.yaw, 0.5) < 1e-5
@@ -123,7 +126,10 @@ def test_objects_of_a_hand_built_scene():
     assert c.centroid == pytest.approx(tuple(xyz[instance == 2].astype(np.float64).mean(0)), abs=1e-9)
     d = c.to_dict()
     assert d["centroid"] == list(c.centroid) and d["class_name"] == "car"
-    assert objects_from_labels(xyz, semantic, np.zeros(len(xyz), int), scores, KITTI_RAW_NAMES) == []
+    assert list(d)[:4] == ["id", "label_id", "learning_id", "class_name"] and "class_id" not in d
+    assert (d["label_id"], d["learning_id"]) == (10, 1)
+    assert objects_from_labels(xyz, semantic, np.zeros(len(xyz), int), scores, KITTI_RAW_NAMES,
+                               output_learning_ids(19)) == []
 
 
 def softmax64(logits: np.ndarray) -> np.ndarray:
@@ -190,7 +196,8 @@ def test_predictor_result_confidence_and_objects(predictor, tiny_scans):
     for o in objs:
         m = res.instance == o.id
         assert o.num_points == int(m.sum())
-        assert o.class_id == int(res.semantic[m][0]) and o.class_name == KITTI_RAW_NAMES[o.class_id]
+        assert o.label_id == int(res.semantic[m][0]) and o.class_name == KITTI_RAW_NAMES[o.label_id]
+        assert KITTI_CLASS_NAMES[o.learning_id] == o.class_name  # the two ids name one class
         assert o.score == pytest.approx(float(res.centroid_scores[o.id - 1]))
         assert o.centroid == pytest.approx(tuple(points[m, :3].astype(np.float64).mean(0)), abs=1e-4)
         assert o.length >= o.width >= 0 and o.z_min <= o.z_max

@@ -81,6 +81,18 @@ def test_pcd_header_follows_the_pcl_spec():
     assert len(body) == 3 * (4 * 4 + 2 * 2)
 
 
+def test_cli_output_format_given_twice_is_refused(tmp_path, tiny_scans):
+    """A repeated --output-format is a usage error naming both values, before any model is opened
+    or anything is written (click alone would keep the last value and drop the first)."""
+    src = scan_dir(tmp_path, tiny_scans[:1])
+    out = tmp_path / "out"
+    r = run(src, "-m", tmp_path / "absent.onnx", "-o", out, "--output-format", "npz", "--output-format", "ply")
+    assert r.exit_code == 2, r.output
+    assert "--output-format" in r.output and "npz, ply" in r.output and "given 2 times" in r.output
+    assert not out.exists()
+    assert "given twice, it is refused" in " ".join(run("--help").output.split())
+
+
 @pytest.mark.parametrize("fmt", ["npz", "ply", "pcd"])
 def test_cli_point_formats(tmp_path, exported_small, tiny_scans, results, fmt):
     src = scan_dir(tmp_path, tiny_scans[:2])
@@ -120,8 +132,8 @@ def test_cli_objects_json(tmp_path, exported_small, tiny_scans, results):
         assert [o["id"] for o in got] == [o["id"] for o in want]
         for g, w in zip(got, want):
             assert g.keys() == w.keys()
-            assert ((g["class_id"], g["class_name"], g["num_points"])
-                    == (w["class_id"], w["class_name"], w["num_points"]))
+            assert ((g["label_id"], g["learning_id"], g["class_name"], g["num_points"])
+                    == (w["label_id"], w["learning_id"], w["class_name"], w["num_points"]))
             assert g["centroid"] == pytest.approx(w["centroid"], abs=1e-6)
             assert g["yaw"] == pytest.approx(w["yaw"], abs=1e-6)
 
@@ -199,7 +211,9 @@ def test_info_and_version(exported_small):
     r = run("--info", exported_small.onnx_path)
     assert r.exit_code == 0, r.output
     assert "graph contract: v3" in r.stdout and "channels: 32" in r.stdout
-    assert "things 1 car" in r.stdout
+    # both ids, named: learning_id 1 / label_id 10 (the raw id the objects JSON writes) for car
+    assert "learning_id/label_id name): things 1/10 car, 2/11 bicycle" in r.stdout
+    assert "stuff 9/40 road" in r.stdout and "19/81 traffic-sign" in r.stdout
     assert "outputs semantic_logits, offsets, heatmap, semantic_argmax, semantic_probability" in r.stdout
     assert 'intensity_range: [0.0, 1.0]' in r.stdout
     r = run("--info", exported_small.onnx_path.parent / "missing.onnx")

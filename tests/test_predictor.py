@@ -662,7 +662,7 @@ def test_nuscenes_outputs_are_challenge_ids() -> None:
     from scan.runtime.predictor import labels_from_outputs
     from scan.runtime.preprocess import preprocess
 
-    cfg = ScanConfig(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_scale=1 / 255)
+    cfg = ScanConfig(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_unit=1 / 255)
     assert class_tables(16)["dataset"] == "nuscenes" and class_tables(19)["dataset"] == "semantickitti"
     pts = np.array([[1.0, 2.0, -1.0, 100.0], [60.0, 0.0, 0.0, 5.0]], np.float32)
     prep = preprocess(pts, cfg)

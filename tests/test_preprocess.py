@@ -643,18 +643,18 @@ def test_real_scan_kernel_maps_and_pools(real_scan: np.ndarray) -> None:
 
 
 
-def test_intensity_scale_maps_raw_sensor_values() -> None:
-    """nuScenes models carry intensity_scale = 1/255, so raw 0..255 intensities reach the net in [0, 1]."""
+def test_intensity_unit_maps_raw_sensor_values() -> None:
+    """nuScenes models carry intensity_unit = 1/255, so raw 0..255 intensities reach the net in [0, 1]."""
     from scan.runtime.preprocess import point_features
 
     xyz = np.zeros((3, 3), np.float32)
     raw = np.array([255.0, 51.0, 300.0], np.float32)
     kitti = point_features(xyz, raw / 255.0, ScanConfig())
-    nus = point_features(xyz, raw, ScanConfig(intensity_scale=1 / 255))
+    nus = point_features(xyz, raw, ScanConfig(intensity_unit=1 / 255))
     np.testing.assert_allclose(nus[:, 3], [1.0, 0.2, 1.0], rtol=1e-6)  # clipped above 1
     np.testing.assert_allclose(nus[:, 3], np.clip(kitti[:, 3], 0, 1), rtol=1e-6)
-    with pytest.raises(ValueError, match="intensity_scale"):
-        ScanConfig(intensity_scale=0.0)
+    with pytest.raises(ValueError, match="intensity_unit"):
+        ScanConfig(intensity_unit=0.0)
 
 
 def test_pair_chunk_size_bounds() -> None:

@@ -59,7 +59,7 @@ def test_intensity_variants_match_numpy(small_scans: list[np.ndarray]) -> None:
     pts = small_scans[0].copy()
     pts[:6, 3] = [-0.0, 0.0, 1.0, np.nextafter(np.float32(1), np.float32(2)), -3.0, 300.0]
     assert not check(pts, SMALL.replace(use_intensity=False)).feeds["point_features"][:, 3].any()
-    check(pts, SMALL.replace(intensity_scale=1 / 255))
+    check(pts, SMALL.replace(intensity_unit=1 / 255))
     check(pts, SMALL)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from scan.runtime.labels import KITTI_RAW_NAMES
+from scan.runtime.objects import output_learning_ids
 from scan.runtime.predictor import PanopticResult
 from scan.runtime.tracking import Tracker, assign, hungarian, read_kitti_poses
 
@@ -144,7 +145,7 @@ def _result(centres: list[tuple[float, float]], n: int = 30) -> PanopticResult:
     return PanopticResult(semantic=sem, instance=inst, labels=labels,
                           centroids=np.array(centres, np.float32), centroid_scores=np.ones(len(centres), np.float32),
                           confidence=np.ones(m, np.float32), in_range=np.arange(m), in_range_xyz=xyz,
-                          class_names=dict(KITTI_RAW_NAMES))
+                          class_names=dict(KITTI_RAW_NAMES), learning_ids=output_learning_ids(19))
 
 
 def test_update_writes_track_ids_into_labels_and_objects() -> None:
@@ -163,6 +164,7 @@ def test_update_writes_track_ids_into_labels_and_objects() -> None:
     assert (r1.instance[60:] == 0).all()
     d = by_track[1].to_dict()
     assert d["track_id"] == 1 and len(d["velocity"]) == 3 and "age" in d
+    assert (d["label_id"], d["learning_id"], d["class_name"]) == (CAR, 1, "car")
     assert "track_id" not in _result([(0.0, 0.0)]).objects()[0].to_dict()
 
 

@@ -195,7 +195,7 @@ def test_nuscenes_training_end_to_end(tmp_path: Path) -> None:
                                     "--out", str(run), "--threads", "1"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     cfg = ScanConfig.from_dict(json.loads((run / "config.json").read_text())["model"])
-    assert cfg.num_classes == 16 and cfg.intensity_scale == pytest.approx(1 / 255)
+    assert cfg.num_classes == 16 and cfg.intensity_unit == pytest.approx(1 / 255)
     recs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in recs if r["type"] == "train"] == [1]
     assert np.isfinite(recs[0]["loss"])

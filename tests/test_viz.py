@@ -23,7 +23,7 @@ from scan.runtime.viz.raster import BevGrid, halo, rasterise
 PIL = pytest.importorskip("PIL", reason="the viz extra (Pillow) is not installed: pip install 'scan-lps[viz]'")
 from PIL import Image  # noqa: E402
 
-from scan.runtime.viz.render import BACKGROUND, INK, View, render, save_png  # noqa: E402
+from scan.runtime.viz.render import BACKGROUND, INK, View, legend_groups, render, save_png  # noqa: E402
 
 CAR, ROAD, VEG, POLE, BICYCLE = KITTI_RGB[10], KITTI_RGB[40], KITTI_RGB[70], KITTI_RGB[80], KITTI_RGB[11]
 GRID = BevGrid(extent=20.0, pixel=0.5)  # 80 x 80 pixels; cell centres at 0.25 + k * 0.5 m
@@ -160,6 +160,11 @@ def test_legend_names_the_classes_shown(tmp_path):
     assert _has(legend, CAR) >= (swatch - 1) ** 2 and _has(legend, ROAD) >= (swatch - 1) ** 2
     assert _has(legend, BICYCLE) == 0 and _has(legend, VEG) == 0
     assert fig.image.width > fig.panels[-1][0] + fig.grid.size + 100  # room for the names
+    # the legend names its ids: label ids, as the .label files and the objects' label_id hold them
+    heading, entries = legend_groups("semantickitti", {10, 40}, False)[0]
+    assert heading == "classes (label_id)" and [t for t, _ in entries] == ["10 car", "40 road"]
+    heading, entries = legend_groups("nuscenes", {4}, True)[0]
+    assert heading == "classes (label_id)" and [t for t, _ in entries] == ["4 car"]
 
 
 def test_moving_classes_and_lane_marking_draw_as_their_evaluated_class(tmp_path):

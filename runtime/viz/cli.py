@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ..clistyle import CONTEXT, require_extra, setup_logging, verbosity_options, version_option
+from ..clistyle import CONTEXT, require_extra, scan_format_option, setup_logging, verbosity_options, version_option
 from ..labels import dataset_of
 from . import MissingExtraError
 
@@ -64,13 +64,14 @@ def check_viz(command: str = "scan-infer --render") -> None:
 @click.option("--pixel", type=click.FloatRange(min=0.01), default=0.1, help="Metres per pixel.")
 @click.option("--point-size", type=click.IntRange(1, 9), default=2, help="Pixels a point covers, a side.")
 @click.option("--threads", type=click.IntRange(min=1), help="onnxruntime threads when the model runs.")
+@scan_format_option("Format of SCAN")
 @verbosity_options
 @version_option("scan-render")
 def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | None, infer: bool,
          no_auto_labels: bool, output: Path | None, rrd: Path | None, extent: float, pixel: float,
-         point_size: int, threads: int | None, verbose: int, quiet: bool) -> None:
-    """Draw SCAN (.bin, .pcd.bin, .pcd, .ply or .npy, by its name) from above, coloured by class, with
-    instances and centroids.
+         point_size: int, threads: int | None, input_format: str | None, verbose: int, quiet: bool) -> None:
+    """Draw SCAN (.bin, .pcd.bin, .pcd, .ply or .npy, by its name or --format) from above, coloured by
+    class, with instances and centroids.
 
     With ground truth and a prediction: both side by side and an error view.
     """
@@ -86,7 +87,7 @@ def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | 
     from .scene import Scene, labels_view, sibling_labels
 
     try:
-        points = read_scan(scan)
+        points = read_scan(scan, input_format)
         if labels is None and not no_auto_labels:
             labels = sibling_labels(scan)
         truth = labels_view(labels, points.shape[0], "ground truth") if labels is not None else None

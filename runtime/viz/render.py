@@ -183,6 +183,19 @@ def _draw_furniture(draw: Any, grid: BevGrid, origin: tuple[int, int], title: st
     draw.text((x0, y0 - st.swatch // 4 - 4), f"{length:g} m", fill=INK, font=_font(st.text), anchor="ld")
 
 
+def legend_groups(dataset: str, present: set[int], error_view: bool) -> list[tuple[str, list[tuple[str, Any]]]]:
+    """The legend's (heading, [(text, swatch)]) groups: the classes shown (``present``: label ids),
+    each as ``label_id name`` (``10 car``: the id of the .label files), the instance marks and, with
+    ``error_view``, the error colours."""
+    groups: list[tuple[str, list[tuple[str, Any]]]] = [
+        ("classes (label_id)", [(f"{cid} {name}", rgb) for cid, name, rgb in class_entries(dataset)
+                                if cid in present]),
+        ("instances", [("ring: own colour", "ring"), ("centroid", None)])]
+    if error_view:
+        groups.append(("error view", [(k, ERROR_RGB[k]) for k in ("correct", "wrong", "unlabelled")]))
+    return groups
+
+
 def _draw_legend(draw: Any, left: int, top: int, entries: list[tuple[str, Any]], heading: str, st: _Style) -> int:
     """A heading and a column of swatches with names; returns the y below.
 
@@ -248,12 +261,7 @@ def render(xyz: np.ndarray, views: list[View], *, grid: BevGrid | None = None, d
                              f"labels for {xyz.shape[0]} points")
     panels, titles, err, shown = _panels(xyz, views, grid, dataset, point_size)
     s, st = grid.size, _Style.for_panel(grid.size)
-    present = set(np.unique(np.concatenate(shown)).tolist())
-    groups: list[tuple[str, list[tuple[str, Any]]]] = [
-        ("classes", [(name, rgb) for cid, name, rgb in class_entries(dataset) if cid in present]),
-        ("instances", [("ring: own colour", "ring"), ("centroid", None)])]
-    if err is not None:
-        groups.append(("error view", [(k, ERROR_RGB[k]) for k in ("correct", "wrong", "unlabelled")]))
+    groups = legend_groups(dataset, set(np.unique(np.concatenate(shown)).tolist()), err is not None)
     legend_h = sum(round(st.text * 1.8) + round(st.swatch * 1.45) * len(e) + st.swatch for _, e in groups)
     width = st.margin + len(panels) * (s + st.margin) + st.legend_w
     height = st.title_h + max(s + st.footer_h, legend_h) + st.margin
