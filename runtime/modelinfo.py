@@ -10,10 +10,9 @@ from .config import ScanConfig
 
 __all__ = ["read_model_metadata", "describe_model"]
 
-# Metadata sections printed as they are when present (written by newer exporters or model builds).
-_OPTIONAL_SECTIONS = (("input", "input"), ("training", "training data"), ("train", "training data"),
-                      ("training_data", "training data"), ("parity", "parity (torch vs onnxruntime)"),
-                      ("evaluation", "evaluation"))
+#: The summary figures of an ``evaluation`` set, as printed (fractions in the file, percent here).
+_EVALUATION_COLUMNS = (("pq", "PQ"), ("pq_dagger", "PQ†"), ("sq", "SQ"), ("rq", "RQ"), ("miou", "mIoU"),
+                       ("pq_present", "PQ present"), ("miou_present", "mIoU present"))
 
 
 def read_model_metadata(path: Path) -> tuple[dict[str, Any], list[str], list[str]]:
@@ -49,6 +48,50 @@ def _class_lines(tables: dict[str, Any]) -> list[str]:
             f"  stuff {named(tables.get('stuff', []))}"]
 
 
+def evaluation_lines(evaluation: dict[str, Any]) -> list[str]:
+    """The ``evaluation`` section: one line per set (``scan-eval``'s figures in percent), then its notes."""
+    lines = ["evaluation (scan-eval, %):"]
+    notes = evaluation.get("notes", {}) if isinstance(evaluation.get("notes"), dict) else {}
+    for name, figures in evaluation.get("sets", {}).items():
+        shown = ", ".join(f"{label} {100 * figures[key]:.1f}" for key, label in _EVALUATION_COLUMNS
+                          if isinstance(figures.get(key), (int, float)))
+        note = f"  ({notes[name]})" if name in notes else ""
+        n = figures.get("num_scans", "?")
+        lines.append(f"  {name}: {n} scan{'' if n == 1 else 's'}, min points {figures.get('min_points', '?')}: "
+                     f"{shown}{note}")
+    if "postprocess" in evaluation:
+        lines.append(f"  post-processing of these figures: {json.dumps(evaluation['postprocess'])}")
+    return lines
+
+
+def parity_line(parity: dict[str, Any]) -> str:
+    """The ``parity`` section in one line: the worst differences of ``scan-export --verify``."""
+    def f(key: str, fmt: str) -> str:
+        v = parity.get(key)
+        return format(v, fmt) if isinstance(v, (int, float)) else "?"
+
+    return (f"parity (torch vs onnxruntime, {parity.get('scans', '?')} scans): max |Δ| logits "
+            f"{f('max_abs_logits', '.2e')}, offsets {f('max_abs_offsets', '.2e')}, heatmap "
+            f"{f('max_abs_heatmap', '.2e')}, class probability {f('max_abs_probability', '.2e')}; argmax agreement "
+            f"{f('argmax_agreement', '.6f')}, panoptic agreement {f('panoptic_agreement', '.6f')}")
+
+
+def _provenance_lines(raw: dict[str, Any]) -> list[str]:
+    """Training data, parity and evaluation figures, when the file has them (``scan-export
+    --training/--verify/--evaluation``), else a line saying they are not in the file."""
+    lines: list[str] = []
+    if isinstance(raw.get("training"), dict):
+        lines += _block("training", raw["training"])
+    if isinstance(raw.get("parity"), dict):
+        lines.append(parity_line(raw["parity"]))
+    if isinstance(raw.get("evaluation"), dict):
+        lines += evaluation_lines(raw["evaluation"])
+    missing = [k for k in ("training", "parity", "evaluation") if not isinstance(raw.get(k), dict)]
+    if missing:
+        lines.append(f"not in this file: {', '.join(missing)} (scan-export --training, --verify, --evaluation)")
+    return lines
+
+
 def _intensity_unit(config: dict[str, Any]) -> Any:
     """The config's intensity unit, under its name or the old one (``ScanConfig.from_dict``)."""
     return config.get("intensity_unit", config.get("intensity_scale", 1.0))
@@ -56,8 +99,9 @@ def _intensity_unit(config: dict[str, Any]) -> Any:
 
 def describe_model(path: Path | None) -> str:
     """Several lines: file, size, contract, package and torch versions, config, classes (things and
-    stuff), post-processing, input expectations (SemanticKITTI reflectance in [0, 1] when the file
-    has no ``input`` section), and training data, parity and evaluation figures when present."""
+    stuff, by learning and label id), post-processing, input expectations (SemanticKITTI reflectance in
+    [0, 1] when the file has no ``input`` section), and training data, parity and evaluation figures
+    when present."""
     from .predictor import default_model_path
 
     path = default_model_path() if path is None else path
@@ -85,9 +129,9 @@ def describe_model(path: Path | None) -> str:
     if "input" not in raw:
         lines.append("input: (no input section) x, y, z in metres, intensity as SemanticKITTI reflectance in [0, 1]"
                      f", in the unit of config intensity_unit {_intensity_unit(raw.get('config', {}))}")
-    for key, title in _OPTIONAL_SECTIONS:
-        if key in raw:
-            lines += _block(title, raw[key])
+    if "input" in raw:
+        lines += _block("input", raw["input"])
+    lines += _provenance_lines(raw)
     from .preprocess import describe_backend
 
     lines.append(describe_backend())

@@ -53,6 +53,31 @@ SESSION_EXTRA_METADATA = {"training": {"data": "none: random initialisation", "s
 SESSION_CONFIG_CHANGES = {"min_instance_points": 1, "instance_min_score": 0.0}
 
 
+def _write_every_format(pts: np.ndarray, folder: Path, stem: str = "p") -> dict[str, Path]:
+    """``pts`` (float32[N, 4]) written in every format of the reader table, by hand from the formats'
+    specifications (not by the code under test): format name → file, named ``stem`` + its suffix."""
+    pts = np.ascontiguousarray(pts[:, :4], dtype="<f4")
+    n = pts.shape[0]
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {"kitti": folder / f"{stem}.bin", "nuscenes": folder / f"{stem}.pcd.bin", "npy": folder / f"{stem}.npy",
+             "pcd": folder / f"{stem}.pcd", "ply": folder / f"{stem}.ply"}
+    pts.tofile(files["kitti"])
+    np.concatenate([pts, np.zeros((n, 1), "<f4")], 1).tofile(files["nuscenes"])
+    np.save(files["npy"], pts)
+    files["pcd"].write_bytes(f"VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nWIDTH {n}\n"
+                             f"HEIGHT 1\nPOINTS {n}\nDATA binary\n".encode() + pts.tobytes())
+    files["ply"].write_bytes(f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\n"
+                             "property float y\nproperty float z\nproperty float intensity\nend_header\n".encode()
+                             + pts.tobytes())
+    return files
+
+
+@pytest.fixture
+def write_every_format():
+    """``write(pts, folder, stem="p") -> {format name: file}``: a scan in every readable format."""
+    return _write_every_format
+
+
 @dataclass(frozen=True)
 class ExportedModel:
     """A torch model (eval mode) and the ONNX file exported from it."""

@@ -206,6 +206,32 @@ def test_bench_rejects_bad_inputs(tmp_path: Path) -> None:
     assert res.exit_code != 0 and "missing.onnx" in res.output
 
 
+def test_bench_reads_scans_through_the_reader_table(tmp_path: Path, exported_small: Any,
+                                                   tiny_scans: list[np.ndarray], write_every_format: Any) -> None:
+    """scan-bench reads every format by its name (a nuScenes x__LIDAR_TOP__1.pcd.bin too) or by
+    --format, and refuses a .pcd forced as raw float32."""
+    import click
+
+    from scan.export.bench import _points
+
+    pts = tiny_scans[0][:, :4]
+    files = write_every_format(pts, tmp_path / "scans", stem="x__LIDAR_TOP__1")
+    for name, path in files.items():
+        np.testing.assert_array_equal(_points(path), pts, err_msg=name)
+    with pytest.raises(click.ClickException, match="starts with a PCD header"):
+        _points(files["pcd"], "kitti")
+    odd = tmp_path / "scan.dat"  # a name no format claims: --format says it, the memory child gets a .bin
+    odd.write_bytes(files["npy"].read_bytes())
+    out = tmp_path / "b.json"
+    res = CliRunner().invoke(main, [str(odd), "--format", "npy", "-m", str(exported_small.onnx_path), "--no-torch",
+                                    "--repeats", "1", "--warmup", "0", "--threads", "1", "--scaling-repeats", "1",
+                                    "-o", str(out), "-q"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert doc["scan"]["path"] == str(odd) and doc["scan"]["points"] == pts.shape[0]
+    assert doc["peak_rss_mb"] > 0
+
+
 def test_replicate_scan_rotates_copies_about_z() -> None:
     rng = np.random.default_rng(3)
     pts = np.concatenate([rng.uniform(-40, 40, (500, 3)), rng.uniform(0, 1, (500, 1))], axis=1).astype(np.float32)

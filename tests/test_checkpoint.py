@@ -179,6 +179,24 @@ def test_run_config_fields_are_checked(tmp_path):
         read_run_config(path)
 
 
+def test_config_reads_the_old_name_of_intensity_unit(tmp_path):
+    """intensity_unit was saved as intensity_scale: a checkpoint (and a run's config.json) with the
+    old key loads with the same value; a config gives one or the other, and only the new one is written."""
+    old = {k: v for k, v in ScanConfig.small().to_dict().items() if k != "intensity_unit"}
+    old["intensity_scale"] = 0.5
+    assert ScanConfig.from_dict(old) == ScanConfig.small().replace(intensity_unit=0.5)
+    assert "intensity_scale" not in ScanConfig.small().to_dict() and "intensity_unit" in ScanConfig.small().to_dict()
+    with pytest.raises(ValueError, match="both intensity_unit and its old name intensity_scale"):
+        ScanConfig.from_dict({**old, "intensity_unit": 0.5})
+    from scan.export.onnx_export import load_checkpoint
+    from scan.model import ScanModel
+
+    weights = ScanModel(ScanConfig.small()).state_dict()
+    torch.save({"model": weights, "config": old, "step": 1}, tmp_path / "old.pt")
+    model, _ = load_checkpoint(tmp_path / "old.pt")
+    assert model.config.intensity_unit == 0.5
+
+
 def test_train_settings_from_dict_rejects_unknown_keys():
     assert TrainSettings.from_dict(TrainSettings(epochs=3).to_dict()) == TrainSettings(epochs=3)
     with pytest.raises(ValueError, match=r"unknown TrainSettings fields: \['epoch'\]"):

@@ -239,24 +239,27 @@ def test_npy_plain_and_structured(tmp_path):
         read_scan(tmp_path / "d.npy")
 
 
-def test_every_format_in_the_table_reads_a_file(tmp_path):
+def test_every_format_in_the_table_reads_a_file(tmp_path, write_every_format):
     pts = cloud(40)
-    files = {"kitti": write_bin(tmp_path / "k.bin", pts),
-             "nuscenes": write_bin(tmp_path / "n.pcd.bin", np.concatenate([pts, np.zeros((40, 1), np.float32)], 1),
-                                   columns=5)}
-    np.save(tmp_path / "p.npy", pts)
-    files["npy"] = tmp_path / "p.npy"
-    (tmp_path / "p.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
-                                     b"WIDTH 40\nHEIGHT 1\nPOINTS 40\nDATA binary\n" + pts.tobytes())
-    files["pcd"] = tmp_path / "p.pcd"
-    (tmp_path / "p.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 40\nproperty float x\n"
-                                     b"property float y\nproperty float z\nproperty float intensity\nend_header\n"
-                                     + pts.tobytes())
-    files["ply"] = tmp_path / "p.ply"
+    files = write_every_format(pts, tmp_path)
     assert set(files) == set(SCAN_FORMATS)
     for name, path in files.items():
         np.testing.assert_array_equal(read_scan(path), pts, err_msg=name)
         np.testing.assert_array_equal(read_scan(path, name), pts, err_msg=name)
+
+
+def test_raw_float32_reader_refuses_self_describing_files(tmp_path, write_every_format):
+    """A PCD, PLY or .npy file forced through the raw float32 readers (--format kitti or nuscenes)
+    is refused by its header, never read as points of its header's bytes."""
+    files = write_every_format(cloud(40), tmp_path)
+    commented = tmp_path / "c.pcd"
+    commented.write_bytes(b"# .PCD v0.7 - Point Cloud Data file format\n" + files["pcd"].read_bytes())
+    for fmt, path in (("pcd", files["pcd"]), ("pcd", commented), ("ply", files["ply"]), ("npy", files["npy"])):
+        for raw in ("kitti", "nuscenes"):
+            match = rf"{path.name}: starts with a {fmt.upper()} header.*--format {fmt}"
+            with pytest.raises(ScanFileError, match=match):
+                read_scan(path, raw)
+    assert files["npy"].stat().st_size % 16 == 0  # without the header check it would read as 4 columns
 
 
 # ----- the one atomic writer --------------------------------------------------------------------

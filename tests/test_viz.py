@@ -286,6 +286,39 @@ def test_scan_render_runs_the_model_and_marks_its_centroids(tmp_path, exported_s
     np.testing.assert_array_equal(np.asarray(Image.open(out).convert("RGB")), np.asarray(want.image))
 
 
+def test_scan_render_reads_every_format_by_name_or_format(tmp_path, write_every_format):
+    """scan-render reads through the reader table: a nuScenes x__LIDAR_TOP__1.pcd.bin by its name,
+    every other format too, a file whose name says nothing with --format, and a .pcd forced as raw
+    float32 is refused by its header. Every picture shows the same map."""
+    from scan.runtime.viz.cli import main
+
+    xyz = np.array([[8.75, 4.75, 0.0], [-6.25, 2.75, 0.0], [13.75, -14.25, 0.0], [-12.25, -12.25, 0.0]], np.float32)
+    files = write_every_format(np.c_[xyz, np.full(4, 0.3, np.float32)], tmp_path / "scans", stem="x__LIDAR_TOP__1")
+    pred = write_label(tmp_path / "pred.label", pack_label(np.array([10, 40, 40, 40]), np.zeros(4, int)))
+    fig = render(xyz, [view([10, 40, 40, 40])], grid=GRID, point_size=1)
+    (left, top), s = fig.panels[0], GRID.size
+    args = ["--pred", str(pred), "--extent", "20", "--pixel", "0.5", "--point-size", "1"]
+
+    def draw(scan: Path, *extra: str) -> np.ndarray:
+        out = tmp_path / f"{scan.name}.png"
+        r = CliRunner().invoke(main, [str(scan), *args, "-o", str(out), *extra], catch_exceptions=False)
+        assert r.exit_code == 0, r.output
+        img = np.asarray(Image.open(out).convert("RGB"))
+        assert at(img, fig, 0, 8.75, 4.75) == CAR and at(img, fig, 0, -6.25, 2.75) == ROAD
+        return img[top:top + s, left:left + s]
+
+    maps = {name: draw(path) for name, path in files.items()}
+    for name, m in maps.items():
+        np.testing.assert_array_equal(m, maps["kitti"], err_msg=name)
+    odd = tmp_path / "scan.dat"
+    odd.write_bytes(files["nuscenes"].read_bytes())
+    np.testing.assert_array_equal(draw(odd, "--format", "nuscenes"), maps["kitti"])
+    r = CliRunner().invoke(main, [str(odd), *args, "-o", str(tmp_path / "o.png")])
+    assert r.exit_code == 1 and "unknown scan format" in r.output
+    r = CliRunner().invoke(main, [str(files["pcd"]), *args, "-o", str(tmp_path / "o.png"), "--format", "kitti"])
+    assert r.exit_code == 1 and "starts with a PCD header" in r.output and not (tmp_path / "o.png").exists()
+
+
 def test_scan_render_needs_something_to_write(tmp_path):
     from scan.runtime.viz.cli import main
 
