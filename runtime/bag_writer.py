@@ -11,7 +11,7 @@ field      datatype  offset meaning
 ========== ========= ====== ==============================================================
 x, y, z    FLOAT32   0-8    metres, as read
 intensity  FLOAT32   12     as the message stored it (before any ``intensity_scale``)
-label      UINT16    16     raw class id (SemanticKITTI; nuScenes models: challenge id), 0 outside the range
+label      UINT16    16     label id (raw SemanticKITTI id; nuScenes models: challenge id), 0 outside the range
 instance   UINT32    20     instance id, 0 for stuff
 confidence FLOAT32   24     softmax probability of the point's class
 ========== ========= ====== ==============================================================
