@@ -105,7 +105,8 @@ def test_export_metadata_only_keeps_the_graph(tmp_path, exported_small):
     """scan-export --metadata-only: the file must come from the checkpoint; only metadata changes."""
     from scan.checkpoint import save_checkpoint
 
-    ckpt = save_checkpoint(tmp_path / "c.pt", exported_small.model)
+    model = exported_small.model
+    ckpt = save_checkpoint(tmp_path / "c.pt", {"model": model.state_dict(), "config": model.config.to_dict()})
     sha = hashlib.sha256(ckpt.read_bytes()).hexdigest()
     path = shutil.copy(exported_small.onnx_path, tmp_path / "m.onnx")
     ev = tmp_path / "e.json"
@@ -130,7 +131,8 @@ def test_export_metadata_only_keeps_the_graph(tmp_path, exported_small):
 def test_export_metadata_only_verify_embeds_parity_and_reads_any_scan_format(tmp_path, exported_small, tiny_scans):
     from scan.checkpoint import save_checkpoint
 
-    ckpt = save_checkpoint(tmp_path / "c.pt", exported_small.model)
+    model = exported_small.model
+    ckpt = save_checkpoint(tmp_path / "c.pt", {"model": model.state_dict(), "config": model.config.to_dict()})
     path = shutil.copy(exported_small.onnx_path, tmp_path / "m.onnx")
     embed_metadata(path, {"checkpoint_sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest()})
     scan = tmp_path / "scan.pcd"
