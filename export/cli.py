@@ -51,7 +51,7 @@ def quiet_export_warnings() -> None:
                    "models/scan_default_eval.json): their summary figures are embedded as its evaluation section.")
 @click.option("--metadata-only", is_flag=True,
               help="Keep the graph and weights of the existing -o file, exported from --checkpoint, and rewrite "
-                   "only its metadata (--training, --evaluation, --verify's parity; today's config names).")
+                   "only its metadata (--training, --evaluation, --verify's parity; the config's current field names).")
 @verbosity_options
 @version_option("scan-export", torch=True)
 def main(checkpoint: Path | None, random_init: bool, preset: str, seed: int, output: Path, verify: bool,

@@ -100,7 +100,7 @@ def _metadata_entry(proto: onnx.ModelProto, source: Path) -> onnx.StringStringEn
 
 def embed_metadata(path: str | os.PathLike[str], sections: dict[str, Any]) -> dict[str, Any]:
     """Add or replace top-level ``sections`` of the metadata of the model file at ``path``, in place
-    (atomically), and write its config under today's field names. Returns the new metadata.
+    (atomically), and write its config under its current field names. Returns the new metadata.
 
     The graph (nodes and weights) is left as it is: the written file's graph is compared with the
     old one's, byte for byte, before it replaces the old file. ValueError naming the file when it

@@ -25,7 +25,7 @@ MAX_BEV_CELLS = 1 << 24
 MAX_GRID_LINE_CELLS = 1 << 22
 MAX_NMS_KERNEL = 31
 
-#: The old name of ``ScanConfig.intensity_unit`` in saved configs (read as it; never written).
+#: Another spelling of ``ScanConfig.intensity_unit`` that saved configs may use (read as it, never written).
 _OLD_INTENSITY_UNIT = "intensity_scale"
 #: Field checks by kind: (positive ints), (ints >= 0), (positive finite floats).
 _POSITIVE_INTS = ("channels", "point_in_features", "ssc_per_block", "attn_heads", "attn_dim_head", "attn_depth",
@@ -257,14 +257,14 @@ class ScanConfig:
     def from_dict(cls, d: dict[str, Any]) -> "ScanConfig":
         """Inverse of ``to_dict``. Unknown keys are an error naming them.
 
-        A saved config may spell ``intensity_unit`` by its old name, ``intensity_scale`` (checkpoints
-        and model files written before the rename): it is read as ``intensity_unit``.
+        A saved config may give ``intensity_unit`` as ``intensity_scale`` (the bundled
+        ``scan_default.pt`` does; the name now means the user's rescale): it is read as ``intensity_unit``.
         """
         if not isinstance(d, dict):
             raise ValueError(f"a ScanConfig is a JSON object of fields, got {type(d).__name__}")
         if _OLD_INTENSITY_UNIT in d:
             if "intensity_unit" in d:
-                raise ValueError(f"a ScanConfig gives both intensity_unit and its old name {_OLD_INTENSITY_UNIT}")
+                raise ValueError(f"a ScanConfig gives both intensity_unit and its other spelling {_OLD_INTENSITY_UNIT}")
             d = {("intensity_unit" if k == _OLD_INTENSITY_UNIT else k): v for k, v in d.items()}
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(names))

@@ -49,7 +49,7 @@ def _class_lines(tables: dict[str, Any]) -> list[str]:
 
 
 def evaluation_lines(evaluation: dict[str, Any]) -> list[str]:
-    """The ``evaluation`` section: one line per set (``scan-eval``'s figures in percent), then its notes."""
+    """The ``evaluation`` section: one line per set (``scan-eval``'s figures in percent, with its note)."""
     lines = ["evaluation (scan-eval, %):"]
     notes = evaluation.get("notes", {}) if isinstance(evaluation.get("notes"), dict) else {}
     for name, figures in evaluation.get("sets", {}).items():
@@ -93,7 +93,7 @@ def _provenance_lines(raw: dict[str, Any]) -> list[str]:
 
 
 def _intensity_unit(config: dict[str, Any]) -> Any:
-    """The config's intensity unit, under its name or the old one (``ScanConfig.from_dict``)."""
+    """The config's intensity unit, under its name or its other spelling (``ScanConfig.from_dict``)."""
     return config.get("intensity_unit", config.get("intensity_scale", 1.0))
 
 

@@ -186,7 +186,7 @@ def test_config_reads_the_old_name_of_intensity_unit(tmp_path):
     old["intensity_scale"] = 0.5
     assert ScanConfig.from_dict(old) == ScanConfig.small().replace(intensity_unit=0.5)
     assert "intensity_scale" not in ScanConfig.small().to_dict() and "intensity_unit" in ScanConfig.small().to_dict()
-    with pytest.raises(ValueError, match="both intensity_unit and its old name intensity_scale"):
+    with pytest.raises(ValueError, match="both intensity_unit and its other spelling intensity_scale"):
         ScanConfig.from_dict({**old, "intensity_unit": 0.5})
     from scan.export.onnx_export import load_checkpoint
     from scan.model import ScanModel
