@@ -104,7 +104,8 @@ def _refuse_dataset_option(ctx: click.Context, param: click.Parameter, value: st
     help="SemanticKITTI root holding sequences/XX/velodyne/NNNNNN.bin and labels/NNNNNN.label "
     "(every listed scan needs its label).",
 )
-@click.option("--dataset", "dataset_kind", hidden=True, expose_value=False, callback=_refuse_dataset_option)
+@click.option("--dataset", "dataset_kind", hidden=True, expose_value=False, callback=_refuse_dataset_option,
+              help="Refused: the dataset kind is scan-train's option; scan-eval's folder is --data.")
 @click.option(
     "--predictions", "predictions", required=True, type=click.Path(path_type=Path),
     help="Prediction root holding sequences/XX/predictions/NNNNNN.label (raw ids) for every labelled frame.",
