@@ -16,7 +16,8 @@ by key with one sort, its neighbours are looked up once in key order (``voxel_ha
 and everything else (the count order, the kernel maps, the pooling tables, the source → voxel rows)
 is read off those two without another sort of the sources or another lookup.
 
-This module is the reference. With numba installed (the ``fast`` extra) ``preprocess`` runs
+This module is the reference. Where the package was built with its C extension
+(``scan.runtime._preprocess_c``: any install that found a C compiler) ``preprocess`` runs
 ``preprocess_compiled``'s kernels instead, which give the same output bit for bit; ``backend``
 chooses.
 """
@@ -326,27 +327,29 @@ def sparse_align(coords: np.ndarray, factor: int, grid: tuple[int, int, int]) ->
     return coord_keys(coarse, grid)
 
 
-#: The pre-processing paths: "numpy" (the reference, always there) and "compiled" (numba: the
-#: ``fast`` extra, the same feeds bit for bit). "auto" picks compiled when numba is installed.
+#: The pre-processing paths: "numpy" (the reference, always there) and "compiled" (the C
+#: extension, the same feeds bit for bit). "auto" picks compiled when the extension was built.
 BACKENDS = ("numpy", "compiled")
+#: What to do where the extension is missing: build the package with a C compiler at hand.
+_BUILD_HINT = "reinstall scan-lps with a C compiler at hand (pip install --force-reinstall --no-binary scan-lps)"
 
 
 def compiled_available() -> bool:
-    """Whether the compiled path can run (numba is installed); does not import numba."""
-    return importlib.util.find_spec("numba") is not None
+    """Whether the compiled path can run (the C extension ``scan.runtime._preprocess_c`` was built)."""
+    return importlib.util.find_spec("scan.runtime._preprocess_c") is not None
 
 
 def resolve_backend(backend: str | None = "auto") -> str:
     """The path that ``backend`` ("auto" or None, "numpy", "compiled") runs: one of ``BACKENDS``.
 
-    Raises ValueError for another name and ImportError for "compiled" without numba.
+    Raises ValueError for another name and ImportError for "compiled" without the C extension.
     """
     if backend in (None, "auto"):
         return "compiled" if compiled_available() else "numpy"
     if backend not in BACKENDS:
         raise ValueError(f"pre-processing must be one of auto, {', '.join(BACKENDS)}; got {backend!r}")
     if backend == "compiled" and not compiled_available():
-        raise ImportError("compiled pre-processing needs numba: pip install 'scan-lps[fast]'")
+        raise ImportError(f"compiled pre-processing needs the C extension, which this install lacks: {_BUILD_HINT}")
     return backend
 
 
@@ -357,15 +360,13 @@ def describe_backend(backend: str | None = "auto") -> str:
     except ImportError as e:
         return f"pre-processing: {backend} is not available ({e})"
     if name == "compiled":
-        from importlib.metadata import version
-
-        return f"pre-processing: compiled (numba {version('numba')}); --pre-processing numpy runs the reference"
-    hint = "" if compiled_available() else " (pip install 'scan-lps[fast]' adds the compiled path)"
+        return "pre-processing: compiled (C extension); --pre-processing numpy runs the reference"
+    hint = "" if compiled_available() else f" (the compiled path's C extension was not built: {_BUILD_HINT})"
     return f"pre-processing: numpy{hint}"
 
 
 def _compiled() -> ModuleType:
-    """The compiled path's module, imported (and numba with it) on first use."""
+    """The compiled path's module, imported (and the C extension with it) on first use."""
     from . import preprocess_compiled
 
     return preprocess_compiled
@@ -412,7 +413,7 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
 
     points: float32[N, >=4] (x, y, z in metres, intensity in [0, 1], extra columns ignored).
     batch: optional int64[N] scan index of each point (training batches); default all 0.
-    backend: "auto" (compiled when numba is installed), "numpy" or "compiled" (``resolve_backend``);
+    backend: "auto" (compiled where the C extension was built), "numpy" or "compiled" (``resolve_backend``);
     both give the same output bit for bit.
     Points with a non-finite value or outside [range_min, range_max) are dropped (see ``in_range``).
     """

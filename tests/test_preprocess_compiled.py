@@ -1,4 +1,4 @@
-"""The compiled pre-processing (numba, the ``fast`` extra) gives the numpy path's output, bit for bit.
+"""The compiled pre-processing (the C extension) gives the numpy path's output, bit for bit.
 
 The numpy path is the reference (itself checked against the frozen oracle in
 ``test_preprocess_oracle.py``): every field of ``Prepared``, every feed's name, order, dtype, shape
@@ -9,22 +9,17 @@ on both neighbour lookups (column masks and the merge that large grids fall back
 
 from __future__ import annotations
 
-import logging
-
-import subprocess
-import sys
-
 import numpy as np
 import pytest
+from compiled_path import require_compiled
 
-pytest.importorskip("numba", reason="numba is not installed (pip install 'scan-lps[fast]'): no compiled path")
+require_compiled(module_level=True)
 
 from test_preprocess_oracle import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
 
-from scan.runtime import preprocess_compiled  # noqa: E402
+from scan.runtime import _preprocess_c, preprocess_compiled, voxel_hash  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
 from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
-from scan.runtime import voxel_hash  # noqa: E402
 from scan.runtime.voxel_hash import group_keys  # noqa: E402
 
 
@@ -128,16 +123,6 @@ def test_backend_names() -> None:
         resolve_backend("fast")
 
 
-def test_plain_import_does_not_load_numba() -> None:
-    """``import scan.runtime`` and building a numpy-path Predictor stay free of numba."""
-    code = ("import sys, scan.runtime; from scan.runtime.predictor import Predictor; "
-            "from scan.runtime.preprocess import preprocess; import numpy as np; "
-            "preprocess(np.zeros((3, 4), np.float32) + 1, Predictor.__init__.__globals__['ScanConfig'].small(), "
-            "backend='numpy'); print('numba' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
-
-
 def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None:
     """A scan's feeds live in a block that later scans reuse only once nothing refers to them: kept
     feeds stay the numpy path's, and dropped ones give their block to the next scan."""
@@ -158,24 +143,21 @@ def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None
     assert_same(newer, preprocess(a, SMALL, backend="numpy"))
 
 
-def test_no_writable_cache_compiles_in_memory(monkeypatch: pytest.MonkeyPatch,
-                                              caplog: pytest.LogCaptureFixture) -> None:
-    """Where numba finds no writable cache folder (its RuntimeError at decoration), the kernels are
-    compiled without the cache, with a warning, and give the same results."""
-    import numba
-
-    real = numba.njit
-
-    def no_cache(*args, **kwargs):
-        if kwargs.get("cache"):
-            raise RuntimeError("cannot cache function: no locator available")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(numba, "njit", no_cache)
-    # An earlier CLI test may have left the root logger at ERROR (-q); this logger's own level holds.
-    caplog.set_level(logging.WARNING, logger=preprocess_compiled.logger.name)
-    kernel = preprocess_compiled._jit(preprocess_compiled._count_order.py_func)
-    assert "compiles on every start" in caplog.text
-    counts = np.array([3, 0, 3, 1, 0], np.int64)
-    order, rank, hist = kernel(counts, 3)
-    assert order.tolist() == [1, 4, 3, 0, 2] and rank.tolist() == [3, 0, 4, 2, 1] and hist.tolist() == [2, 1, 0, 2]
+def test_kernels_refuse_short_or_mistyped_buffers() -> None:
+    """A buffer shorter than its sizes say, of another item size, read-only where written, or not
+    contiguous: a clear error naming it, never a write out of bounds."""
+    keys = np.array([5, 3, 5, 9], np.int64)
+    out = [np.empty(4, np.int64) for _ in range(3)]
+    assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
+    with pytest.raises(ValueError, match="uniq: needs 4 items"):
+        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), out[1], out[2])
+    with pytest.raises(ValueError, match="keys: needs 4 items of 8 bytes"):
+        _preprocess_c.group(keys.astype(np.int32), 4, 16, *out)
+    with pytest.raises(ValueError, match="not C-contiguous"):
+        _preprocess_c.group(keys[::2], 2, 16, *out)
+    frozen = np.empty(4, np.int64)
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        _preprocess_c.group(keys, 4, 16, frozen, out[1], out[2])
+    with pytest.raises(TypeError, match="takes 6 arguments"):
+        _preprocess_c.group(keys, 4, 16)

@@ -6,20 +6,37 @@ and BEV coordinates) must have the same names in the same order, dtypes, shapes 
 real sample, the synthetic scans, an empty and a one-point scan, voxels of more than 1,024 points,
 points exactly on cell faces, batches of scans, and both presets. The oracle's own correctness is
 covered by the brute-force tests in ``test_preprocess.py``, which it passed when it was frozen.
+
+Every test runs on both pre-processing paths, numpy and compiled (the C extension; skipped where
+it was not built, a failure under ``SCAN_LPS_REQUIRE_COMPILED=1``).
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 import pytest
 
 import oracle_preprocess
+from compiled_path import require_compiled
 from scan.runtime.config import ScanConfig
-from scan.runtime.preprocess import Prepared, preprocess
+from scan.runtime.preprocess import BACKENDS, Prepared, preprocess
 
 SMALL = ScanConfig.small()
 PAPER = ScanConfig.paper()
 CONFIGS = {"small": SMALL, "paper": PAPER}
+#: The path ``check`` runs (set per test by the ``backend`` fixture).
+BACKEND = "numpy"
+
+
+@pytest.fixture(autouse=True, params=BACKENDS)
+def backend(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test once per pre-processing path."""
+    if request.param == "compiled":
+        require_compiled()
+    monkeypatch.setattr(sys.modules[__name__], "BACKEND", request.param)
+    return request.param
 
 
 def assert_same(got: Prepared, want: Prepared) -> None:
@@ -40,8 +57,8 @@ def assert_same(got: Prepared, want: Prepared) -> None:
 
 
 def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = None) -> Prepared:
-    """Run both implementations on the same input and compare them; return the new one's output."""
-    got = preprocess(points, config, batch=batch)
+    """Run ``BACKEND`` and the oracle on the same input and compare them; return the former's output."""
+    got = preprocess(points, config, batch=batch, backend=BACKEND)
     assert_same(got, oracle_preprocess.preprocess(points, config, batch=batch))
     return got
 

@@ -1,0 +1,818 @@
+/* Compiled pre-processing kernels: the loops of scan.runtime.preprocess_compiled.
+ *
+ * Every function takes C-contiguous buffers (numpy arrays through the buffer protocol, so no numpy
+ * headers are needed to build this) and plain integers; outputs are allocated by the caller and
+ * passed in, and a function whose output size depends on the data returns it (the caller allocates
+ * the largest size and slices). Buffer sizes and item sizes are checked; the caller guarantees the
+ * dtypes (int64 unless said otherwise) and the invariants of the grid (sorted unique keys, padded
+ * cells). Each kernel is single-threaded and releases the GIL around its loops.
+ *
+ * Floating point: compiled with -ffp-contract=off (no fused multiply-add) and without -ffast-math,
+ * so every float32 and float64 operation rounds as numpy's does, one by one.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef int64_t i64;
+typedef uint64_t u64;
+typedef uint32_t u32;
+
+/* The hot loops of the column lookups count bits; without -march the compiler calls a library
+ * routine for that, so on x86-64 with glibc they are built twice and the loader picks the popcnt
+ * build where the CPU has it (every AVX2 CPU does). */
+#if defined(__x86_64__) && defined(__GLIBC__) && defined(__GNUC__) && !defined(__clang__)
+#define POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
+#else
+#define POPCNT_CLONES
+#endif
+
+#define MAX_BUFFERS 24
+
+/* The buffers a call holds, released together on every way out. */
+typedef struct {
+    Py_buffer view[MAX_BUFFERS];
+    int n;
+} Buffers;
+
+static void release(Buffers *b) {
+    for (int i = 0; i < b->n; i++) PyBuffer_Release(&b->view[i]);
+    b->n = 0;
+}
+
+/* The memory of ``obj``: C-contiguous, items of ``itemsize`` bytes, at least ``count`` of them. */
+static void *buffer(Buffers *b, PyObject *obj, Py_ssize_t itemsize, i64 count, int writable, const char *name) {
+    Py_buffer *v = &b->view[b->n];
+    if (PyObject_GetBuffer(obj, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return NULL;
+    b->n++;
+    if (v->itemsize != itemsize || count < 0 || v->len < (Py_ssize_t)count * itemsize) {
+        PyErr_Format(PyExc_ValueError, "%s: needs %lld items of %zd bytes, got %zd bytes of %zd-byte items", name,
+                     (long long)count, itemsize, v->len, v->itemsize);
+        return NULL;
+    }
+    return v->buf;
+}
+
+#define CHECK_NARGS(want)                                                                       \
+    if (nargs != (want)) {                                                                      \
+        PyErr_Format(PyExc_TypeError, "%s takes %d arguments, got %zd", __func__, (want), nargs); \
+        return NULL;                                                                            \
+    }
+#define INT(var, i)                                    \
+    i64 var = PyLong_AsLongLong(args[i]);              \
+    if (var == -1 && PyErr_Occurred()) goto fail;
+#define IN(type, var, i, count)                                                   \
+    const type *var = (const type *)buffer(&b, args[i], sizeof(type), (count), 0, #var); \
+    if (!var) goto fail;
+#define OUT(type, var, i, count)                                             \
+    type *var = (type *)buffer(&b, args[i], sizeof(type), (count), 1, #var); \
+    if (!var) goto fail;
+
+/* crop(points f32[N, C], N, C, lo f32[3], hi f32[3], keep[N]) -> N': the rows of the points with
+ * finite values inside [lo, hi) written to keep[:N']. */
+static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(6);
+    INT(n, 1);
+    INT(c, 2);
+    IN(float, p, 0, n * c);
+    IN(float, lo, 3, 3);
+    IN(float, hi, 4, 3);
+    OUT(i64, keep, 5, n);
+    i64 m = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (i64 i = 0; i < n; i++) {
+        const float *q = p + i * c;
+        int ok = isfinite(q[3]) != 0;
+        for (int a = 0; a < 3; a++) ok &= (q[a] >= lo[a]) & (q[a] < hi[a]) & (isfinite(q[a]) != 0);
+        keep[m] = i;
+        m += ok;
+    }
+    Py_END_ALLOW_THREADS
+    release(&b);
+    return PyLong_FromLongLong(m);
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* points_pass(points f32[N, C], N, C, keep[M], M, lo f32[3], lo f64[3], voxel f32[3], voxel f64[3],
+ *             centre f32[3], half f32[3], intensity_scale, use_intensity, grid[3], dims[3],
+ *             batch[N] or None, feats f32[M, 7], xyz f32[M, 3], keys[M], point_batch[M])
+ * The features (preprocess.point_features), s-voxel keys (voxel_hash.point_keys) and batch of
+ * the kept points, with the same float operations one by one. */
+static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(20);
+    INT(n, 1);
+    INT(c, 2);
+    INT(m, 4);
+    INT(use_intensity, 12);
+    double scale_d = PyFloat_AsDouble(args[11]);
+    if (scale_d == -1.0 && PyErr_Occurred()) goto fail;
+    IN(float, p, 0, n * c);
+    IN(i64, keep, 3, m);
+    IN(float, lo32, 5, 3);
+    IN(double, lo64, 6, 3);
+    IN(float, vs32, 7, 3);
+    IN(double, vs64, 8, 3);
+    IN(float, centre, 9, 3);
+    IN(float, half, 10, 3);
+    IN(i64, grid, 13, 3);
+    IN(i64, dims, 14, 3);
+    const i64 *batch = NULL;
+    if (args[15] != Py_None) {
+        batch = (const i64 *)buffer(&b, args[15], sizeof(i64), n, 0, "batch");
+        if (!batch) goto fail;
+    }
+    OUT(float, feats, 16, m * 7);
+    OUT(float, xyz, 17, m * 3);
+    OUT(i64, keys, 18, m);
+    OUT(i64, pbatch, 19, m);
+    const float scale = (float)scale_d, half32 = 0.5f;
+    const i64 cells = dims[0] * dims[1] * dims[2];
+    Py_BEGIN_ALLOW_THREADS
+    for (i64 r = 0; r < m; r++) {
+        const float *q = p + keep[r] * c;
+        float *f = feats + r * 7;
+        double key = 0.0;
+        for (int a = 0; a < 3; a++) {
+            const float v = q[a];
+            xyz[r * 3 + a] = v;
+            f[a] = (v - centre[a]) / half[a];
+            const float rel = (v - lo32[a]) / vs32[a];
+            f[4 + a] = (rel - floorf(rel)) - half32;
+            double cell = floor(((double)v - lo64[a]) / vs64[a]);
+            const double top = (double)(grid[a] - 1);
+            cell = cell < 0.0 ? 0.0 : cell;
+            cell = cell > top ? top : cell;
+            key = key * (a ? (double)dims[a] : 0.0) + (cell + 1.0);
+        }
+        float t = q[3] * scale;
+        t = t < 0 ? 0.0f : t; /* np.clip's order of tests: -0.0 stays -0.0 */
+        f[3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
+        const i64 s = batch ? batch[keep[r]] : 0;
+        pbatch[r] = s;
+        keys[r] = (i64)key + s * cells;
+    }
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* The bits needed for values below x (x >= 1): the smallest s with 2**s >= x. */
+static int bits_for(i64 x) {
+    int s = 0;
+    while (((i64)1 << s) < x) s++;
+    return s;
+}
+
+/* An LSD radix sort of (key << shift | index), digits of at most 12 bits, histograms from one
+ * read; returns the sorted array (one of a, tmp) or NULL when out of memory. */
+static i64 *radix_sort(const i64 *keys, i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
+    const int bits = cells > 1 ? bits_for(cells) : 1;
+    const int passes = (bits + 11) / 12, width = (bits + passes - 1) / passes;
+    const i64 mask = ((i64)1 << width) - 1, size = ((i64)1 << width) + 1;
+    i64 *count = calloc((size_t)(passes * size), sizeof(i64));
+    if (!count) return NULL;
+    for (i64 i = 0; i < n; i++) {
+        a[i] = (keys[i] << shift) | i;
+        for (int q = 0; q < passes; q++) count[q * size + ((keys[i] >> (q * width)) & mask) + 1]++;
+    }
+    for (int q = 0; q < passes; q++) {
+        i64 *cq = count + q * size;
+        for (i64 d = 0; d < size - 1; d++) cq[d + 1] += cq[d];
+        const int digit_shift = shift + q * width;
+        for (i64 i = 0; i < n; i++) tmp[cq[(a[i] >> digit_shift) & mask]++] = a[i];
+        i64 *swap = a;
+        a = tmp;
+        tmp = swap;
+    }
+    free(count);
+    return a;
+}
+
+/* group(keys[S], S, cells, uniq[S], sources[S], runs[S]) -> M: sources grouped by key (keys in
+ * [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys: uniq[:M] the sorted
+ * unique keys, sources the indices by key and by index within a key, runs[:M] sources per key. */
+static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(6);
+    INT(n, 1);
+    INT(cells, 2);
+    IN(i64, keys, 0, n);
+    OUT(i64, uniq, 3, n);
+    OUT(i64, sources, 4, n);
+    OUT(i64, runs, 5, n);
+    i64 m = 0;
+    int failed = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const int shift = bits_for(n);
+    i64 *scratch = malloc((size_t)(2 * (n ? n : 1)) * sizeof(i64));
+    i64 *sorted = scratch ? radix_sort(keys, n, cells, shift, scratch, scratch + n) : NULL;
+    if (sorted) {
+        const i64 index_mask = ((i64)1 << shift) - 1;
+        i64 previous = -1;
+        for (i64 i = 0; i < n; i++) {
+            const i64 k = sorted[i] >> shift;
+            if (k != previous) {
+                uniq[m] = k;
+                runs[m++] = 0;
+                previous = k;
+            }
+            runs[m - 1]++;
+            sources[i] = sorted[i] & index_mask;
+        }
+    } else {
+        failed = 1;
+    }
+    free(scratch);
+    Py_END_ALLOW_THREADS
+    release(&b);
+    if (failed) return PyErr_NoMemory();
+    return PyLong_FromLongLong(m);
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* columns(keys[M], M, GZ, run_delta[R], R, lut i32[lines], col_start[M + 1], col_mask u64[M + 1],
+ *         voxel_col[M], z[M], near[M * R]) -> C
+ * The z columns of sorted unique keys (a column is a (batch, x, y) line of GZ <= 64 cells, one bit
+ * each in col_mask) and their neighbour columns: near[:C * R] (C for a missing one; column C is
+ * empty). lut is -1 over all lines and is left so. */
+static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(11);
+    INT(m, 1);
+    INT(gz, 2);
+    INT(nr, 4);
+    IN(i64, keys, 0, m);
+    IN(i64, run_delta, 3, nr);
+    Py_ssize_t lut_items = 0;
+    OUT(int32_t, lut, 5, 0);
+    lut_items = b.view[b.n - 1].len / (Py_ssize_t)sizeof(int32_t);
+    OUT(i64, col_start, 6, m + 1);
+    OUT(u64, col_mask, 7, m + 1);
+    OUT(i64, voxel_col, 8, m);
+    OUT(i64, z, 9, m);
+    OUT(i64, near, 10, m * nr);
+    if (m && (keys[m - 1] / gz >= lut_items || gz > 64 || gz < 3)) {
+        PyErr_SetString(PyExc_ValueError, "columns: the column table is smaller than the grid, or GZ is not in 3..64");
+        goto fail;
+    }
+    i64 nc = 0;
+    Py_BEGIN_ALLOW_THREADS
+    i64 previous = -1;
+    for (i64 i = 0; i < m; i++) {
+        const i64 ck = keys[i] / gz;
+        if (ck != previous) {
+            lut[ck] = (int32_t)nc;
+            col_start[nc] = i;
+            col_mask[nc++] = 0;
+            previous = ck;
+        }
+        z[i] = keys[i] - ck * gz;
+        col_mask[nc - 1] |= (u64)1 << z[i];
+        voxel_col[i] = nc - 1;
+    }
+    col_start[nc] = 0;
+    col_mask[nc] = 0;
+    for (i64 j = 0; j < nc; j++) {
+        const i64 ck = keys[col_start[j]] / gz;
+        for (i64 r = 0; r < nr; r++) {
+            const int32_t x = lut[ck + run_delta[r]];
+            near[j * nr + r] = x >= 0 ? x : nc;
+        }
+    }
+    for (i64 j = 0; j < nc; j++) lut[keys[col_start[j]] / gz] = -1;
+    Py_END_ALLOW_THREADS
+    release(&b);
+    return PyLong_FromLongLong(nc);
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* The count-bits loop of column_counts (see there). */
+POPCNT_CLONES
+static void column_counts_loop(const u64 *col_mask, const i64 *voxel_col, const i64 *z, const i64 *near, i64 m,
+                               i64 nr, const i64 *run_valid, const i64 *run_first, i64 kk, u32 *bits_of,
+                               i64 *counts, i64 *by_count) {
+    /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
+    u32 packed[8][8];
+    for (int valid = 0; valid < 8; valid++)
+        for (int cells = 0; cells < 8; cells++) {
+            u32 o = 0, bits = 0;
+            for (int d = 0; d < 3; d++)
+                if ((valid >> d) & 1) bits |= (u32)((cells >> d) & 1) << o++;
+            packed[valid][cells] = bits;
+        }
+    memset(by_count, 0, (size_t)(kk * (kk + 1)) * sizeof(i64));
+    for (i64 i = 0; i < m; i++) {
+        const u64 below = (u64)(z[i] - 1); /* a voxel's z is >= 1 (padding) */
+        const i64 *nb_cols = near + voxel_col[i] * nr;
+        u32 nb = 0;
+        for (i64 r = 0; r < nr; r++) {
+            const u64 cells = (col_mask[nb_cols[r]] >> below) & 7u;
+            nb |= packed[run_valid[r]][cells] << run_first[r];
+        }
+        const i64 n = __builtin_popcount(nb);
+        bits_of[i] = nb;
+        counts[i] = n;
+        while (nb) {
+            by_count[(i64)__builtin_ctz(nb) * (kk + 1) + n]++;
+            nb &= nb - 1;
+        }
+    }
+}
+
+/* column_counts(col_mask u64[C + 1], voxel_col[M], z[M], near[C * R], M, C, R, run_valid[R],
+ *               run_first[R], K, bits_of u32[M], counts[M], by_count[K * (K + 1)])
+ * Which offsets of each voxel have a neighbour (bit o of bits_of for offset o, K <= 32), their
+ * count, and by_count[o, c]: the pairs of offset o whose output voxel has c neighbours. A run is
+ * the offsets of one neighbour column (run_valid: bit d + 1 for each z step d, run_first: its
+ * first offset). */
+static PyObject *column_counts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(13);
+    INT(m, 4);
+    INT(nc, 5);
+    INT(nr, 6);
+    INT(kk, 9);
+    IN(u64, col_mask, 0, nc + 1);
+    IN(i64, voxel_col, 1, m);
+    IN(i64, z, 2, m);
+    IN(i64, near, 3, nc * nr);
+    IN(i64, run_valid, 7, nr);
+    IN(i64, run_first, 8, nr);
+    OUT(u32, bits_of, 10, m);
+    OUT(i64, counts, 11, m);
+    OUT(i64, by_count, 12, kk * (kk + 1));
+    if (kk > 32) {
+        PyErr_SetString(PyExc_ValueError, "column_counts: at most 32 offsets");
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    column_counts_loop(col_mask, voxel_col, z, near, m, nr, run_valid, run_first, kk, bits_of, counts, by_count);
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* count_order(counts[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
+ * neighbour counts in [0, K], a stable counting sort; rank is its inverse. */
+static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(6);
+    INT(m, 1);
+    INT(kk, 2);
+    IN(i64, counts, 0, m);
+    OUT(i64, order, 3, m);
+    OUT(i64, rank, 4, m);
+    OUT(i64, hist, 5, kk + 1);
+    i64 *start = malloc((size_t)(kk + 2) * sizeof(i64));
+    if (!start) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    memset(hist, 0, (size_t)(kk + 1) * sizeof(i64));
+    for (i64 i = 0; i < m; i++) hist[counts[i]]++;
+    start[0] = 0;
+    for (i64 j = 0; j <= kk; j++) start[j + 1] = start[j] + hist[j];
+    for (i64 i = 0; i < m; i++) {
+        const i64 r = start[counts[i]]++;
+        order[r] = i;
+        rank[i] = r;
+    }
+    Py_END_ALLOW_THREADS
+    free(start);
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+POPCNT_CLONES
+static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i64 *voxel_col, const i64 *z,
+                              const i64 *near, i64 m, i64 nr, const u32 *bits_of, const i64 *counts,
+                              const i64 *rank, const i64 *run_of, const i64 *step_of, i64 kk, i64 *cursor,
+                              const i64 *product_start, const i64 *row_start, i64 *pairs, i64 *product) {
+    for (i64 v = 0; v < m; v++) {
+        u32 nb = bits_of[v];
+        const i64 n = counts[v];
+        i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
+        const i64 below = z[v] - 1;
+        const i64 *nb_cols = near + voxel_col[v] * nr;
+        while (nb) {
+            const int o = __builtin_ctz(nb);
+            nb &= nb - 1;
+            const i64 j = nb_cols[run_of[o]];
+            const u64 below_mask = ((u64)1 << (below + step_of[o])) - 1;
+            const i64 row = col_start[j] + __builtin_popcountll(col_mask[j] & below_mask);
+            const i64 pos = cursor[o * (kk + 1) + n]++;
+            pairs[pos] = rank[row];
+            product[w++] = pos;
+        }
+    }
+}
+
+/* column_pairs(col_start[C + 1], col_mask u64[C + 1], voxel_col[M], z[M], near[C * R], M, C, R,
+ *              bits_of u32[M], counts[M], rank[M], run_of[K], step_of[K], K, cursor[K * (K + 1)],
+ *              product_start[K + 1], row_start[K + 1], pairs[P'], P', product[P], P)
+ * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
+ * voxel's pairs by offset), visiting the voxels in key order. run_of / step_of: each offset's run
+ * and z step + 1; cursor[o, c] the next flat pair row of offset o for output voxels with c
+ * neighbours (advanced); voxel v's product rows start at product_start[c] + (rank[v] -
+ * row_start[c]) * c. The offsets' padding is left to pad_chunks. */
+static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(21);
+    INT(m, 5);
+    INT(nc, 6);
+    INT(nr, 7);
+    INT(kk, 13);
+    INT(n_pairs_rows, 18);
+    INT(n_product, 20);
+    IN(i64, col_start, 0, nc + 1);
+    IN(u64, col_mask, 1, nc + 1);
+    IN(i64, voxel_col, 2, m);
+    IN(i64, z, 3, m);
+    IN(i64, near, 4, nc * nr);
+    IN(u32, bits_of, 8, m);
+    IN(i64, counts, 9, m);
+    IN(i64, rank, 10, m);
+    IN(i64, run_of, 11, kk);
+    IN(i64, step_of, 12, kk);
+    OUT(i64, cursor, 14, kk * (kk + 1));
+    IN(i64, product_start, 15, kk + 1);
+    IN(i64, row_start, 16, kk + 1);
+    OUT(i64, pairs, 17, n_pairs_rows);
+    OUT(i64, product, 19, n_product);
+    Py_BEGIN_ALLOW_THREADS
+    column_pairs_loop(col_start, col_mask, voxel_col, z, near, m, nr, bits_of, counts, rank, run_of, step_of, kk,
+                      cursor, product_start, row_start, pairs, product);
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* pad_chunks(pairs[P'], base[K], per_offset[K], chunk_ends[K], K): pad each offset's last chunk
+ * with its last pair (offset o's pairs fill base[o] .. base[o] + per_offset[o]). */
+static PyObject *pad_chunks(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(5);
+    INT(kk, 4);
+    IN(i64, base, 1, kk);
+    IN(i64, per_offset, 2, kk);
+    IN(i64, chunk_ends, 3, kk);
+    OUT(i64, pairs, 0, kk ? chunk_ends[kk - 1] : 0);
+    for (i64 o = 0; o < kk; o++) {
+        const i64 end = base[o] + per_offset[o];
+        if (per_offset[o])
+            for (i64 j = end; j < chunk_ends[o]; j++) pairs[j] = pairs[end - 1];
+    }
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* neighbours_merge(keys[M], M, delta[K], K, run_first[R], run_len[R], R, rows i32[M * K],
+ *                  offsets u8[M * K], counts[M], per_offset[K]) -> P
+ * The neighbours of sorted unique keys, by a merge against themselves shifted by each offset's key
+ * delta (ascending): rows[:P] / offsets[:P] the neighbour row and offset of each pair, voxel by
+ * voxel; counts and per_offset the pairs per voxel and per offset. The offsets come in runs of
+ * consecutive deltas, and each run's first key >= key + its first delta only moves forward. */
+static PyObject *neighbours_merge(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(11);
+    INT(m, 1);
+    INT(kk, 3);
+    INT(nr, 6);
+    IN(i64, keys, 0, m);
+    IN(i64, delta, 2, kk);
+    IN(i64, run_first, 4, nr);
+    IN(i64, run_len, 5, nr);
+    OUT(int32_t, rows, 7, m * kk);
+    OUT(uint8_t, offsets, 8, m * kk);
+    OUT(i64, counts, 9, m);
+    OUT(i64, per_offset, 10, kk);
+    /* A sentinel past the last key ends every search without a bounds test. */
+    i64 *sk = malloc((size_t)(m + 4) * sizeof(i64));
+    i64 *ptr = calloc((size_t)(nr ? nr : 1), sizeof(i64));
+    if (!sk || !ptr) {
+        free(sk);
+        free(ptr);
+        PyErr_NoMemory();
+        goto fail;
+    }
+    i64 w = 0;
+    Py_BEGIN_ALLOW_THREADS
+    memcpy(sk, keys, (size_t)m * sizeof(i64));
+    for (int j = 0; j < 4; j++) sk[m + j] = INT64_MAX;
+    memset(per_offset, 0, (size_t)kk * sizeof(i64));
+    for (i64 i = 0; i < m; i++) {
+        const i64 key = sk[i], w0 = w;
+        for (i64 r = 0; r < nr; r++) {
+            const i64 o = run_first[r], t = key + delta[o];
+            i64 p = ptr[r];
+            /* Two branch-free steps cover most moves; the loop takes the long ones. */
+            p += sk[p] < t;
+            p += sk[p] < t;
+            while (sk[p] < t) p++;
+            ptr[r] = p;
+            for (i64 j = 0; j < run_len[r]; j++) {
+                const i64 h = sk[p] == t + j;
+                rows[w] = (int32_t)p;
+                offsets[w] = (uint8_t)(o + j);
+                per_offset[o + j] += h;
+                w += h;
+                p += h;
+            }
+        }
+        counts[i] = w - w0;
+    }
+    Py_END_ALLOW_THREADS
+    free(sk);
+    free(ptr);
+    release(&b);
+    return PyLong_FromLongLong(w);
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* pair_tables(rows i32[P], offsets u8[P], P, counts[M], order[M], rank[M], M, base[K],
+ *             chunk_ends[K], K, pairs[P'], product[P])
+ * Pairs (offset-major, by output row, each offset's last chunk padded with its last pair) and
+ * product rows (voxel-major in the new order) from neighbours_merge's output. */
+static PyObject *pair_tables(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(12);
+    INT(np_, 2);
+    INT(m, 6);
+    INT(kk, 9);
+    IN(int32_t, rows, 0, np_);
+    IN(uint8_t, offsets, 1, np_);
+    IN(i64, counts, 3, m);
+    IN(i64, order, 4, m);
+    IN(i64, rank, 5, m);
+    IN(i64, base, 7, kk);
+    IN(i64, chunk_ends, 8, kk);
+    OUT(i64, pairs, 10, kk ? chunk_ends[kk - 1] : 0);
+    OUT(i64, product, 11, np_);
+    i64 *start = malloc((size_t)(m + 1) * sizeof(i64));
+    i64 *cur = malloc((size_t)(kk ? kk : 1) * sizeof(i64));
+    if (!start || !cur) {
+        free(start);
+        free(cur);
+        PyErr_NoMemory();
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    start[0] = 0;
+    for (i64 i = 0; i < m; i++) start[i + 1] = start[i] + counts[i];
+    memcpy(cur, base, (size_t)kk * sizeof(i64));
+    i64 w = 0;
+    for (i64 r = 0; r < m; r++) {
+        const i64 v = order[r];
+        for (i64 s = start[v]; s < start[v + 1]; s++) {
+            const i64 o = offsets[s], pos = cur[o]++;
+            pairs[pos] = rank[rows[s]];
+            product[w++] = pos;
+        }
+    }
+    for (i64 o = 0; o < kk; o++)
+        if (cur[o] > base[o])
+            for (i64 j = cur[o]; j < chunk_ends[o]; j++) pairs[j] = pairs[cur[o] - 1];
+    Py_END_ALLOW_THREADS
+    free(start);
+    free(cur);
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* pool_buckets(runs[G], G, order[D], D, buckets, b_of[D], sizes[buckets]): the bucket of each
+ * destination (ceil(log2 sources), capped at buckets - 1; destination d is group order[d]) and
+ * the destinations per bucket. */
+static PyObject *pool_buckets(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(7);
+    INT(g, 1);
+    INT(dn, 3);
+    INT(buckets, 4);
+    IN(i64, runs, 0, g);
+    IN(i64, order, 2, dn);
+    OUT(i64, b_of, 5, dn);
+    OUT(i64, sizes, 6, buckets);
+    if (buckets < 1 || buckets > 62) {
+        PyErr_SetString(PyExc_ValueError, "pool_buckets: buckets must be in 1..62");
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    memset(sizes, 0, (size_t)buckets * sizeof(i64));
+    for (i64 d = 0; d < dn; d++) {
+        const i64 c = runs[order[d]];
+        /* ceil(log2 c) for c >= 1 is the bit length of c - 1. */
+        i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
+        bk = bk < buckets - 1 ? bk : buckets - 1;
+        b_of[d] = bk;
+        sizes[bk]++;
+    }
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* pool(sources[S], S, runs[G], G, order[D], D, b_of[D], sizes[B], B, flat[F], F, rows[D])
+ * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
+ * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
+ * row in the concatenation of the buckets. */
+static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(12);
+    INT(s_n, 1);
+    INT(g_n, 3);
+    INT(dn, 5);
+    INT(buckets, 8);
+    INT(f_n, 10);
+    IN(i64, sources, 0, s_n);
+    IN(i64, runs, 2, g_n);
+    IN(i64, order, 4, dn);
+    IN(i64, b_of, 6, dn);
+    IN(i64, sizes, 7, buckets);
+    OUT(i64, flat, 9, f_n);
+    OUT(i64, rows, 11, dn);
+    i64 need = 0;
+    for (i64 k = 0; k < buckets; k++) need += sizes[k] << k;
+    if (need > f_n || buckets < 1 || buckets > 62) {
+        PyErr_SetString(PyExc_ValueError, "pool: the flat table is smaller than the buckets need");
+        goto fail;
+    }
+    i64 *last_of = malloc((size_t)(g_n ? g_n : 1) * sizeof(i64));
+    i64 *first = malloc((size_t)(2 * buckets) * sizeof(i64));
+    if (!last_of || !first) {
+        free(last_of);
+        free(first);
+        PyErr_NoMemory();
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    i64 acc = 0;
+    for (i64 k = 0; k < g_n; k++) {
+        acc += runs[k];
+        last_of[k] = acc - 1;
+    }
+    i64 *first_row = first, *first_flat = first + buckets;
+    first_row[0] = first_flat[0] = 0;
+    for (i64 k = 1; k < buckets; k++) {
+        first_row[k] = first_row[k - 1] + sizes[k - 1];
+        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
+    }
+    for (i64 d = 0; d < dn; d++) {
+        const i64 bk = b_of[d], gr = order[d], last = last_of[gr], w = first_flat[bk];
+        rows[d] = first_row[bk]++;
+        if (bk == 0) {
+            flat[w] = sources[last];
+        } else {
+            const i64 before = last - runs[gr], width = (i64)1 << bk;
+            for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
+        }
+        first_flat[bk] = w + ((i64)1 << bk);
+    }
+    Py_END_ALLOW_THREADS
+    free(last_of);
+    free(first);
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* rows_and_coords(keys[G], sources[S], S, runs[G], order[M], rank[G], M, dims[3], source_rows[S],
+ *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
+ * the voxels in the new order from their keys on the padded grid dims. */
+static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(10);
+    INT(s_n, 2);
+    INT(m, 6);
+    IN(i64, keys, 0, m);
+    IN(i64, sources, 1, s_n);
+    IN(i64, runs, 3, m);
+    IN(i64, order, 4, m);
+    IN(i64, rank, 5, m);
+    IN(i64, dims, 7, 3);
+    OUT(i64, source_rows, 8, s_n);
+    OUT(i64, coords, 9, m * 4);
+    Py_BEGIN_ALLOW_THREADS
+    i64 j = 0;
+    for (i64 g = 0; g < m; g++)
+        for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
+    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
+    for (i64 r = 0; r < m; r++) {
+        const i64 key = keys[order[r]], column = key / gz, line = column / gy, scan = line / gx;
+        i64 *c = coords + r * 4;
+        c[3] = key - column * gz - 1;
+        c[2] = column - line * gy - 1;
+        c[1] = line - scan * gx - 1;
+        c[0] = scan;
+    }
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* Floor division of a by a positive b (Python's //). */
+static inline i64 floordiv(i64 a, i64 b) {
+    const i64 q = a / b;
+    return q - ((a % b != 0) & (a < 0));
+}
+
+/* coarse_keys(coords[M, 4], M, factor, dims[3], flatten, keys[M]): keys on the padded grid dims of
+ * the coarse cells of (batch, x, y, z) coordinates floored by factor (z set to 0 with flatten). */
+static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    Buffers b = {.n = 0};
+    CHECK_NARGS(6);
+    INT(m, 1);
+    INT(factor, 2);
+    INT(flatten, 4);
+    IN(i64, coords, 0, m * 4);
+    IN(i64, dims, 3, 3);
+    OUT(i64, keys, 5, m);
+    if (factor < 1) {
+        PyErr_SetString(PyExc_ValueError, "coarse_keys: factor must be >= 1");
+        goto fail;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
+    for (i64 i = 0; i < m; i++) {
+        const i64 *c = coords + i * 4;
+        const i64 zc = flatten ? 0 : floordiv(c[3], factor);
+        keys[i] = ((c[0] * gx + floordiv(c[1], factor) + 1) * gy + floordiv(c[2], factor) + 1) * gz + zc + 1;
+    }
+    Py_END_ALLOW_THREADS
+    release(&b);
+    Py_RETURN_NONE;
+fail:
+    release(&b);
+    return NULL;
+}
+
+#define FAST(name, doc) {#name, (PyCFunction)(void (*)(void))name, METH_FASTCALL, doc}
+static PyMethodDef methods[] = {
+    FAST(crop, "crop(points, N, C, lo, hi, keep) -> kept count"),
+    FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
+                      "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
+    FAST(group, "group(keys, S, cells, uniq, sources, runs) -> unique keys"),
+    FAST(columns, "columns(keys, M, GZ, run_delta, R, lut, col_start, col_mask, voxel_col, z, near) -> columns"),
+    FAST(column_counts, "column_counts(col_mask, voxel_col, z, near, M, C, R, run_valid, run_first, K, bits_of, "
+                        "counts, by_count)"),
+    FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
+    FAST(column_pairs, "column_pairs(col_start, col_mask, voxel_col, z, near, M, C, R, bits_of, counts, rank, "
+                       "run_of, step_of, K, cursor, product_start, row_start, pairs, P', product, P)"),
+    FAST(pad_chunks, "pad_chunks(pairs, base, per_offset, chunk_ends, K)"),
+    FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
+                           "per_offset) -> pairs"),
+    FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
+    FAST(pool_buckets, "pool_buckets(runs, G, order, D, buckets, b_of, sizes)"),
+    FAST(pool, "pool(sources, S, runs, G, order, D, b_of, sizes, B, flat, F, rows)"),
+    FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
+    FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_preprocess_c",
+    "Compiled pre-processing kernels (the loops of scan.runtime.preprocess_compiled).", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__preprocess_c(void) { return PyModule_Create(&module); }

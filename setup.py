@@ -1,0 +1,16 @@
+"""The compiled extensions; everything else about the package is in pyproject.toml.
+
+Each extension is optional: where no C compiler is found the install goes on without it, and the
+runtime falls back to numpy (``scan.runtime.preprocess.compiled_available``).
+"""
+
+from setuptools import Extension, setup
+
+# -ffp-contract=off: no fused multiply-add, so float results round as numpy's (bit for bit).
+# No -march: the same build must run on every x86-64 CPU (AVX2 or AVX-512 alike).
+COMPILE_ARGS = ["-O3", "-ffp-contract=off"]
+
+setup(ext_modules=[
+    Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c"], optional=True,
+              extra_compile_args=COMPILE_ARGS),
+])
