@@ -6,9 +6,10 @@ runtime falls back to numpy (``scan.runtime.preprocess.compiled_available``).
 
 from setuptools import Extension, setup
 
-# -ffp-contract=off: no fused multiply-add, so float results round as numpy's (bit for bit).
+# -ffp-contract=off: no fused multiply-add, so float results round as numpy's (bit for bit);
+# -fno-trapping-math lets floor run as SIMD lanes (it changes which FP flags are raised, not a value).
 # No -march: the same build must run on every x86-64 CPU (AVX2 or AVX-512 alike).
-COMPILE_ARGS = ["-O3", "-ffp-contract=off"]
+COMPILE_ARGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math"]
 
 setup(ext_modules=[
     Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c"], optional=True,

@@ -8,7 +8,8 @@
  * cells). Each kernel is single-threaded and releases the GIL around its loops.
  *
  * Floating point: compiled with -ffp-contract=off (no fused multiply-add) and without -ffast-math,
- * so every float32 and float64 operation rounds as numpy's does, one by one.
+ * so every float32 and float64 operation rounds as numpy's does, one by one (-fno-trapping-math
+ * only lets floor run in SIMD lanes: it changes which FP exception flags are raised, no value).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -29,6 +30,14 @@ typedef uint32_t u32;
 #define POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
 #else
 #define POPCNT_CLONES
+#endif
+
+/* The float loops are built twice on x86-64 with glibc: for AVX2 (8 float lanes, vroundps) and
+ * for any x86-64; the loader picks one on the running CPU. */
+#if defined(__x86_64__) && defined(__GLIBC__) && defined(__GNUC__) && !defined(__clang__)
+#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define VECTOR_CLONES
 #endif
 
 #define MAX_BUFFERS 24
@@ -101,6 +110,57 @@ fail:
     return NULL;
 }
 
+/* Points per block of points_loop: its columns stay in L1. */
+#define POINT_BLOCK 256
+
+/* The loop of points_pass, a block of points at a time and axis by axis through contiguous
+ * columns, so that the float operations run as SIMD lanes (the AVX2 build rounds with vroundps
+ * where the baseline build calls floor). */
+VECTOR_CLONES
+static void points_loop(const float *p, i64 c, const i64 *keep, i64 m, const float *lo32, const double *lo64,
+                        const float *vs32, const double *vs64, const float *centre, const float *half, float scale,
+                        int use_intensity, const i64 *grid, const i64 *dims, const i64 *batch, float *feats,
+                        float *xyz, i64 *keys, i64 *pbatch) {
+    float col[POINT_BLOCK], scaled[POINT_BLOCK], offset[POINT_BLOCK];
+    double key[POINT_BLOCK];
+    const i64 cells = dims[0] * dims[1] * dims[2];
+    for (i64 first = 0; first < m; first += POINT_BLOCK) {
+        const i64 nb = m - first < POINT_BLOCK ? m - first : POINT_BLOCK;
+        const i64 *kept = keep + first;
+        for (int a = 0; a < 3; a++) {
+            for (i64 r = 0; r < nb; r++) col[r] = p[kept[r] * c + a];
+            const float ce = centre[a], h = half[a], lo = lo32[a], vs = vs32[a];
+            const double lo_d = lo64[a], vs_d = vs64[a], top = (double)(grid[a] - 1);
+            const double step = a ? (double)dims[a] : 0.0;
+            for (int r = 0; r < (int)nb; r++) {
+                const float v = col[r];
+                scaled[r] = (v - ce) / h;
+                const float rel = (v - lo) / vs;
+                offset[r] = (rel - floorf(rel)) - 0.5f;
+            }
+            for (int r = 0; r < (int)nb; r++) {
+                double cell = floor(((double)col[r] - lo_d) / vs_d);
+                cell = cell < 0.0 ? 0.0 : cell;
+                cell = cell > top ? top : cell;
+                key[r] = (a ? key[r] * step : 0.0) + (cell + 1.0);
+            }
+            for (i64 r = 0; r < nb; r++) {
+                xyz[(first + r) * 3 + a] = col[r];
+                feats[(first + r) * 7 + a] = scaled[r];
+                feats[(first + r) * 7 + 4 + a] = offset[r];
+            }
+        }
+        for (i64 r = 0; r < nb; r++) {
+            float t = p[kept[r] * c + 3] * scale;
+            t = t < 0 ? 0.0f : t; /* np.clip's order of tests: -0.0 stays -0.0 */
+            feats[(first + r) * 7 + 3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
+            const i64 s = batch ? batch[kept[r]] : 0;
+            pbatch[first + r] = s;
+            keys[first + r] = (i64)key[r] + s * cells;
+        }
+    }
+}
+
 /* points_pass(points f32[N, C], N, C, keep[M], M, lo f32[3], lo f64[3], voxel f32[3], voxel f64[3],
  *             centre f32[3], half f32[3], intensity_scale, use_intensity, grid[3], dims[3],
  *             batch[N] or None, feats f32[M, 7], xyz f32[M, 3], keys[M], point_batch[M])
@@ -134,32 +194,9 @@ static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t n
     OUT(float, xyz, 17, m * 3);
     OUT(i64, keys, 18, m);
     OUT(i64, pbatch, 19, m);
-    const float scale = (float)scale_d, half32 = 0.5f;
-    const i64 cells = dims[0] * dims[1] * dims[2];
     Py_BEGIN_ALLOW_THREADS
-    for (i64 r = 0; r < m; r++) {
-        const float *q = p + keep[r] * c;
-        float *f = feats + r * 7;
-        double key = 0.0;
-        for (int a = 0; a < 3; a++) {
-            const float v = q[a];
-            xyz[r * 3 + a] = v;
-            f[a] = (v - centre[a]) / half[a];
-            const float rel = (v - lo32[a]) / vs32[a];
-            f[4 + a] = (rel - floorf(rel)) - half32;
-            double cell = floor(((double)v - lo64[a]) / vs64[a]);
-            const double top = (double)(grid[a] - 1);
-            cell = cell < 0.0 ? 0.0 : cell;
-            cell = cell > top ? top : cell;
-            key = key * (a ? (double)dims[a] : 0.0) + (cell + 1.0);
-        }
-        float t = q[3] * scale;
-        t = t < 0 ? 0.0f : t; /* np.clip's order of tests: -0.0 stays -0.0 */
-        f[3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
-        const i64 s = batch ? batch[keep[r]] : 0;
-        pbatch[r] = s;
-        keys[r] = (i64)key + s * cells;
-    }
+    points_loop(p, c, keep, m, lo32, lo64, vs32, vs64, centre, half, (float)scale_d, (int)use_intensity, grid, dims,
+                batch, feats, xyz, keys, pbatch);
     Py_END_ALLOW_THREADS
     release(&b);
     Py_RETURN_NONE;
