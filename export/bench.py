@@ -295,7 +295,7 @@ def format_report(res: dict[str, Any]) -> str:
                      f"pre+post {c['prepost_fraction']:.1%} vs {n['prepost_fraction']:.1%} of end to end; "
                      f"peak RSS {c['peak_rss_mb']:.0f} vs {n['peak_rss_mb']:.0f} MB; the headline ran {pp['ran']}")
     elif pp is not None:
-        lines.append(f"pre-processing: {pp['ran']} only (pip install 'scan-lps[fast]' adds the compiled path)")
+        lines.append(f"pre-processing: {pp['ran']} only (the compiled path's C extension was not built)")
     lines.append(f"headline @{res['threads']} threads: end-to-end {res['end_to_end_ms']:.1f} ms (pre "
                  f"{res['preprocess_ms']:.1f}, graph {res['graph_ms']:.1f}, post {res['postprocess_ms']:.1f}; "
                  f"pre+post {res['prepost_fraction']:.1%}), torch eager {_f(res['torch_eager_ms'])} ms, speedup "
@@ -343,7 +343,7 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
                    "do, with a pause before each timed run.")
 @click.option("--pre-processing", "pre_processing", type=click.Choice(["auto", "numpy", "compiled"]),
               default="auto", show_default=True,
-              help="The Predictor's pre-processing path (auto: compiled when numba is installed); with both "
+              help="The Predictor's pre-processing path (auto: compiled where its C extension was built); with both "
                    "installed the other path is timed beside it.")
 @click.option("-o", "--output", "json_path", cls=AliasOption, hidden_aliases=("--json",),
               type=click.Path(dir_okay=False, path_type=Path), help="Write the results to this JSON file.")
@@ -460,7 +460,7 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
             res = run_benchmark(points, model_path, threads=threads, repeats=repeats, warmup=warmup,
                                 torch_module=module, torch_weights=weights, scaling_repeats=scaling_repeats,
                                 scan_path=scan_file, passive=passive, pre_processing=pre_processing)
-        except ImportError as e:  # --pre-processing compiled without numba
+        except ImportError as e:  # --pre-processing compiled without the C extension
             raise click.ClickException(str(e)) from e
         except ModelContractError as e:
             raise click.ClickException(str(e)) from e

@@ -49,7 +49,7 @@ def input_options(f):
                           "--objects gain track_id, age and velocity."),
         click.option("--pre-processing", "pre_processing", type=click.Choice(["auto", "numpy", "compiled"]),
                      default="auto", show_default=True, callback=check_pre_processing,
-                     help="auto: compiled (numba, pip install 'scan-lps[fast]') when installed, else numpy; "
+                     help="auto: compiled (the package's C extension) where it was built, else numpy; "
                           "both give the same labels."),
     ]
     for option in reversed(options):
@@ -58,11 +58,13 @@ def input_options(f):
 
 
 def check_pre_processing(ctx: click.Context, param: click.Parameter, value: str) -> str:
-    """--pre-processing compiled needs numba: a usage error naming the extra when it is missing."""
-    from .preprocess import compiled_available
+    """--pre-processing compiled needs the C extension: a usage error saying how to build it when missing."""
+    from .preprocess import resolve_backend
 
-    if value == "compiled" and not compiled_available():
-        raise click.BadParameter("the compiled path needs numba: pip install 'scan-lps[fast]'", ctx=ctx, param=param)
+    try:
+        resolve_backend(value)
+    except ImportError as e:
+        raise click.BadParameter(str(e), ctx=ctx, param=param) from e
     return value
 
 

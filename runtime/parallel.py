@@ -128,8 +128,8 @@ def shard(items: Sequence[T], k: int, n: int) -> list[T]:
 
 
 def raise_if_interrupted(e: BaseException) -> None:
-    """Re-raise the KeyboardInterrupt behind ``e``: a Ctrl-C that lands inside compiled code (a numba
-    kernel) comes out as a SystemError whose cause is the interrupt, and must still stop the run."""
+    """Re-raise the KeyboardInterrupt behind ``e``: a Ctrl-C that lands inside a library's compiled
+    code can come out as a SystemError whose cause is the interrupt, and must still stop the run."""
     seen = e
     while seen is not None:
         if isinstance(seen, KeyboardInterrupt):

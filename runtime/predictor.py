@@ -222,8 +222,8 @@ class Predictor:
     points are moved into the model's frame and the result's coordinates back.
     min_instance_points / instance_min_score: override the model's post-processing settings
     (``ScanConfig``): instances with fewer points, or a lower centroid score, are dropped.
-    pre_processing: "auto" (the compiled path when numba is installed, the ``fast`` extra), "numpy"
-    or "compiled"; both give the same feeds bit for bit. ``self.pre_processing`` says which one runs.
+    pre_processing: "auto" (the compiled path where its C extension was built), "numpy" or
+    "compiled"; both give the same feeds bit for bit. ``self.pre_processing`` says which one runs.
 
     The session is created once; ``predictor(points)`` may be called from several threads at once.
     """
@@ -254,10 +254,6 @@ class Predictor:
         self.max_voxels, self.max_points = int(max_voxels), int(max_points)
         self.sensor_frame = SensorFrame.build(self.metadata.input.frame, sensor_height, sensor_pose)
         self._outputs = output_names(self.config, self.metadata.contract_version)
-        if self.pre_processing == "compiled":
-            from .preprocess_compiled import warm_up
-
-            warm_up(self.config)  # loads (or compiles) the kernels here rather than in the first scan
         logger.info("loaded %s (contract v%d, C=%d), %s pre-processing", path, self.metadata.contract_version,
                     self.config.channels, self.pre_processing)
 

@@ -331,7 +331,7 @@ def sparse_align(coords: np.ndarray, factor: int, grid: tuple[int, int, int]) ->
 #: extension, the same feeds bit for bit). "auto" picks compiled when the extension was built.
 BACKENDS = ("numpy", "compiled")
 #: What to do where the extension is missing: build the package with a C compiler at hand.
-_BUILD_HINT = "reinstall scan-lps with a C compiler at hand (pip install --force-reinstall --no-binary scan-lps)"
+_BUILD_HINT = "reinstall scan-lps with a C compiler at hand (gcc, clang or MSVC)"
 
 
 def compiled_available() -> bool:

@@ -3,7 +3,7 @@
 Not a test (pytest does not collect it): a measurement script. By default it times the
 implementation kept as the test oracle (``oracle_preprocess.py``, beside this file) against the
 current numpy path of ``scan.runtime.preprocess``; ``--compare compiled`` times the numpy path
-against the compiled one (numba). It runs both on the real sample, alternating every repeat, and
+against the compiled one (the C extension's kernels). It runs both on the real sample, alternating every repeat, and
 prints a markdown table of medians (and minima) of process CPU time per stage. CPU time rather than wall time: on a
 shared machine it leaves out the time other processes hold the core (it still includes their
 cache pressure).
@@ -57,12 +57,13 @@ STAGES: dict[str, dict[str, list[str]]] = {
         "kernel maps": ["conv_tables"],
         "pool tables": ["pool_tables"],
     },
+    # The compiled path's kernels: functions of its C extension, wrapped where the module calls them.
     "compiled": {
-        "crop + point features": ["_crop", "_points_pass"],
-        "voxel keys, sort, unique": ["_grouped", "_coarse_keys", "_rows_and_coords"],
-        "neighbour counts, lookups, reorder": ["_columns", "_column_counts", "_count_order", "_neighbours_merge"],
-        "kernel maps": ["_column_pairs", "_pad_chunks", "_pair_tables"],
-        "pool tables": ["_pool"],
+        "crop + point features": ["crop", "points_pass"],
+        "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords"],
+        "neighbour counts, lookups, reorder": ["columns", "column_counts", "count_order", "neighbours_merge"],
+        "kernel maps": ["column_pairs", "pad_chunks", "pair_tables"],
+        "pool tables": ["pool_buckets", "pool"],
     },
 }
 
@@ -96,14 +97,14 @@ def main() -> None:
     parser.add_argument("--config", choices=["small", "paper"], default="small")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--compare", choices=["oracle", "compiled"], default="oracle",
-                        help="oracle: the frozen oracle vs the numpy path; compiled: the numpy path vs numba's")
+                        help="oracle: the frozen oracle vs the numpy path; compiled: the numpy path vs the C kernels")
     args = parser.parse_args()
     points = read_bin(args.scan)
     config = ScanConfig.preset(args.config)
     if args.compare == "compiled":
         from scan.runtime import preprocess_compiled
 
-        sides = {"before": numpy_path, "compiled": preprocess_compiled}
+        sides = {"before": numpy_path, "compiled": preprocess_compiled._c}
         run = {"before": functools.partial(numpy_path.preprocess, backend="numpy"),
                "compiled": functools.partial(numpy_path.preprocess, backend="compiled")}
         stages = {"before": STAGES["after"], "compiled": STAGES["compiled"]}

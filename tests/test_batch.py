@@ -63,8 +63,8 @@ def test_an_unexpected_exception_is_named_with_its_type(tmp_path, exported_small
 
 
 def test_ctrl_c_inside_compiled_code_still_stops_the_run(tmp_path, exported_small, tiny_scans, monkeypatch):
-    """A KeyboardInterrupt raised inside a numba kernel reaches Python as a SystemError caused by
-    it; the batch rule must not turn that into one scan's error."""
+    """A KeyboardInterrupt raised inside a library's compiled code can reach Python as a
+    SystemError caused by it; the batch rule must not turn that into one scan's error."""
     from scan.runtime import parallel
 
     src = scan_dir(tmp_path, tiny_scans)
@@ -75,7 +75,7 @@ def test_ctrl_c_inside_compiled_code_still_stops_the_run(tmp_path, exported_smal
             try:
                 raise KeyboardInterrupt
             except KeyboardInterrupt as e:
-                raise SystemError("CPUDispatcher(<function _columns>) returned a result with an exception set") from e
+                raise SystemError("<built-in function columns> returned a result with an exception set") from e
         return real(path, *a, **k)
 
     monkeypatch.setattr(parallel, "read_scan", interrupted)
