@@ -146,7 +146,6 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
 MAX_COLUMN_LINES = 4 * 1024 * 1024
 
 
-
 def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(sorted unique keys, sources, runs) of int64[S] keys in [0, cells), as ``group_keys``."""
     n = keys.shape[0]
