@@ -67,11 +67,26 @@ static void *buffer(Buffers *b, PyObject *obj, Py_ssize_t itemsize, i64 count, i
     return v->buf;
 }
 
-#define CHECK_NARGS(want)                                                                       \
+/* A kernel's wrapper: BEGIN_ARGS(n) checks the argument count and starts the buffers it holds;
+ * RETURN_..._OR_FAIL releases them on the way out, also from ``goto fail`` (an error is set). */
+#define BEGIN_ARGS(want)                                                                        \
+    Buffers b = {.n = 0};                                                                       \
     if (nargs != (want)) {                                                                      \
         PyErr_Format(PyExc_TypeError, "%s takes %d arguments, got %zd", __func__, (want), nargs); \
         return NULL;                                                                            \
     }
+#define RETURN_NONE_OR_FAIL \
+    release(&b);            \
+    Py_RETURN_NONE;         \
+    fail:                   \
+    release(&b);            \
+    return NULL
+#define RETURN_COUNT_OR_FAIL(count)        \
+    release(&b);                           \
+    return PyLong_FromLongLong(count);     \
+    fail:                                  \
+    release(&b);                           \
+    return NULL
 #define INT(var, i)                                    \
     i64 var = PyLong_AsLongLong(args[i]);              \
     if (var == -1 && PyErr_Occurred()) goto fail;
@@ -85,8 +100,7 @@ static void *buffer(Buffers *b, PyObject *obj, Py_ssize_t itemsize, i64 count, i
 /* crop(points f32[N, C], N, C, lo f32[3], hi f32[3], keep[N]) -> N': the rows of the points with
  * finite values inside [lo, hi) written to keep[:N']. */
 static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(6);
+    BEGIN_ARGS(6);
     INT(n, 1);
     INT(c, 2);
     IN(float, p, 0, n * c);
@@ -103,11 +117,7 @@ static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         m += ok;
     }
     Py_END_ALLOW_THREADS
-    release(&b);
-    return PyLong_FromLongLong(m);
-fail:
-    release(&b);
-    return NULL;
+    RETURN_COUNT_OR_FAIL(m);
 }
 
 /* Points per block of points_loop: its columns stay in L1. */
@@ -167,8 +177,7 @@ static void points_loop(const float *p, i64 c, const i64 *keep, i64 m, const flo
  * The features (preprocess.point_features), s-voxel keys (voxel_hash.point_keys) and batch of
  * the kept points, with the same float operations one by one. */
 static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(20);
+    BEGIN_ARGS(20);
     INT(n, 1);
     INT(c, 2);
     INT(m, 4);
@@ -198,11 +207,7 @@ static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t n
     points_loop(p, c, keep, m, lo32, lo64, vs32, vs64, centre, half, (float)scale_d, (int)use_intensity, grid, dims,
                 batch, feats, xyz, keys, pbatch);
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* The bits needed for values below x (x >= 1): the smallest s with 2**s >= x. */
@@ -241,8 +246,7 @@ static i64 *radix_sort(const i64 *keys, i64 n, i64 cells, int shift, i64 *a, i64
  * [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys: uniq[:M] the sorted
  * unique keys, sources the indices by key and by index within a key, runs[:M] sources per key. */
 static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(6);
+    BEGIN_ARGS(6);
     INT(n, 1);
     INT(cells, 2);
     IN(i64, keys, 0, n);
@@ -287,8 +291,7 @@ fail:
  * each in col_mask) and their neighbour columns: near[:C * R] (C for a missing one; column C is
  * empty). lut is -1 over all lines and is left so. */
 static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(11);
+    BEGIN_ARGS(11);
     INT(m, 1);
     INT(gz, 2);
     INT(nr, 4);
@@ -332,11 +335,7 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     }
     for (i64 j = 0; j < nc; j++) lut[keys[col_start[j]] / gz] = -1;
     Py_END_ALLOW_THREADS
-    release(&b);
-    return PyLong_FromLongLong(nc);
-fail:
-    release(&b);
-    return NULL;
+    RETURN_COUNT_OR_FAIL(nc);
 }
 
 /* The count-bits loop of column_counts (see there). */
@@ -379,8 +378,7 @@ static void column_counts_loop(const u64 *col_mask, const i64 *voxel_col, const 
  * the offsets of one neighbour column (run_valid: bit d + 1 for each z step d, run_first: its
  * first offset). */
 static PyObject *column_counts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(13);
+    BEGIN_ARGS(13);
     INT(m, 4);
     INT(nc, 5);
     INT(nr, 6);
@@ -401,18 +399,13 @@ static PyObject *column_counts(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_BEGIN_ALLOW_THREADS
     column_counts_loop(col_mask, voxel_col, z, near, m, nr, run_valid, run_first, kk, bits_of, counts, by_count);
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* count_order(counts[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
  * neighbour counts in [0, K], a stable counting sort; rank is its inverse. */
 static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(6);
+    BEGIN_ARGS(6);
     INT(m, 1);
     INT(kk, 2);
     IN(i64, counts, 0, m);
@@ -436,11 +429,7 @@ static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t n
     }
     Py_END_ALLOW_THREADS
     free(start);
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 POPCNT_CLONES
@@ -476,8 +465,7 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
  * neighbours (advanced); voxel v's product rows start at product_start[c] + (rank[v] -
  * row_start[c]) * c. The offsets' padding is left to pad_chunks. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(21);
+    BEGIN_ARGS(21);
     INT(m, 5);
     INT(nc, 6);
     INT(nr, 7);
@@ -503,18 +491,13 @@ static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t 
     column_pairs_loop(col_start, col_mask, voxel_col, z, near, m, nr, bits_of, counts, rank, run_of, step_of, kk,
                       cursor, product_start, row_start, pairs, product);
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* pad_chunks(pairs[P'], base[K], per_offset[K], chunk_ends[K], K): pad each offset's last chunk
  * with its last pair (offset o's pairs fill base[o] .. base[o] + per_offset[o]). */
 static PyObject *pad_chunks(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(5);
+    BEGIN_ARGS(5);
     INT(kk, 4);
     IN(i64, base, 1, kk);
     IN(i64, per_offset, 2, kk);
@@ -525,11 +508,7 @@ static PyObject *pad_chunks(PyObject *self, PyObject *const *args, Py_ssize_t na
         if (per_offset[o])
             for (i64 j = end; j < chunk_ends[o]; j++) pairs[j] = pairs[end - 1];
     }
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* neighbours_merge(keys[M], M, delta[K], K, run_first[R], run_len[R], R, rows i32[M * K],
@@ -539,8 +518,7 @@ fail:
  * voxel; counts and per_offset the pairs per voxel and per offset. The offsets come in runs of
  * consecutive deltas, and each run's first key >= key + its first delta only moves forward. */
 static PyObject *neighbours_merge(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(11);
+    BEGIN_ARGS(11);
     INT(m, 1);
     INT(kk, 3);
     INT(nr, 6);
@@ -590,11 +568,7 @@ static PyObject *neighbours_merge(PyObject *self, PyObject *const *args, Py_ssiz
     Py_END_ALLOW_THREADS
     free(sk);
     free(ptr);
-    release(&b);
-    return PyLong_FromLongLong(w);
-fail:
-    release(&b);
-    return NULL;
+    RETURN_COUNT_OR_FAIL(w);
 }
 
 /* pair_tables(rows i32[P], offsets u8[P], P, counts[M], order[M], rank[M], M, base[K],
@@ -602,8 +576,7 @@ fail:
  * Pairs (offset-major, by output row, each offset's last chunk padded with its last pair) and
  * product rows (voxel-major in the new order) from neighbours_merge's output. */
 static PyObject *pair_tables(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(12);
+    BEGIN_ARGS(12);
     INT(np_, 2);
     INT(m, 6);
     INT(kk, 9);
@@ -643,67 +616,51 @@ static PyObject *pair_tables(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_END_ALLOW_THREADS
     free(start);
     free(cur);
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
-/* pool_buckets(runs[G], G, order[D], D, buckets, b_of[D], sizes[buckets]): the bucket of each
- * destination (ceil(log2 sources), capped at buckets - 1; destination d is group order[d]) and
- * the destinations per bucket. */
-static PyObject *pool_buckets(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(7);
-    INT(g, 1);
-    INT(dn, 3);
-    INT(buckets, 4);
-    IN(i64, runs, 0, g);
-    IN(i64, order, 2, dn);
-    OUT(i64, b_of, 5, dn);
-    OUT(i64, sizes, 6, buckets);
+/* The pooling bucket of a destination with c >= 1 sources: ceil(log2 c) (the bit length of
+ * c - 1), capped at buckets - 1. */
+static inline i64 bucket_of(i64 c, i64 buckets) {
+    const i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
+    return bk < buckets - 1 ? bk : buckets - 1;
+}
+
+/* pool_sizes(runs[G], G, buckets, sizes[buckets]): the destinations (groups, each with runs[g]
+ * sources) per pooling bucket. */
+static PyObject *pool_sizes(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(4);
+    INT(g_n, 1);
+    INT(buckets, 2);
+    IN(i64, runs, 0, g_n);
+    OUT(i64, sizes, 3, buckets);
     if (buckets < 1 || buckets > 62) {
-        PyErr_SetString(PyExc_ValueError, "pool_buckets: buckets must be in 1..62");
+        PyErr_SetString(PyExc_ValueError, "pool_sizes: buckets must be in 1..62");
         goto fail;
     }
     Py_BEGIN_ALLOW_THREADS
     memset(sizes, 0, (size_t)buckets * sizeof(i64));
-    for (i64 d = 0; d < dn; d++) {
-        const i64 c = runs[order[d]];
-        /* ceil(log2 c) for c >= 1 is the bit length of c - 1. */
-        i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
-        bk = bk < buckets - 1 ? bk : buckets - 1;
-        b_of[d] = bk;
-        sizes[bk]++;
-    }
+    for (i64 g = 0; g < g_n; g++) sizes[bucket_of(runs[g], buckets)]++;
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[D], D, b_of[D], sizes[B], B, flat[F], F, rows[D])
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G])
  * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
  * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
  * row in the concatenation of the buckets. */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(12);
+    BEGIN_ARGS(10);
     INT(s_n, 1);
     INT(g_n, 3);
-    INT(dn, 5);
-    INT(buckets, 8);
-    INT(f_n, 10);
+    INT(buckets, 6);
+    INT(f_n, 8);
     IN(i64, sources, 0, s_n);
     IN(i64, runs, 2, g_n);
-    IN(i64, order, 4, dn);
-    IN(i64, b_of, 6, dn);
-    IN(i64, sizes, 7, buckets);
-    OUT(i64, flat, 9, f_n);
-    OUT(i64, rows, 11, dn);
+    IN(i64, order, 4, g_n);
+    IN(i64, sizes, 5, buckets);
+    OUT(i64, flat, 7, f_n);
+    OUT(i64, rows, 9, g_n);
     i64 need = 0;
     for (i64 k = 0; k < buckets; k++) need += sizes[k] << k;
     if (need > f_n || buckets < 1 || buckets > 62) {
@@ -730,8 +687,8 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         first_row[k] = first_row[k - 1] + sizes[k - 1];
         first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
     }
-    for (i64 d = 0; d < dn; d++) {
-        const i64 bk = b_of[d], gr = order[d], last = last_of[gr], w = first_flat[bk];
+    for (i64 d = 0; d < g_n; d++) {
+        const i64 gr = order[d], bk = bucket_of(runs[gr], buckets), last = last_of[gr], w = first_flat[bk];
         rows[d] = first_row[bk]++;
         if (bk == 0) {
             flat[w] = sources[last];
@@ -744,19 +701,14 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     Py_END_ALLOW_THREADS
     free(last_of);
     free(first);
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* rows_and_coords(keys[G], sources[S], S, runs[G], order[M], rank[G], M, dims[3], source_rows[S],
  *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
  * the voxels in the new order from their keys on the padded grid dims. */
 static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(10);
+    BEGIN_ARGS(10);
     INT(s_n, 2);
     INT(m, 6);
     IN(i64, keys, 0, m);
@@ -781,11 +733,7 @@ static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize
         c[0] = scan;
     }
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 /* Floor division of a by a positive b (Python's //). */
@@ -797,8 +745,7 @@ static inline i64 floordiv(i64 a, i64 b) {
 /* coarse_keys(coords[M, 4], M, factor, dims[3], flatten, keys[M]): keys on the padded grid dims of
  * the coarse cells of (batch, x, y, z) coordinates floored by factor (z set to 0 with flatten). */
 static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    Buffers b = {.n = 0};
-    CHECK_NARGS(6);
+    BEGIN_ARGS(6);
     INT(m, 1);
     INT(factor, 2);
     INT(flatten, 4);
@@ -817,11 +764,7 @@ static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t n
         keys[i] = ((c[0] * gx + floordiv(c[1], factor) + 1) * gy + floordiv(c[2], factor) + 1) * gz + zc + 1;
     }
     Py_END_ALLOW_THREADS
-    release(&b);
-    Py_RETURN_NONE;
-fail:
-    release(&b);
-    return NULL;
+    RETURN_NONE_OR_FAIL;
 }
 
 #define FAST(name, doc) {#name, (PyCFunction)(void (*)(void))name, METH_FASTCALL, doc}
@@ -840,8 +783,8 @@ static PyMethodDef methods[] = {
     FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
-    FAST(pool_buckets, "pool_buckets(runs, G, order, D, buckets, b_of, sizes)"),
-    FAST(pool, "pool(sources, S, runs, G, order, D, b_of, sizes, B, flat, F, rows)"),
+    FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows)"),
     FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},

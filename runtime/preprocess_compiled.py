@@ -264,13 +264,13 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
 
 def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool: PoolTables) -> dict[str, np.ndarray]:
     """``preprocess.pool_tables`` of the grouped sources (int64[S], runs int64[G]) into the
-    destinations ``order`` int64[D] (key-order groups), in the scan's arena."""
-    buckets, d = len(pool.buckets), order.shape[0]
-    b_of, sizes = np.empty(d, np.int64), np.empty(buckets, np.int64)
-    _c.pool_buckets(runs, runs.shape[0], order, d, buckets, b_of, sizes)
+    destinations ``order`` int64[G] (the groups in the new order), in the scan's arena."""
+    buckets, g = len(pool.buckets), runs.shape[0]
+    sizes = np.empty(buckets, np.int64)
+    _c.pool_sizes(runs, g, buckets, sizes)
     n_flat = int(np.sum(sizes << np.arange(buckets)))
-    flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((d,), np.int64)
-    _c.pool(sources, sources.shape[0], runs, runs.shape[0], order, d, b_of, sizes, buckets, flat, n_flat, pool_rows)
+    flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
+    _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows)
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b

@@ -63,7 +63,7 @@ STAGES: dict[str, dict[str, list[str]]] = {
         "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords"],
         "neighbour counts, lookups, reorder": ["columns", "column_counts", "count_order", "neighbours_merge"],
         "kernel maps": ["column_pairs", "pad_chunks", "pair_tables"],
-        "pool tables": ["pool_buckets", "pool"],
+        "pool tables": ["pool_sizes", "pool"],
     },
 }
 
