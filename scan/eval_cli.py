@@ -12,10 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import click
+from click.core import ParameterSource
 
 from scan.runtime.clistyle import CONTEXT, AliasOption, progressbar, setup_logging, verbosity_options, version_option
-from scan.evaluate import KITTI_MIN_POINTS, NUSCENES_MIN_POINTS, evaluate_kitti
+from scan.evaluate import KITTI_MIN_POINTS, NUSCENES_MIN_POINTS, evaluate_kitti, evaluate_label_files, label_file_pairs
 from scan.evaluate4d import evaluate_kitti_4d
+from scan.runtime.dataset import DatasetNotFoundError, kitti_sequences_dir
 from scan.runtime.io import ScanFileError, atomic_write_bytes
 from scan.runtime.labels import KITTI_SPLITS
 
@@ -84,17 +86,24 @@ def format_table_4d(result: dict[str, Any]) -> str:
 
 @click.command(context_settings=CONTEXT)
 @click.option(
-    "--data", "dataset", cls=AliasOption, hidden_aliases=("--dataset",), required=True, type=click.Path(path_type=Path),
+    "--data", "dataset", cls=AliasOption, hidden_aliases=("--dataset",), type=click.Path(path_type=Path),
     help="SemanticKITTI root holding sequences/XX/velodyne/NNNNNN.bin and labels/NNNNNN.label "
     "(every listed scan needs its label).",
 )
 @click.option(
+    "--labels", "labels", type=click.Path(path_type=Path), default=None,
+    help="Instead of --data: a ground-truth .label file, or a folder of them, outside the SemanticKITTI "
+    "layout; --predictions is then a .label file or a folder holding the same file names.",
+)
+@click.option(
     "--predictions", "predictions", required=True, type=click.Path(path_type=Path),
-    help="Prediction root holding sequences/XX/predictions/NNNNNN.label (raw ids) for every labelled frame.",
+    help="Prediction root holding sequences/XX/predictions/NNNNNN.label (raw ids) for every labelled frame; "
+    "with --labels, a .label file or a folder of STEM.label files (as scan-infer SCAN.bin -o FOLDER writes).",
 )
 @click.option(
     "--split", type=click.Choice(sorted(KITTI_SPLITS)), default="valid", show_default=True,
-    help="Split to evaluate (test has no public labels).",
+    help="Split to evaluate (test has no public labels); with --sequences and no --split, the split "
+    "holding those sequences.",
 )
 @click.option(
     "--sequences", multiple=True, metavar="XX",
@@ -119,7 +128,8 @@ def format_table_4d(result: dict[str, Any]) -> str:
 @verbosity_options
 @version_option("scan-eval")
 def main(
-    dataset: Path,
+    dataset: Path | None,
+    labels: Path | None,
     predictions: Path,
     split: str,
     sequences: tuple[str, ...],
@@ -136,19 +146,17 @@ def main(
     S_cls, id switches and per-class association and IoU.
     """
     setup_logging(verbose, quiet)
-    for name, path in (("--data", dataset), ("--predictions", predictions)):
-        if not path.is_dir():
-            raise click.BadParameter(f"{path}: no such folder", param_hint=name)
+    seqs = [s for value in sequences for s in value.replace(",", " ").split()] or None
     try:
         with contextlib.ExitStack() as stack:
-            result = (evaluate_kitti_4d if four_d else evaluate_kitti)(
-                dataset,
-                predictions,
-                split,
-                min_points=min_points,
-                sequences=[s for value in sequences for s in value.replace(",", " ").split()] or None,
-                progress=_LazyProgress(stack, quiet),
-            )
+            progress = _LazyProgress(stack, quiet)
+            if labels is not None:
+                _refuse_layout_options(dataset, seqs, four_d)
+                result = evaluate_label_files(label_file_pairs(labels, predictions), min_points=min_points,
+                                              progress=progress)
+            else:
+                result = _evaluate_layout(dataset, predictions, _layout_split(split, seqs), seqs, min_points,
+                                          four_d, progress)
     except (ScanFileError, FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from e
     click.echo(format_table_4d(result) if four_d else format_table(result))
@@ -158,6 +166,69 @@ def main(
         except OSError as e:
             raise click.ClickException(f"{json_path}: cannot write the JSON result ({e})") from e
         click.echo(f"wrote {json_path}")
+
+
+def _refuse_layout_options(dataset: Path | None, sequences: list[str] | None, four_d: bool) -> None:
+    """UsageError naming the SemanticKITTI-layout options given with ``--labels``, which they cannot apply to."""
+    ctx = click.get_current_context()
+    given = [name for name, on in (("--data", dataset is not None), ("--sequences", sequences is not None),
+                                   ("--split", ctx.get_parameter_source("split") != ParameterSource.DEFAULT),
+                                   ("--4d", four_d)) if on]
+    if given:
+        raise click.UsageError(
+            f"--labels scores .label files outside the SemanticKITTI layout; {', '.join(given)} "
+            f"{'needs' if len(given) == 1 else 'need'} that layout (give --data ROOT instead of --labels)"
+        )
+
+
+def _layout_split(split: str, sequences: list[str] | None) -> str | None:
+    """The split to score: ``--split`` when given; with ``--sequences`` alone, the split holding them
+    all (None when they span several), so ``--sequences 00`` needs no ``--split train``."""
+    if sequences is None or click.get_current_context().get_parameter_source("split") != ParameterSource.DEFAULT:
+        return split
+    names = {f"{int(s):02d}" if s.isdigit() else s for s in sequences}
+    return next((name for name, seqs in KITTI_SPLITS.items() if names <= set(seqs)), None)
+
+
+def _evaluate_layout(
+    dataset: Path | None,
+    predictions: Path,
+    split: str | None,
+    sequences: list[str] | None,
+    min_points: int,
+    four_d: bool,
+    progress: _LazyProgress,
+) -> dict[str, Any]:
+    """``evaluate_kitti`` (or ``_4d``) of a SemanticKITTI tree; a split absent from the tree gets an
+    error naming the sequences it does hold and the options that score them."""
+    if dataset is None:
+        raise click.UsageError("give --data ROOT (a SemanticKITTI tree) or --labels FILE|FOLDER (.label files)")
+    for name, path in (("--data", dataset), ("--predictions", predictions)):
+        if not path.is_dir():
+            raise click.BadParameter(f"{path}: no such folder", param_hint=name)
+    try:
+        return (evaluate_kitti_4d if four_d else evaluate_kitti)(
+            dataset, predictions, split, min_points=min_points, sequences=sequences, progress=progress
+        )
+    except DatasetNotFoundError as e:
+        present = _sequences_present(dataset)
+        if sequences is not None or not present:
+            raise
+        splits = sorted({name for name, seqs in KITTI_SPLITS.items() for s in present if s in seqs})
+        raise DatasetNotFoundError(
+            f"{e}; it holds sequence{'s' if len(present) > 1 else ''} {' '.join(present)} "
+            f"(split {' and '.join(splits) or 'none'}): pass --sequences {','.join(present)}"
+            + (f" or --split {splits[0]}" if len(splits) == 1 else "")
+        ) from None
+
+
+def _sequences_present(root: Path) -> list[str]:
+    """Names of the sequences of a SemanticKITTI tree that hold scans (``XX/velodyne/*.bin``); [] without a tree."""
+    try:
+        seq_dir = kitti_sequences_dir(root)
+    except DatasetNotFoundError:
+        return []
+    return sorted(p.name for p in seq_dir.iterdir() if p.is_dir() and any((p / "velodyne").glob("*.bin")))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -288,18 +288,22 @@ def _sequence_name(name: str | int) -> str:
 
 def _read_scan_labels(frame: KittiFrame, predictions_root: Path) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth and predicted label words of one frame: uint32[N] each, N checked equal."""
-    gt = read_label(frame.label_path)
     pred_path = Path(prediction_path(predictions_root, frame))
+    return _read_label_pair(Path(frame.label_path), pred_path, f"sequence {frame.sequence} frame {frame.frame}")
+
+
+def _read_label_pair(gt_path: Path, pred_path: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth and predicted label words (uint32[N] each, N checked equal, the prediction's class
+    ids checked) of one scan; ``what`` names the scan in the error of a missing prediction."""
+    gt = read_label(gt_path)
     if not pred_path.is_file():
         raise ScanFileNotFoundError(
-            f"{pred_path}: prediction missing for sequence {frame.sequence} frame {frame.frame} "
-            f"(ground truth {frame.label_path} has {gt.shape[0]} points)"
+            f"{pred_path}: prediction missing for {what} (ground truth {gt_path} has {gt.shape[0]} points)"
         )
     pred = read_label(pred_path)
     if pred.shape[0] != gt.shape[0]:
         raise ScanFileError(
-            f"{pred_path}: {pred.shape[0]} predicted labels but the ground truth {frame.label_path} "
-            f"has {gt.shape[0]} points"
+            f"{pred_path}: {pred.shape[0]} predicted labels but the ground truth {gt_path} has {gt.shape[0]} points"
         )
     _check_class_ids(pred, pred_path)
     return gt, pred
@@ -361,17 +365,81 @@ def evaluate_kitti(
     evaluator = PanopticEvaluator(min_points=min_points)
     pred_root = Path(predictions_root)
     for done, frame in enumerate(frames, start=1):
-        gt, pred = _read_scan_labels(frame, pred_root)
-        evaluator.add(
-            map_raw_to_learning(pred & 0xFFFF),
-            (pred >> 16).astype(np.int64),
-            map_raw_to_learning(gt & 0xFFFF),
-            (gt >> 16).astype(np.int64),
-        )
+        _add_label_words(evaluator, *_read_scan_labels(frame, pred_root))
         if progress is not None:
             progress(done, len(frames))
     result = evaluator.result()
     result["split"] = split
     result["sequences"] = sorted({str(f.sequence) for f in frames})
     logger.info("evaluated %d scans of split %s: PQ %.4f mIoU %.4f", len(frames), split, result["pq"], result["miou"])
+    return result
+
+
+def _add_label_words(evaluator: PanopticEvaluator, gt: np.ndarray, pred: np.ndarray) -> None:
+    """Add one scan's ground-truth and predicted label words (uint32[N]: raw class id | instance << 16)."""
+    evaluator.add(
+        map_raw_to_learning(pred & 0xFFFF),
+        (pred >> 16).astype(np.int64),
+        map_raw_to_learning(gt & 0xFFFF),
+        (gt >> 16).astype(np.int64),
+    )
+
+
+def label_file_pairs(
+    labels: str | os.PathLike[str], predictions: str | os.PathLike[str]
+) -> list[tuple[Path, Path]]:
+    """Pair ground-truth and predicted ``.label`` files outside the SemanticKITTI layout.
+
+    labels: one ``.label`` file, or a folder whose ``*.label`` files are the ground truth.
+    predictions: a ``.label`` file (with a file of labels), or a folder holding ``STEM.label`` for
+        each ground-truth ``STEM.label`` (what ``scan-infer SCAN.bin -o FOLDER`` writes).
+    Returns (ground truth, prediction) paths in the ground truth's name order; a missing prediction
+    is reported when it is read. Raises ScanFileNotFoundError naming the path that does not exist or
+    the folder without ``.label`` files, ValueError for a folder of labels against one prediction file.
+    """
+    labels, predictions = Path(labels), Path(predictions)
+    for path in (labels, predictions):
+        if not path.exists():
+            raise ScanFileNotFoundError(f"{path}: no such file or folder")
+    if labels.is_dir():
+        if not predictions.is_dir():
+            raise ValueError(
+                f"{predictions}: a file, but the labels {labels} are a folder; give a folder of predictions "
+                "holding a STEM.label for each of its STEM.label files"
+            )
+        gt_files = sorted(p for p in labels.glob("*.label") if p.is_file())
+        if not gt_files:
+            raise ScanFileNotFoundError(f"{labels}: no .label files in this folder")
+    else:
+        gt_files = [labels]
+    return [(gt, predictions / gt.name if predictions.is_dir() else predictions) for gt in gt_files]
+
+
+def evaluate_label_files(
+    pairs: Sequence[tuple[str | os.PathLike[str], str | os.PathLike[str]]],
+    *,
+    min_points: int = KITTI_MIN_POINTS,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Score (ground truth, prediction) ``.label`` pairs as ``evaluate_kitti`` scores a split.
+
+    pairs: paths of SemanticKITTI label files (uint32 per point: raw class id | instance id << 16),
+        from ``label_file_pairs`` or any list; metrics accumulate over all of them.
+    progress: called as ``progress(done, total)`` after each pair.
+    Returns ``PanopticEvaluator.result()`` plus ``labels`` (the ground-truth paths, as strings).
+    Raises ScanFileError naming the file when a prediction is missing (ScanFileNotFoundError),
+    unreadable, holds ids that are not raw SemanticKITTI ids, or differs in length from its ground
+    truth; ValueError when ``pairs`` is empty.
+    """
+    if not pairs:
+        raise ValueError("no label pairs to evaluate")
+    evaluator = PanopticEvaluator(min_points=min_points)
+    for done, (gt_path, pred_path) in enumerate(pairs, start=1):
+        gt_path, pred_path = Path(gt_path), Path(pred_path)
+        _add_label_words(evaluator, *_read_label_pair(gt_path, pred_path, f"the labels {gt_path.name}"))
+        if progress is not None:
+            progress(done, len(pairs))
+    result = evaluator.result()
+    result["labels"] = [str(Path(gt)) for gt, _ in pairs]
+    logger.info("evaluated %d label pairs: PQ %.4f mIoU %.4f", len(pairs), result["pq"], result["miou"])
     return result

@@ -17,7 +17,7 @@ import pytest
 from click.testing import CliRunner
 
 from scan.eval_cli import main as eval_main
-from scan.evaluate import PanopticEvaluator, evaluate_kitti
+from scan.evaluate import PanopticEvaluator, evaluate_kitti, evaluate_label_files, label_file_pairs
 from scan.runtime.io import ScanFileError, read_label, write_bin, write_label
 from scan.runtime.labels import KITTI_CLASS_NAMES, map_raw_to_learning
 
@@ -480,7 +480,97 @@ def test_cli_bad_input(tmp_path: Path) -> None:
     res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--split", "train"])
     assert res.exit_code != 0 and "no scans found" in res.output
     res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--sequences", "00"])
+    assert res.exit_code != 0 and "no scans found for sequences ['00']" in res.output
+    res = runner.invoke(eval_main, ["--dataset", str(data), "--predictions", str(pred), "--split", "valid",
+                                    "--sequences", "00"])
     assert res.exit_code != 0 and "not in split" in res.output
+
+
+def move_to_sequence_00(data: Path, pred: Path) -> None:
+    """The tiny tree's sequence 08 renamed 00 (a training sequence), in the data and the predictions."""
+    (data / "sequences" / "08").rename(data / "sequences" / "00")
+    (pred / "sequences" / "08").rename(pred / "sequences" / "00")
+
+
+def test_cli_sequence_00_without_split(tmp_path: Path) -> None:
+    """A tree holding only sequence 00: the default split (valid) names what it holds and the way out;
+    --sequences 00 alone scores it as split train, with the tree's hand-worked figures."""
+    data, pred = write_tree(tmp_path)
+    move_to_sequence_00(data, pred)
+    runner = CliRunner()
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred)])
+    assert res.exit_code == 1
+    assert "no scans found for split 'valid'" in res.output
+    assert "it holds sequence 00 (split train): pass --sequences 00 or --split train" in res.output
+    out = tmp_path / "r.json"
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred), "--sequences", "00",
+                                    "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "split: train   sequences: 00" in res.output
+    check_tree_result(json.loads(out.read_text()))
+    res = runner.invoke(eval_main, ["--data", str(data), "--predictions", str(pred), "--split", "train",
+                                    "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    check_tree_result(json.loads(out.read_text()))
+
+
+def test_one_label_pair(tmp_path: Path) -> None:
+    """One hand-worked pair outside the layout. Ground truth: a car (raw 10, instance 3) of 100 points,
+    road (40) of 50. Prediction: 80 of the car's points car (instance 7), 20 road, and the road road.
+    car: one segment, IoU 80/100 → TP, PQ = SQ = 4/5, IoU 4/5; road: IoU 50/70 → TP, PQ = IoU = 5/7."""
+    gt = np.array([(3 << 16) | 10] * 100 + [40] * 50, dtype=np.uint32)
+    pr = np.array([(7 << 16) | 10] * 80 + [40] * 20 + [40] * 50, dtype=np.uint32)
+    write_label(tmp_path / "scan.label", gt)
+    write_label(tmp_path / "out" / "scan.label", pr)
+    out = tmp_path / "r.json"
+    for predictions in (tmp_path / "out" / "scan.label", tmp_path / "out"):  # a file, or the folder scan-infer fills
+        res = CliRunner().invoke(eval_main, ["--labels", str(tmp_path / "scan.label"), "--predictions",
+                                             str(predictions), "-o", str(out)])
+        assert res.exit_code == 0, res.output
+        assert "present (2 classes)" in res.output
+        r = json.loads(out.read_text())
+        assert r["num_scans"] == 1 and r["labels"] == [str(tmp_path / "scan.label")]
+        assert (cls(r, CAR)["tp"], cls(r, CAR)["fp"], cls(r, CAR)["fn"]) == (1, 0, 0)
+        assert cls(r, CAR)["pq"] == pytest.approx(4 / 5, **TOL) and cls(r, CAR)["iou"] == pytest.approx(4 / 5, **TOL)
+        assert cls(r, ROAD)["pq"] == pytest.approx(5 / 7, **TOL) and cls(r, ROAD)["iou"] == pytest.approx(5 / 7, **TOL)
+        assert r["pq_present"] == pytest.approx((4 / 5 + 5 / 7) / 2, **TOL)
+        assert r["miou"] == pytest.approx((4 / 5 + 5 / 7) / 19, **TOL)
+
+
+def test_folders_of_label_pairs(tmp_path: Path) -> None:
+    """A folder of ground-truth labels against a folder of same-named predictions scores as the tree
+    they came from (its hand-worked figures); a missing or short prediction is named."""
+    data, pred = write_tree(tmp_path)
+    labels, preds = data / "sequences" / "08" / "labels", pred / "sequences" / "08" / "predictions"
+    pairs = label_file_pairs(labels, preds)
+    assert [(g.name, p.name) for g, p in pairs] == [("000000.label",) * 2, ("000001.label",) * 2]
+    check_tree_result(evaluate_label_files(pairs))
+    runner = CliRunner()
+    res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds)])
+    assert res.exit_code == 0, res.output
+    assert " 80.00" in res.output and " 77.78" in res.output
+    write_label(preds / "000001.label", np.zeros(179, dtype=np.uint32))
+    res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds)])
+    assert res.exit_code == 1 and "000001.label: 179 predicted labels" in res.output and "180 points" in res.output
+    (preds / "000001.label").unlink()
+    res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds)])
+    assert res.exit_code == 1 and "000001.label: prediction missing for the labels 000001.label" in res.output
+
+
+def test_label_pairs_refuse_what_does_not_apply(tmp_path: Path) -> None:
+    data, pred = write_tree(tmp_path)
+    labels, preds = data / "sequences" / "08" / "labels", pred / "sequences" / "08" / "predictions"
+    runner = CliRunner()
+    res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds), "--split", "valid", "--4d"])
+    assert res.exit_code == 2 and "--split, --4d need that layout" in res.output
+    res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds / "000000.label")])
+    assert res.exit_code == 1 and "a file, but the labels" in res.output
+    res = runner.invoke(eval_main, ["--labels", str(tmp_path / "none.label"), "--predictions", str(preds)])
+    assert res.exit_code == 1 and "none.label: no such file or folder" in res.output
+    res = runner.invoke(eval_main, ["--labels", str(tmp_path), "--predictions", str(preds)])
+    assert res.exit_code == 1 and "no .label files in this folder" in res.output
+    res = runner.invoke(eval_main, ["--predictions", str(preds)])
+    assert res.exit_code == 2 and "give --data ROOT" in res.output
 
 
 def test_runs_without_torch(tmp_path: Path) -> None:
