@@ -139,15 +139,15 @@ def test_submit_from_many_threads_counts_every_frame(predictor, cloud):
         loop.submit(cloud)
 
 
-def _readme_block(heading: str) -> str:
-    """The first ```python block after ``heading`` in README.md."""
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+def _docs_block(page: str, heading: str) -> str:
+    """The first ```python block after ``heading`` in the Markdown file ``page`` of the repository."""
+    text = (Path(__file__).resolve().parents[1] / page).read_text()
     after = text[text.index(heading):]
     return after.split("```python\n", 1)[1].split("```", 1)[0]
 
 
-def test_readme_ros2_node_callback_with_rosbags_message_classes(tiny_scans):
-    """The README's "In a ROS 2 node" callback, run as printed with rosbags' ROS 2 message classes
+def test_ros2_node_callback_with_rosbags_message_classes(tiny_scans):
+    """docs/drives.md's "In a ROS 2 node" callback, run as printed with rosbags' ROS 2 message classes
     in place of sensor_msgs' (rclpy is the only thing left out)."""
     pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
     from rosbags.typesys import Stores, get_typestore
@@ -160,7 +160,7 @@ def test_readme_ros2_node_callback_with_rosbags_message_classes(tiny_scans):
     published = []
     ns = {"PointCloud2": t["PointCloud2"], "PointField": t["PointField"], "publish": published.append,
           "as_data": lambda cloud: cloud.view(np.uint8).reshape(-1)}
-    exec(compile(_readme_block("### In a ROS 2 node"), "README.md", "exec"), ns)
+    exec(compile(_docs_block("docs/drives.md", "## In a ROS 2 node"), "docs/drives.md", "exec"), ns)
     layout = DRIVERS["velodyne"]
     msgs = []
     for i, scan in enumerate(tiny_scans[:2]):
