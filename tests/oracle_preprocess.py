@@ -1,7 +1,7 @@
-# FROZEN ORACLE: the slower pre-processing that the current one replaced, kept as a test
-# oracle. tests/test_preprocess_oracle.py checks that scan.runtime.preprocess gives the same feeds
+# FROZEN ORACLE: a slower pre-processing, written independently of scan.runtime.preprocess and
+# kept as a test oracle. tests/test_preprocess_oracle.py checks that scan.runtime.preprocess gives the same feeds
 # as this module, bit for bit (names, dtypes, shapes, values). Do not edit or "improve" this file:
-# its value is that it is the old, independently written implementation. Only its relative imports
+# its value is that it was written independently of the one it checks. Only its relative imports
 # were made absolute so that it runs from the tests folder.
 """Numpy pre-processing: everything data-dependent happens here, so the graph only gathers and reduces.
 

@@ -151,7 +151,7 @@ def test_scan_infer_counts_unseen_scans_and_strict_input_fails_them(tmp_path, ex
     assert r.exit_code == 1 and "1 of 2 scans failed" in r.stderr and "millimetres" in r.stderr
 
 
-# ----- layouts that used to be misread ---------------------------------------------------------
+# ----- layouts a reader could misread ----------------------------------------------------------
 
 def test_five_column_file_with_fractional_columns_named_bin_is_refused(tmp_path, tiny_scans):
     s = tiny_scans[0][: tiny_scans[0].shape[0] // 4 * 4]

@@ -328,8 +328,7 @@ def _cell_spread_cm(p: np.ndarray, cell: float = 0.5) -> float:
 def test_fine_scale_roughness_is_that_of_real_ground(sequence):
     """Within 0.5 m cells at 4-20 m, real road and sidewalk points spread 0.4-1.1 cm in z and
     terrain 1.2-3.7 cm (the real sample's mown lawn 1.2-1.3, ten KITTI-360 scans 2.8-3.7);
-    generator version 2 gave road 1.6-2.1 cm, rougher than its sidewalk, which taught a model that
-    smooth ground is sidewalk."""
+    road rougher than sidewalk (1.6-2.1 cm) teaches a model that smooth ground is sidewalk."""
     spread = {c: [] for c in (synth.ROAD, synth.SIDEWALK, synth.TERRAIN)}
     for scan in sequence:
         sem, _ = _split(scan)
