@@ -45,8 +45,7 @@ def _pct(value: float) -> str:
 def format_table(result: dict[str, Any]) -> str:
     """The summary and the per-class table of an ``evaluate_kitti`` result, figures in percent."""
     lines = [
-        f"scans: {result['num_scans']}   split: {result.get('split', '-')}   "
-        f"sequences: {' '.join(result.get('sequences', [])) or '-'}   min points: {result['min_points']}",
+        f"scans: {result['num_scans']}   {_scored_what(result)}   min points: {result['min_points']}",
         "",
         f"{'(%)':<22}{'PQ':>7}{'PQ†':>7}{'SQ':>7}{'RQ':>7}{'mIoU':>7}",
         f"{'all classes':<22}{_pct(result['pq'])} {_pct(result['pq_dagger'])} {_pct(result['sq'])} "
@@ -64,6 +63,18 @@ def format_table(result: dict[str, Any]) -> str:
             f"{c['tp']:>8}{c['fp']:>8}{c['fn']:>8}  {'yes' if c['present'] else 'no'}"
         )
     return "\n".join(lines)
+
+
+def _scored_what(result: dict[str, Any]) -> str:
+    """``split: valid   sequences: 08`` for a tree, ``labels: scan.label`` (or ``labels: N files in DIR``)
+    for label files scored outside the layout."""
+    if "labels" not in result:
+        return f"split: {result.get('split', '-')}   sequences: {' '.join(result.get('sequences', [])) or '-'}"
+    files = [Path(f) for f in result["labels"]]
+    parents = {f.parent for f in files}
+    if len(files) == 1:
+        return f"labels: {files[0]}"
+    return f"labels: {len(files)} files in {parents.pop()}" if len(parents) == 1 else f"labels: {len(files)} files"
 
 
 def format_table_4d(result: dict[str, Any]) -> str:

@@ -527,7 +527,7 @@ def test_one_label_pair(tmp_path: Path) -> None:
         res = CliRunner().invoke(eval_main, ["--labels", str(tmp_path / "scan.label"), "--predictions",
                                              str(predictions), "-o", str(out)])
         assert res.exit_code == 0, res.output
-        assert "present (2 classes)" in res.output
+        assert "present (2 classes)" in res.output and f"scans: 1   labels: {tmp_path / 'scan.label'}   " in res.output
         r = json.loads(out.read_text())
         assert r["num_scans"] == 1 and r["labels"] == [str(tmp_path / "scan.label")]
         assert (cls(r, CAR)["tp"], cls(r, CAR)["fp"], cls(r, CAR)["fn"]) == (1, 0, 0)
@@ -548,7 +548,7 @@ def test_folders_of_label_pairs(tmp_path: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds)])
     assert res.exit_code == 0, res.output
-    assert " 80.00" in res.output and " 77.78" in res.output
+    assert " 80.00" in res.output and " 77.78" in res.output and f"scans: 2   labels: 2 files in {labels}" in res.output
     write_label(preds / "000001.label", np.zeros(179, dtype=np.uint32))
     res = runner.invoke(eval_main, ["--labels", str(labels), "--predictions", str(preds)])
     assert res.exit_code == 1 and "000001.label: 179 predicted labels" in res.output and "180 points" in res.output
