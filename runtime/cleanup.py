@@ -18,7 +18,12 @@ import math
 
 import numpy as np
 
-__all__ = ["filter_instances", "nearest_index"]
+try:
+    from . import _postprocess_c as _compiled
+except ImportError:  # the optional extension was not built: numpy does the searches
+    _compiled = None
+
+__all__ = ["compiled_available", "filter_instances", "nearest_index", "radius_nearest"]
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +31,11 @@ logger = logging.getLogger(__name__)
 _BLOCK_PAIRS = 1 << 18
 # Search depths, metres, of the boundary shells ``nearest_index`` tries before the whole set.
 _SHELLS = (0.5, 2.0, 8.0)
+
+
+def compiled_available() -> bool:
+    """Whether the compiled search kernels (the optional ``_postprocess_c`` extension) are built."""
+    return _compiled is not None
 
 
 def _nearest_brute(q: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,35 +98,84 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
 
 
 def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
-    """``nearest_index`` for a finite radius: only points within ``radius`` of the box's boundary
-    can be that near an outside query; they are bucketed into cubes of side ``radius``, and each
-    query is compared with the points of the 27 cubes around its own (all its candidates)."""
+    """``nearest_index`` for a finite radius: only the queries within ``radius`` of the box and the
+    points within ``radius`` of its boundary (the shell) can be that near each other; the search
+    (``radius_nearest``) compares the one with the other."""
     out = np.full(q.shape[0], -1, dtype=np.int64)
     if q.shape[0] == 0 or p.shape[0] == 0:
         return out
     gap = np.maximum(np.maximum(lo[None] - q, q - hi[None]), 0.0)
     qi = np.flatnonzero((gap * gap).sum(axis=1) <= radius * radius)
-    # The shell, in the points' own dtype with a margin for its rounding; distances are float64.
-    lo_in, hi_in = (lo + radius + 1e-3).astype(p.dtype), (hi - radius - 1e-3).astype(p.dtype)
-    inner = np.ones(p.shape[0], dtype=bool)
-    for k in range(3):  # column by column: far cheaper than a [N, 3] mask and .all(axis=1)
-        col = p[:, k]
-        inner &= col > lo_in[k]
-        inner &= col < hi_in[k]
-    ci = np.flatnonzero(~inner)
-    if qi.size == 0 or ci.size == 0:
+    if qi.size == 0:
         return out
-    size = max(radius, 1e-6)
-    origin = lo - 2 * size
-    dims = np.ceil((hi - lo) / size).astype(np.int64) + 5
+    # The shell's inside, in the points' own dtype with a margin for its rounding; distances are float64.
+    lo_in, hi_in = (lo + radius + 1e-3).astype(p.dtype), (hi - radius - 1e-3).astype(p.dtype)
+    out[qi] = radius_nearest(q[qi], p, radius, skip=(lo_in, hi_in))
+    return out
+
+
+def radius_nearest(queries: np.ndarray, candidates: np.ndarray, radius: float, *,
+                   skip: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """int64[Q]: row of the nearest of the candidates (float[C, 3], metres) to each query
+    (float[Q, 3], metres) when its squared distance, float64 ``(dx² + dy²) + dz²``, is at most
+    ``radius**2``; the lowest row on ties; -1 when none is that near. All coordinates finite.
+    skip: (lo, hi) float[3] each: the candidates strictly inside that box (compared in their own
+    dtype) take no part.
+
+    The compiled kernel when the extension is built, else the numpy grid search; both give the
+    brute force's answer.
+    """
+    q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(candidates)
+    # float32 candidates go to the kernel as they are (it reads them as float64, exactly).
+    c = np.ascontiguousarray(c, dtype=c.dtype if c.dtype in (np.float32, np.float64) else np.float64).reshape(-1, 3)
+    radius = float(radius)
+    if not (math.isfinite(radius) and radius >= 0):
+        raise ValueError(f"radius must be a finite number >= 0, got {radius}")
+    out = np.full(q.shape[0], -1, dtype=np.int64)
+    if q.shape[0] == 0 or c.shape[0] == 0:
+        return out
+    box = (np.full(3, np.inf), np.full(3, -np.inf)) if skip is None else skip
+    box = np.concatenate([np.asarray(b, c.dtype).reshape(3) for b in box]).astype(np.float64)
+    if _compiled is not None:
+        _compiled.radius_nearest(q, c, c.dtype.itemsize, box, radius, out)
+        return out
+    rows = np.arange(c.shape[0])
+    if skip is not None:
+        inner = np.ones(c.shape[0], dtype=bool)
+        for k in range(3):  # column by column: far cheaper than a [N, 3] mask and .all(axis=1)
+            col = c[:, k]
+            inner &= col > box[k].astype(c.dtype)
+            inner &= col < box[3 + k].astype(c.dtype)
+        rows = np.flatnonzero(~inner)
+        if rows.size == 0:
+            return out
+    near = _radius_nearest_numpy(q, c[rows].astype(np.float64), radius, out)
+    found = near >= 0
+    near[found] = rows[near[found]]
+    return near
+
+
+def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.ndarray) -> np.ndarray:
+    """``radius_nearest`` in numpy (q float64[Q, 3], c float64[C, 3], both non-empty; out int64[Q]
+    of -1, filled and returned): the candidates are bucketed into cubes a little larger than the
+    radius (a wide cloud gets larger ones, at most 2^16 per axis), and each query is compared with
+    the candidates of the 27 cubes around its own."""
+    lo_c, hi_c = c.min(axis=0), c.max(axis=0)
+    # The margin keeps a candidate within the radius inside the 27 cubes despite rounding.
+    size = max(radius * (1 + 1e-6), float((hi_c - lo_c).max()) / 2 ** 16, 1e-9)
+    origin = lo_c - size
+    dims = np.floor((hi_c - origin) / size).astype(np.int64) + 2
+    inside = np.ones(q.shape[0], dtype=bool)
+    for k in range(3):  # a query farther than the radius from the candidates' box has none
+        inside &= (q[:, k] >= lo_c[k] - radius) & (q[:, k] <= hi_c[k] + radius)
+    qi = np.flatnonzero(inside)
 
     def key(cells: np.ndarray) -> np.ndarray:
         return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
 
-    pc = p[ci].astype(np.float64)
-    cc = np.clip(np.floor((pc - origin) / size).astype(np.int64), 0, dims - 1)
+    cc = np.clip(np.floor((c - origin) / size).astype(np.int64), 0, dims - 1)
     order = np.argsort(key(cc), kind="stable")
-    ci, pc = ci[order], pc[order]
     keys, starts, counts = np.unique(key(cc[order]), return_index=True, return_counts=True)
     qc = np.clip(np.floor((q[qi] - origin) / size).astype(np.int64), 0, dims - 1)
     pair_q, pair_s, pair_n = [], [], []
@@ -131,16 +190,15 @@ def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     if pq.size == 0:
         return out
     rep_q = np.repeat(pq, pn)
-    logger.debug("nearest_index: %d queries, %d shell points, %d pairs", qi.size, ci.size, rep_q.size)
+    logger.debug("radius_nearest: %d queries, %d candidates, %d pairs", qi.size, c.shape[0], rep_q.size)
     first = np.cumsum(pn) - pn
-    rep_k = np.repeat(ps - first, pn) + np.arange(rep_q.size)  # rows of the sorted shell
-    d2 = ((q[qi[rep_q]] - pc[rep_k]) ** 2).sum(axis=1)
-    rep_c = ci[rep_k]
+    rep_c = order[np.repeat(ps - first, pn) + np.arange(rep_q.size)]  # candidate rows
+    d2 = ((q[qi[rep_q]] - c[rep_c]) ** 2).sum(axis=1)
     ok = d2 <= radius * radius
     rep_q, rep_c, d2 = rep_q[ok], rep_c[ok], d2[ok]
     if rep_q.size == 0:
         return out
-    # Per query: the least distance, then the lowest index (the brute force's argmin).
+    # Per query: the least distance, then the lowest row (the brute force's argmin).
     pick = np.lexsort((rep_c, d2, rep_q))
     first_of_q = pick[np.r_[True, rep_q[pick][1:] != rep_q[pick][:-1]]]
     out[qi[rep_q[first_of_q]]] = rep_c[first_of_q]
@@ -150,15 +208,16 @@ def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
 def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, drop_pts: np.ndarray,
                   kept_pts: np.ndarray, radius: float) -> np.ndarray:
     """int32[len(drop_pts)]: for each dropped point, the instance of the nearest kept point of the
-    same class within ``radius`` metres (3-D), or 0."""
+    same class within ``radius`` metres (3-D; the lowest index on ties), or 0."""
     target = np.zeros(drop_pts.shape[0], dtype=np.int32)
-    for cls in np.unique(semantic[drop_pts]):
-        qi = np.flatnonzero(semantic[drop_pts] == cls)
-        cand = kept_pts[semantic[kept_pts] == cls]
+    drop_cls, kept_cls = semantic[drop_pts], semantic[kept_pts]
+    for cls in np.unique(drop_cls):
+        qi = np.flatnonzero(drop_cls == cls)
+        cand = kept_pts[kept_cls == cls]
         if cand.size == 0:
             continue
-        j, d2 = _nearest_brute(xyz[drop_pts[qi]].astype(np.float64), xyz[cand].astype(np.float64))
-        near = d2 <= radius * radius
+        j = radius_nearest(xyz[drop_pts[qi]], xyz[cand], radius)
+        near = j >= 0
         target[qi[near]] = instance[cand[j[near]]]
     return target
 

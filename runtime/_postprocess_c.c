@@ -1,0 +1,235 @@
+/* Compiled kernels of the post-processing searches (scan.runtime._postprocess_c).
+ *
+ * Built by setuptools as an optional extension; the numpy code in runtime/cleanup.py and
+ * runtime/postprocess.py is the reference and the fallback. Arrays arrive through the buffer
+ * protocol (no numpy headers); the Python wrappers check dtypes, shapes and contiguity.
+ *
+ * Floating point: every distance is computed with the operations, in the order, of the numpy
+ * reference, and the build passes -ffp-contract=off so that no multiply-add is fused: results
+ * are equal bit for bit.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Most cells of the dense grid of the radius search, per candidate (and a floor for few): a
+ * wide or sparse cloud gets cells larger than the radius rather than a table much larger than
+ * itself. */
+#define CELLS_PER_CANDIDATE 4
+#define MIN_CELLS 4096
+
+typedef struct {
+    double origin[3];
+    double inv;     /* 1 / cell side */
+    int64_t dims[3];
+} Grid;
+
+/* Cell of coordinate x on axis k, clamped to the grid. Monotone in x (each step is a correctly
+ * rounded, monotone operation), which is all the search needs of it. */
+static inline int64_t cell_of(const Grid *g, int k, double x) {
+    double v = (x - g->origin[k]) * g->inv;
+    if (!(v >= 0.0)) return 0; /* NaN too */
+    if (v >= (double)(g->dims[k] - 1)) return g->dims[k] - 1;
+    return (int64_t)v;
+}
+
+/* Coordinate k of candidate i: float32 or float64 storage, always read as float64 (exact). */
+static inline double coord(const void *c, int wide, int64_t i, int k) {
+    return wide ? ((const double *)c)[3 * i + k] : (double)((const float *)c)[3 * i + k];
+}
+
+static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t i) {
+    return (cell_of(g, 0, coord(c, wide, i, 0)) * g->dims[1] + cell_of(g, 1, coord(c, wide, i, 1))) * g->dims[2] +
+           cell_of(g, 2, coord(c, wide, i, 2));
+}
+
+/* The rows of the candidates not strictly inside the box skip[0:3] .. skip[3:6], ascending, into
+ * rows (room for nc); their bounding box into lo, hi. Returns how many. Branch-free: whether a
+ * candidate is kept is unpredictable. */
+static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
+                         double *hi) {
+    int64_t m = 0;
+    if (wide) {
+        const double *d = c;
+        for (int64_t i = 0; i < nc; i++) {
+            const double *w = d + 3 * i;
+            int inside = (w[0] > skip[0]) & (w[0] < skip[3]) & (w[1] > skip[1]) & (w[1] < skip[4]) &
+                         (w[2] > skip[2]) & (w[2] < skip[5]);
+            rows[m] = (int32_t)i;
+            m += !inside;
+        }
+    } else {
+        const float *f = c;
+        float s[6];
+        for (int k = 0; k < 6; k++) s[k] = (float)skip[k]; /* exact: the caller gives float32 values */
+        for (int64_t i = 0; i < nc; i++) {
+            const float *w = f + 3 * i;
+            int inside = (w[0] > s[0]) & (w[0] < s[3]) & (w[1] > s[1]) & (w[1] < s[4]) & (w[2] > s[2]) &
+                         (w[2] < s[5]);
+            rows[m] = (int32_t)i;
+            m += !inside;
+        }
+    }
+    for (int k = 0; k < 3; k++) {
+        lo[k] = INFINITY;
+        hi[k] = -INFINITY;
+    }
+    for (int64_t j = 0; j < m; j++) {
+        for (int k = 0; k < 3; k++) {
+            double v = coord(c, wide, rows[j], k);
+            if (v < lo[k]) lo[k] = v;
+            if (v > hi[k]) hi[k] = v;
+        }
+    }
+    return m;
+}
+
+/* A grid over the box lo..hi with cells of side >= radius (doubled while it would have more than
+ * `limit` cells) and one cell of margin on each side. */
+static Grid make_grid(const double *lo, const double *hi, double radius, int64_t limit) {
+    Grid g;
+    double size = radius > 0.0 ? radius : 1e-6;
+    for (;;) {
+        double total = 1.0;
+        for (int k = 0; k < 3; k++) {
+            double d = floor((hi[k] - lo[k]) / size) + 3.0;
+            total *= d;
+            g.dims[k] = (int64_t)d;
+        }
+        if (total <= (double)limit) break;
+        size *= 2.0;
+        if (!isfinite(size)) { /* coordinates near the float64 limit: one cell, a brute force */
+            g.dims[0] = g.dims[1] = g.dims[2] = 1;
+            break;
+        }
+    }
+    double margin = isfinite(size) ? size : 0.0;
+    for (int k = 0; k < 3; k++) g.origin[k] = lo[k] - margin;
+    g.inv = isfinite(size) ? 1.0 / size : 0.0;
+    return g;
+}
+
+/* For each query (double[Q, 3]) the row of the nearest candidate (float32 or float64 [C, 3],
+ * `wide` for float64, those strictly inside the box `skip` left out) with squared distance <= r2
+ * (float64, ((dx*dx + dy*dy) + dz*dz)), the lowest row on ties, else -1. The candidates are
+ * counting-sorted into a dense grid (make_grid); a query scans the cells its radius box overlaps.
+ * The scratch memory is int32 and only what is used is touched: on these sizes fresh pages cost
+ * more than the search. Returns 0, or -1 on memory failure. */
+static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, int wide, Py_ssize_t nc,
+                               const double *skip, double radius, int64_t *out) {
+    for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
+    if (nq == 0 || nc == 0) return 0;
+    int32_t *rows = malloc(sizeof(int32_t) * nc);
+    if (!rows) return -1;
+    double lo[3], hi[3];
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
+    if (m == 0) {
+        free(rows);
+        return 0;
+    }
+    Grid g = make_grid(lo, hi, radius, CELLS_PER_CANDIDATE * m + MIN_CELLS);
+    int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
+    int32_t *start = calloc((size_t)ncells + 1, sizeof(int32_t));
+    int32_t *cell = malloc(sizeof(int32_t) * m);
+    int32_t *order = malloc(sizeof(int32_t) * m);
+    if (!start || !cell || !order) {
+        free(rows); free(start); free(cell); free(order);
+        return -1;
+    }
+    for (int64_t j = 0; j < m; j++) {
+        cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
+        start[cell[j] + 1]++;
+    }
+    for (int64_t k = 0; k < ncells; k++) start[k + 1] += start[k];
+    for (int64_t j = 0; j < m; j++) order[start[cell[j]]++] = rows[j]; /* ascending within a cell */
+    for (int64_t k = ncells; k > 0; k--) start[k] = start[k - 1];     /* back to each cell's first */
+    start[0] = 0;
+    double r2 = radius * radius, unit = g.inv > 0.0 ? 1.0 / g.inv : 0.0;
+    for (Py_ssize_t i = 0; i < nq; i++) {
+        const double *p = q + 3 * i;
+        int64_t a[3], b[3];
+        int outside = 0;
+        for (int k = 0; k < 3; k++) {
+            /* A margin far above the rounding of the distance: with cell_of monotone, a candidate
+             * within the radius is never in a cell the box misses. */
+            double eps = 1e-6 * unit + 1e-12 * fabs(p[k]);
+            a[k] = cell_of(&g, k, (p[k] - radius) - eps);
+            b[k] = cell_of(&g, k, (p[k] + radius) + eps);
+            outside |= !(p[k] >= lo[k] - radius - eps && p[k] <= hi[k] + radius + eps);
+        }
+        if (outside) continue; /* farther than the radius from every candidate (NaN too) */
+        double best = INFINITY;
+        int64_t arg = -1;
+        for (int64_t ix = a[0]; ix <= b[0]; ix++) {
+            for (int64_t iy = a[1]; iy <= b[1]; iy++) {
+                int64_t row0 = (ix * g.dims[1] + iy) * g.dims[2];
+                for (int32_t j = start[row0 + a[2]]; j < start[row0 + b[2] + 1]; j++) {
+                    int64_t r = order[j]; /* ascending within a cell, not across cells */
+                    double dx = p[0] - coord(c, wide, r, 0), dy = p[1] - coord(c, wide, r, 1);
+                    double dz = p[2] - coord(c, wide, r, 2);
+                    double d2 = dx * dx + dy * dy;
+                    d2 = d2 + dz * dz;
+                    if (d2 < best || (d2 == best && r < arg)) {
+                        best = d2;
+                        arg = r;
+                    }
+                }
+            }
+        }
+        if (arg >= 0 && best <= r2) out[i] = arg;
+    }
+    free(rows); free(start); free(cell); free(order);
+    return 0;
+}
+
+static PyObject *radius_nearest(PyObject *self, PyObject *args) {
+    Py_buffer q, c, skip, out;
+    double radius;
+    int itemsize;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*iy*dw*", &q, &c, &itemsize, &skip, &radius, &out)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t row_bytes = 3 * (Py_ssize_t)itemsize;
+    Py_ssize_t nq = q.len / (Py_ssize_t)(3 * sizeof(double)), nc = (itemsize == 4 || itemsize == 8) ? c.len / row_bytes : 0;
+    if ((itemsize != 4 && itemsize != 8) || q.len != nq * (Py_ssize_t)(3 * sizeof(double)) ||
+        c.len != nc * row_bytes || out.len != nq * (Py_ssize_t)sizeof(int64_t) || nc >= INT32_MAX ||
+        skip.len != 6 * (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "radius_nearest: expected float64[Q, 3], float32 or float64 "
+                        "[C < 2^31, 3], float64[6], int64[Q]");
+    } else if (!(radius >= 0.0) || !isfinite(radius)) {
+        PyErr_SetString(PyExc_ValueError, "radius_nearest: the radius must be finite and >= 0");
+    } else {
+        int rc;
+        Py_BEGIN_ALLOW_THREADS
+        rc = radius_nearest_impl((const double *)q.buf, nq, c.buf, itemsize == 8, nc, (const double *)skip.buf,
+                                 radius, (int64_t *)out.buf);
+        Py_END_ALLOW_THREADS
+        if (rc != 0) PyErr_NoMemory();
+        else result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&c);
+    PyBuffer_Release(&skip);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"radius_nearest", radius_nearest, METH_VARARGS,
+     "radius_nearest(queries, candidates, itemsize, skip, radius, out): for each query (float64[Q, 3])\n"
+     "the row of the nearest candidate (float32 or float64 [C, 3], itemsize 4 or 8; those strictly\n"
+     "inside the box skip = float64[lo_x, lo_y, lo_z, hi_x, hi_y, hi_z] left out) within `radius`\n"
+     "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out\n"
+     "(int64[Q])."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_postprocess_c",
+                                    "Compiled kernels of the post-processing searches.", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__postprocess_c(void) { return PyModule_Create(&module); }
