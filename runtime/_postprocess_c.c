@@ -218,6 +218,136 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* For each fed point (float32[F, ncol], x y z first) that is not one of the in-range rows, is
+ * finite and lies within the radius of the box lo..hi (squared float64 gap ((gx*gx + gy*gy) +
+ * gz*gz) <= radius**2), the row of the nearest in-range point (float32[M, 3], those strictly inside
+ * `skip` left out: radius_nearest_impl); -1 for every other fed point. Returns 0, -1 on memory
+ * failure, -2 when an in-range index lies outside 0..F-1. */
+static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol, const int64_t *in_range,
+                                Py_ssize_t m, const float *points, const double *box, const double *skip,
+                                double radius, int64_t *out) {
+    for (Py_ssize_t i = 0; i < nf; i++) out[i] = -1;
+    unsigned char *inside = calloc((size_t)nf + 1, 1);
+    if (!inside) return -1;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        if (in_range[j] < 0 || in_range[j] >= nf) {
+            free(inside);
+            return -2;
+        }
+        inside[in_range[j]] = 1;
+    }
+    Py_ssize_t nq = 0;
+    for (Py_ssize_t i = 0; i < nf; i++) nq += !inside[i];
+    int64_t *qrow = malloc(sizeof(int64_t) * (nq + 1)), *near = malloc(sizeof(int64_t) * (nq + 1));
+    double *q = malloc(sizeof(double) * 3 * (nq + 1));
+    if (!qrow || !near || !q) {
+        free(inside); free(qrow); free(near); free(q);
+        return -1;
+    }
+    double r2 = radius * radius;
+    nq = 0;
+    for (Py_ssize_t i = 0; i < nf; i++) {
+        if (inside[i]) continue;
+        const float *w = fed + ncol * i;
+        double x[3] = {w[0], w[1], w[2]}, d2 = 0.0;
+        if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]))) continue;
+        for (int k = 0; k < 3; k++) {
+            double g = fmax(fmax(box[k] - x[k], x[k] - box[3 + k]), 0.0);
+            d2 = k == 0 ? g * g : d2 + g * g;
+        }
+        if (!(d2 <= r2)) continue;
+        memcpy(q + 3 * nq, x, sizeof x);
+        qrow[nq++] = i;
+    }
+    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, near);
+    if (rc == 0) {
+        for (Py_ssize_t j = 0; j < nq; j++) out[qrow[j]] = near[j];
+    }
+    free(inside); free(qrow); free(near); free(q);
+    return rc;
+}
+
+static PyObject *outside_nearest(PyObject *self, PyObject *args) {
+    Py_buffer fed, in_range, points, box, skip, out;
+    Py_ssize_t ncol;
+    double radius;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*ny*y*y*y*dw*", &fed, &ncol, &in_range, &points, &box, &skip, &radius, &out)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t row = ncol * (Py_ssize_t)sizeof(float);
+    Py_ssize_t nf = ncol >= 3 ? fed.len / row : 0, m = in_range.len / (Py_ssize_t)sizeof(int64_t);
+    if (ncol < 3 || fed.len != nf * row || in_range.len != m * (Py_ssize_t)sizeof(int64_t) ||
+        points.len != m * 3 * (Py_ssize_t)sizeof(float) || box.len != 6 * (Py_ssize_t)sizeof(double) ||
+        skip.len != 6 * (Py_ssize_t)sizeof(double) || out.len != nf * (Py_ssize_t)sizeof(int64_t) || m >= INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "outside_nearest: expected float32[F, ncol >= 3], int64[M], "
+                        "float32[M < 2^31, 3], float64[6] twice, int64[F]");
+    } else if (!(radius >= 0.0) || !isfinite(radius)) {
+        PyErr_SetString(PyExc_ValueError, "outside_nearest: the radius must be finite and >= 0");
+    } else {
+        int rc;
+        Py_BEGIN_ALLOW_THREADS
+        rc = outside_nearest_impl(fed.buf, nf, ncol, in_range.buf, m, points.buf, box.buf, skip.buf, radius,
+                                  out.buf);
+        Py_END_ALLOW_THREADS
+        if (rc == -1) PyErr_NoMemory();
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "outside_nearest: an in-range index is out of bounds");
+        else result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&fed);
+    PyBuffer_Release(&in_range);
+    PyBuffer_Release(&points);
+    PyBuffer_Release(&box);
+    PyBuffer_Release(&skip);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* For each point (qx[i], qy[i]) the index of the nearest of the k centroids (cx, cy) by float32
+ * squared distance (dx*dx + dy*dy), the lowest index on ties: numpy's blocked brute force and its
+ * argmin, operation for operation. */
+static void nearest_centroid_impl(const float *qx, const float *qy, Py_ssize_t n, const float *cx, const float *cy,
+                                  Py_ssize_t k, int64_t *out) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        float x = qx[i], y = qy[i], best = INFINITY;
+        int64_t arg = 0; /* numpy's argmin of a row of infinities (overflowed squares) is 0 too */
+        for (Py_ssize_t j = 0; j < k; j++) {
+            float dx = x - cx[j], dy = y - cy[j];
+            float d = dx * dx;
+            d = d + dy * dy;
+            if (d < best) {
+                best = d;
+                arg = j;
+            }
+        }
+        out[i] = arg;
+    }
+}
+
+static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
+    Py_buffer qx, qy, cx, cy, out;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*w*", &qx, &qy, &cx, &cy, &out)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = qx.len / (Py_ssize_t)sizeof(float), k = cx.len / (Py_ssize_t)sizeof(float);
+    if (qx.len != n * (Py_ssize_t)sizeof(float) || qy.len != qx.len || cx.len != k * (Py_ssize_t)sizeof(float) ||
+        cy.len != cx.len || k == 0 || out.len != n * (Py_ssize_t)sizeof(int64_t)) {
+        PyErr_SetString(PyExc_ValueError, "nearest_centroid: expected float32[P] twice, float32[K >= 1] twice, int64[P]");
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        nearest_centroid_impl(qx.buf, qy.buf, n, cx.buf, cy.buf, k, out.buf);
+        Py_END_ALLOW_THREADS
+        result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&qx);
+    PyBuffer_Release(&qy);
+    PyBuffer_Release(&cx);
+    PyBuffer_Release(&cy);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"radius_nearest", radius_nearest, METH_VARARGS,
      "radius_nearest(queries, candidates, itemsize, skip, radius, out): for each query (float64[Q, 3])\n"
@@ -225,6 +355,15 @@ static PyMethodDef methods[] = {
      "inside the box skip = float64[lo_x, lo_y, lo_z, hi_x, hi_y, hi_z] left out) within `radius`\n"
      "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out\n"
      "(int64[Q])."},
+    {"outside_nearest", outside_nearest, METH_VARARGS,
+     "outside_nearest(fed, ncol, in_range, points, box, skip, radius, out): for each fed point\n"
+     "(float32[F, ncol]) outside the in-range rows (int64[M]), finite and within `radius` of the box\n"
+     "(float64[6]: lo, hi), the row of the nearest in-range point (float32[M, 3], those strictly\n"
+     "inside `skip` left out) within `radius`, else -1, written to out (int64[F])."},
+    {"nearest_centroid", nearest_centroid, METH_VARARGS,
+     "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
+     "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
+     "written to out (int64[P])."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -23,7 +23,7 @@ try:
 except ImportError:  # the optional extension was not built: numpy does the searches
     _compiled = None
 
-__all__ = ["compiled_available", "filter_instances", "nearest_index", "radius_nearest"]
+__all__ = ["compiled_available", "filter_instances", "nearest_index", "outside_nearest", "radius_nearest"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +36,11 @@ _SHELLS = (0.5, 2.0, 8.0)
 def compiled_available() -> bool:
     """Whether the compiled search kernels (the optional ``_postprocess_c`` extension) are built."""
     return _compiled is not None
+
+
+def compiled_kernels():
+    """The ``_postprocess_c`` module, or None when it is not built (the numpy code runs)."""
+    return _compiled
 
 
 def _nearest_brute(q: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,6 +102,33 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
     return out
 
 
+def outside_nearest(fed_xyz: np.ndarray, in_range: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    radius: float) -> np.ndarray:
+    """int64[F]: for each fed point (float[F, >=3], x, y, z first) that is not one of the in-range
+    rows ``in_range`` (int64[M], indices into the fed points) and is finite, the row of the nearest
+    of ``points`` (float32[M, 3], the in-range points, inside the box [lo, hi]) within ``radius``
+    metres (``nearest_index``); -1 for all the other fed points."""
+    lo, hi, radius = np.asarray(lo, np.float64), np.asarray(hi, np.float64), float(radius)
+    out = np.full(fed_xyz.shape[0], -1, dtype=np.int64)
+    kernels = compiled_kernels()
+    fed, rows = np.asarray(fed_xyz), np.asarray(in_range)
+    if (kernels is not None and fed.dtype == np.float32 and fed.ndim == 2 and fed.shape[1] >= 3
+            and fed.flags.c_contiguous and rows.dtype == np.int64 and points.dtype == np.float32
+            and math.isfinite(radius)):
+        skip = np.concatenate([lo + radius + 1e-3, hi - radius - 1e-3]).astype(np.float32).astype(np.float64)
+        kernels.outside_nearest(fed, fed.shape[1], np.ascontiguousarray(rows), np.ascontiguousarray(points),
+                                np.concatenate([lo, hi]), skip, radius, out)
+        return out
+    outside = np.ones(fed.shape[0], dtype=bool)
+    outside[rows] = False
+    idx = np.flatnonzero(outside)
+    q = np.asarray(fed[idx, :3], dtype=np.float64)
+    idx, q = idx[np.isfinite(q).all(axis=1)], q[np.isfinite(q).all(axis=1)]
+    if idx.size and rows.size:
+        out[idx] = nearest_index(q, points, lo, hi, max_distance=radius)
+    return out
+
+
 def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
     """``nearest_index`` for a finite radius: only the queries within ``radius`` of the box and the
     points within ``radius`` of its boundary (the shell) can be that near each other; the search
@@ -137,8 +169,9 @@ def radius_nearest(queries: np.ndarray, candidates: np.ndarray, radius: float, *
         return out
     box = (np.full(3, np.inf), np.full(3, -np.inf)) if skip is None else skip
     box = np.concatenate([np.asarray(b, c.dtype).reshape(3) for b in box]).astype(np.float64)
-    if _compiled is not None:
-        _compiled.radius_nearest(q, c, c.dtype.itemsize, box, radius, out)
+    kernels = compiled_kernels()
+    if kernels is not None:
+        kernels.radius_nearest(q, c, c.dtype.itemsize, box, radius, out)
         return out
     rows = np.arange(c.shape[0])
     if skip is not None:
@@ -235,15 +268,18 @@ def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
     Returns (instance int32[N], renumbered 1..K'' in the kept instances' order; kept bool[K]).
     """
     k = scores.shape[0]
-    counts = np.bincount(instance, minlength=k + 1)[1:]
+    members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
+    ids = instance[members]
+    counts = np.bincount(ids, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)
     if kept.all():
         return instance, kept
     new_id = np.zeros(k + 1, dtype=np.int32)
     new_id[1:][kept] = np.arange(1, int(kept.sum()) + 1, dtype=np.int32)
-    out = new_id[instance]
-    drop_pts = np.flatnonzero((instance > 0) & (out == 0))
-    kept_pts = np.flatnonzero(out > 0)
+    renamed = new_id[ids]
+    out = np.zeros(instance.shape[0], dtype=np.int32)
+    out[members] = renamed
+    drop_pts, kept_pts = members[renamed == 0], members[renamed > 0]
     if join_radius > 0 and drop_pts.size and kept_pts.size:
         out[drop_pts] = _join_targets(xyz, semantic, out, drop_pts, kept_pts, join_radius)
     return out, kept

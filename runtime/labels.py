@@ -101,10 +101,10 @@ def map_raw_to_learning(raw: np.ndarray) -> np.ndarray:
 
 def map_learning_to_raw(learning: np.ndarray) -> np.ndarray:
     """Map learning ids 0..19 back to raw SemanticKITTI ids (int64, same shape)."""
-    learning = np.asarray(learning).astype(np.int64)
+    learning = np.asarray(learning).astype(np.int64, copy=False)
     if learning.size and (learning.min() < 0 or learning.max() > NUM_KITTI_CLASSES):
         raise ValueError(f"learning ids must lie in 0..{NUM_KITTI_CLASSES}")
-    return KITTI_LEARNING_INV_LUT[learning]
+    return np.take(KITTI_LEARNING_INV_LUT, learning)
 
 
 def map_nuscenes_general(general: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cleanup import filter_instances
+from .cleanup import compiled_kernels, filter_instances
 from .config import ScanConfig
 from .validate import check_array
 
@@ -53,6 +53,8 @@ MAX_INSTANCE_ID = 32767
 _BLOCK_PAIRS = 1 << 16
 # Below this many pairs the brute force is cheaper than building the candidate grid.
 _GRID_MIN_PAIRS = 1 << 17
+# Up to this many pairs the compiled brute force (a few ms) beats the candidate grid's set-up.
+_COMPILED_MAX_PAIRS = 1 << 24
 # Grid cells per centroid of the candidate grid (more cells: fewer candidates per cell, more setup).
 _GRID_CELLS_PER_CENTROID = 8
 _GRID_MAX_SIDE = 128
@@ -320,13 +322,20 @@ def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarr
 
     qx, qy: float32[P], metres; c: float32[K, 2], metres, K >= 1; all finite.
 
-    Points of a single-candidate cell (see ``_candidate_grid``) need no distance at all; the others
-    scan their cell's candidates slot by slot with a running minimum, in the brute force's float32
-    arithmetic, keeping the first (lowest-index) candidate on ties.
+    The compiled brute force (``_postprocess_c``, the same float32 arithmetic) when it is built and
+    P x K is moderate. Otherwise points of a single-candidate cell (see ``_candidate_grid``) need no
+    distance at all; the others scan their cell's candidates slot by slot with a running minimum, in
+    the brute force's float32 arithmetic, keeping the first (lowest-index) candidate on ties.
     """
     p, k = qx.shape[0], c.shape[0]
     if k == 1:
         return np.zeros(p, dtype=np.int64)
+    kernels = compiled_kernels()
+    if kernels is not None and p * k <= _COMPILED_MAX_PAIRS:
+        out = np.empty(p, dtype=np.int64)
+        cols = [np.ascontiguousarray(a, np.float32) for a in (qx, qy, c[:, 0], c[:, 1])]
+        kernels.nearest_centroid(*cols, out)
+        return out
     if p * k < _GRID_MIN_PAIRS:
         return _nearest_brute(qx, qy, c)
     grid = _candidate_grid(qx, qy, c)
@@ -548,6 +557,14 @@ def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndar
         if inst.min() < 0 or inst.max() > MAX_INSTANCE_ID:
             raise ValueError(f"instance ids must lie in 0..{MAX_INSTANCE_ID} (the SemanticKITTI "
                              f"evaluator needs them below 32768), got [{inst.min()}, {inst.max()}]")
+    return pack_labels(num_points, idx, sem, inst)
+
+
+def pack_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """``assemble_labels`` without its checks, for callers whose arrays hold by construction
+    (distinct in-range indices, ids in range): uint32[num_points] words."""
     labels = np.zeros(num_points, dtype=np.uint32)
-    labels[idx] = (inst.astype(np.uint32) << np.uint32(16)) | sem.astype(np.uint32)
+    word = np.left_shift(instance, 16, dtype=np.uint32, casting="unsafe")  # one pass, no int64 temporaries
+    np.bitwise_or(word, semantic_raw, out=word, casting="unsafe")
+    labels[in_range] = word
     return labels

@@ -44,8 +44,8 @@ from .inputs import (
 )
 from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
-from .cleanup import nearest_index
-from .postprocess import assemble_labels, postprocess
+from .cleanup import outside_nearest
+from .postprocess import pack_labels, postprocess
 from .preprocess import Prepared, preprocess, resolve_backend
 from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
@@ -153,19 +153,13 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared
     """(int64[F'] indices into the fed points, int64[F'] their classes): the finite fed points
     outside the voxel range with an in-range point within ``config.out_of_range_radius`` metres,
     each with the class ``semantic`` (int64[N], of the in-range points) gives the nearest one
-    (3-D, ``cleanup.nearest_index``)."""
-    outside = np.ones(fed_xyz.shape[0], dtype=bool)
-    outside[prep.in_range] = False
-    idx = np.flatnonzero(outside)
-    q = np.asarray(fed_xyz[idx, :3], dtype=np.float64)
-    finite = np.isfinite(q).all(axis=1)
-    idx, q = idx[finite], q[finite]
-    if idx.size == 0 or prep.in_range.size == 0:
-        return idx[:0], idx[:0]
-    near = nearest_index(q, prep.points_xyz, np.asarray(config.range_min), np.asarray(config.range_max),
-                         max_distance=config.out_of_range_radius)
-    found = near >= 0
-    return idx[found], semantic[near[found]]
+    (3-D, ``cleanup.outside_nearest``)."""
+    if prep.in_range.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    near = outside_nearest(fed_xyz, prep.in_range, prep.points_xyz, np.asarray(config.range_min),
+                           np.asarray(config.range_max), config.out_of_range_radius)
+    idx = np.flatnonzero(near >= 0)
+    return idx, semantic[near[idx]]
 
 
 def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.ndarray],
@@ -188,13 +182,15 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     kitti = dataset_of(config.num_classes) == "semantickitti"
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
     kept = prep.in_range if rows is None else rows[prep.in_range]
-    labels = assemble_labels(num_points, kept, semantic, post.instance)
+    labels = pack_labels(num_points, kept, semantic, post.instance)  # valid by construction
     if fed_xyz is not None:
         idx, cls = _fill_out_of_range(semantic.astype(np.int64, copy=False), fed_xyz, prep, config)
         labels[idx if rows is None else rows[idx]] = cls.astype(np.uint32)
     confidence = np.zeros(num_points, dtype=np.float32)
     confidence[kept] = post.confidence
-    return PanopticResult(semantic=(labels & 0xFFFF).astype(np.int64), instance=(labels >> 16).astype(np.int64),
+    # One pass each, straight into int64 (no uint32 temporary).
+    return PanopticResult(semantic=np.bitwise_and(labels, 0xFFFF, dtype=np.int64),
+                          instance=np.right_shift(labels, 16, dtype=np.int64),
                           labels=labels, centroids=post.centroids, centroid_scores=post.scores,
                           confidence=confidence, in_range=kept, in_range_xyz=prep.points_xyz,
                           class_names=output_class_names(config.num_classes))

@@ -31,6 +31,8 @@ GROUND_WARNING = "the ground lies"
 #: Horizontal ring (m) around the sensor the ground is read in: past the car body, near enough
 #: that the road dominates the lowest returns.
 GROUND_RING_M = (3.0, 15.0)
+#: About how many points of a scan ``ground_height`` reads (every k-th).
+GROUND_SAMPLE = 8_000
 
 
 def model_height(frame: dict | None) -> float:
@@ -51,12 +53,12 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     xyz: float[N, 3] metres in the sensor frame (z up). Fits z = a x + b y + c to the lowest 30 %
     of the points 3-15 m away horizontally, refits on those within 0.15 m of the plane (twice),
     and returns -c. A sloped street or a tilted sensor moves the plane, not its height under the
-    sensor; walls, cars and curbs stay out of the lowest returns near the car. At most ~30,000
-    points are read (a stride over the scan): a plane needs no more, and the check stays at a few
-    milliseconds.
+    sensor; walls, cars and curbs stay out of the lowest returns near the car. At most about
+    ``GROUND_SAMPLE`` points are read (a stride over the scan): a plane through a few thousand road
+    returns is good to a millimetre, and the check, which runs on every scan, stays well under one.
     """
     p = np.asarray(xyz)[:, :3]
-    p = p[:: max(1, p.shape[0] // 30_000)].astype(np.float64)  # float32 squares of far points overflow
+    p = p[:: max(1, p.shape[0] // GROUND_SAMPLE)].astype(np.float64)  # float32 squares of far points overflow
     r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
     lo, hi = GROUND_RING_M
     q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])]

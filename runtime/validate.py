@@ -50,10 +50,20 @@ def check_array(a: object, name: str, *, ndim: int | None = None, shape: Sequenc
     if arr.dtype.kind not in kinds:
         article = "an" if kind[0] in "aeiou" else "a"
         raise ValueError(f"{name}: expected {article} {kind} array, got dtype {arr.dtype}")
-    if finite and arr.dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
+    if finite and arr.dtype.kind == "f" and arr.size and not _all_finite(arr):
         bad = int(np.count_nonzero(~np.isfinite(arr)))
         raise ValueError(f"{name}: {bad} of {arr.size} values are NaN or infinite")
     return arr
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    """Whether every value of the float array is finite. A NaN or an infinity makes the sum NaN or
+    infinite, so a finite sum settles it in one pass with no temporary; a sum that overflowed on
+    finite values falls back to the element-wise test."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(arr.sum()):
+            return True
+    return bool(np.isfinite(arr).all())
 
 
 def check_points(points: object, *, name: str = "points") -> np.ndarray:

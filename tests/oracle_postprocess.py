@@ -744,8 +744,9 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep, config) 
 
 
 def oracle_labels(num_points: int, prep, outputs: dict[str, np.ndarray], config, rows: np.ndarray | None = None,
-                  fed_xyz: np.ndarray | None = None) -> np.ndarray:
-    """The packed ``.label`` words of one scan from its graph outputs (``labels_from_outputs``).
+                  fed_xyz: np.ndarray | None = None) -> tuple[np.ndarray, PanopticOutput]:
+    """(The packed ``.label`` words of one scan from its graph outputs, the ``PanopticOutput`` of its
+    in-range points), as ``labels_from_outputs`` computes them.
 
     num_points: points in the original scan; prep: its pre-processing; outputs: the graph outputs.
     rows: int64 indices into the original scan of the points that were pre-processed (None: all).
@@ -766,7 +767,7 @@ def oracle_labels(num_points: int, prep, outputs: dict[str, np.ndarray], config,
     if fed_xyz is not None:
         idx, cls = _fill_out_of_range(semantic.astype(np.int64, copy=False), fed_xyz, prep, config)
         labels[idx if rows is None else rows[idx]] = cls.astype(np.uint32)
-    return labels
+    return labels, post
 
 
 # ----- sensor_frame.py -----
