@@ -193,32 +193,42 @@ def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.n
     """``radius_nearest`` in numpy (q float64[Q, 3], c float64[C, 3], both non-empty; out int64[Q]
     of -1, filled and returned): the candidates are bucketed into cubes a little larger than the
     radius (a wide cloud gets larger ones, at most 2^16 per axis), and each query is compared with
-    the candidates of the 27 cubes around its own."""
-    lo_c, hi_c = c.min(axis=0), c.max(axis=0)
+    the candidates of the 27 cubes around its own, found as nine runs of the sorted cube keys.
+    Column by column throughout: numpy's [N, 3] reductions cost far more than three 1-D passes."""
+    qt, ct = np.ascontiguousarray(q.T), np.ascontiguousarray(c.T)
+    lo_c, hi_c = ct.min(axis=1), ct.max(axis=1)
     # The margin keeps a candidate within the radius inside the 27 cubes despite rounding.
     size = max(radius * (1 + 1e-6), float((hi_c - lo_c).max()) / 2 ** 16, 1e-9)
     origin = lo_c - size
-    dims = np.floor((hi_c - origin) / size).astype(np.int64) + 2
+    dims = (np.floor((hi_c - origin) / size).astype(np.int64) + 2).tolist()
     inside = np.ones(q.shape[0], dtype=bool)
     for k in range(3):  # a query farther than the radius from the candidates' box has none
-        inside &= (q[:, k] >= lo_c[k] - radius) & (q[:, k] <= hi_c[k] + radius)
+        inside &= (qt[k] >= lo_c[k] - radius) & (qt[k] <= hi_c[k] + radius)
     qi = np.flatnonzero(inside)
 
-    def key(cells: np.ndarray) -> np.ndarray:
-        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    def cells(coords: np.ndarray) -> list[np.ndarray]:
+        return [np.clip(np.floor((coords[k] - origin[k]) / size).astype(np.int64), 0, dims[k] - 1) for k in range(3)]
 
-    cc = np.clip(np.floor((c - origin) / size).astype(np.int64), 0, dims - 1)
-    order = np.argsort(key(cc), kind="stable")
-    keys, starts, counts = np.unique(key(cc[order]), return_index=True, return_counts=True)
-    qc = np.clip(np.floor((q[qi] - origin) / size).astype(np.int64), 0, dims - 1)
+    cx, cy, cz = cells(ct)
+    keys = (cx * dims[1] + cy) * dims[2] + cz
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    qx, qy, qz = cells(qt[:, qi])
+    # The three cubes of one (x, y) column are consecutive in key order: one run per column.
+    z0, z1 = np.maximum(qz - 1, 0), np.minimum(qz + 1, dims[2] - 1)
     pair_q, pair_s, pair_n = [], [], []
-    for off in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
-        nk = key(np.clip(qc + off, 0, dims - 1))
-        pos = np.minimum(np.searchsorted(keys, nk), keys.size - 1)
-        hit = (keys[pos] == nk) & ((qc + off >= 0) & (qc + off < dims)).all(axis=1)
-        pair_q.append(np.flatnonzero(hit))
-        pair_s.append(starts[pos[hit]])
-        pair_n.append(counts[pos[hit]])
+    for dx in (-1, 0, 1):
+        x = qx + dx
+        for dy in (-1, 0, 1):
+            y = qy + dy
+            base = (x * dims[1] + y) * dims[2]
+            start = np.searchsorted(sorted_keys, base + z0)
+            count = np.searchsorted(sorted_keys, base + z1, side="right") - start
+            count[(x < 0) | (x >= dims[0]) | (y < 0) | (y >= dims[1])] = 0
+            hit = np.flatnonzero(count)
+            pair_q.append(hit)
+            pair_s.append(start[hit])
+            pair_n.append(count[hit])
     pq, ps, pn = np.concatenate(pair_q), np.concatenate(pair_s), np.concatenate(pair_n)
     if pq.size == 0:
         return out
@@ -226,15 +236,23 @@ def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.n
     logger.debug("radius_nearest: %d queries, %d candidates, %d pairs", qi.size, c.shape[0], rep_q.size)
     first = np.cumsum(pn) - pn
     rep_c = order[np.repeat(ps - first, pn) + np.arange(rep_q.size)]  # candidate rows
-    d2 = ((q[qi[rep_q]] - c[rep_c]) ** 2).sum(axis=1)
-    ok = d2 <= radius * radius
+    rows = qi[rep_q]
+    d2 = np.zeros(rep_q.size)
+    for k in range(3):  # (dx² + dy²) + dz², numpy's order for a row sum of three
+        e = qt[k][rows] - ct[k][rep_c]
+        d2 += e * e
+    ok = np.flatnonzero(d2 <= radius * radius)
     rep_q, rep_c, d2 = rep_q[ok], rep_c[ok], d2[ok]
     if rep_q.size == 0:
         return out
-    # Per query: the least distance, then the lowest row (the brute force's argmin).
-    pick = np.lexsort((rep_c, d2, rep_q))
-    first_of_q = pick[np.r_[True, rep_q[pick][1:] != rep_q[pick][:-1]]]
-    out[qi[rep_q[first_of_q]]] = rep_c[first_of_q]
+    # Per query: the least distance, then the lowest row among those at it (the brute force's argmin).
+    best = np.full(qi.size, np.inf)
+    np.minimum.at(best, rep_q, d2)
+    at_best = d2 == best[rep_q]
+    low = np.full(qi.size, c.shape[0], dtype=np.int64)
+    np.minimum.at(low, rep_q[at_best], rep_c[at_best])
+    found = low < c.shape[0]
+    out[qi[found]] = low[found]
     return out
 
 

@@ -1,0 +1,89 @@
+"""The Predictor's work outside the graph after pre-processing, by path, on one scan, interleaved.
+
+    python benchmarks/postprocess_paths.py SCAN.bin [-m MODEL] [--repeats 15]
+
+Runs the model once, then times on its outputs, round after round in turn: the frozen
+implementation the searches replaced (``tests/oracle_postprocess.py``: "before"), today's numpy
+fallback ("numpy") and the compiled kernels ("compiled"), each as the post-processing stage
+(``labels_from_outputs``: grouping, instance cleanup, the class of out-of-range points, the label
+words) plus the ground check every scan gets. Prints min and median wall milliseconds per stage,
+checks that the labels are equal bit for bit, and names the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import oracle_postprocess as oracle  # noqa: E402
+
+from scan.export.bench_timing import machine_info  # noqa: E402
+from scan.runtime import cleanup  # noqa: E402
+from scan.runtime.inputs import prepare_points  # noqa: E402
+from scan.runtime.io import read_bin  # noqa: E402
+from scan.runtime.predictor import Predictor, labels_from_outputs  # noqa: E402
+from scan.runtime.preprocess import preprocess  # noqa: E402
+from scan.runtime.sensor_frame import ground_height  # noqa: E402
+
+
+def time_paths(points: np.ndarray, model: str | None, repeats: int) -> dict[str, dict[str, list[float]]]:
+    """{path: {"post": [ms], "ground": [ms]}} over ``repeats`` interleaved rounds on one scan."""
+    predictor = Predictor(model, threads=2)
+    fed, rows, _ = prepare_points(predictor.sensor_frame.to_model(points), predictor.policy, name="scan")
+    prep = preprocess(fed, predictor.config)
+    outputs = predictor.run_graph(prep.feeds)
+    config, n = predictor.config, points.shape[0]
+    kernels = cleanup.compiled_kernels()
+
+    def new(path: str):
+        def run() -> np.ndarray:
+            cleanup._compiled = kernels if path == "compiled" else None
+            try:
+                return labels_from_outputs(n, prep, outputs, config, rows, fed).labels
+            finally:
+                cleanup._compiled = kernels
+        return run
+
+    paths = {"before": (lambda: oracle.oracle_labels(n, prep, outputs, config, rows, fed)[0], oracle.ground_height),
+             "numpy": (new("numpy"), ground_height)}
+    if kernels is not None:
+        paths["compiled"] = (new("compiled"), ground_height)
+    want = paths["before"][0]()
+    times: dict[str, dict[str, list[float]]] = {p: {"post": [], "ground": []} for p in paths}
+    for _ in range(repeats):
+        for path, (post, ground) in paths.items():
+            t0 = time.perf_counter()
+            labels = post()
+            t1 = time.perf_counter()
+            ground(fed[:, :3])
+            t2 = time.perf_counter()
+            if labels.tobytes() != want.tobytes():
+                raise SystemExit(f"{path}: the labels differ from the frozen implementation's")
+            times[path]["post"].append((t1 - t0) * 1e3)
+            times[path]["ground"].append((t2 - t1) * 1e3)
+            time.sleep(0.02)
+    return times
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scan", type=Path)
+    ap.add_argument("-m", "--model", default=None, help="ONNX model (default: the bundled one)")
+    ap.add_argument("--repeats", type=int, default=15)
+    args = ap.parse_args()
+    times = time_paths(read_bin(args.scan), args.model, args.repeats)
+    print(f"{args.scan.name} on {machine_info()['cpu']}, {args.repeats} interleaved rounds, labels equal bit for bit")
+    print(f"{'path':<10} {'post min':>9} {'median':>8} {'ground min':>11} {'median':>8} {'sum of medians':>15}")
+    for path, t in times.items():
+        post, ground = np.asarray(t["post"]), np.asarray(t["ground"])
+        print(f"{path:<10} {post.min():9.2f} {np.median(post):8.2f} {ground.min():11.2f} {np.median(ground):8.2f} "
+              f"{np.median(post) + np.median(ground):15.2f}")
+
+
+if __name__ == "__main__":
+    main()
