@@ -33,6 +33,7 @@ from typing import Any
 import click
 import numpy as np
 
+from scan.runtime.cleanup import describe_searches
 from scan.runtime.clistyle import CONTEXT, AliasOption, require_extra, setup_logging, verbosity_options, version_option
 from scan.runtime.config import ScanConfig
 from scan.runtime.metadata import ModelContractError
@@ -296,6 +297,7 @@ def format_report(res: dict[str, Any]) -> str:
                      f"peak RSS {c['peak_rss_mb']:.0f} vs {n['peak_rss_mb']:.0f} MB; the headline ran {pp['ran']}")
     elif pp is not None:
         lines.append(f"pre-processing: {pp['ran']} only (pip install 'scan-lps[fast]' adds the compiled path)")
+    lines.append(describe_searches())
     lines.append(f"headline @{res['threads']} threads: end-to-end {res['end_to_end_ms']:.1f} ms (pre "
                  f"{res['preprocess_ms']:.1f}, graph {res['graph_ms']:.1f}, post {res['postprocess_ms']:.1f}; "
                  f"pre+post {res['prepost_fraction']:.1%}), torch eager {_f(res['torch_eager_ms'])} ms, speedup "

@@ -1,5 +1,7 @@
 """What the post-processing does after grouping: drop instances a stack should not see, and give
-every point of a scan a class. numpy only.
+every point of a scan a class. The searches run in the optional compiled kernels
+(``_postprocess_c``, a C extension built at install when a compiler is found) or, without them, in
+numpy; both give the brute force's answer bit for bit.
 
 ``filter_instances`` removes instances with fewer than ``min_points`` points or a centroid score
 below ``min_score``. Their points keep their class; within ``join_radius`` metres of a point of a
@@ -23,7 +25,8 @@ try:
 except ImportError:  # the optional extension was not built: numpy does the searches
     _compiled = None
 
-__all__ = ["compiled_available", "filter_instances", "nearest_index", "outside_nearest", "radius_nearest"]
+__all__ = ["compiled_available", "describe_searches", "filter_instances", "nearest_index", "outside_nearest",
+           "radius_nearest"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +39,14 @@ _SHELLS = (0.5, 2.0, 8.0)
 def compiled_available() -> bool:
     """Whether the compiled search kernels (the optional ``_postprocess_c`` extension) are built."""
     return _compiled is not None
+
+
+def describe_searches() -> str:
+    """One line for ``--info`` and ``scan-bench``: which path the post-processing searches take."""
+    if _compiled is not None:
+        return "post-processing searches: compiled (scan.runtime._postprocess_c)"
+    return ("post-processing searches: numpy (the optional C extension scan.runtime._postprocess_c was not built: "
+            "reinstall where a C compiler is found)")
 
 
 def compiled_kernels():

@@ -76,7 +76,8 @@ def describe_model(path: Path | None) -> str:
     for key, title in _OPTIONAL_SECTIONS:
         if key in raw:
             lines += _block(title, raw[key])
+    from .cleanup import describe_searches
     from .preprocess import describe_backend
 
-    lines.append(describe_backend())
+    lines += [describe_backend(), describe_searches()]
     return "\n".join(lines)
