@@ -6,8 +6,9 @@ Runs the model once, then times on its outputs, round after round in turn: the f
 implementation the searches replaced (``tests/oracle_postprocess.py``: "before"), today's numpy
 fallback ("numpy") and the compiled kernels ("compiled"), each as the post-processing stage
 (``labels_from_outputs``: grouping, instance cleanup, the class of out-of-range points, the label
-words) plus the ground check every scan gets. Prints min and median wall milliseconds per stage,
-checks that the labels are equal bit for bit, and names the CPU.
+words) plus the ground check every scan gets. Prints min and median milliseconds per stage, of
+wall time and of the thread's CPU time (which a loaded machine inflates less: it leaves out the
+time the thread waits for a core), checks that the labels are equal bit for bit, and names the CPU.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from scan.runtime.sensor_frame import ground_height  # noqa: E402
 
 
 def time_paths(points: np.ndarray, model: str | None, repeats: int) -> dict[str, dict[str, list[float]]]:
-    """{path: {"post": [ms], "ground": [ms]}} over ``repeats`` interleaved rounds on one scan."""
+    """{path: {"post", "ground", "post_cpu", "ground_cpu": [ms]}} over ``repeats`` interleaved rounds
+    on one scan (wall and thread CPU time)."""
     predictor = Predictor(model, threads=2)
     fed, rows, _ = prepare_points(predictor.sensor_frame.to_model(points), predictor.policy, name="scan")
     prep = preprocess(fed, predictor.config)
@@ -54,18 +56,19 @@ def time_paths(points: np.ndarray, model: str | None, repeats: int) -> dict[str,
     if kernels is not None:
         paths["compiled"] = (new("compiled"), ground_height)
     want = paths["before"][0]()
-    times: dict[str, dict[str, list[float]]] = {p: {"post": [], "ground": []} for p in paths}
+    times: dict[str, dict[str, list[float]]] = {
+        p: {"post": [], "ground": [], "post_cpu": [], "ground_cpu": []} for p in paths}
     for _ in range(repeats):
         for path, (post, ground) in paths.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             labels = post()
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             ground(fed[:, :3])
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.thread_time()
             if labels.tobytes() != want.tobytes():
                 raise SystemExit(f"{path}: the labels differ from the frozen implementation's")
-            times[path]["post"].append((t1 - t0) * 1e3)
-            times[path]["ground"].append((t2 - t1) * 1e3)
+            for key, ms in (("post", t1 - t0), ("ground", t2 - t1), ("post_cpu", c1 - c0), ("ground_cpu", c2 - c1)):
+                times[path][key].append(ms * 1e3)
             time.sleep(0.02)
     return times
 
@@ -77,12 +80,17 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
     times = time_paths(read_bin(args.scan), args.model, args.repeats)
-    print(f"{args.scan.name} on {machine_info()['cpu']}, {args.repeats} interleaved rounds, labels equal bit for bit")
-    print(f"{'path':<10} {'post min':>9} {'median':>8} {'ground min':>11} {'median':>8} {'sum of medians':>15}")
+    info = machine_info()
+    load = (info['load_average'] or [float('nan')])[0]
+    print(f"{args.scan.name} on {info['cpu']} (load {load:.1f}), {args.repeats} interleaved rounds, "
+          "labels equal bit for bit; ms, min / median")
+    print(f"{'path':<10} {'post wall':>15} {'ground wall':>13} {'post CPU':>15} {'ground CPU':>13} {'sum CPU':>15}")
     for path, t in times.items():
-        post, ground = np.asarray(t["post"]), np.asarray(t["ground"])
-        print(f"{path:<10} {post.min():9.2f} {np.median(post):8.2f} {ground.min():11.2f} {np.median(ground):8.2f} "
-              f"{np.median(post) + np.median(ground):15.2f}")
+        a = {k: np.asarray(v) for k, v in t.items()}
+        cells = [f"{a[k].min():.2f} / {np.median(a[k]):.2f}" for k in ("post", "ground", "post_cpu", "ground_cpu")]
+        total = a["post_cpu"] + a["ground_cpu"]
+        print(f"{path:<10} {cells[0]:>15} {cells[1]:>13} {cells[2]:>15} {cells[3]:>13} "
+              f"{total.min():.2f} / {np.median(total):.2f}")
 
 
 if __name__ == "__main__":

@@ -113,31 +113,25 @@ static Grid make_grid(const double *lo, const double *hi, double radius, int64_t
     return g;
 }
 
-/* For each query (double[Q, 3]) the row of the nearest candidate (float32 or float64 [C, 3],
- * `wide` for float64, those strictly inside the box `skip` left out) with squared distance <= r2
- * (float64, ((dx*dx + dy*dy) + dz*dz)), the lowest row on ties, else -1. The candidates are
- * counting-sorted into a dense grid (make_grid); a query scans the cells its radius box overlaps.
- * The scratch memory is int32 and only what is used is touched: on these sizes fresh pages cost
- * more than the search. Returns 0, or -1 on memory failure. */
-static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, int wide, Py_ssize_t nc,
-                               const double *skip, double radius, int64_t *out) {
+/* For each query (double[Q, 3]) the row of the nearest of the candidates rows[0..m) (ascending
+ * rows of c, float32 or float64 [C, 3], `wide` for float64; lo, hi their bounding box) with
+ * squared distance <= r2 (float64, ((dx*dx + dy*dy) + dz*dz)), the lowest row on ties, else -1.
+ * The candidates are counting-sorted into a dense grid (make_grid); a query scans the cells its
+ * radius box overlaps. The scratch memory is int32 and only what is used is touched: on these
+ * sizes fresh pages cost more than the search. Returns 0, or -1 on memory failure. */
+static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, const int32_t *rows, int64_t m,
+                       const double *lo, const double *hi, double radius, int64_t *out) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
-    if (nq == 0 || nc == 0) return 0;
-    int32_t *rows = malloc(sizeof(int32_t) * nc);
-    if (!rows) return -1;
-    double lo[3], hi[3];
-    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
-    if (m == 0) {
-        free(rows);
-        return 0;
-    }
-    Grid g = make_grid(lo, hi, radius, CELLS_PER_CANDIDATE * m + MIN_CELLS);
+    if (nq == 0 || m == 0) return 0;
+    int64_t limit = CELLS_PER_CANDIDATE * m + MIN_CELLS;
+    if (limit > INT32_MAX - 1) limit = INT32_MAX - 1; /* cell indices are int32 */
+    Grid g = make_grid(lo, hi, radius, limit);
     int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
     int32_t *start = calloc((size_t)ncells + 1, sizeof(int32_t));
     int32_t *cell = malloc(sizeof(int32_t) * m);
     int32_t *order = malloc(sizeof(int32_t) * m);
     if (!start || !cell || !order) {
-        free(rows); free(start); free(cell); free(order);
+        free(start); free(cell); free(order);
         return -1;
     }
     for (int64_t j = 0; j < m; j++) {
@@ -182,8 +176,22 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
         }
         if (arg >= 0 && best <= r2) out[i] = arg;
     }
-    free(rows); free(start); free(cell); free(order);
+    free(start); free(cell); free(order);
     return 0;
+}
+
+/* search_rows over the candidates (C of them) not strictly inside the box `skip`. */
+static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, int wide, Py_ssize_t nc,
+                               const double *skip, double radius, int64_t *out) {
+    for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
+    if (nq == 0 || nc == 0) return 0;
+    int32_t *rows = malloc(sizeof(int32_t) * nc);
+    if (!rows) return -1;
+    double lo[3], hi[3];
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
+    int rc = search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out);
+    free(rows);
+    return rc;
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -218,15 +226,16 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
-/* For each fed point (float32[F, ncol], x y z first) that is not one of the in-range rows, is
- * finite and lies within the radius of the box lo..hi (squared float64 gap ((gx*gx + gy*gy) +
- * gz*gz) <= radius**2), the row of the nearest in-range point (float32[M, 3], those strictly inside
- * `skip` left out: radius_nearest_impl); -1 for every other fed point. Returns 0, -1 on memory
- * failure, -2 when an in-range index lies outside 0..F-1. */
+/* The fed points (float32[F, ncol], x y z first) that are not one of the in-range rows, are
+ * finite and lie within the radius of the box lo..hi (squared float64 gap ((gx*gx + gy*gy) +
+ * gz*gz) <= radius**2) and have an in-range point (float32[M, 3], those strictly inside `skip` left
+ * out) within the radius: their rows, ascending, into idx and the row of the nearest such point
+ * (radius_nearest_impl) into near; *found says how many. Only what is written is touched. Returns
+ * 0, -1 on memory failure, -2 when an in-range index lies outside 0..F-1. */
 static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol, const int64_t *in_range,
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
-                                double radius, int64_t *out) {
-    for (Py_ssize_t i = 0; i < nf; i++) out[i] = -1;
+                                double radius, int64_t *idx, int64_t *near, Py_ssize_t *found) {
+    *found = 0;
     unsigned char *inside = calloc((size_t)nf + 1, 1);
     if (!inside) return -1;
     for (Py_ssize_t j = 0; j < m; j++) {
@@ -238,10 +247,10 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
     }
     Py_ssize_t nq = 0;
     for (Py_ssize_t i = 0; i < nf; i++) nq += !inside[i];
-    int64_t *qrow = malloc(sizeof(int64_t) * (nq + 1)), *near = malloc(sizeof(int64_t) * (nq + 1));
+    int64_t *qrow = malloc(sizeof(int64_t) * (nq + 1)), *best = malloc(sizeof(int64_t) * (nq + 1));
     double *q = malloc(sizeof(double) * 3 * (nq + 1));
-    if (!qrow || !near || !q) {
-        free(inside); free(qrow); free(near); free(q);
+    if (!qrow || !best || !q) {
+        free(inside); free(qrow); free(best); free(q);
         return -1;
     }
     double r2 = radius * radius;
@@ -259,20 +268,27 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
         memcpy(q + 3 * nq, x, sizeof x);
         qrow[nq++] = i;
     }
-    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, near);
+    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best);
     if (rc == 0) {
-        for (Py_ssize_t j = 0; j < nq; j++) out[qrow[j]] = near[j];
+        Py_ssize_t k = 0;
+        for (Py_ssize_t j = 0; j < nq; j++) {
+            if (best[j] < 0) continue;
+            idx[k] = qrow[j];
+            near[k++] = best[j];
+        }
+        *found = k;
     }
-    free(inside); free(qrow); free(near); free(q);
+    free(inside); free(qrow); free(best); free(q);
     return rc;
 }
 
 static PyObject *outside_nearest(PyObject *self, PyObject *args) {
-    Py_buffer fed, in_range, points, box, skip, out;
-    Py_ssize_t ncol;
+    Py_buffer fed, in_range, points, box, skip, idx, near;
+    Py_ssize_t ncol, found = 0;
     double radius;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*ny*y*y*y*dw*", &fed, &ncol, &in_range, &points, &box, &skip, &radius, &out)) {
+    if (!PyArg_ParseTuple(args, "y*ny*y*y*y*dw*w*", &fed, &ncol, &in_range, &points, &box, &skip, &radius, &idx,
+                          &near)) {
         return NULL;
     }
     PyObject *result = NULL;
@@ -280,27 +296,29 @@ static PyObject *outside_nearest(PyObject *self, PyObject *args) {
     Py_ssize_t nf = ncol >= 3 ? fed.len / row : 0, m = in_range.len / (Py_ssize_t)sizeof(int64_t);
     if (ncol < 3 || fed.len != nf * row || in_range.len != m * (Py_ssize_t)sizeof(int64_t) ||
         points.len != m * 3 * (Py_ssize_t)sizeof(float) || box.len != 6 * (Py_ssize_t)sizeof(double) ||
-        skip.len != 6 * (Py_ssize_t)sizeof(double) || out.len != nf * (Py_ssize_t)sizeof(int64_t) || m >= INT32_MAX) {
+        skip.len != 6 * (Py_ssize_t)sizeof(double) || idx.len != nf * (Py_ssize_t)sizeof(int64_t) ||
+        near.len != idx.len || m >= INT32_MAX) {
         PyErr_SetString(PyExc_ValueError, "outside_nearest: expected float32[F, ncol >= 3], int64[M], "
-                        "float32[M < 2^31, 3], float64[6] twice, int64[F]");
+                        "float32[M < 2^31, 3], float64[6] twice, int64[F] twice");
     } else if (!(radius >= 0.0) || !isfinite(radius)) {
         PyErr_SetString(PyExc_ValueError, "outside_nearest: the radius must be finite and >= 0");
     } else {
         int rc;
         Py_BEGIN_ALLOW_THREADS
         rc = outside_nearest_impl(fed.buf, nf, ncol, in_range.buf, m, points.buf, box.buf, skip.buf, radius,
-                                  out.buf);
+                                  idx.buf, near.buf, &found);
         Py_END_ALLOW_THREADS
         if (rc == -1) PyErr_NoMemory();
         else if (rc == -2) PyErr_SetString(PyExc_ValueError, "outside_nearest: an in-range index is out of bounds");
-        else result = Py_NewRef(Py_None);
+        else result = PyLong_FromSsize_t(found);
     }
     PyBuffer_Release(&fed);
     PyBuffer_Release(&in_range);
     PyBuffer_Release(&points);
     PyBuffer_Release(&box);
     PyBuffer_Release(&skip);
-    PyBuffer_Release(&out);
+    PyBuffer_Release(&idx);
+    PyBuffer_Release(&near);
     return result;
 }
 
@@ -356,10 +374,10 @@ static PyMethodDef methods[] = {
      "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out\n"
      "(int64[Q])."},
     {"outside_nearest", outside_nearest, METH_VARARGS,
-     "outside_nearest(fed, ncol, in_range, points, box, skip, radius, out): for each fed point\n"
-     "(float32[F, ncol]) outside the in-range rows (int64[M]), finite and within `radius` of the box\n"
-     "(float64[6]: lo, hi), the row of the nearest in-range point (float32[M, 3], those strictly\n"
-     "inside `skip` left out) within `radius`, else -1, written to out (int64[F])."},
+     "outside_nearest(fed, ncol, in_range, points, box, skip, radius, idx, near) -> K: the fed points\n"
+     "(float32[F, ncol]) outside the in-range rows (int64[M]), finite, within `radius` of the box\n"
+     "(float64[6]: lo, hi) and of an in-range point (float32[M, 3], those strictly inside `skip` left\n"
+     "out): their rows into idx[:K] (int64[F]), ascending, and the nearest in-range rows into near[:K]."},
     {"nearest_centroid", nearest_centroid, METH_VARARGS,
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"

@@ -114,30 +114,34 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
 
 
 def outside_nearest(fed_xyz: np.ndarray, in_range: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                    radius: float) -> np.ndarray:
-    """int64[F]: for each fed point (float[F, >=3], x, y, z first) that is not one of the in-range
-    rows ``in_range`` (int64[M], indices into the fed points) and is finite, the row of the nearest
-    of ``points`` (float32[M, 3], the in-range points, inside the box [lo, hi]) within ``radius``
-    metres (``nearest_index``); -1 for all the other fed points."""
+                    radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(int64[K] rows of the fed points, int64[K] rows of ``points``): the fed points (float[F, >=3],
+    x, y, z first) that are not among the in-range rows ``in_range`` (int64[M], indices into the fed
+    points), are finite and have one of ``points`` (float32[M, 3], the in-range points, inside the
+    box [lo, hi]) within ``radius`` metres, ascending, each with the nearest such point
+    (``nearest_index``)."""
     lo, hi, radius = np.asarray(lo, np.float64), np.asarray(hi, np.float64), float(radius)
-    out = np.full(fed_xyz.shape[0], -1, dtype=np.int64)
     kernels = compiled_kernels()
     fed, rows = np.asarray(fed_xyz), np.asarray(in_range)
     if (kernels is not None and fed.dtype == np.float32 and fed.ndim == 2 and fed.shape[1] >= 3
             and fed.flags.c_contiguous and rows.dtype == np.int64 and points.dtype == np.float32
             and math.isfinite(radius)):
         skip = np.concatenate([lo + radius + 1e-3, hi - radius - 1e-3]).astype(np.float32).astype(np.float64)
-        kernels.outside_nearest(fed, fed.shape[1], np.ascontiguousarray(rows), np.ascontiguousarray(points),
-                                np.concatenate([lo, hi]), skip, radius, out)
-        return out
+        idx, near = np.empty(fed.shape[0], np.int64), np.empty(fed.shape[0], np.int64)  # pages past K stay untouched
+        k = kernels.outside_nearest(fed, fed.shape[1], np.ascontiguousarray(rows), np.ascontiguousarray(points),
+                                    np.concatenate([lo, hi]), skip, radius, idx, near)
+        return idx[:k].copy(), near[:k].copy()
     outside = np.ones(fed.shape[0], dtype=bool)
     outside[rows] = False
     idx = np.flatnonzero(outside)
     q = np.asarray(fed[idx, :3], dtype=np.float64)
-    idx, q = idx[np.isfinite(q).all(axis=1)], q[np.isfinite(q).all(axis=1)]
-    if idx.size and rows.size:
-        out[idx] = nearest_index(q, points, lo, hi, max_distance=radius)
-    return out
+    finite = np.isfinite(q).all(axis=1)
+    idx, q = idx[finite], q[finite]
+    if idx.size == 0 or rows.size == 0:
+        return idx[:0], idx[:0]
+    near = nearest_index(q, points, lo, hi, max_distance=radius)
+    found = near >= 0
+    return idx[found], near[found]
 
 
 def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:

@@ -154,12 +154,9 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared
     outside the voxel range with an in-range point within ``config.out_of_range_radius`` metres,
     each with the class ``semantic`` (int64[N], of the in-range points) gives the nearest one
     (3-D, ``cleanup.outside_nearest``)."""
-    if prep.in_range.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    near = outside_nearest(fed_xyz, prep.in_range, prep.points_xyz, np.asarray(config.range_min),
-                           np.asarray(config.range_max), config.out_of_range_radius)
-    idx = np.flatnonzero(near >= 0)
-    return idx, semantic[near[idx]]
+    idx, near = outside_nearest(fed_xyz, prep.in_range, prep.points_xyz, np.asarray(config.range_min),
+                                np.asarray(config.range_max), config.out_of_range_radius)
+    return idx, semantic[near]
 
 
 def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.ndarray],

@@ -50,6 +50,11 @@ def test_the_extension_is_built_where_a_compiler_is() -> None:
     assert cleanup.compiled_available()
 
 
+def test_the_search_path_is_named(backend: str) -> None:
+    """``scan-infer --info`` and ``scan-bench`` print this line."""
+    assert cleanup.describe_searches().startswith(f"post-processing searches: {backend}")
+
+
 # ----- the comparison -----------------------------------------------------------------------------
 
 
@@ -283,8 +288,10 @@ def test_outside_nearest_matches_the_numpy_path(monkeypatch: pytest.MonkeyPatch)
         with monkeypatch.context() as m:
             m.setattr(cleanup, "_compiled", None)
             want = cleanup.outside_nearest(pts, prep.in_range, prep.points_xyz, lo, hi, radius)
-        np.testing.assert_array_equal(got, want)
-        assert (got[prep.in_range] == -1).all()
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype == np.int64
+            np.testing.assert_array_equal(g, w)
+        assert not np.isin(got[0], prep.in_range).any() and (got[0].size > 20 or radius == 0.0)
     with pytest.raises(ValueError, match="out of bounds"):
         cleanup.outside_nearest(pts[:10], np.array([3, 12]), prep.points_xyz[:2], lo, hi, 1.0)
 
