@@ -6,8 +6,9 @@ CPython buffer protocol (no numpy headers) and are built by the compiler pip fin
 
 from setuptools import Extension, setup
 
-# -ffp-contract=off: no fused multiply-add, so that the kernels round exactly as numpy does.
-_C_FLAGS = ["-O2", "-ffp-contract=off"]
+# -ffp-contract=off: no fused multiply-add, so that the kernels round exactly as numpy does (-O3 does
+# not reorder floating-point operations; only -ffast-math would).
+_C_FLAGS = ["-O3", "-ffp-contract=off"]
 
 setup(ext_modules=[
     Extension("scan.runtime._postprocess_c", ["runtime/_postprocess_c.c"], optional=True,

@@ -366,6 +366,57 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
+ * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | semantic[j] and
+ * confidence[j], point fill[k] the class fill_cls[k] (instance 0, confidence 0), every other point
+ * 0. Returns 0, or -1 when an index lies outside 0..n-1. */
+static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
+                         const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
+                         uint32_t *labels, int64_t *sem_out, int64_t *inst_out, float *conf_out) {
+    memset(labels, 0, sizeof(uint32_t) * n);
+    memset(conf_out, 0, sizeof(float) * n);
+    for (Py_ssize_t j = 0; j < m; j++) {
+        if (kept[j] < 0 || kept[j] >= n) return -1;
+        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)semantic[j];
+        conf_out[kept[j]] = conf[j];
+    }
+    for (Py_ssize_t j = 0; j < k; j++) {
+        if (fill[j] < 0 || fill[j] >= n) return -1;
+        labels[fill[j]] = (uint32_t)fill_cls[j];
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        sem_out[i] = labels[i] & 0xFFFF;
+        inst_out[i] = labels[i] >> 16;
+    }
+    return 0;
+}
+
+static PyObject *assemble(PyObject *self, PyObject *args) {
+    Py_buffer b[10];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
+                          &b[8], &b[9])) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, n = b[6].len / 4;
+    if (b[0].len != m * 8 || b[1].len != m * 8 || b[2].len != m * 4 || b[3].len != m * 4 || b[4].len != k * 8 ||
+        b[5].len != k * 8 || b[6].len != n * 4 || b[7].len != n * 8 || b[8].len != n * 8 || b[9].len != n * 4) {
+        PyErr_SetString(PyExc_ValueError, "assemble: expected int64[M], int64[M], int32[M], float32[M], int64[K] "
+                        "twice, then uint32[N], int64[N] twice, float32[N]");
+    } else {
+        int rc;
+        Py_BEGIN_ALLOW_THREADS
+        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, b[7].buf,
+                           b[8].buf, b[9].buf);
+        Py_END_ALLOW_THREADS
+        if (rc != 0) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
+        else result = Py_NewRef(Py_None);
+    }
+    for (int i = 0; i < 10; i++) PyBuffer_Release(&b[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"radius_nearest", radius_nearest, METH_VARARGS,
      "radius_nearest(queries, candidates, itemsize, skip, radius, out): for each query (float64[Q, 3])\n"
@@ -378,6 +429,11 @@ static PyMethodDef methods[] = {
      "(float32[F, ncol]) outside the in-range rows (int64[M]), finite, within `radius` of the box\n"
      "(float64[6]: lo, hi) and of an in-range point (float32[M, 3], those strictly inside `skip` left\n"
      "out): their rows into idx[:K] (int64[F]), ascending, and the nearest in-range rows into near[:K]."},
+    {"assemble", assemble, METH_VARARGS,
+     "assemble(kept, semantic, instance, confidence, fill, fill_cls, labels, sem_out, inst_out, conf_out):\n"
+     "the per-point outputs of a scan (uint32, int64, int64, float32 [N], written) from its in-range\n"
+     "points (int64 rows, int64 classes, int32 instances, float32 confidences [M]) and the filled\n"
+     "out-of-range points (int64 rows and classes [K]); every other point gets 0."},
     {"nearest_centroid", nearest_centroid, METH_VARARGS,
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"

@@ -45,7 +45,7 @@ from .inputs import (
 from .metadata import ModelMetadata
 from .objects import SceneObject, objects_from_labels, output_class_names
 from .cleanup import outside_nearest
-from .postprocess import pack_labels, postprocess
+from .postprocess import postprocess, scan_outputs
 from .preprocess import Prepared, preprocess, resolve_backend
 from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
@@ -179,18 +179,14 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     kitti = dataset_of(config.num_classes) == "semantickitti"
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
     kept = prep.in_range if rows is None else rows[prep.in_range]
-    labels = pack_labels(num_points, kept, semantic, post.instance)  # valid by construction
+    idx = cls = np.zeros(0, dtype=np.int64)
     if fed_xyz is not None:
         idx, cls = _fill_out_of_range(semantic.astype(np.int64, copy=False), fed_xyz, prep, config)
-        labels[idx if rows is None else rows[idx]] = cls.astype(np.uint32)
-    confidence = np.zeros(num_points, dtype=np.float32)
-    confidence[kept] = post.confidence
-    # One pass each, straight into int64 (no uint32 temporary).
-    return PanopticResult(semantic=np.bitwise_and(labels, 0xFFFF, dtype=np.int64),
-                          instance=np.right_shift(labels, 16, dtype=np.int64),
-                          labels=labels, centroids=post.centroids, centroid_scores=post.scores,
-                          confidence=confidence, in_range=kept, in_range_xyz=prep.points_xyz,
-                          class_names=output_class_names(config.num_classes))
+        idx = idx if rows is None else rows[idx]
+    labels, sem, inst, confidence = scan_outputs(num_points, kept, semantic, post.instance, post.confidence, idx, cls)
+    return PanopticResult(semantic=sem, instance=inst, labels=labels, centroids=post.centroids,
+                          centroid_scores=post.scores, confidence=confidence, in_range=kept,
+                          in_range_xyz=prep.points_xyz, class_names=output_class_names(config.num_classes))
 
 
 class Predictor:
