@@ -41,10 +41,12 @@ def model_height(frame: dict | None) -> float:
     return DEFAULT_MODEL_HEIGHT_M if value is None else float(value)
 
 
-def _plane(q: np.ndarray) -> np.ndarray:
-    """(a, b, c) of the least-squares plane z = a x + b y + c through q (float64[M, 3])."""
-    a = np.c_[q[:, 0], q[:, 1], np.ones(q.shape[0])]
-    return np.linalg.solve(a.T @ a + 1e-9 * np.eye(3), a.T @ q[:, 2])
+def _plane(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(a, b, c) of the least-squares plane z = a x + b y + c through the points (x, y, z)
+    (float64[M] each), from its normal equations (nine dot products of contiguous columns)."""
+    sx, sy, xy = x.sum(), y.sum(), x @ y
+    normal = np.array([[x @ x, xy, sx], [xy, y @ y, sy], [sx, sy, float(x.shape[0])]])
+    return np.linalg.solve(normal + 1e-9 * np.eye(3), np.array([x @ z, y @ z, z.sum()]))
 
 
 def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
@@ -57,19 +59,22 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     ``GROUND_SAMPLE`` points are read (a stride over the scan): a plane through a few thousand road
     returns is good to a millimetre, and the check, which runs on every scan, stays well under one.
     """
-    p = np.asarray(xyz)[:, :3]
-    p = p[:: max(1, p.shape[0] // GROUND_SAMPLE)].astype(np.float64)  # float32 squares of far points overflow
-    r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
+    p = np.asarray(xyz)[:: max(1, np.shape(xyz)[0] // GROUND_SAMPLE)]
+    # Contiguous float64 columns (float32 squares of far points overflow).
+    x, y, z = (p[:, k].astype(np.float64) for k in range(3))
+    r2 = x * x + y * y
     lo, hi = GROUND_RING_M
-    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])]
-    if q.shape[0] < min_points:
+    ring = (r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(z)
+    x, y, z = x[ring], y[ring], z[ring]
+    if x.shape[0] < min_points:
         return None
-    coef = _plane(q[q[:, 2] <= np.percentile(q[:, 2], 30)])
+    low = z <= np.percentile(z, 30)
+    coef = _plane(x[low], y[low], z[low])
     for _ in range(2):
-        near = np.abs(q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2] - q[:, 2]) < 0.15
-        if near.sum() < min_points // 2:
+        near = np.abs(x * coef[0] + y * coef[1] + coef[2] - z) < 0.15
+        if np.count_nonzero(near) < min_points // 2:
             break
-        coef = _plane(q[near])
+        coef = _plane(x[near], y[near], z[near])
     return float(-coef[2])
 
 
