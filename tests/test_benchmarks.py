@@ -200,3 +200,15 @@ def test_track_sequence_drive_is_rigid_and_written_as_kitti(tmp_path) -> None:
         np.testing.assert_allclose(world[50:], pts[50:, :3], atol=1e-4)  # the static points stay put
         np.testing.assert_allclose(world[:50, 1], pts[:50, 1] + 0.5 * k, atol=1e-4)  # the car moves 5 m/s
         np.testing.assert_array_equal(np.fromfile(seq / "labels" / f"{k:06d}.label", np.uint32), labels)
+
+
+def test_postprocess_paths_times_every_path_on_equal_labels(tiny_scans: list[np.ndarray]) -> None:
+    """Two interleaved rounds on a small scan: every path timed, the labels checked equal (it exits otherwise)."""
+    from postprocess_paths import time_paths
+
+    from scan.runtime.cleanup import compiled_available
+
+    times = time_paths(tiny_scans[0], None, repeats=2)
+    assert set(times) == {"before", "numpy"} | ({"compiled"} if compiled_available() else set())
+    for t in times.values():
+        assert {k: len(v) for k, v in t.items()} == {"post": 2, "ground": 2, "post_cpu": 2, "ground_cpu": 2}
