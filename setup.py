@@ -1,7 +1,9 @@
 """The compiled extensions; everything else about the package is in pyproject.toml.
 
 Each extension is optional: where no C compiler is found the install goes on without it, and the
-runtime falls back to numpy (``scan.runtime.preprocess.compiled_available``).
+runtime falls back to numpy (``scan.runtime.preprocess.compiled_available``,
+``scan.runtime.cleanup.compiled_available``). They use the CPython buffer protocol, so no numpy
+headers are needed to build them.
 """
 
 from setuptools import Extension, setup
@@ -13,5 +15,7 @@ COMPILE_ARGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math"]
 
 setup(ext_modules=[
     Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c"], optional=True,
+              extra_compile_args=COMPILE_ARGS),
+    Extension("scan.runtime._postprocess_c", sources=["runtime/_postprocess_c.c"], optional=True,
               extra_compile_args=COMPILE_ARGS),
 ])

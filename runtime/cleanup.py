@@ -1,5 +1,7 @@
 """What the post-processing does after grouping: drop instances a stack should not see, and give
-every point of a scan a class. numpy only.
+every point of a scan a class. The searches run in the optional compiled kernels
+(``_postprocess_c``, a C extension built at install when a compiler is found) or, without them, in
+numpy; both give the brute force's answer bit for bit.
 
 ``filter_instances`` removes instances with fewer than ``min_points`` points or a centroid score
 below ``min_score``. Their points keep their class; within ``join_radius`` metres of a point of a
@@ -18,7 +20,13 @@ import math
 
 import numpy as np
 
-__all__ = ["filter_instances", "nearest_index"]
+try:
+    from . import _postprocess_c as _compiled
+except ImportError:  # the optional extension was not built: numpy does the searches
+    _compiled = None
+
+__all__ = ["compiled_available", "describe_searches", "filter_instances", "nearest_index", "outside_nearest",
+           "radius_nearest"]
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +34,24 @@ logger = logging.getLogger(__name__)
 _BLOCK_PAIRS = 1 << 18
 # Search depths, metres, of the boundary shells ``nearest_index`` tries before the whole set.
 _SHELLS = (0.5, 2.0, 8.0)
+
+
+def compiled_available() -> bool:
+    """Whether the compiled search kernels (the optional ``_postprocess_c`` extension) are built."""
+    return _compiled is not None
+
+
+def describe_searches() -> str:
+    """One line for ``--info`` and ``scan-bench``: which path the post-processing searches take."""
+    if _compiled is not None:
+        return "post-processing searches: compiled (scan.runtime._postprocess_c)"
+    return ("post-processing searches: numpy (the optional C extension scan.runtime._postprocess_c was not built: "
+            "reinstall where a C compiler is found)")
+
+
+def compiled_kernels():
+    """The ``_postprocess_c`` module, or None when it is not built (the numpy code runs)."""
+    return _compiled
 
 
 def _nearest_brute(q: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -87,78 +113,177 @@ def nearest_index(queries: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: n
     return out
 
 
+def outside_nearest(fed_xyz: np.ndarray, in_range: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(int64[K] rows of the fed points, int64[K] rows of ``points``): the fed points (float[F, >=3],
+    x, y, z first) that are not among the in-range rows ``in_range`` (int64[M], indices into the fed
+    points), are finite and have one of ``points`` (float32[M, 3], the in-range points, inside the
+    box [lo, hi]) within ``radius`` metres, ascending, each with the nearest such point
+    (``nearest_index``)."""
+    lo, hi, radius = np.asarray(lo, np.float64), np.asarray(hi, np.float64), float(radius)
+    kernels = compiled_kernels()
+    fed, rows = np.asarray(fed_xyz), np.asarray(in_range)
+    if (kernels is not None and fed.dtype == np.float32 and fed.ndim == 2 and fed.shape[1] >= 3
+            and fed.flags.c_contiguous and rows.dtype == np.int64 and points.dtype == np.float32
+            and math.isfinite(radius)):
+        skip = np.concatenate([lo + radius + 1e-3, hi - radius - 1e-3]).astype(np.float32).astype(np.float64)
+        idx, near = np.empty(fed.shape[0], np.int64), np.empty(fed.shape[0], np.int64)  # pages past K stay untouched
+        k = kernels.outside_nearest(fed, fed.shape[1], np.ascontiguousarray(rows), np.ascontiguousarray(points),
+                                    np.concatenate([lo, hi]), skip, radius, idx, near)
+        return idx[:k].copy(), near[:k].copy()
+    outside = np.ones(fed.shape[0], dtype=bool)
+    outside[rows] = False
+    idx = np.flatnonzero(outside)
+    q = np.asarray(fed[idx, :3], dtype=np.float64)
+    finite = np.isfinite(q).all(axis=1)
+    idx, q = idx[finite], q[finite]
+    if idx.size == 0 or rows.size == 0:
+        return idx[:0], idx[:0]
+    near = nearest_index(q, points, lo, hi, max_distance=radius)
+    found = near >= 0
+    return idx[found], near[found]
+
+
 def _grid_nearest(q: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
-    """``nearest_index`` for a finite radius: only points within ``radius`` of the box's boundary
-    can be that near an outside query; they are bucketed into cubes of side ``radius``, and each
-    query is compared with the points of the 27 cubes around its own (all its candidates)."""
+    """``nearest_index`` for a finite radius: only the queries within ``radius`` of the box and the
+    points within ``radius`` of its boundary (the shell) can be that near each other; the search
+    (``radius_nearest``) compares the one with the other."""
     out = np.full(q.shape[0], -1, dtype=np.int64)
     if q.shape[0] == 0 or p.shape[0] == 0:
         return out
     gap = np.maximum(np.maximum(lo[None] - q, q - hi[None]), 0.0)
     qi = np.flatnonzero((gap * gap).sum(axis=1) <= radius * radius)
-    # The shell, in the points' own dtype with a margin for its rounding; distances are float64.
-    lo_in, hi_in = (lo + radius + 1e-3).astype(p.dtype), (hi - radius - 1e-3).astype(p.dtype)
-    inner = np.ones(p.shape[0], dtype=bool)
-    for k in range(3):  # column by column: far cheaper than a [N, 3] mask and .all(axis=1)
-        col = p[:, k]
-        inner &= col > lo_in[k]
-        inner &= col < hi_in[k]
-    ci = np.flatnonzero(~inner)
-    if qi.size == 0 or ci.size == 0:
+    if qi.size == 0:
         return out
-    size = max(radius, 1e-6)
-    origin = lo - 2 * size
-    dims = np.ceil((hi - lo) / size).astype(np.int64) + 5
+    # The shell's inside, in the points' own dtype with a margin for its rounding; distances are float64.
+    lo_in, hi_in = (lo + radius + 1e-3).astype(p.dtype), (hi - radius - 1e-3).astype(p.dtype)
+    out[qi] = radius_nearest(q[qi], p, radius, skip=(lo_in, hi_in))
+    return out
 
-    def key(cells: np.ndarray) -> np.ndarray:
-        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
 
-    pc = p[ci].astype(np.float64)
-    cc = np.clip(np.floor((pc - origin) / size).astype(np.int64), 0, dims - 1)
-    order = np.argsort(key(cc), kind="stable")
-    ci, pc = ci[order], pc[order]
-    keys, starts, counts = np.unique(key(cc[order]), return_index=True, return_counts=True)
-    qc = np.clip(np.floor((q[qi] - origin) / size).astype(np.int64), 0, dims - 1)
+def radius_nearest(queries: np.ndarray, candidates: np.ndarray, radius: float, *,
+                   skip: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """int64[Q]: row of the nearest of the candidates (float[C, 3], metres) to each query
+    (float[Q, 3], metres) when its squared distance, float64 ``(dx² + dy²) + dz²``, is at most
+    ``radius**2``; the lowest row on ties; -1 when none is that near. All coordinates finite.
+    skip: (lo, hi) float[3] each: the candidates strictly inside that box (compared in their own
+    dtype) take no part.
+
+    The compiled kernel when the extension is built, else the numpy grid search; both give the
+    brute force's answer.
+    """
+    q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(candidates)
+    # float32 candidates go to the kernel as they are (it reads them as float64, exactly).
+    c = np.ascontiguousarray(c, dtype=c.dtype if c.dtype in (np.float32, np.float64) else np.float64).reshape(-1, 3)
+    radius = float(radius)
+    if not (math.isfinite(radius) and radius >= 0):
+        raise ValueError(f"radius must be a finite number >= 0, got {radius}")
+    out = np.full(q.shape[0], -1, dtype=np.int64)
+    if q.shape[0] == 0 or c.shape[0] == 0:
+        return out
+    box = (np.full(3, np.inf), np.full(3, -np.inf)) if skip is None else skip
+    box = np.concatenate([np.asarray(b, c.dtype).reshape(3) for b in box]).astype(np.float64)
+    kernels = compiled_kernels()
+    if kernels is not None:
+        kernels.radius_nearest(q, c, c.dtype.itemsize, box, radius, out)
+        return out
+    rows = np.arange(c.shape[0])
+    if skip is not None:
+        inner = np.ones(c.shape[0], dtype=bool)
+        for k in range(3):  # column by column: far cheaper than a [N, 3] mask and .all(axis=1)
+            col = c[:, k]
+            inner &= col > box[k].astype(c.dtype)
+            inner &= col < box[3 + k].astype(c.dtype)
+        rows = np.flatnonzero(~inner)
+        if rows.size == 0:
+            return out
+    near = _radius_nearest_numpy(q, c[rows].astype(np.float64), radius, out)
+    found = near >= 0
+    near[found] = rows[near[found]]
+    return near
+
+
+def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.ndarray) -> np.ndarray:
+    """``radius_nearest`` in numpy (q float64[Q, 3], c float64[C, 3], both non-empty; out int64[Q]
+    of -1, filled and returned): the candidates are bucketed into cubes a little larger than the
+    radius (a wide cloud gets larger ones, at most 2^16 per axis), and each query is compared with
+    the candidates of the 27 cubes around its own, found as nine runs of the sorted cube keys.
+    Column by column throughout: numpy's [N, 3] reductions cost far more than three 1-D passes."""
+    qt, ct = np.ascontiguousarray(q.T), np.ascontiguousarray(c.T)
+    lo_c, hi_c = ct.min(axis=1), ct.max(axis=1)
+    # The margin keeps a candidate within the radius inside the 27 cubes despite rounding.
+    size = max(radius * (1 + 1e-6), float((hi_c - lo_c).max()) / 2 ** 16, 1e-9)
+    origin = lo_c - size
+    dims = (np.floor((hi_c - origin) / size).astype(np.int64) + 2).tolist()
+    inside = np.ones(q.shape[0], dtype=bool)
+    for k in range(3):  # a query farther than the radius from the candidates' box has none
+        inside &= (qt[k] >= lo_c[k] - radius) & (qt[k] <= hi_c[k] + radius)
+    qi = np.flatnonzero(inside)
+
+    def cells(coords: np.ndarray) -> list[np.ndarray]:
+        return [np.clip(np.floor((coords[k] - origin[k]) / size).astype(np.int64), 0, dims[k] - 1) for k in range(3)]
+
+    cx, cy, cz = cells(ct)
+    keys = (cx * dims[1] + cy) * dims[2] + cz
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    qx, qy, qz = cells(qt[:, qi])
+    # The three cubes of one (x, y) column are consecutive in key order: one run per column.
+    z0, z1 = np.maximum(qz - 1, 0), np.minimum(qz + 1, dims[2] - 1)
     pair_q, pair_s, pair_n = [], [], []
-    for off in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
-        nk = key(np.clip(qc + off, 0, dims - 1))
-        pos = np.minimum(np.searchsorted(keys, nk), keys.size - 1)
-        hit = (keys[pos] == nk) & ((qc + off >= 0) & (qc + off < dims)).all(axis=1)
-        pair_q.append(np.flatnonzero(hit))
-        pair_s.append(starts[pos[hit]])
-        pair_n.append(counts[pos[hit]])
+    for dx in (-1, 0, 1):
+        x = qx + dx
+        for dy in (-1, 0, 1):
+            y = qy + dy
+            base = (x * dims[1] + y) * dims[2]
+            start = np.searchsorted(sorted_keys, base + z0)
+            count = np.searchsorted(sorted_keys, base + z1, side="right") - start
+            count[(x < 0) | (x >= dims[0]) | (y < 0) | (y >= dims[1])] = 0
+            hit = np.flatnonzero(count)
+            pair_q.append(hit)
+            pair_s.append(start[hit])
+            pair_n.append(count[hit])
     pq, ps, pn = np.concatenate(pair_q), np.concatenate(pair_s), np.concatenate(pair_n)
     if pq.size == 0:
         return out
     rep_q = np.repeat(pq, pn)
-    logger.debug("nearest_index: %d queries, %d shell points, %d pairs", qi.size, ci.size, rep_q.size)
+    logger.debug("radius_nearest: %d queries, %d candidates, %d pairs", qi.size, c.shape[0], rep_q.size)
     first = np.cumsum(pn) - pn
-    rep_k = np.repeat(ps - first, pn) + np.arange(rep_q.size)  # rows of the sorted shell
-    d2 = ((q[qi[rep_q]] - pc[rep_k]) ** 2).sum(axis=1)
-    rep_c = ci[rep_k]
-    ok = d2 <= radius * radius
+    rep_c = order[np.repeat(ps - first, pn) + np.arange(rep_q.size)]  # candidate rows
+    rows = qi[rep_q]
+    d2 = np.zeros(rep_q.size)
+    for k in range(3):  # (dx² + dy²) + dz², numpy's order for a row sum of three
+        e = qt[k][rows] - ct[k][rep_c]
+        d2 += e * e
+    ok = np.flatnonzero(d2 <= radius * radius)
     rep_q, rep_c, d2 = rep_q[ok], rep_c[ok], d2[ok]
     if rep_q.size == 0:
         return out
-    # Per query: the least distance, then the lowest index (the brute force's argmin).
-    pick = np.lexsort((rep_c, d2, rep_q))
-    first_of_q = pick[np.r_[True, rep_q[pick][1:] != rep_q[pick][:-1]]]
-    out[qi[rep_q[first_of_q]]] = rep_c[first_of_q]
+    # Per query: the least distance, then the lowest row among those at it (the brute force's argmin).
+    best = np.full(qi.size, np.inf)
+    np.minimum.at(best, rep_q, d2)
+    at_best = d2 == best[rep_q]
+    low = np.full(qi.size, c.shape[0], dtype=np.int64)
+    np.minimum.at(low, rep_q[at_best], rep_c[at_best])
+    found = low < c.shape[0]
+    out[qi[found]] = low[found]
     return out
 
 
 def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, drop_pts: np.ndarray,
                   kept_pts: np.ndarray, radius: float) -> np.ndarray:
     """int32[len(drop_pts)]: for each dropped point, the instance of the nearest kept point of the
-    same class within ``radius`` metres (3-D), or 0."""
+    same class within ``radius`` metres (3-D; the lowest index on ties), or 0."""
     target = np.zeros(drop_pts.shape[0], dtype=np.int32)
-    for cls in np.unique(semantic[drop_pts]):
-        qi = np.flatnonzero(semantic[drop_pts] == cls)
-        cand = kept_pts[semantic[kept_pts] == cls]
+    drop_cls, kept_cls = semantic[drop_pts], semantic[kept_pts]
+    for cls in np.unique(drop_cls):
+        qi = np.flatnonzero(drop_cls == cls)
+        cand = kept_pts[kept_cls == cls]
         if cand.size == 0:
             continue
-        j, d2 = _nearest_brute(xyz[drop_pts[qi]].astype(np.float64), xyz[cand].astype(np.float64))
-        near = d2 <= radius * radius
+        j = radius_nearest(xyz[drop_pts[qi]], xyz[cand], radius)
+        near = j >= 0
         target[qi[near]] = instance[cand[j[near]]]
     return target
 
@@ -176,15 +301,18 @@ def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
     Returns (instance int32[N], renumbered 1..K'' in the kept instances' order; kept bool[K]).
     """
     k = scores.shape[0]
-    counts = np.bincount(instance, minlength=k + 1)[1:]
+    members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
+    ids = instance[members]
+    counts = np.bincount(ids, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)
     if kept.all():
         return instance, kept
     new_id = np.zeros(k + 1, dtype=np.int32)
     new_id[1:][kept] = np.arange(1, int(kept.sum()) + 1, dtype=np.int32)
-    out = new_id[instance]
-    drop_pts = np.flatnonzero((instance > 0) & (out == 0))
-    kept_pts = np.flatnonzero(out > 0)
+    renamed = new_id[ids]
+    out = np.zeros(instance.shape[0], dtype=np.int32)
+    out[members] = renamed
+    drop_pts, kept_pts = members[renamed == 0], members[renamed > 0]
     if join_radius > 0 and drop_pts.size and kept_pts.size:
         out[drop_pts] = _join_targets(xyz, semantic, out, drop_pts, kept_pts, join_radius)
     return out, kept

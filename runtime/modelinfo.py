@@ -132,7 +132,8 @@ def describe_model(path: Path | None) -> str:
     if "input" in raw:
         lines += _block("input", raw["input"])
     lines += _provenance_lines(raw)
+    from .cleanup import describe_searches
     from .preprocess import describe_backend
 
-    lines.append(describe_backend())
+    lines += [describe_backend(), describe_searches()]
     return "\n".join(lines)

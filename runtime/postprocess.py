@@ -1,4 +1,6 @@
-"""SCAN panoptic post-processing (paper, "Panoptic Inference"), numpy only.
+"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search
+and the per-point outputs run in the optional compiled kernels (``_postprocess_c``) when they are
+built, with the same results bit for bit.
 
 The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
 centroid score per occupied BEV cell. This module turns them into panoptic labels:
@@ -30,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cleanup import filter_instances
+from .cleanup import compiled_kernels, filter_instances
 from .config import ScanConfig
 from .validate import check_array
 
@@ -53,6 +55,8 @@ MAX_INSTANCE_ID = 32767
 _BLOCK_PAIRS = 1 << 16
 # Below this many pairs the brute force is cheaper than building the candidate grid.
 _GRID_MIN_PAIRS = 1 << 17
+# Up to this many pairs the compiled brute force (a few ms) beats the candidate grid's set-up.
+_COMPILED_MAX_PAIRS = 1 << 24
 # Grid cells per centroid of the candidate grid (more cells: fewer candidates per cell, more setup).
 _GRID_CELLS_PER_CENTROID = 8
 _GRID_MAX_SIDE = 128
@@ -320,13 +324,20 @@ def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarr
 
     qx, qy: float32[P], metres; c: float32[K, 2], metres, K >= 1; all finite.
 
-    Points of a single-candidate cell (see ``_candidate_grid``) need no distance at all; the others
-    scan their cell's candidates slot by slot with a running minimum, in the brute force's float32
-    arithmetic, keeping the first (lowest-index) candidate on ties.
+    The compiled brute force (``_postprocess_c``, the same float32 arithmetic) when it is built and
+    P x K is moderate. Otherwise points of a single-candidate cell (see ``_candidate_grid``) need no
+    distance at all; the others scan their cell's candidates slot by slot with a running minimum, in
+    the brute force's float32 arithmetic, keeping the first (lowest-index) candidate on ties.
     """
     p, k = qx.shape[0], c.shape[0]
     if k == 1:
         return np.zeros(p, dtype=np.int64)
+    kernels = compiled_kernels()
+    if kernels is not None and p * k <= _COMPILED_MAX_PAIRS:
+        out = np.empty(p, dtype=np.int64)
+        cols = [np.ascontiguousarray(a, np.float32) for a in (qx, qy, c[:, 0], c[:, 1])]
+        kernels.nearest_centroid(*cols, out)
+        return out
     if p * k < _GRID_MIN_PAIRS:
         return _nearest_brute(qx, qy, c)
     grid = _candidate_grid(qx, qy, c)
@@ -548,6 +559,39 @@ def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndar
         if inst.min() < 0 or inst.max() > MAX_INSTANCE_ID:
             raise ValueError(f"instance ids must lie in 0..{MAX_INSTANCE_ID} (the SemanticKITTI "
                              f"evaluator needs them below 32768), got [{inst.min()}, {inst.max()}]")
+    return pack_labels(num_points, idx, sem, inst)
+
+
+def scan_outputs(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray, instance: np.ndarray,
+                 confidence: np.ndarray, fill: np.ndarray, fill_class: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The per-point outputs of a whole scan: (labels uint32, semantic int64, instance int64,
+    confidence float32), each [num_points]. in_range int64[N] (distinct), semantic_raw int64[N],
+    instance int32[N] and confidence float32[N] of the in-range points; fill int64[K] (distinct
+    from in_range) and fill_class int64[K]: points outside the range that take a class (instance 0,
+    confidence 0); every other point gets 0. Valid by construction (``assemble_labels`` checks).
+    One compiled pass per output when the extension is built."""
+    kernels = compiled_kernels()
+    args = [np.ascontiguousarray(a, dt) for a, dt in ((in_range, np.int64), (semantic_raw, np.int64),
+                                                     (instance, np.int32), (confidence, np.float32),
+                                                     (fill, np.int64), (fill_class, np.int64))]
+    if kernels is not None:
+        outs = (np.empty(num_points, np.uint32), np.empty(num_points, np.int64), np.empty(num_points, np.int64),
+                np.empty(num_points, np.float32))
+        kernels.assemble(*args, *outs)
+        return outs
+    labels = pack_labels(num_points, args[0], args[1], args[2])
+    labels[args[4]] = args[5].astype(np.uint32)
+    conf = np.zeros(num_points, dtype=np.float32)
+    conf[args[0]] = args[3]
+    # One pass each, straight into int64 (no uint32 temporary).
+    return labels, np.bitwise_and(labels, 0xFFFF, dtype=np.int64), np.right_shift(labels, 16, dtype=np.int64), conf
+
+
+def pack_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """``assemble_labels`` without its checks, for callers whose arrays hold by construction
+    (distinct in-range indices, ids in range): uint32[num_points] words."""
     labels = np.zeros(num_points, dtype=np.uint32)
-    labels[idx] = (inst.astype(np.uint32) << np.uint32(16)) | sem.astype(np.uint32)
+    word = np.left_shift(instance, 16, dtype=np.uint32, casting="unsafe")  # one pass, no int64 temporaries
+    np.bitwise_or(word, semantic_raw, out=word, casting="unsafe")
+    labels[in_range] = word
     return labels
