@@ -10,9 +10,9 @@ coordinates the result carries (centroids, the points objects are measured on) a
   the ground, x forward, z up); the points go through it, then down by the model's height.
 
 Either way the ground of each scan is checked: ``ground_height`` fits the road under the sensor
-(a plane through the lowest returns 3-15 m around it, refitted on its inliers), and a scan whose
-ground lies more than ``GROUND_TOLERANCE_M`` from the model's height gets a warning naming the
-scan and the height found.
+(a plane through the lowest dense height mode of each cell of the ring 3-15 m around it, refitted
+on the returns near it), and a scan whose ground lies more than ``GROUND_TOLERANCE_M`` from the
+model's height gets a warning naming the scan and the height found.
 """
 
 from __future__ import annotations
@@ -24,13 +24,26 @@ import numpy as np
 
 #: Mounting height (m) of a model whose metadata gives none: SemanticKITTI's HDL-64E.
 DEFAULT_MODEL_HEIGHT_M = 1.73
-#: How far (m) a scan's ground may lie from the model's height before it gets a warning.
+#: How far (m) a scan's ground may lie from the model's height before it gets a warning: the
+#: heights a model sees in training (``--randomise`` moves the sensor by up to 0.15 m) plus what
+#: ``ground_height`` is off by on real scans at a known height (up to 0.08 m on the HDL-64E scans).
 GROUND_TOLERANCE_M = 0.25
 #: The words every ground warning holds (``scan-infer`` counts those scans apart).
 GROUND_WARNING = "the ground lies"
 #: Horizontal ring (m) around the sensor the ground is read in: past the car body, near enough
 #: that the road dominates the lowest returns.
 GROUND_RING_M = (3.0, 15.0)
+#: The ring's cells: azimuth sectors by range bands (m); each gives one ground sample.
+GROUND_SECTORS = 12
+GROUND_CELL_RADII_M = (3.0, 6.0, 10.0, 15.0)
+#: Height bins (m) of a cell, and the share of its fullest bin that makes a bin dense.
+GROUND_BIN_M = 0.1
+GROUND_DENSE_FRACTION = 0.3
+#: Fewest returns a cell needs to count, fewest cells a plane needs.
+GROUND_CELL_MIN_POINTS = 20
+GROUND_MIN_CELLS = 4
+#: Bands (m) around the plane within which a cell counts, narrowing as the plane settles.
+GROUND_CELL_BANDS_M = (0.5, 0.3, 0.2)
 
 
 def model_height(frame: dict | None) -> float:
@@ -45,15 +58,65 @@ def _plane(q: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a.T @ a + 1e-9 * np.eye(3), a.T @ q[:, 2])
 
 
+def _residual(q: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """|z - plane(x, y)| (m) of q float64[M, 3] against the plane (a, b, c)."""
+    return np.abs(q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2] - q[:, 2])
+
+
+def _cell_grounds(q: np.ndarray) -> np.ndarray:
+    """One ground sample per cell of the ring: float64[K, 3], the mean point of each cell's lowest
+    dense height mode.
+
+    q: float64[M, 3] ring points. Cells are ``GROUND_SECTORS`` azimuth sectors by the radii
+    ``GROUND_CELL_RADII_M``; heights are binned by ``GROUND_BIN_M``. A cell's ground is its lowest
+    bin holding at least ``GROUND_DENSE_FRACTION`` of its fullest bin (with the bin above it, so a
+    surface split by a bin edge is read whole): sparse returns below the road (multipath, noise)
+    are not dense, and walls, cars and vegetation stand on the ground, above it.
+    """
+    sector = ((np.arctan2(q[:, 1], q[:, 0]) + np.pi) * (GROUND_SECTORS / (2 * np.pi))).astype(np.int64)
+    sector = np.minimum(sector, GROUND_SECTORS - 1)
+    ring = np.searchsorted(GROUND_CELL_RADII_M[1:-1], np.hypot(q[:, 0], q[:, 1]))
+    cell = sector * (len(GROUND_CELL_RADII_M) - 1) + ring
+    n_cells = GROUND_SECTORS * (len(GROUND_CELL_RADII_M) - 1)
+    z0 = float(q[:, 2].min())
+    zbin = ((q[:, 2] - z0) / GROUND_BIN_M).astype(np.int64)
+    n_bins = int(zbin.max()) + 2
+    key = cell * n_bins + zbin
+    counts = np.bincount(key, minlength=n_cells * n_bins).reshape(n_cells, n_bins)
+    dense = counts >= np.maximum(GROUND_DENSE_FRACTION * counts.max(axis=1, keepdims=True), 1)
+    low = np.argmax(dense, axis=1)  # the lowest dense bin of each cell
+    full = counts.sum(axis=1) >= GROUND_CELL_MIN_POINTS
+    mode_key = np.arange(n_cells) * n_bins + low
+    take = full[cell] & ((key == mode_key[cell]) | (key == mode_key[cell] + 1))
+    n = np.bincount(cell[take], minlength=n_cells)
+    sums = np.stack([np.bincount(cell[take], weights=q[take, k], minlength=n_cells) for k in range(3)], axis=1)
+    keep = n > 0
+    return sums[keep] / n[keep, None]
+
+
+def _robust_plane(cells: np.ndarray) -> np.ndarray:
+    """(a, b, c) of a plane through most of the cell grounds float64[K, 3]: from a level plane at
+    their median height, refitted on the cells within a shrinking band of it, so that a ditch, a
+    raised lawn or a car filling a cell does not move the plane."""
+    coef = np.array([0.0, 0.0, float(np.median(cells[:, 2]))])
+    for band in GROUND_CELL_BANDS_M:
+        inl = cells[_residual(cells, coef) < band]
+        if inl.shape[0] < GROUND_MIN_CELLS:
+            break
+        coef = _plane(inl)
+    return coef
+
+
 def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     """Height (m) of the sensor above the ground under it, or None when too few returns are near.
 
-    xyz: float[N, 3] metres in the sensor frame (z up). Fits z = a x + b y + c to the lowest 30 %
-    of the points 3-15 m away horizontally, refits on those within 0.15 m of the plane (twice),
-    and returns -c. A sloped street or a tilted sensor moves the plane, not its height under the
-    sensor; walls, cars and curbs stay out of the lowest returns near the car. At most ~30,000
-    points are read (a stride over the scan): a plane needs no more, and the check stays at a few
-    milliseconds.
+    xyz: float[N, 3] metres in the sensor frame (z up). In the ring 3-15 m around the sensor, each
+    cell (azimuth sector by range band) gives the mean point of its lowest dense height mode; a
+    plane is fitted to those cells robustly (the cells far from it are dropped), then refitted on
+    the returns within 0.15 m of it (twice); the result is -c of z = a x + b y + c. A sloped street
+    or a tilted sensor moves the plane, not its height under the sensor; sparse returns below the
+    road, a lower verge on one side, walls, cars and curbs do not. At most ~30,000 points are read
+    (a stride over the scan): a plane needs no more, and the check stays at a few milliseconds.
     """
     p = np.asarray(xyz)[:, :3]
     p = p[:: max(1, p.shape[0] // 30_000)].astype(np.float64)  # float32 squares of far points overflow
@@ -62,9 +125,12 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])]
     if q.shape[0] < min_points:
         return None
-    coef = _plane(q[q[:, 2] <= np.percentile(q[:, 2], 30)])
+    cells = _cell_grounds(q)
+    if cells.shape[0] < GROUND_MIN_CELLS:
+        return None
+    coef = _robust_plane(cells)
     for _ in range(2):
-        near = np.abs(q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2] - q[:, 2]) < 0.15
+        near = _residual(q, coef) < 0.15
         if near.sum() < min_points // 2:
             break
         coef = _plane(q[near])

@@ -1,15 +1,19 @@
 """The sensor frame in the runtime contract: the model's mounting height, the user's, the ground check.
 
 Oracles: synthetic scans of sensors mounted at known heights (``scan-synth``'s sensor table), a
-hand-built tilted plane, and the same scan fed at its own height and lifted by a known amount.
+hand-built tilted plane, the same scan fed at its own height and lifted by a known amount, and the
+real scans' published mounting heights (HDL-64E 1.73 m for SemanticKITTI and KITTI-360, HDL-32E
+1.84 m for nuScenes).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import NO_SAMPLE, REAL_SCAN, SAMPLE_ROOT
 
 from scan.runtime.sensor_frame import DEFAULT_MODEL_HEIGHT_M, SensorFrame, ground_height, model_height
 from scan.synth import frame_seed, generate_scan
@@ -33,6 +37,63 @@ def test_ground_height_of_a_tilted_plane_under_clutter():
     pts = np.r_[np.c_[x, y, z], boxes]
     assert abs(ground_height(pts) - 1.5) < 0.02
     assert ground_height(pts[:50]) is None  # too few near returns to say
+
+
+def _below_road_returns(points: np.ndarray, height: float, share: float, seed: int) -> np.ndarray:
+    """points float[N, 3] plus ``share`` of their 3-15 m ring count in sparse returns 0.3-2.5 m below
+    a road ``height`` m under the sensor (multipath off wet road or glass), uniform over the ring."""
+    rng = np.random.default_rng(seed)
+    n = int(share * np.count_nonzero((np.hypot(points[:, 0], points[:, 1]) - 9.0) ** 2 <= 36.0))
+    r, a = rng.uniform(3.0, 15.0, n), rng.uniform(-np.pi, np.pi, n)
+    ghosts = np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(-height - 2.5, -height - 0.3, n)]
+    return np.r_[points[:, :3], ghosts]
+
+
+@pytest.mark.parametrize("name", ["HDL-64E", "VLP-16", "OS1-64"])
+def test_ground_height_ignores_sparse_returns_below_the_road(name):
+    """A quarter more returns, scattered below the road, leave the height where the clean scan has it
+    (the lowest 30 % of the ring, with them in it, would put the road 0.5-1 m lower)."""
+    scan = generate_scan(frame_seed(12, "00", 0), name).points
+    clean = ground_height(scan[:, :3])
+    for share in (0.1, 0.25):
+        noisy = _below_road_returns(scan, SENSORS[name].height_m, share, seed=3)
+        assert abs(ground_height(noisy) - clean) < 0.03, (name, share)
+        assert SensorFrame.build({"mounting_height_m": SENSORS[name].height_m}).check_ground(noisy, "x") is None
+
+
+#: The shared real data beside the SemanticKITTI sample: KITTI-360 scans and other sensors' scans.
+KITTI360_SCANS = sorted((SAMPLE_ROOT.parent / "kitti360-sample" / "sequences" / "00" / "velodyne").glob("*.bin"))
+OTHER_SENSORS = SAMPLE_ROOT.parent / "other-sensors"
+NUSCENES_SWEEP = next(OTHER_SENSORS.glob("*LIDAR_TOP*.pcd.bin"), None) if OTHER_SENSORS.is_dir() else None
+
+
+def _real_xyz(path: Path, columns: int) -> np.ndarray:
+    return np.fromfile(path, dtype=np.float32).reshape(-1, columns)[:, :3]
+
+
+@pytest.mark.skipif(not REAL_SCAN.is_file(), reason=NO_SAMPLE)
+def test_real_hdl64_scans_sit_at_their_height_and_do_not_warn():
+    scans = [REAL_SCAN, *KITTI360_SCANS]
+    if not KITTI360_SCANS:
+        pytest.skip(f"KITTI-360 sample not found beside {SAMPLE_ROOT}")
+    frame = SensorFrame.build(None)  # the bundled model's frame: 1.73 m, nothing given
+    for path in scans:
+        xyz = _real_xyz(path, 4)
+        h = ground_height(xyz)
+        assert abs(h - 1.73) < 0.12, (path.name, h)
+        assert frame.check_ground(xyz, path.name) is None, path.name
+
+
+@pytest.mark.skipif(NUSCENES_SWEEP is None, reason=f"nuScenes sweep not found in {OTHER_SENSORS}")
+def test_real_nuscenes_sweep_fits_its_height():
+    xyz = np.fromfile(NUSCENES_SWEEP, dtype=np.float32).reshape(-1, 5)[:, :3]
+    assert abs(ground_height(xyz) - 1.84) < 0.1
+    told = SensorFrame.build(None, sensor_height=1.84)
+    assert told.check_ground(told.to_model(np.c_[xyz, np.zeros(len(xyz), np.float32)])[:, :3], "sweep") is None
+    # Given as 0.4 m lower than it is, the ground is 0.4 m off the model's height: a warning.
+    wrong = SensorFrame.build(None, sensor_height=1.44)
+    msg = wrong.check_ground(wrong.to_model(np.c_[xyz, np.zeros(len(xyz), np.float32)])[:, :3], "sweep")
+    assert msg is not None and msg.startswith("sweep:") and "after the given sensor height" in msg
 
 
 def test_sensor_frame_moves_points_and_back():
