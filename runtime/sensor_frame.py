@@ -10,9 +10,10 @@ coordinates the result carries (centroids, the points objects are measured on) a
   the ground, x forward, z up); the points go through it, then down by the model's height.
 
 Either way the ground of each scan is checked: ``ground_height`` fits the road under the sensor
-(a plane through the lowest dense height mode of each cell of the ring 3-15 m around it, refitted
-on the returns near it), and a scan whose ground lies more than ``GROUND_TOLERANCE_M`` from the
-model's height gets a warning naming the scan and the height found.
+(a plane through the lowest dense height mode of each cell of the ring 3-15 m around it, moved to
+the ring's lowest dense level and refitted on the returns near it), and a scan whose ground lies
+more than ``GROUND_TOLERANCE_M`` from the model's height gets a warning naming the scan and the
+height found.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ GROUND_CELL_RADII_M = (3.0, 6.0, 10.0, 15.0)
 #: Height bins (m) of a cell, and the share of its fullest bin that makes a bin dense.
 GROUND_BIN_M = 0.1
 GROUND_DENSE_FRACTION = 0.3
+#: Height bins (m) of the ring's returns around the cells' plane, for its lowest dense level.
+GROUND_LEVEL_BIN_M = 0.05
 #: Fewest returns a cell needs to count, fewest cells a plane needs.
 GROUND_CELL_MIN_POINTS = 20
 GROUND_MIN_CELLS = 4
@@ -107,15 +110,30 @@ def _robust_plane(cells: np.ndarray) -> np.ndarray:
     return coef
 
 
+def _lowest_dense_level(q: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """The plane (a, b, c) moved along z to the lowest dense level of the ring points q float64[M, 3]
+    around it (within +-0.5 m): the road, where raised sidewalks and lawns outnumber it in the ring
+    and pulled the cells' plane up to them. Dense: a ``GROUND_LEVEL_BIN_M`` bin holding at least
+    ``GROUND_DENSE_FRACTION`` of the fullest."""
+    d = q[:, 2] - (q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2])
+    d = d[np.abs(d) < 0.5]
+    if d.size == 0:
+        return coef
+    counts = np.bincount(((d + 0.5) / GROUND_LEVEL_BIN_M).astype(np.int64))
+    lowest = int(np.argmax(counts >= GROUND_DENSE_FRACTION * counts.max()))
+    return coef + np.array([0.0, 0.0, GROUND_LEVEL_BIN_M * (lowest + 0.5) - 0.5])
+
+
 def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     """Height (m) of the sensor above the ground under it, or None when too few returns are near.
 
     xyz: float[N, 3] metres in the sensor frame (z up). In the ring 3-15 m around the sensor, each
     cell (azimuth sector by range band) gives the mean point of its lowest dense height mode; a
-    plane is fitted to those cells robustly (the cells far from it are dropped), then refitted on
-    the returns within 0.15 m of it (twice); the result is -c of z = a x + b y + c. A sloped street
-    or a tilted sensor moves the plane, not its height under the sensor; sparse returns below the
-    road, a lower verge on one side, walls, cars and curbs do not. At most ~30,000 points are read
+    plane is fitted to those cells robustly (the cells far from it are dropped), moved down to the
+    lowest dense level of the ring's returns around it, then refitted on the returns within 0.15 m
+    of it (twice); the result is -c of z = a x + b y + c. A sloped street or a tilted sensor moves
+    the plane, not its height under the sensor; sparse returns below the road, walls, cars, curbs
+    and raised sidewalks do not. At most ~30,000 points are read
     (a stride over the scan): a plane needs no more, and the check stays at a few milliseconds.
     """
     p = np.asarray(xyz)[:, :3]
@@ -128,7 +146,7 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     cells = _cell_grounds(q)
     if cells.shape[0] < GROUND_MIN_CELLS:
         return None
-    coef = _robust_plane(cells)
+    coef = _lowest_dense_level(q, _robust_plane(cells))
     for _ in range(2):
         near = _residual(q, coef) < 0.15
         if near.sum() < min_points // 2:

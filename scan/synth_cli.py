@@ -6,7 +6,9 @@ writes ``OUT/sequences/{00,08}/velodyne/00000{0,1,2}.bin``, the matching ``label
 ``OUT/synth.json``. ``--sequences`` takes two-digit names as ``scan-eval`` does: the flag repeated
 (``--sequences 00 --sequences 08``) or one comma-separated value (``--sequences 00,08``).
 ``--sensor`` picks the simulated LiDAR (``scan.synth.sensors.SENSORS``); ``--drive`` makes one
-drive per sequence (``scan.synth.drive``) and adds its ``poses.txt``, ``times.txt`` and ``calib.txt``.
+drive per sequence (``scan.synth.drive``) and adds its ``poses.txt``, ``times.txt`` and ``calib.txt``;
+``--mount-height 1.5:2.2`` mounts the sensor at a height drawn from that range (metres) per scan, or
+per drive with ``--drive``, recorded in ``synth.json``.
 
     scan-synth --bag drive.mcap --frames 20 --seed 1 --layout ouster
     scan-synth --bag drive.bag --from OUT/sequences/08
@@ -26,12 +28,26 @@ import numpy as np
 
 from scan.runtime.clistyle import CONTEXT, plural, progressbar, setup_logging, verbosity_options, version_option
 from scan.synth import check_sequences, write_synthetic_dataset
+from scan.synth.dataset import check_mount_range, mount_heights
 from scan.synth.sensors import DEFAULT_SENSOR, SENSORS
 
 
 def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple[str, ...]:
     try:
         return check_sequences([s for v in value for s in v.replace(",", " ").split()] or ["00"])
+    except ValueError as e:
+        raise click.BadParameter(str(e), ctx=ctx, param=param) from None
+
+
+def _mount_range(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, float] | None:
+    """``LO:HI`` or one height ``H`` (metres) -> (lo, hi)."""
+    if value is None:
+        return None
+    try:
+        parts = [float(v) for v in value.split(":")]
+        if len(parts) not in (1, 2):
+            raise ValueError(f"expected LO:HI or one height in metres, got {value!r}")
+        return check_mount_range((parts[0], parts[-1]))
     except ValueError as e:
         raise click.BadParameter(str(e), ctx=ctx, param=param) from None
 
@@ -55,6 +71,10 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
               help="One drive per sequence: the sensor moves through one street at 10 Hz (0-15 m/s, with "
                    "stops), traffic and walkers move, ids last over the drive; writes poses.txt, times.txt "
                    "and calib.txt as SemanticKITTI does.")
+@click.option("--mount-height", "mount_height", metavar="LO:HI", callback=_mount_range,
+              help="Mount the sensor at a height (m above the road) drawn uniformly from LO:HI per scan, "
+                   "or per drive with --drive (e.g. 1.5:2.2; one value H for all), instead of its usual "
+                   "one; synth.json records each scan's.")
 @click.option("--bag", type=click.Path(path_type=Path),
               help="Write a drive instead: .mcap, .db3, ROS 1 .bag, or a rosbag2 folder (sqlite3).")
 @click.option("--from", "from_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -67,14 +87,15 @@ def _check_sequences(ctx: click.Context, param: click.Parameter, value: tuple[st
 @verbosity_options
 @version_option("scan-synth")
 def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], frames: int, seed: int, sensor: str,
-         drive: bool, bag: Path | None, from_dir: Path | None, layout: str, rate: float, topic: str, verbose: int,
-         quiet: bool) -> None:
+         drive: bool, mount_height: tuple[float, float] | None, bag: Path | None, from_dir: Path | None, layout: str,
+         rate: float, topic: str, verbose: int, quiet: bool) -> None:
     """Write synthetic labelled LiDAR scans as a SemanticKITTI tree under OUT (or -o/--output), or a drive (--bag)."""
     setup_logging(verbose, quiet)
     if bag is not None:
         if out is not None or output is not None:
             raise click.UsageError("--bag writes a drive instead of a tree: give --bag or OUT, not both")
-        return _write_bag(bag, from_dir, sequences[0], frames, seed, sensor, drive, layout, rate, topic, quiet)
+        return _write_bag(bag, from_dir, sequences[0], frames, seed, sensor, drive, mount_height, layout, rate,
+                          topic, quiet)
     if (out is None) == (output is None):
         raise click.UsageError("give the output folder once: OUT or -o/--output")
     out = out if out is not None else output
@@ -87,7 +108,8 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
             bar.update(n - done[0])
             done[0] = n
 
-        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, drive=drive, progress=progress)
+        n = write_synthetic_dataset(out, sequences, frames, seed, sensor=sensor, drive=drive,
+                                    mount_height=mount_height, progress=progress)
     dt = time.perf_counter() - t0
     points = sum((out / "sequences" / s / "velodyne" / f"{f:06d}.bin").stat().st_size // 16
                  for s in sequences for f in range(frames))
@@ -96,9 +118,11 @@ def main(out: Path | None, output: Path | None, sequences: tuple[str, ...], fram
 
 
 def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, seed: int, sensor: str, drive: bool,
-               layout: str, rate: float, topic: str, quiet: bool) -> None:
-    """scan-synth --bag: generated scans of ``sensor`` (a moving sensor with ``drive``), or those of
-    --from, as a drive."""
+               mount_height: tuple[float, float] | None, layout: str, rate: float, topic: str, quiet: bool) -> None:
+    """scan-synth --bag: generated scans of ``sensor`` (a moving sensor with ``drive``, mounted at
+    heights drawn from ``mount_height``), or those of --from, as a drive."""
+    if from_dir is not None and mount_height is not None:
+        raise click.UsageError("--mount-height applies to generated scans, not to those of --from")
     try:
         from scan.synth_bag import sequence_scans, write_drive
     except ImportError as e:
@@ -112,7 +136,9 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
                          quiet=quiet or from_dir is not None, show_pos=True) as bar:
             def generated():
                 spec = get_sensor(sensor)
-                made, _ = synthetic_sequence(sequence, frames, seed, spec, drive)
+                heights = None if mount_height is None else mount_heights(seed, sequence, frames, mount_height,
+                                                                          drive=drive)
+                made, _ = synthetic_sequence(sequence, frames, seed, spec, drive, heights)
                 # The bag layouts carry reflectance x 255, as the drivers report it: back from the
                 # sensor's own unit first.
                 to_reflectance = np.float32(KITTI_INTENSITY_MAX / spec.intensity_max)

@@ -8,6 +8,7 @@ import logging
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,38 @@ def drive_seed(base_seed: int, sequence: str) -> int:
     """Seed of the drive of ``sequence`` under ``base_seed`` (stable across runs, 63 bits)."""
     key = f"scan-synth/v{SYNTH_VERSION}/drive/{int(base_seed)}/{sequence}".encode()
     return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") >> 1
+
+
+#: Mounting heights (m) ``mount_heights`` accepts: above the simulated car's roof (its top is
+#: 1.31 m above the road, ``street``'s ego box) and below a mast.
+MOUNT_HEIGHT_LIMITS_M = (1.4, 4.0)
+
+
+def check_mount_range(heights: tuple[float, float]) -> tuple[float, float]:
+    """(lo, hi) metres, validated: finite, lo <= hi, both within ``MOUNT_HEIGHT_LIMITS_M``."""
+    lo, hi = (float(v) for v in heights)
+    a, b = MOUNT_HEIGHT_LIMITS_M
+    if not (np.isfinite(lo) and np.isfinite(hi) and a <= lo <= hi <= b):
+        raise ValueError(f"mounting heights {lo:g}:{hi:g} m: expected lo <= hi, both within {a:g}-{b:g} m")
+    return lo, hi
+
+
+def mount_heights(seed: int, sequence: str, frames: int, heights: tuple[float, float], *, drive: bool = False
+                  ) -> np.ndarray:
+    """float64[frames] mounting heights (m, to the millimetre) drawn uniformly from ``heights`` (lo, hi):
+    one per scan, or one for the whole sequence with ``drive`` (a sensor does not move on its car).
+    Stable across runs, and apart from the scans' own seeds, so the draw does not change a scan's
+    street."""
+    lo, hi = check_mount_range(heights)
+
+    def draw(what: str) -> float:
+        key = f"scan-synth/v{SYNTH_VERSION}/height/{int(seed)}/{sequence}/{what}".encode()
+        u = int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") / 2.0 ** 64
+        return round(lo + (hi - lo) * u, 3)
+
+    if drive:
+        return np.full(int(frames), draw("drive"))
+    return np.array([draw(str(f)) for f in range(int(frames))])
 
 
 #: float64[4, 4] velodyne-to-camera transform written as ``Tr`` in a drive's ``calib.txt``: the
@@ -93,17 +126,25 @@ def check_sequences(sequences: Sequence[str]) -> tuple[str, ...]:
     return seqs
 
 
-def synthetic_sequence(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool
-                    ) -> tuple[Iterator[SynthScan], DriveWorld | None]:
-    """The scans of one sequence (made one at a time) and its drive (None for independent scans)."""
+def synthetic_sequence(seq: str, frames: int, seed: int, spec: SensorSpec, drive: bool,
+                       heights: np.ndarray | None = None) -> tuple[Iterator[SynthScan], DriveWorld | None]:
+    """The scans of one sequence (made one at a time) and its drive (None for independent scans).
+
+    heights: float64[frames] mounting heights (m, ``mount_heights``) instead of ``spec.height_m``;
+    a drive takes the first.
+    """
+    def at(f: int) -> SensorSpec:
+        return spec if heights is None else replace(spec, height_m=float(heights[f]))
+
     if not drive:
-        return (generate_scan(frame_seed(seed, seq, f), spec) for f in range(frames)), None
-    world = compose_drive(drive_seed(seed, seq), frames, spec)
+        return (generate_scan(frame_seed(seed, seq, f), at(f)) for f in range(frames)), None
+    world = compose_drive(drive_seed(seed, seq), frames, at(0))
     return (world.frame(f) for f in range(frames)), world
 
 
 def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, seed: int, *,
                             sensor: str = DEFAULT_SENSOR, drive: bool = False,
+                            mount_height: tuple[float, float] | None = None,
                             progress: Callable[[int], None] | None = None) -> int:
     """Write a SemanticKITTI tree of synthetic scans under ``out``; returns the number written.
 
@@ -111,7 +152,10 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
     frames 0..frames-1 of each sequence, scan = ``generate_scan(frame_seed(seed, XX, frame), sensor)``,
     plus ``out/synth.json`` (generator version, seed, sequences, frames, sensor). With ``drive``
     each sequence is one drive, ``compose_drive(drive_seed(seed, XX), frames, sensor)`` (instance
-    ids kept over it), and gets ``poses.txt``, ``times.txt`` and ``calib.txt``. Every file is
+    ids kept over it), and gets ``poses.txt``, ``times.txt`` and ``calib.txt``. ``mount_height``
+    (lo, hi) metres mounts the sensor at heights drawn from that range (``mount_heights``: per scan,
+    per drive with ``drive``) instead of the sensor's usual one; ``synth.json`` records each scan's
+    under ``sensor.mount_heights_m`` (sequence -> list of metres). Every file is
     written atomically. ``progress``, if given, is called after each scan with the number written
     so far.
     """
@@ -121,12 +165,14 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
     seqs = check_sequences(sequences)
     if int(frames) < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
+    heights = {seq: None if mount_height is None else mount_heights(seed, seq, frames, mount_height, drive=drive)
+               for seq in seqs}
     out = Path(out)
     done = 0
     t0 = time.perf_counter()
     for seq in seqs:
         root = out / "sequences" / seq
-        scans, world = synthetic_sequence(seq, int(frames), seed, spec, drive)
+        scans, world = synthetic_sequence(seq, int(frames), seed, spec, drive, heights[seq])
         for f, scan in enumerate(scans):
             write_bin(root / "velodyne" / f"{f:06d}.bin", scan.points)
             write_label(root / "labels" / f"{f:06d}.label", scan.labels)
@@ -148,6 +194,9 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
         "frame_seed": "blake2b-64('scan-synth/v{version}/{seed}/{sequence}/{frame}') >> 1",
         "sensor": sensor_meta(spec),
     }
+    if mount_height is not None:
+        meta["sensor"].update(mount_height_range_m=list(check_mount_range(mount_height)),
+                              mount_heights_m={seq: h.tolist() for seq, h in heights.items()})
     if drive:
         del meta["frame_seed"]
         meta["drive"] = {"rate_hz": round(1.0 / FRAME_DT),
