@@ -86,3 +86,7 @@ def test_scan_synth_refuses_a_bad_mount_height(tmp_path):
         r = CliRunner().invoke(main, [str(tmp_path / "x"), "--mount-height", bad, "-q"])
         assert r.exit_code == 2 and "--mount-height" in r.output, (bad, r.output)
     assert not (tmp_path / "x").exists()
+    (tmp_path / "seq" / "velodyne").mkdir(parents=True)
+    r = CliRunner().invoke(main, ["--bag", str(tmp_path / "d.mcap"), "--from", str(tmp_path / "seq"),
+                                  "--mount-height", "2.0", "-q"])
+    assert r.exit_code == 2 and "--mount-height applies to generated scans" in r.output
