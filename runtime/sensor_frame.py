@@ -34,6 +34,9 @@ GROUND_WARNING = "the ground lies"
 #: Horizontal ring (m) around the sensor the ground is read in: past the car body, near enough
 #: that the road dominates the lowest returns.
 GROUND_RING_M = (3.0, 15.0)
+#: Heights (m, sensor frame) a ring point is read at: the road of a sensor up to 10 m high, and
+#: no far outlier that would stretch the height bins.
+GROUND_Z_RANGE_M = (-10.0, 5.0)
 #: The ring's cells: azimuth sectors by range bands (m); each gives one ground sample.
 GROUND_SECTORS = 12
 GROUND_CELL_RADII_M = (3.0, 6.0, 10.0, 15.0)
@@ -133,14 +136,14 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     lowest dense level of the ring's returns around it, then refitted on the returns within 0.15 m
     of it (twice); the result is -c of z = a x + b y + c. A sloped street or a tilted sensor moves
     the plane, not its height under the sensor; sparse returns below the road, walls, cars, curbs
-    and raised sidewalks do not. At most ~30,000 points are read
-    (a stride over the scan): a plane needs no more, and the check stays at a few milliseconds.
+    and raised sidewalks do not. At most ~30,000 points are read (a stride over the scan): a
+    plane needs no more, and the check stays at a few milliseconds.
     """
     p = np.asarray(xyz)[:, :3]
     p = p[:: max(1, p.shape[0] // 30_000)].astype(np.float64)  # float32 squares of far points overflow
     r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
     lo, hi = GROUND_RING_M
-    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & np.isfinite(p[:, 2])]
+    q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & (p[:, 2] > GROUND_Z_RANGE_M[0]) & (p[:, 2] < GROUND_Z_RANGE_M[1])]
     if q.shape[0] < min_points:
         return None
     cells = _cell_grounds(q)

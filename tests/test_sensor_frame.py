@@ -37,6 +37,9 @@ def test_ground_height_of_a_tilted_plane_under_clutter():
     pts = np.r_[np.c_[x, y, z], boxes]
     assert abs(ground_height(pts) - 1.5) < 0.02
     assert ground_height(pts[:50]) is None  # too few near returns to say
+    # Far outliers and non-finite coordinates in the ring are not read.
+    bad = np.array([[5, 0, 1e7], [5, 1, -1e9], [np.nan, 1, 1], [4, np.inf, 0], [4, 4, np.nan]])
+    assert ground_height(np.r_[bad, pts]) == pytest.approx(ground_height(pts), abs=1e-9)
 
 
 def _below_road_returns(points: np.ndarray, height: float, share: float, seed: int) -> np.ndarray:
