@@ -37,6 +37,7 @@ from scan.synth.generate import draw_tilt, tilt
 from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
                               TRUCK, GroundLayout, Scene, SynthScan, _u)
 from scan.synth.sensor import GroundTie, LaserCalibration, draw_calibration, make_caster, to_points
+from scan.synth.junction import Turn, TurnPlan, compose_arm, plan_turn, turn_speeds
 from scan.synth.sensors import SensorSpec
 from scan.synth.street import _compose, _guaranteed, _traffic_between, _World
 
@@ -118,13 +119,16 @@ def _ego_path(speeds: np.ndarray, sway: tuple[float, float, float], s0: float | 
     return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)), sway)
 
 
-def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path) -> tuple[np.ndarray, _Path]:
+def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path,
+                   before: float = math.inf) -> tuple[np.ndarray, _Path]:
     """The speeds and path of a drive that stops before the junction its path crosses
-    (``JUNCTION_STOP_SHARE`` of them); unchanged otherwise."""
+    (``JUNCTION_STOP_SHARE`` of them), and before s = ``before`` (where it starts to turn);
+    unchanged otherwise."""
     if w.cross is None or rng.random() >= JUNCTION_STOP_SHARE:
         return speeds, path
     sx, hw, sww = w.cross
     line = sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
+    line = min(line, before - 1.0)
     wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
     if not path.s[0] + 3.0 < line < path.s[-1]:
         return speeds, path
@@ -140,24 +144,30 @@ def _instance_rows(scene: Scene) -> dict[int, np.ndarray]:
     return {int(i): np.nonzero(inst == i)[0] for i in np.unique(inst[inst > 0])}
 
 
-def _street_coords(w: _World, xy: np.ndarray) -> np.ndarray:
-    """float64[..., 2] street-frame (s, v) of scene-frame points xy (float64[..., 2])."""
-    c, sn = math.cos(w.heading), math.sin(w.heading)
-    return np.stack([c * xy[..., 0] + sn * xy[..., 1], -sn * xy[..., 0] + c * xy[..., 1]], axis=-1)
-
-
-def _motion(w: _World, scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                         dict[int, np.ndarray]]:
+def _motion(streets: list[tuple[_World, int]], scene: Scene, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, np.ndarray]]:
     """(centres float64[P, 3], yaws float64[P], row velocities float64[P, 3] m/s, velocity per
-    moving instance) in the scene frame; walking persons are turned to face their way."""
+    moving instance) in the scene frame; walking persons are turned to face their way. ``streets``:
+    each street with the first instance id it placed (the main street first, from 1)."""
     center, yaw = scene.center.copy(), scene.yaw.copy()
     vel = np.zeros_like(center)
     rows = _instance_rows(scene)
     cls = {i: int(np.bincount(scene.semantic[r][scene.semantic[r] > 1]).argmax()) for i, r in rows.items()}
-    sv = {i: _street_coords(w, center[r, :2].mean(axis=0)) for i, r in rows.items()}
+    out: dict[int, np.ndarray] = {}
+    ends = [first for _, first in streets[1:]] + [math.inf]
+    for (w, first), end in zip(streets, ends):
+        mine = {i: r for i, r in rows.items() if first <= i < end}
+        _street_motion(w, mine, cls, center, yaw, vel, out, rng)
+    return center, yaw, vel, out
+
+
+def _street_motion(w: _World, rows: dict[int, np.ndarray], cls: dict[int, int], center: np.ndarray, yaw: np.ndarray,
+                   vel: np.ndarray, out: dict[int, np.ndarray], rng: np.random.Generator) -> None:
+    """The motion of the things ``rows`` of street ``w`` (``_motion``), into center, yaw, vel and
+    out in place."""
+    sv = {i: w.local(center[r, :2].mean(axis=0)) for i, r in rows.items()}
     lane_speed = [0.0 if rng.random() < 0.25 else _u(rng, 3.0, 14.0) for _ in w.lanes]
     persons = [i for i in rows if cls[i] == PERSON]
-    out: dict[int, np.ndarray] = {}
     for i, r in rows.items():
         s_dir, speed = 0.0, 0.0
         if cls[i] in _VEHICLES:
@@ -176,7 +186,6 @@ def _motion(w: _World, scene: Scene, rng: np.random.Generator) -> tuple[np.ndarr
             u = np.array([math.cos(w.heading), math.sin(w.heading), 0.0]) * s_dir * speed
             vel[r] = u
             out[i] = u
-    return center, yaw, vel, out
 
 
 def _face(center: np.ndarray, yaw: np.ndarray, rows: np.ndarray, turn: float) -> None:
@@ -236,6 +245,7 @@ class DriveWorld:
     times: np.ndarray
     speeds: np.ndarray
     velocities: dict[int, np.ndarray]
+    turn: Turn | None = None
 
     @property
     def frames(self) -> int:
@@ -269,25 +279,84 @@ class DriveWorld:
         return to_points(scene, caster, cal, rng, self.spec, height_offset=dz, renumber=False, tie=tie)
 
 
+#: The stream of the drive's seed that draws its turn and the cross street it turns into (apart,
+#: so that a drive that goes straight is the same as one drawn without turns).
+_TURN_STREAM = 0x7475726E
+#: The ego vehicle's footprint about its sensor (m): ahead, behind, half width, and the room it
+#: keeps to anything in its way.
+_EGO_BOX = (2.5, 2.1, 0.95, 0.5)
+
+
+def _in_the_way(scene: Scene, center: np.ndarray, row_velocity: np.ndarray, ego: np.ndarray,
+                times: np.ndarray) -> np.ndarray:
+    """bool[P]: the rows of the things (whole instances) that stand or move into the ego's
+    footprint at some frame. ego: float64[F, 3] scene-frame x, y (m), yaw (rad); times float64[F] s."""
+    idx = np.nonzero(scene.instance > 0)[0]
+    reach = np.hypot(scene.size[idx, 0], scene.size[idx, 1])
+    ahead, behind, half_width, room = _EGO_BOX
+    hit = np.zeros(idx.size, dtype=bool)
+    for k in range(times.size):
+        p = center[idx, :2] + row_velocity[idx, :2] * times[k] - ego[k, :2]
+        c, s = math.cos(ego[k, 2]), math.sin(ego[k, 2])
+        x, y = c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]
+        hit |= (np.abs(x - (ahead - behind) / 2) < (ahead + behind) / 2 + room + reach) & (
+            np.abs(y) < half_width + room + reach)
+    return np.isin(scene.instance, np.unique(scene.instance[idx[hit]]))
+
+
+def _drop_rows(scene: Scene, drop: np.ndarray) -> Scene:
+    """The scene without the rows ``drop`` (bool[P])."""
+    keep = ~drop
+    return replace(scene, **{f: getattr(scene, f)[keep] for f in (
+        "kind", "center", "size", "yaw", "porosity", "semantic", "instance", "reflectivity", "texture")})
+
+
+def _turning(speeds: np.ndarray, plan: TurnPlan, a_start: float) -> tuple[np.ndarray, _Path]:
+    """The speeds and the path of a drive from s = a_start that follows ``speeds`` but slows for
+    the turn and turns (see ``scan.synth.junction``)."""
+    speeds = turn_speeds(speeds, plan.turn, a_start, FRAME_DT)
+    a = a_start + np.concatenate([[0.0], np.cumsum(speeds[:-1] * FRAME_DT)])
+    s, v, psi = plan.turn.at(a)
+    return speeds, _Path(s, v, psi, (0.0, 1.0, 0.0))
+
+
 def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
-    """A drive of ``frames`` scans at 10 Hz of sensor ``spec`` through one street (see the module)."""
+    """A drive of ``frames`` scans at 10 Hz of sensor ``spec`` through one street, which may turn
+    into its cross street (see the module)."""
     if int(frames) < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     rng = np.random.default_rng(seed)
     speeds = ego_speeds(rng, int(frames))
     path = _ego_path(speeds, (_u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)))
-    w = _compose(rng, ego_path=(float(path.s[0]), float(path.s[-1])))
-    _populate(w, float(path.s[0]), float(path.s[-1]))
+    s0, s1 = float(path.s[0]), float(path.s[-1])
+    w = _compose(rng, ego_path=(s0, s1))
+    turn_rng = np.random.default_rng([int(seed), _TURN_STREAM])
+    plan = plan_turn(w, turn_rng, s0, s1)
+    streets = [(w, 1)]
+    if plan is None:
+        _populate(w, s0, s1)
+    else:
+        _populate(w, s0, plan.turn.a0)
+        first = w.b.next_instance
+        streets.append((compose_arm(w, turn_rng, plan, s1 - plan.turn.a0), first))
+        # The drive braked for the turn before it drew its stop.
+        speeds, path = _turning(speeds, plan, s0)
     scene = w.b.freeze(w.salt, w.layout())
     if scene.instance.max(initial=0) >= 1 << 16:
         raise ValueError(f"drive seed {seed}: {scene.instance.max()} instances do not fit the label's 16 bits")
-    center, yaw, row_vel, vel = _motion(w, scene, rng)
-    speeds, path = _junction_stop(w, rng, speeds, path)
+    center, yaw, row_vel, vel = _motion(streets, scene, rng)
+    speeds, path = _junction_stop(w, rng, speeds, path, before=math.inf if plan is None else plan.turn.a0)
+    if plan is not None:
+        speeds, path = _turning(speeds, plan, s0)
     xy = np.array([w.world(float(a), float(b)) for a, b in zip(path.s, path.v)])
     ego = np.c_[xy, w.heading + path.psi]
+    t = np.arange(int(frames)) * FRAME_DT
+    if plan is not None:  # nothing stands or drives where the turn goes
+        drop = _in_the_way(scene, center, row_vel, ego, t)
+        scene, center, yaw, row_vel = _drop_rows(scene, drop), center[~drop], yaw[~drop], row_vel[~drop]
+        vel = {i: u for i, u in vel.items() if i in set(np.unique(scene.instance).tolist())}
     pitch0, roll0 = draw_tilt(rng)
     ph = rng.uniform(0, 2 * math.pi, 2)
-    t = np.arange(int(frames)) * FRAME_DT
     # The body pitches and rolls slowly around the drive's tilt (road grade and cross-fall).
     tilts = np.stack([tilt(pitch0 + math.radians(0.3) * math.sin(2 * math.pi * tk / 4.0 + ph[0]),
                            roll0 + math.radians(0.2) * math.sin(2 * math.pi * tk / 3.0 + ph[1])) for tk in t])
@@ -298,4 +367,5 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
     r0 = scene_from_sensor[0, :3, :3].T
     return DriveWorld(spec=spec, seed=int(seed), scene=scene, center=center, yaw=yaw, row_velocity=row_vel,
                       ego_xy_yaw=ego, ego_sv=np.c_[path.s, path.v], tilts=tilts, cal=draw_calibration(rng, spec),
-                      poses=poses, times=t, speeds=speeds, velocities={i: r0 @ v for i, v in vel.items()})
+                      poses=poses, times=t, speeds=speeds, velocities={i: r0 @ v for i, v in vel.items()},
+                      turn=None if plan is None else plan.turn)

@@ -121,6 +121,11 @@ class _Occupancy:
         b = np.abs(-sn * cs[:, None] + c * cv[None, :]) <= hw
         return (slice(i0, i1), slice(j0, j1)), a & b
 
+    def free(self, s, v, yaw, hl, hw, margin=0.1) -> bool:
+        """Whether the footprint (grown by margin) is free; off the grid counts as free."""
+        got = self._cells(s, v, yaw, hl + margin, hw + margin)
+        return got is None or not np.any(self.grid[got[0]] & got[1])
+
     def place(self, s, v, yaw, hl, hw, margin=0.1, force=False) -> bool:
         """Take the footprint if it is free (or ``force``); returns whether it was taken."""
         got = self._cells(s, v, yaw, hl + margin, hw + margin)

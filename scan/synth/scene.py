@@ -65,6 +65,8 @@ class GroundLayout:
     > 0 it is a dashed marking that covers only the first ``duty[k]`` metres of every period. It
     paints ``semantic[k]`` and ``reflectivity[k]`` over what lies below, but only over points whose
     current class is ``only_over[k]`` when that is >= 0. Points no rectangle covers are ``default``.
+    Where ``dash_along_v[k]`` (bool[K]; None: nowhere) a dashed marking runs along v, not s (the
+    centre line of a cross street).
     """
 
     heading: float
@@ -79,6 +81,7 @@ class GroundLayout:
     duty: np.ndarray  # float64[K] metres
     default_semantic: int = TERRAIN
     default_reflectivity: float = 0.45
+    dash_along_v: np.ndarray | None = None
 
     def classify(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Class and reflectivity of ground points.
@@ -93,7 +96,9 @@ class GroundLayout:
         for k in range(self.s0.shape[0]):
             m = (ss >= self.s0[k]) & (ss <= self.s1[k]) & (vv >= self.v0[k]) & (vv <= self.v1[k])
             if self.period[k] > 0:
-                m &= np.mod(ss - self.s0[k], self.period[k]) < self.duty[k]
+                across = self.dash_along_v is not None and bool(self.dash_along_v[k])
+                along = vv - self.v0[k] if across else ss - self.s0[k]
+                m &= np.mod(along, self.period[k]) < self.duty[k]
             if self.only_over[k] >= 0:
                 m &= sem == self.only_over[k]
             sem[m] = self.semantic[k]

@@ -106,12 +106,29 @@ class _World:
     road_refl: float = 0.2
     terrain_refl: float = 0.45
     absent: frozenset[int] = frozenset()  # the rare thing classes this street holds none of
+    sidewalk_refl: float = 0.3
+    origin: tuple[float, float] = (0.0, 0.0)  # scene-frame x, y (m) of s = v = 0
+    # The street a cross-street arm leaves from: the arm paints its ground into the base's layout,
+    # stands on the base's slabs and keeps off the base's footprints.
+    base: _World | None = None
 
     S = 85.0
 
     def world(self, s: float, v: float) -> tuple[float, float]:
         c, sn = math.cos(self.heading), math.sin(self.heading)
-        return c * s - sn * v, sn * s + c * v
+        return self.origin[0] + c * s - sn * v, self.origin[1] + sn * s + c * v
+
+    def local(self, xy: np.ndarray) -> np.ndarray:
+        """float64[..., 2] street-frame (s, v) of scene-frame points xy (float64[..., 2], m)."""
+        c, sn = math.cos(self.heading), math.sin(self.heading)
+        x, y = xy[..., 0] - self.origin[0], xy[..., 1] - self.origin[1]
+        return np.stack([c * x + sn * y, -sn * x + c * y], axis=-1)
+
+    def _in_base(self, s: float, v: float) -> tuple[float, float]:
+        """The base street's (s, v) of this street's (s, v)."""
+        assert self.base is not None
+        sb, vb = self.base.local(np.array(self.world(s, v)))
+        return float(sb), float(vb)
 
     def support(self, s: float, v: float) -> float:
         """Height (sensor frame z) of the surface something standing at (s, v) stands on."""
@@ -119,10 +136,19 @@ class _World:
         for s0, s1, v0, v1, top in self.raised:
             if s0 <= s <= s1 and v0 <= v <= v1:
                 z = max(z, top)
+        if self.base is not None:
+            z = max(z, self.base.support(*self._in_base(s, v)))
         return z
 
     def rect(self, s0, s1, v0, v1, sem, refl, only_over=-1, period=0.0, duty=0.0) -> None:
-        self.rects.append((s0, s1, min(v0, v1), max(v0, v1), sem, refl, only_over, period, duty))
+        """A ground rectangle of the layout (an arm's goes into its base's, turned into its frame)."""
+        if self.base is None:
+            self.rects.append((s0, s1, min(v0, v1), max(v0, v1), sem, refl, only_over, period, duty, False))
+            return
+        (a0, b0), (a1, b1) = self._in_base(s0, v0), self._in_base(s1, v1)
+        across = abs(math.cos(self.heading - self.base.heading)) < 0.5  # dashes run along the base's v
+        self.base.rects.append((min(a0, a1), max(a0, a1), min(b0, b1), max(b0, b1), sem, refl, only_over, period,
+                                duty, across))
 
     def raised_box(self, s0, s1, v0, v1, top, sem, refl, tex=0.03) -> None:
         """A slab from below the ground to ``top`` metres above it (sidewalks, islands, lawns)."""
@@ -141,6 +167,10 @@ class _World:
             return None
         if model.thing and self.absent and any(p.semantic in self.absent for p in model.parts):
             return None
+        if self.base is not None and not self.base.occ.free(
+                *self._in_base(s, v), yaw + self.heading - self.base.heading, model.half_length, model.half_width,
+                margin):
+            return None
         if not self.occ.place(s, v, yaw, model.half_length, model.half_width, margin, force):
             return None
         x, y = self.world(s, v)
@@ -153,7 +183,7 @@ class _World:
         return GroundLayout(self.heading, col(0, np.float64), col(1, np.float64), col(2, np.float64),
                             col(3, np.float64), col(4, np.int64), col(5, np.float64), col(6, np.int64),
                             col(7, np.float64), col(8, np.float64),
-                            default_reflectivity=self.terrain_refl)
+                            default_reflectivity=self.terrain_refl, dash_along_v=col(9, bool))
 
 
 def _pieces(a: float, b: float, n: float) -> list[tuple[float, float]]:
@@ -271,7 +301,7 @@ def _compose_sides(w: _World) -> None:
             gr = _band(pos, pos + sgn * g)
             pos += sgn * g
         w.sides.append(_Side(sgn, edge, pk, parking_sem[i], swb, gr, curb, pos, kinds[i]))
-    refl_sw = _u(rng, *SIDEWALK_REFLECTIVITY)
+    refl_sw = w.sidewalk_refl = _u(rng, *SIDEWALK_REFLECTIVITY)
     refl_pk = w.road_refl + _u(rng, 0.08, 0.16)  # paving stones: brighter than asphalt
     refl_t = _u(rng, *TERRAIN_REFLECTIVITY)
     for sd in w.sides:

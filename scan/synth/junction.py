@@ -1,0 +1,206 @@
+"""Turns at junctions for drives: the cross street's arm the drive turns into, and the turn's path.
+
+A drive whose path reaches its street's cross street turns into it in ``TURN_SHARE`` of the cases,
+left or right (the other way where the first cannot be driven). The turn is a quarter circle
+tangent to the ego's lane before and to the arm's right-hand lane after it, of a radius drawn
+from ``TURN_RADIUS`` and cut down to what clears the inner kerb corner (a right turn out of a
+narrow street is tight: down to ``MIN_TURN_RADIUS``); the ego brakes to 3-6 m/s for it, less where
+the radius asks for it (``LATERAL_ACCEL``).
+
+The arm (``compose_arm``) is a street of its own, built by the same code as the main street: its
+road and sidewalks are the cross street's, with parking lanes where it is wide enough, verges,
+frontage (buildings, gardens or open land), street furniture, parked cars, traffic, cyclists and
+pedestrians, far enough along for the rest of the drive. It keeps off everything the main street
+placed (the corner lots are the main street's) and paints its ground into the main street's layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from scan.synth.objects import _Occupancy
+from scan.synth.scene import PARKING, ROAD, SIDEWALK, TERRAIN, _u
+from scan.synth.street import (MARKED_STREET_SHARE, PARKING_LANE_SHARE, _band, _fill_frontage, _furniture,
+                               _guaranteed, _parked, _Side, _traffic_between, _verge_width, _World)
+
+#: Share of drives reaching a cross street that turn into it.
+TURN_SHARE = 0.5
+#: Range (m) of the turn radius drawn, before it is cut down to clear the kerb; the smallest kept.
+TURN_RADIUS: tuple[float, float] = (8.0, 15.0)
+MIN_TURN_RADIUS = 5.0
+#: Range (m/s) of the top speed through a turn, and the lateral acceleration (m/s^2) it keeps under.
+TURN_SPEED: tuple[float, float] = (3.0, 6.0)
+LATERAL_ACCEL = 2.5
+#: Braking (m/s^2) into a turn.
+TURN_BRAKING = 2.0
+#: Half width (m) of the ego vehicle plus the room it keeps from the kerb corner.
+_CLEARANCE = 1.2
+#: A parking lane on a side of the arm where its half road still leaves a lane this wide (m).
+_MIN_LANE = 2.75
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A turn from the main street into its cross street, in the main street's frame (s, v, m).
+
+    side: +1 left, -1 right. The ego drives along v = 0 up to s = a0, on a quarter circle of
+    ``radius`` to s = ``s_lane`` (the arm's right-hand lane), then along the arm. ``speed``: the
+    top speed (m/s) on the arc.
+    """
+
+    side: int
+    radius: float
+    a0: float
+    s_lane: float
+    speed: float
+
+    @property
+    def a1(self) -> float:
+        """Path length (in the units of s: metres from s = 0 on the main street) where the arc ends."""
+        return self.a0 + math.pi / 2 * self.radius
+
+    def at(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, v, heading against the main street) of the ego after path length a (float64[F], m,
+        counted like the main street's s), float64[F] each."""
+        a = np.asarray(a, dtype=np.float64)
+        r, q = self.radius, self.side
+        th = np.clip((a - self.a0) / r, 0.0, math.pi / 2)
+        s = np.where(a <= self.a0, a, self.a0 + r * np.sin(th))
+        v = q * r * (1 - np.cos(th)) + q * np.maximum(a - self.a1, 0.0)
+        return s, v, q * th
+
+    def speed_cap(self, a: float) -> float:
+        """Highest speed (m/s) at path length a: braking at ``TURN_BRAKING`` to the arc, the arc's
+        speed on it, free after it."""
+        if a > self.a1:
+            return math.inf
+        return math.sqrt(self.speed ** 2 + 2 * TURN_BRAKING * max(self.a0 - a, 0.0))
+
+
+def turn_speeds(speeds: np.ndarray, turn: Turn, a_start: float, dt: float) -> np.ndarray:
+    """float64[F] speeds (m/s) of a drive from path length a_start that follows ``speeds`` but
+    keeps under ``turn.speed_cap`` and speeds up at 2.5 m/s^2 at most after it."""
+    out = np.empty_like(speeds, dtype=np.float64)
+    a, prev = a_start, float(speeds[0])
+    for k, v in enumerate(speeds):
+        cap = turn.speed_cap(a)
+        top = prev + 2.5 * dt if k else math.inf
+        prev = out[k] = min(float(v), cap, top)
+        a += prev * dt
+    return out
+
+
+def _radius_range(a: float, b: float) -> tuple[float, float] | None:
+    """Radii (m) of quarter circles tangent to both lanes that keep ``_CLEARANCE`` inside the kerb
+    corner, which lies ``a`` metres before the target lane (along the main street) and ``b``
+    metres aside of the ego's lane: (R - a)^2 + (R - b)^2 <= (R - c)^2."""
+    c = _CLEARANCE
+    if a <= c or b <= c:
+        return None
+    mid, half = a + b - c, math.sqrt(2 * (a - c) * (b - c))
+    return mid - half, mid + half
+
+
+def _arm_parking(rng: np.random.Generator, hw: float) -> tuple[float, float]:
+    """Widths (m) of the arm's parking lanes on its right and left (0: none)."""
+    out = []
+    for _ in range(2):
+        pw = _u(rng, 2.0, 2.4)
+        out.append(pw if hw - pw >= _MIN_LANE and rng.random() < 0.7 else 0.0)
+    return out[0], out[1]
+
+
+@dataclass(frozen=True)
+class TurnPlan:
+    """A turn and the cross section of the arm it turns into (parking widths right, left; m)."""
+
+    turn: Turn
+    parking: tuple[float, float]
+
+
+def _inner_corners(w: _World, q: int) -> list[tuple[float, float]]:
+    """(s, |v|) of the corners a turn to side q must pass outside of: the kerb's and, on a street
+    with a raised median, the median's end."""
+    assert w.cross is not None
+    sx, hw, sww = w.cross
+    out = [(sx - hw, abs(w.sides[1 if q > 0 else 0].curb_v))]
+    for _, s1, v0, v1, _ in w.raised:  # medians: slabs within the road, on the turn's side
+        if w.road[0] < v0 and v1 < w.road[1] and abs(s1 - (sx - hw - sww)) < 1e-6 and q * (v0 + v1) > 0:
+            out.append((sx - hw - sww, v0 if q > 0 else -v1))
+    return out
+
+
+def plan_turn(w: _World, rng: np.random.Generator, a_start: float, a_end: float) -> TurnPlan | None:
+    """The turn of a drive along v = 0 from s = a_start to a_end into ``w``'s cross street, or None
+    (no cross street on the way, a straight drive, or no turn that fits)."""
+    if w.cross is None or rng.random() >= TURN_SHARE:
+        return None
+    sx, hw, _ = w.cross
+    parking = _arm_parking(rng, hw)
+    lane = (-hw + parking[0]) / 2  # the arm's right-hand lane, arm frame v
+    r_draw, speed = _u(rng, *TURN_RADIUS), _u(rng, *TURN_SPEED)
+    for q in ((1, -1) if rng.random() < 0.5 else (-1, 1)):
+        s_lane = sx - q * lane
+        lo, hi = MIN_TURN_RADIUS, math.inf
+        for s_c, v_c in _inner_corners(w, q):
+            rr = _radius_range(s_lane - s_c, v_c)
+            lo, hi = (lo, -math.inf) if rr is None else (max(lo, rr[0]), min(hi, rr[1]))
+        if hi < lo:
+            continue
+        r = min(max(r_draw, lo), hi)
+        turn = Turn(q, r, s_lane - r, s_lane, min(speed, math.sqrt(LATERAL_ACCEL * r)))
+        if a_start + 3.0 < turn.a0 and turn.a1 + 5.0 < a_end:
+            return TurnPlan(turn, parking)
+    return None
+
+
+def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: float) -> _World:
+    """The arm of ``w``'s cross street that ``plan`` turns into, ``length`` metres of drive past
+    the junction and the view beyond (see the module). Its things go into ``w``'s builder."""
+    assert w.cross is not None
+    sx, hw, sww = w.cross
+    q = plan.turn.side
+    arm = _World(rng=rng, heading=w.heading + q * math.pi / 2, b=w.b, origin=w.world(sx, 0.0), base=w,
+                 salt=w.salt, road_refl=w.road_refl, terrain_refl=w.terrain_refl, absent=w.absent,
+                 sidewalk_refl=w.sidewalk_refl)
+    arm.S = _World.S + length
+    arm.occ = _Occupancy(arm.S + 15.0)
+    main_side = w.sides[1 if q > 0 else 0]
+    mouth, start = abs(main_side.curb_v), abs(main_side.front)  # arm s of the main kerb, of its frontage
+    pr, pl = plan.parking
+    arm.road = (-hw + pr, hw - pl)
+    arm.lanes = [(arm.road[0] / 2, 1), (arm.road[1] / 2, -1)]
+    arm.occ.place((mouth + arm.S) / 2, arm.lanes[0][0], 0.0, (arm.S - mouth) / 2 + 5.0, 1.0, force=True)
+    if arm.S > w.S:  # the cross street goes on past the main street's extent
+        arm.rect(w.S, arm.S, -hw, hw, ROAD, w.road_refl)
+    refl_pk = w.road_refl + _u(rng, 0.08, 0.16)
+    for sgn, pw in ((-1, pr), (1, pl)):
+        edge, kerb = sgn * (hw - pw), sgn * hw
+        parking_sem = PARKING if rng.random() < PARKING_LANE_SHARE else ROAD
+        if pw > 0:
+            arm.rect(mouth, arm.S, edge, kerb, parking_sem, refl_pk if parking_sem == PARKING else w.road_refl)
+        if arm.S > w.S:
+            arm.raised_box(w.S, arm.S, kerb, kerb + sgn * sww, main_side.curb, SIDEWALK, w.sidewalk_refl)
+        front, grass = kerb + sgn * sww, None
+        if rng.random() < 0.4:
+            g = _verge_width(rng)
+            grass = _band(front, front + sgn * g)
+            arm.raised_box(start, arm.S, grass[0], grass[1], main_side.curb + _u(rng, -0.05, 0.3), TERRAIN,
+                           w.terrain_refl, 0.08)
+            front += sgn * g
+        kind = str(rng.choice(["buildings", "gardens", "open"], p=[0.4, 0.3, 0.3]))
+        arm.sides.append(_Side(sgn, edge, _band(edge, kerb) if pw > 0 else None, parking_sem,
+                               _band(kerb, kerb + sgn * sww), grass, main_side.curb, front, kind))
+    if rng.random() < MARKED_STREET_SHARE:
+        arm.rect(mouth, arm.S, -0.06, 0.06, ROAD, _u(rng, 0.55, 0.85), ROAD, period=9.0, duty=3.0)
+    arm.intervals = [(start, arm.S)]
+    _fill_frontage(arm)
+    _furniture(arm)
+    for c in np.arange(start + 25.0, arm.S - 20.0, 60.0):
+        _guaranteed(arm, float(c))
+    _parked(arm)
+    _traffic_between(arm, mouth, arm.S)
+    return arm
