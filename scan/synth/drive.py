@@ -119,16 +119,13 @@ def _ego_path(speeds: np.ndarray, sway: tuple[float, float, float], s0: float | 
     return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)), sway)
 
 
-def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path,
-                   before: float = math.inf) -> tuple[np.ndarray, _Path]:
+def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path) -> tuple[np.ndarray, _Path]:
     """The speeds and path of a drive that stops before the junction its path crosses
-    (``JUNCTION_STOP_SHARE`` of them), and before s = ``before`` (where it starts to turn);
-    unchanged otherwise."""
+    (``JUNCTION_STOP_SHARE`` of them); unchanged otherwise."""
     if w.cross is None or rng.random() >= JUNCTION_STOP_SHARE:
         return speeds, path
     sx, hw, sww = w.cross
     line = sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
-    line = min(line, before - 1.0)
     wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
     if not path.s[0] + 3.0 < line < path.s[-1]:
         return speeds, path
@@ -311,13 +308,40 @@ def _drop_rows(scene: Scene, drop: np.ndarray) -> Scene:
         "kind", "center", "size", "yaw", "porosity", "semantic", "instance", "reflectivity", "texture")})
 
 
-def _turning(speeds: np.ndarray, plan: TurnPlan, a_start: float) -> tuple[np.ndarray, _Path]:
-    """The speeds and the path of a drive from s = a_start that follows ``speeds`` but slows for
-    the turn and turns (see ``scan.synth.junction``)."""
-    speeds = turn_speeds(speeds, plan.turn, a_start, FRAME_DT)
+def _into_turn(w: _World, rng: np.random.Generator, speeds: np.ndarray, plan: TurnPlan) -> tuple[np.ndarray, float]:
+    """The speeds (float64[F], m/s) of a turning drive and the main street's s (m) where it starts.
+
+    It follows ``speeds`` but slows for the turn, stops before the junction as often as a drive
+    that goes straight (``JUNCTION_STOP_SHARE``), and starts where it gets 5 m past the arc (at
+    most 3 m before the arc; without its stop where that is not enough).
+    """
+    assert w.cross is not None
+    turn = plan.turn
+    sx, hw, sww = w.cross
+    stop = rng.random() < JUNCTION_STOP_SHARE
+    line = min(sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0), turn.a0 - 1.0)
+    wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
+    for stops in ((True, False) if stop else (False,)):
+        start = plan.start
+        for _ in range(8):
+            out = turn_speeds(speeds, turn, start, FRAME_DT)
+            stopped = stop_before(out, line - start, wait) if stops and line - start > 3.0 else None
+            if stopped is not None:
+                out = turn_speeds(stopped, turn, start, FRAME_DT)
+            short = turn.a1 + 5.0 - (start + float(np.sum(out[:-1])) * FRAME_DT)
+            if short <= 0 or start >= turn.a0 - 3.0:
+                break
+            start = min(start + short, turn.a0 - 3.0)
+        if short <= 0:
+            break
+    return out, start
+
+
+def _turning(speeds: np.ndarray, plan: TurnPlan, a_start: float) -> _Path:
+    """The path of a turning drive from s = a_start at ``speeds`` (see ``scan.synth.junction``)."""
     a = a_start + np.concatenate([[0.0], np.cumsum(speeds[:-1] * FRAME_DT)])
     s, v, psi = plan.turn.at(a)
-    return speeds, _Path(s, v, psi, (0.0, 1.0, 0.0))
+    return _Path(s, v, psi, (0.0, 1.0, 0.0))
 
 
 def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
@@ -331,23 +355,22 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
     s0, s1 = float(path.s[0]), float(path.s[-1])
     w = _compose(rng, ego_path=(s0, s1))
     turn_rng = np.random.default_rng([int(seed), _TURN_STREAM])
-    plan = plan_turn(w, turn_rng, s0, s1)
+    plan = plan_turn(w, turn_rng, s1 - s0)
     streets = [(w, 1)]
     if plan is None:
         _populate(w, s0, s1)
     else:
+        speeds, s0 = _into_turn(w, turn_rng, speeds, plan)
+        path = _turning(speeds, plan, s0)
         _populate(w, s0, plan.turn.a0)
         first = w.b.next_instance
-        streets.append((compose_arm(w, turn_rng, plan, s1 - plan.turn.a0), first))
-        # The drive braked for the turn before it drew its stop.
-        speeds, path = _turning(speeds, plan, s0)
+        streets.append((compose_arm(w, turn_rng, plan, float(np.sum(speeds)) * FRAME_DT), first))
     scene = w.b.freeze(w.salt, w.layout())
     if scene.instance.max(initial=0) >= 1 << 16:
         raise ValueError(f"drive seed {seed}: {scene.instance.max()} instances do not fit the label's 16 bits")
     center, yaw, row_vel, vel = _motion(streets, scene, rng)
-    speeds, path = _junction_stop(w, rng, speeds, path, before=math.inf if plan is None else plan.turn.a0)
-    if plan is not None:
-        speeds, path = _turning(speeds, plan, s0)
+    if plan is None:
+        speeds, path = _junction_stop(w, rng, speeds, path)
     xy = np.array([w.world(float(a), float(b)) for a, b in zip(path.s, path.v)])
     ego = np.c_[xy, w.heading + path.psi]
     t = np.arange(int(frames)) * FRAME_DT

@@ -115,10 +115,12 @@ def _arm_parking(rng: np.random.Generator, hw: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class TurnPlan:
-    """A turn and the cross section of the arm it turns into (parking widths right, left; m)."""
+    """A turn, the cross section of the arm it turns into (parking widths right, left; m) and the
+    main street's s (m) where the drive starts."""
 
     turn: Turn
     parking: tuple[float, float]
+    start: float
 
 
 def _inner_corners(w: _World, q: int) -> list[tuple[float, float]]:
@@ -133,11 +135,13 @@ def _inner_corners(w: _World, q: int) -> list[tuple[float, float]]:
     return out
 
 
-def plan_turn(w: _World, rng: np.random.Generator, a_start: float, a_end: float) -> TurnPlan | None:
-    """The turn of a drive along v = 0 from s = a_start to a_end into ``w``'s cross street, or None
-    (no cross street on the way, a straight drive, or no turn that fits)."""
+def plan_turn(w: _World, rng: np.random.Generator, length: float) -> TurnPlan | None:
+    """The turn of a drive of ``length`` metres along v = 0 into ``w``'s cross street, or None (no
+    cross street, a straight drive, or no turn that fits). The drive starts where it reaches the
+    arc after 10-40 % of its length."""
     if w.cross is None or rng.random() >= TURN_SHARE:
         return None
+    share = _u(rng, 0.1, 0.4)
     sx, hw, _ = w.cross
     parking = _arm_parking(rng, hw)
     lane = (-hw + parking[0]) / 2  # the arm's right-hand lane, arm frame v
@@ -152,8 +156,10 @@ def plan_turn(w: _World, rng: np.random.Generator, a_start: float, a_end: float)
             continue
         r = min(max(r_draw, lo), hi)
         turn = Turn(q, r, s_lane - r, s_lane, min(speed, math.sqrt(LATERAL_ACCEL * r)))
-        if a_start + 3.0 < turn.a0 and turn.a1 + 5.0 < a_end:
-            return TurnPlan(turn, parking)
+        start = turn.a0 - max(share * length, 3.0)
+        # Past the arc by 5 m at least, and 40 m of street behind the start.
+        if start + length > turn.a1 + 5.0 and start > -(w.S - 40.0):
+            return TurnPlan(turn, parking, start)
     return None
 
 
