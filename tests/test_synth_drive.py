@@ -25,11 +25,20 @@ TURN_FRAMES = 60
 
 
 def _turning_drive(side: int, start: int = 0):
-    """The first drive of TURN_FRAMES frames from seed ``start`` on that turns to ``side`` (+1 left)."""
+    """The first drive of TURN_FRAMES frames from seed ``start`` on that turns to ``side`` (+1 left)
+    by 80 degrees at least, with a moving thing within 25 m of the sensor over the second before
+    (the frames ``_case`` follows moving things over)."""
     for seed in range(start, start + 200):
         d = compose_drive(seed, TURN_FRAMES, get_sensor("HDL-64E"))
-        if d.turn is not None and d.turn.side == side:
-            return d
+        if d.turn is None or d.turn.side != side or np.abs(_heading(d.poses)).max() < math.radians(80):
+            continue
+        b = int(np.nonzero(np.abs(_heading(d.poses)) > math.radians(80))[0][0])
+        for i in d.velocities:
+            rows = d.scene.instance == i
+            near = [np.hypot(*(d.center[rows, :2].mean(0) + d.row_velocity[rows, :2][0] * d.times[k]
+                               - d.ego_xy_yaw[k, :2])) < 25.0 for k in (b - 10, b)]
+            if all(near):
+                return d
     raise AssertionError(f"no drive turns to side {side}")
 
 
@@ -236,11 +245,13 @@ def test_turns_are_quarter_circles_of_bounded_curvature_driven_slowly():
         # (1 mm: the VLP-16 sits above the body's pitch axis, which rocks a little at a stop.)
         np.testing.assert_allclose(ds, d.speeds[:-1] * FRAME_DT, rtol=0.01, atol=1e-3)
         moving = ds > 0.1
-        travel = np.unwrap(np.arctan2(step[moving, 1], step[moving, 0]))
-        assert np.abs(np.degrees(travel - yaw[:-1][moving])).max() < 4.0, seed
-        kappa = np.abs(np.diff(travel)) / ds[moving][1:]
+        travel = np.arctan2(step[:, 1], step[:, 0])
+        assert np.abs(np.degrees(np.angle(np.exp(1j * (travel - yaw[:-1]))[moving]))).max() < 4.0, seed
+        # Curvature over two steps that both move: their heading change over their mean length.
+        pair = moving[:-1] & moving[1:]
+        kappa = np.abs(np.angle(np.exp(1j * np.diff(travel))))[pair] / ((ds[:-1] + ds[1:]) / 2)[pair]
         assert kappa.max() <= 1.02 / MIN_TURN_RADIUS, seed
-        on_arc = np.nonzero(moving)[0][1:][kappa > 1 / 30]
+        on_arc = np.nonzero(pair)[0][kappa > 1 / 30] + 1
         if d.ego_sv[-1, 0] >= d.turn.s_lane - 1e-9 and abs(d.ego_sv[-1, 1]) > d.turn.radius + 2.0:  # completed
             assert abs(abs(math.degrees(yaw[-1])) - 90.0) < 3.0, seed
             assert math.copysign(1.0, yaw[-1]) == d.turn.side
@@ -301,26 +312,28 @@ def test_after_the_turn_the_cross_street_goes_on_like_the_main_street():
 
 @pytest.mark.parametrize("name", ["left", "right"])
 def test_static_surfaces_line_up_across_the_turn(name):
-    """Through a 80-90 degree turn, the rigid static points (buildings, fences, trunks, poles, signs
-    and parked vehicles within 30 m) of scan b fall on those of scan a: 40-66 % of them within 0.1 m
-    with the poses, against 1-2 % without them and 6-24 % with scan b's pose turned by 1 degree."""
-    d, scans, (a, b), _ = _case(name)
-
-    def rigid(scan) -> np.ndarray:
-        moving = np.isin(scan.labels >> 16, list(d.velocities))
-        cls = np.isin(scan.labels & 0xFFFF, (50, 51, 71, 80, 81, 10, 11, 15, 18, 20))
-        return np.nonzero(cls & ~moving & (np.linalg.norm(scan.points[:, :3], axis=1) < 30.0))[0]
-
+    """Through a 80-90 degree turn, the trunks, poles and signs within 25 m of both sensors that
+    scan b sees fall on those scan a sees: 50-85 % of their points within 0.1 m with the poses,
+    none without them, 21-26 % with scan b's pose turned by 1 degree. (Facades and vehicles are
+    seen from other sides after the turn; thin vertical things from all sides.)"""
     ckdtree = pytest.importorskip("scipy.spatial").cKDTree
-    ia, ib = rigid(scans[a]), rigid(scans[b])[::5]
-    assert ia.size > 2000 and ib.size > 300
-    tree = ckdtree(_world(scans[a].points[ia], d.poses[a]))
-    share = lambda pose: float(np.mean(tree.query(_world(scans[b].points[ib], pose))[0] < 0.1))  # noqa: E731
+    d, scans, (a, b), _ = _case(name)
+    sensors = d.poses[a][:3, 3], d.poses[b][:3, 3]
+
+    def poles(k: int) -> np.ndarray:
+        w = _world(scans[k].points, d.poses[k])
+        near = np.all([np.linalg.norm(w - o, axis=1) < 25.0 for o in sensors], axis=0)
+        return _world(scans[k].points[np.isin(scans[k].labels & 0xFFFF, (71, 80, 81)) & near], np.eye(4))
+
+    pa, pb = poles(a), poles(b)
+    assert pa.shape[0] > 500 and pb.shape[0] > 500
+    tree = ckdtree(_world(pa, d.poses[a]))
+    share = lambda pose: float(np.mean(tree.query(_world(pb, pose))[0] < 0.1))  # noqa: E731
     turned = d.poses[b].copy()
     c, s = math.cos(math.radians(1.0)), math.sin(math.radians(1.0))
     turned[:3, :3] = turned[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    assert share(d.poses[b]) > 0.35
-    assert share(np.eye(4)) < 0.05 and share(turned) < 0.3
+    assert share(d.poses[b]) > 0.4
+    assert share(np.eye(4)) < 0.02 and share(turned) < 0.7 * share(d.poses[b])
 
 
 def test_a_turning_drive_is_the_same_for_its_seed():

@@ -38,8 +38,13 @@ LATERAL_ACCEL = 2.5
 TURN_BRAKING = 2.0
 #: Half width (m) of the ego vehicle plus the room it keeps from the kerb corner.
 _CLEARANCE = 1.2
-#: A parking lane on a side of the arm where its half road still leaves a lane this wide (m).
-_MIN_LANE = 2.75
+#: Share of arms that are one-way (in the ego's direction, as a drive does not turn into a one-way
+#: street against its traffic); share of arm sides with a parking lane where the lanes keep
+#: ``_MIN_LANE`` (m) each. A cross street is narrower than most main streets (6-11 m), so that
+#: without one-way arms few would have room to park.
+ONE_WAY_ARM_SHARE = 0.35
+ARM_PARKING_SHARE = 0.75
+_MIN_LANE = 2.7
 
 
 @dataclass(frozen=True)
@@ -104,22 +109,38 @@ def _radius_range(a: float, b: float) -> tuple[float, float] | None:
     return mid - half, mid + half
 
 
-def _arm_parking(rng: np.random.Generator, hw: float) -> tuple[float, float]:
-    """Widths (m) of the arm's parking lanes on its right and left (0: none)."""
-    out = []
-    for _ in range(2):
+def _arm_section(rng: np.random.Generator, hw: float) -> tuple[tuple[float, float], bool]:
+    """The arm's parking lane widths (m) on its right and left (0: none) and whether it is one-way
+    (in the ego's direction), for its road of half width hw (m): parking where the lanes keep
+    ``_MIN_LANE`` each."""
+    one_way = rng.random() < ONE_WAY_ARM_SHARE
+    room = 2 * hw - _MIN_LANE * (1 if one_way else 2)
+    out = [0.0, 0.0]
+    for i in ((0, 1) if rng.random() < 0.5 else (1, 0)):
         pw = _u(rng, 2.0, 2.4)
-        out.append(pw if hw - pw >= _MIN_LANE and rng.random() < 0.7 else 0.0)
-    return out[0], out[1]
+        if pw <= room and rng.random() < ARM_PARKING_SHARE:
+            out[i], room = pw, room - pw
+    return (out[0], out[1]), one_way
+
+
+def _arm_lanes(hw: float, parking: tuple[float, float], one_way: bool
+               ) -> tuple[tuple[float, float], list[tuple[float, int]]]:
+    """The arm's road band (v from, to; m) between its parking lanes and its lanes (v, direction)."""
+    road = (-hw + parking[0], hw - parking[1])
+    mid = (road[0] + road[1]) / 2
+    if one_way:
+        return road, [(mid, 1)]
+    return road, [((road[0] + mid) / 2, 1), ((mid + road[1]) / 2, -1)]
 
 
 @dataclass(frozen=True)
 class TurnPlan:
-    """A turn, the cross section of the arm it turns into (parking widths right, left; m) and the
-    main street's s (m) where the drive starts."""
+    """A turn, the cross section of the arm it turns into (parking widths right, left, m; one-way)
+    and the main street's s (m) where the drive starts."""
 
     turn: Turn
     parking: tuple[float, float]
+    one_way: bool
     start: float
 
 
@@ -143,8 +164,8 @@ def plan_turn(w: _World, rng: np.random.Generator, length: float) -> TurnPlan | 
         return None
     share = _u(rng, 0.1, 0.4)
     sx, hw, _ = w.cross
-    parking = _arm_parking(rng, hw)
-    lane = (-hw + parking[0]) / 2  # the arm's right-hand lane, arm frame v
+    parking, one_way = _arm_section(rng, hw)
+    lane = _arm_lanes(hw, parking, one_way)[1][0][0]  # the lane the ego turns into, arm frame v
     r_draw, speed = _u(rng, *TURN_RADIUS), _u(rng, *TURN_SPEED)
     for q in ((1, -1) if rng.random() < 0.5 else (-1, 1)):
         s_lane = sx - q * lane
@@ -159,7 +180,7 @@ def plan_turn(w: _World, rng: np.random.Generator, length: float) -> TurnPlan | 
         start = turn.a0 - max(share * length, 3.0)
         # Past the arc by 5 m at least, and 40 m of street behind the start.
         if start + length > turn.a1 + 5.0 and start > -(w.S - 40.0):
-            return TurnPlan(turn, parking, start)
+            return TurnPlan(turn, parking, one_way, start)
     return None
 
 
@@ -177,8 +198,7 @@ def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: flo
     main_side = w.sides[1 if q > 0 else 0]
     mouth, start = abs(main_side.curb_v), abs(main_side.front)  # arm s of the main kerb, of its frontage
     pr, pl = plan.parking
-    arm.road = (-hw + pr, hw - pl)
-    arm.lanes = [(arm.road[0] / 2, 1), (arm.road[1] / 2, -1)]
+    arm.road, arm.lanes = _arm_lanes(hw, plan.parking, plan.one_way)
     arm.occ.place((mouth + arm.S) / 2, arm.lanes[0][0], 0.0, (arm.S - mouth) / 2 + 5.0, 1.0, force=True)
     if arm.S > w.S:  # the cross street goes on past the main street's extent
         arm.rect(w.S, arm.S, -hw, hw, ROAD, w.road_refl)
@@ -200,8 +220,9 @@ def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: flo
         kind = str(rng.choice(["buildings", "gardens", "open"], p=[0.4, 0.3, 0.3]))
         arm.sides.append(_Side(sgn, edge, _band(edge, kerb) if pw > 0 else None, parking_sem,
                                _band(kerb, kerb + sgn * sww), grass, main_side.curb, front, kind))
-    if rng.random() < MARKED_STREET_SHARE:
-        arm.rect(mouth, arm.S, -0.06, 0.06, ROAD, _u(rng, 0.55, 0.85), ROAD, period=9.0, duty=3.0)
+    if not plan.one_way and rng.random() < MARKED_STREET_SHARE:
+        mid = sum(arm.road) / 2
+        arm.rect(mouth, arm.S, mid - 0.06, mid + 0.06, ROAD, _u(rng, 0.55, 0.85), ROAD, period=9.0, duty=3.0)
     arm.intervals = [(start, arm.S)]
     _fill_frontage(arm)
     _furniture(arm)
