@@ -18,6 +18,7 @@ The package, by concern:
 * ``generate``: one scan (``generate_scan``), with every class its street holds made visible.
 * ``drive``: drives (``compose_drive``): the sensor moves through one street at 10 Hz, traffic and
   walkers move, instance ids last over the drive, with the sensor's poses.
+* ``junction``: turns at junctions: the quarter-circle path and the cross street's arm.
 * ``dataset``: per-frame seeds and the SemanticKITTI tree writers behind ``scan-synth`` (scans, and
   drives with ``poses.txt``, ``times.txt``, ``calib.txt``).
 

@@ -136,8 +136,9 @@ def write_synthetic_dataset(out: Path, sequences: Sequence[str], frames: int, se
                 progress(done)
         if world is not None:
             _write_drive_files(root, world.poses, world.times)
-            logger.info("drive %s: %.0f m at %.1f-%.1f m/s, %d moving things", seq,
-                        float(np.sum(world.speeds[:-1]) * FRAME_DT), world.speeds.min(), world.speeds.max(),
+            turn = "straight" if world.turn is None else "turns " + ("left" if world.turn.side > 0 else "right")
+            logger.info("drive %s: %.0f m at %.1f-%.1f m/s, %s, %d moving things", seq,
+                        float(np.sum(world.speeds[:-1]) * FRAME_DT), world.speeds.min(), world.speeds.max(), turn,
                         len(world.velocities))
     meta = {
         "generator": "scan.synth",

@@ -4,11 +4,16 @@ A drive composes one street (``street._compose``) long enough for the whole path
 lane kept free, and then scans it frame after frame with one calibrated sensor:
 
 * **The ego path.** Along its lane, with a gentle sway across it (up to 0.25 m over 40-120 m) that
-  turns the heading by up to ~2 degrees; the street itself is straight and the drive does not turn
-  into the cross street. The speed follows targets drawn every 2-5 s (a stop, a fifth of them;
-  else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive holds stops,
-  starts and cruising from 0 to 15 m/s; most drives that reach a junction stop before it for
-  2-5 s (``JUNCTION_STOP_SHARE``). Pitch and roll drift slowly around the drive's own.
+  turns the heading by up to ~2 degrees. The speed follows targets drawn every 2-5 s (a stop, a
+  fifth of them; else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive
+  holds stops, starts and cruising from 0 to 15 m/s; most drives that reach a junction stop
+  before it for 2-5 s (``JUNCTION_STOP_SHARE``). Pitch and roll drift slowly around the drive's own.
+* **Turns.** Half the drives through a street with a cross street turn into it, left or right,
+  on a quarter circle at 3-6 m/s (``scan.synth.junction``): the drive then starts where it
+  reaches the turn after 10-40 % of its length, and the cross street's arm is composed as a
+  street of its own (frontage, furniture, parked cars, traffic, pedestrians) along the rest of
+  the path. Whatever would stand or drive into the ego's footprint on the way is left out. The
+  other drives go straight, the same as without turns (the turn draws from a stream of its own).
 * **What moves.** Cars, trucks, other vehicles and motorcyclists in a traffic lane drive along it at
   the lane's speed (a stopped queue in a quarter of the lanes, else 3-14 m/s; one speed per lane,
   so nobody drives through anybody); bicyclists ride along the street at 3-7 m/s; persons standing
