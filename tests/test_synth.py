@@ -37,12 +37,12 @@ from scan.synth import (
 )
 from scan.synth.objects import RETRO_SIGN_SHARE, STREET_TREE_CLEARANCE, STREET_TREE_RADIUS
 from scan.synth.sensor import (
-    _MATERIAL, DARK_ROAD_FACTOR, DARK_ROAD_SHARE, RETRO_REFLECTIVITY, TERRAIN_ROUGHNESS, reflectance,
+    MATERIALS, DARK_ROAD_FACTOR, DARK_ROAD_SHARE, RETRO_REFLECTIVITY, TERRAIN_ROUGHNESS, reflectance,
     terrain_roughness,
 )
 from scan.synth.street import (JUNCTION_AT_CAR_SHARE, JUNCTION_SHARE, PARKING_LANE_SHARE, PARKING_SIDE_SHARE,
                                RARE_THING_RATES, ROAD_REFLECTIVITY, SIDEWALK_REFLECTIVITY, SIDEWALK_WIDTH,
-                               _compose)
+                               compose_street)
 from scan.synth_cli import main
 
 BASE_SEED = 7
@@ -65,7 +65,7 @@ def streets() -> list[synth.SynthScan]:
 
 def _street(sequence: str, frame: int):
     """The street ``scan-synth`` composes for ``frame`` of ``sequence`` under the base seed."""
-    return _compose(np.random.default_rng(frame_seed(BASE_SEED, sequence, frame)))
+    return compose_street(np.random.default_rng(frame_seed(BASE_SEED, sequence, frame)))
 
 
 def _split(scan: synth.SynthScan) -> tuple[np.ndarray, np.ndarray]:
@@ -298,7 +298,7 @@ def test_ground_intensities_are_a_tight_hump_with_dark_road_patches():
     walk = _reflectance_of(synth.SIDEWALK, 0.34)
     q25, q50, q75 = np.percentile(walk, [25, 50, 75])
     assert abs(q50 - 0.34 * inc) < 0.01
-    assert abs((q75 - q25) - 1.349 * _MATERIAL[synth.SIDEWALK][0] * q50) < 0.01
+    assert abs((q75 - q25) - 1.349 * MATERIALS[synth.SIDEWALK][0] * q50) < 0.01
     assert np.mean(walk == 0) < 0.005
 
 

@@ -1,6 +1,6 @@
 """Synthetic drives: the sensor moves through one street world at 10 Hz, and the traffic moves too.
 
-A drive composes one street (``street._compose``) long enough for the whole path, with the sensor's
+A drive composes one street (``street.compose_street``) long enough for the whole path, with the sensor's
 lane kept free, and then scans it frame after frame with one calibrated sensor:
 
 * **The ego path.** Along its lane, with a gentle sway across it (up to 0.25 m over 40-120 m) that
@@ -40,11 +40,11 @@ import numpy as np
 
 from scan.synth.generate import draw_tilt, tilt
 from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
-                              TRUCK, GroundLayout, Scene, SynthScan, _u)
+                              TRUCK, GroundLayout, Scene, SynthScan, uniform)
 from scan.synth.sensor import GroundTie, LaserCalibration, draw_calibration, make_caster, to_points
 from scan.synth.junction import Turn, TurnPlan, compose_arm, plan_turn, turn_speeds
 from scan.synth.sensors import SensorSpec
-from scan.synth.street import _compose, _guaranteed, _traffic_between, _World
+from scan.synth.street import compose_street, place_guaranteed_things, place_traffic_between, StreetWorld
 
 #: Seconds between frames (10 Hz, as SemanticKITTI).
 FRAME_DT = 0.1
@@ -56,14 +56,14 @@ _VEHICLES = (CAR, TRUCK, OTHER_VEHICLE, MOTORCYCLIST)
 def ego_speeds(rng: np.random.Generator, frames: int) -> np.ndarray:
     """float64[F] ego speed (m/s, 0..MAX_SPEED) at each frame: targets every 2-5 s, a fifth of them
     stops, reached at 2.5 m/s^2 (3.5 m/s^2 braking) at most."""
-    v = 0.0 if rng.random() < 0.2 else _u(rng, 0.0, MAX_SPEED)
+    v = 0.0 if rng.random() < 0.2 else uniform(rng, 0.0, MAX_SPEED)
     out = np.empty(frames)
     target, until = v, 0.0
     for k in range(frames):
         t = k * FRAME_DT
         if t >= until:
-            target = 0.0 if rng.random() < 0.2 else _u(rng, 3.0, MAX_SPEED)
-            until = t + _u(rng, 2.0, 5.0)
+            target = 0.0 if rng.random() < 0.2 else uniform(rng, 3.0, MAX_SPEED)
+            until = t + uniform(rng, 2.0, 5.0)
         dv = target - v
         v += float(np.clip(dv, -3.5 * FRAME_DT, 2.5 * FRAME_DT))
         out[k] = v
@@ -124,14 +124,15 @@ def _ego_path(speeds: np.ndarray, sway: tuple[float, float, float], s0: float | 
     return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)), sway)
 
 
-def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path) -> tuple[np.ndarray, _Path]:
+def _junction_stop(w: StreetWorld, rng: np.random.Generator, speeds: np.ndarray, path: _Path
+                   ) -> tuple[np.ndarray, _Path]:
     """The speeds and path of a drive that stops before the junction its path crosses
     (``JUNCTION_STOP_SHARE`` of them); unchanged otherwise."""
     if w.cross is None or rng.random() >= JUNCTION_STOP_SHARE:
         return speeds, path
     sx, hw, sww = w.cross
-    line = sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
-    wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
+    line = sx - hw - sww - 2.5 - uniform(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
+    wait = round(uniform(rng, 2.0, 5.0) / FRAME_DT)
     if not path.s[0] + 3.0 < line < path.s[-1]:
         return speeds, path
     stopped = stop_before(speeds, line - float(path.s[0]), wait)
@@ -146,7 +147,7 @@ def _instance_rows(scene: Scene) -> dict[int, np.ndarray]:
     return {int(i): np.nonzero(inst == i)[0] for i in np.unique(inst[inst > 0])}
 
 
-def _motion(streets: list[tuple[_World, int]], scene: Scene, rng: np.random.Generator
+def _motion(streets: list[tuple[StreetWorld, int]], scene: Scene, rng: np.random.Generator
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, np.ndarray]]:
     """(centres float64[P, 3], yaws float64[P], row velocities float64[P, 3] m/s, velocity per
     moving instance) in the scene frame; walking persons are turned to face their way. ``streets``:
@@ -163,12 +164,12 @@ def _motion(streets: list[tuple[_World, int]], scene: Scene, rng: np.random.Gene
     return center, yaw, vel, out
 
 
-def _street_motion(w: _World, rows: dict[int, np.ndarray], cls: dict[int, int], center: np.ndarray, yaw: np.ndarray,
-                   vel: np.ndarray, out: dict[int, np.ndarray], rng: np.random.Generator) -> None:
+def _street_motion(w: StreetWorld, rows: dict[int, np.ndarray], cls: dict[int, int], center: np.ndarray,
+                   yaw: np.ndarray, vel: np.ndarray, out: dict[int, np.ndarray], rng: np.random.Generator) -> None:
     """The motion of the things ``rows`` of street ``w`` (``_motion``), into center, yaw, vel and
     out in place."""
     sv = {i: w.local(center[r, :2].mean(axis=0)) for i, r in rows.items()}
-    lane_speed = [0.0 if rng.random() < 0.25 else _u(rng, 3.0, 14.0) for _ in w.lanes]
+    lane_speed = [0.0 if rng.random() < 0.25 else uniform(rng, 3.0, 14.0) for _ in w.lanes]
     persons = [i for i in rows if cls[i] == PERSON]
     for i, r in rows.items():
         s_dir, speed = 0.0, 0.0
@@ -178,11 +179,11 @@ def _street_motion(w: _World, rows: dict[int, np.ndarray], cls: dict[int, int], 
                 if abs(sv[i][1] - lv) < 0.8 and along * d > 0.9:
                     s_dir, speed = float(d), ls
         elif cls[i] == BICYCLIST:
-            s_dir, speed = math.copysign(1.0, math.cos(float(yaw[r[0]]) - w.heading)), _u(rng, 3.0, 7.0)
+            s_dir, speed = math.copysign(1.0, math.cos(float(yaw[r[0]]) - w.heading)), uniform(rng, 3.0, 7.0)
         elif cls[i] == PERSON:
             alone = all(np.hypot(*(sv[i] - sv[j])) > 1.5 for j in persons if j != i)
             if alone and rng.random() < 0.7:
-                s_dir, speed = float(rng.choice([-1.0, 1.0])), _u(rng, 0.8, 1.6)
+                s_dir, speed = float(rng.choice([-1.0, 1.0])), uniform(rng, 0.8, 1.6)
                 _face(center, yaw, r, w.heading + (0.0 if s_dir > 0 else math.pi) - float(yaw[r[0]]))
         if speed > 0:
             u = np.array([math.cos(w.heading), math.sin(w.heading), 0.0]) * s_dir * speed
@@ -200,16 +201,16 @@ def _face(center: np.ndarray, yaw: np.ndarray, rows: np.ndarray, turn: float) ->
     yaw[rows] += turn
 
 
-def _populate(w: _World, s0: float, s1: float) -> None:
+def _populate(w: StreetWorld, s0: float, s1: float) -> None:
     """Things along the whole path as a single street has them around its sensor: the near things
     of every class the street holds every 60 m, traffic and pedestrians past the +-60 m the street
     fills."""
     for c in np.arange(s0, s1 + 30.0, 60.0):
         if abs(c) > 30.0:  # the street placed its own near s = 0
-            _guaranteed(w, float(c))
+            place_guaranteed_things(w, float(c))
     for a, b in ((s0 - 60.0, -60.0), (60.0, s1 + 60.0)):
         if b > a:
-            _traffic_between(w, a, b)
+            place_traffic_between(w, a, b)
 
 
 def _pose(x: float, y: float, yaw: float, rot: np.ndarray, dz: float) -> np.ndarray:
@@ -313,7 +314,8 @@ def _drop_rows(scene: Scene, drop: np.ndarray) -> Scene:
         "kind", "center", "size", "yaw", "porosity", "semantic", "instance", "reflectivity", "texture")})
 
 
-def _into_turn(w: _World, rng: np.random.Generator, speeds: np.ndarray, plan: TurnPlan) -> tuple[np.ndarray, float]:
+def _into_turn(w: StreetWorld, rng: np.random.Generator, speeds: np.ndarray, plan: TurnPlan
+               ) -> tuple[np.ndarray, float]:
     """The speeds (float64[F], m/s) of a turning drive and the main street's s (m) where it starts.
 
     It follows ``speeds`` but slows for the turn, stops before the junction as often as a drive
@@ -324,8 +326,8 @@ def _into_turn(w: _World, rng: np.random.Generator, speeds: np.ndarray, plan: Tu
     turn = plan.turn
     sx, hw, sww = w.cross
     stop = rng.random() < JUNCTION_STOP_SHARE
-    line = min(sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0), turn.a0 - 1.0)
-    wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
+    line = min(sx - hw - sww - 2.5 - uniform(rng, 0.5, 2.0), turn.a0 - 1.0)
+    wait = round(uniform(rng, 2.0, 5.0) / FRAME_DT)
     for stops in ((True, False) if stop else (False,)):
         start = plan.start
         for _ in range(8):
@@ -356,9 +358,9 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
         raise ValueError(f"frames must be >= 1, got {frames}")
     rng = np.random.default_rng(seed)
     speeds = ego_speeds(rng, int(frames))
-    path = _ego_path(speeds, (_u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)))
+    path = _ego_path(speeds, (uniform(rng, 0.0, 0.25), uniform(rng, 40.0, 120.0), uniform(rng, 0.0, 2 * math.pi)))
     s0, s1 = float(path.s[0]), float(path.s[-1])
-    w = _compose(rng, ego_path=(s0, s1))
+    w = compose_street(rng, ego_path=(s0, s1))
     turn_rng = np.random.default_rng([int(seed), _TURN_STREAM])
     plan = plan_turn(w, turn_rng, s1 - s0)
     streets = [(w, 1)]

@@ -7,49 +7,49 @@ import math
 
 import numpy as np
 
-from scan.synth.objects import THING_MODELS, _Builder, _bx, _Model, _sign, _tree
+from scan.synth.objects import THING_MODELS, SceneBuilder, box_part, Model, sign_model, tree_model
 from scan.synth.raycast import RangeImageCaster
 from scan.synth.scene import (
     BICYCLE, BUILDING, CLASS_RAW_IDS, FENCE, MAX_RANGE, MOTORCYCLE, OTHER_GROUND, PARKING, PERSON,
     PLANE, POLE, ROAD, Scene, SEM_GROUND, SENSOR_HEIGHT, SIDEWALK, SynthScan, TERRAIN, TRAFFIC_SIGN, TRUNK,
-    VEGETATION, _u,
+    VEGETATION, uniform,
 )
 from scan.synth.sensor import make_caster, to_points
 from scan.synth.sensors import DEFAULT_SENSOR, SensorSpec, get_sensor
-from scan.synth.street import _compose, _sidewalk_spot, _World
+from scan.synth.street import compose_street, sidewalk_spot, StreetWorld
 
 logger = logging.getLogger(__name__)
 
 _MIN_RAYS = 25
 
 
-def _try_fallback(w: _World, caster: RangeImageCaster, cls: int) -> bool:
+def _try_fallback(w: StreetWorld, caster: RangeImageCaster, cls: int) -> bool:
     """Add one visible object of class ``cls`` near the sensor; False if no spot works."""
     rng = w.rng
     for attempt in range(60):
-        s = float(rng.choice([-1, 1])) * _u(rng, 4.0, 15.0 + attempt)
+        s = float(rng.choice([-1, 1])) * uniform(rng, 4.0, 15.0 + attempt)
         sd = w.sides[int(rng.integers(0, 2))]
-        road_spot = _u(rng, w.road[0] + 0.6, w.road[1] - 0.6)
+        road_spot = uniform(rng, w.road[0] + 0.6, w.road[1] - 0.6)
         if cls in THING_MODELS:
             m = THING_MODELS[cls](rng)
             if cls in (PERSON, BICYCLE, MOTORCYCLE) and attempt < 25:
-                v = _sidewalk_spot(w, sd) if cls == PERSON else sd.out(sd.curb_v, 0.6)
+                v = sidewalk_spot(w, sd) if cls == PERSON else sd.out(sd.curb_v, 0.6)
             else:
                 v = road_spot
-            yaw = _u(rng, -math.pi, math.pi) if cls == PERSON else float(rng.choice([0.0, math.pi]))
+            yaw = uniform(rng, -math.pi, math.pi) if cls == PERSON else float(rng.choice([0.0, math.pi]))
         elif cls in (POLE, TRAFFIC_SIGN):
-            m, v, yaw = _sign(rng), sd.out(sd.curb_v, 0.3), _u(rng, -3, 3)
+            m, v, yaw = sign_model(rng), sd.out(sd.curb_v, 0.3), uniform(rng, -3, 3)
         elif cls in (TRUNK, VEGETATION):
-            m, v, yaw = _tree(rng, big=cls == VEGETATION), sd.out(sd.curb_v, 0.8), 0.0
+            m, v, yaw = tree_model(rng, big=cls == VEGETATION), sd.out(sd.curb_v, 0.8), 0.0
         elif cls == FENCE:
-            L = _u(rng, 3, 8)
-            m = _Model((_bx(0, 0, 0.0, _u(rng, 0.9, 1.6), L / 2, 0.04, FENCE, _u(rng, 0.15, 0.45), 0.05),), L / 2,
-                       0.04, False)
+            L = uniform(rng, 3, 8)
+            m = Model((box_part(0, 0, 0.0, uniform(rng, 0.9, 1.6), L / 2, 0.04, FENCE, uniform(rng, 0.15, 0.45),
+                                0.05),), L / 2, 0.04, False)
             v, yaw = sd.out(sd.front, 0.3), 0.0
         elif cls == BUILDING:
-            L = _u(rng, 6, 15)
-            m = _Model((_bx(0, 0, -0.2, _u(rng, 4, 10), L / 2, 4.0, BUILDING, _u(rng, 0.15, 0.5), 0.05),), L / 2,
-                       4.0, False)
+            L = uniform(rng, 6, 15)
+            m = Model((box_part(0, 0, -0.2, uniform(rng, 4, 10), L / 2, 4.0, BUILDING, uniform(rng, 0.15, 0.5),
+                                0.05),), L / 2, 4.0, False)
             v, yaw = sd.out(sd.front, 4.5), 0.0
         else:
             return False
@@ -57,7 +57,7 @@ def _try_fallback(w: _World, caster: RangeImageCaster, cls: int) -> bool:
         if got is None or np.any(w.occ.grid[got[0]] & got[1]):
             continue
         n0 = len(w.b.rows)
-        probe = _Builder()
+        probe = SceneBuilder()
         probe.rows = list(w.b.rows)
         probe.next_instance = w.b.next_instance
         x, y = w.world(s, v)
@@ -73,7 +73,7 @@ def _try_fallback(w: _World, caster: RangeImageCaster, cls: int) -> bool:
     return False
 
 
-def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -> bool:
+def _ground_patch(w: StreetWorld, caster: RangeImageCaster, scene: Scene, cls: int) -> bool:
     """Paint a patch of ground class ``cls`` over visible terrain (or other ground) near the sensor."""
     rng = w.rng
     plane = np.nonzero(scene.kind == PLANE)[0]
@@ -94,12 +94,12 @@ def _ground_patch(w: _World, caster: RangeImageCaster, scene: Scene, cls: int) -
             c, s_ = math.cos(w.heading), math.sin(w.heading)
             ss = c * pts[i, 0] + s_ * pts[i, 1]
             vv = -s_ * pts[i, 0] + c * pts[i, 1]
-            hs, hv = _u(rng, 2, 5), _u(rng, 1.5, 3)
+            hs, hv = uniform(rng, 2, 5), uniform(rng, 1.5, 3)
             ps = c * pts[:, 0] + s_ * pts[:, 1]
             pv = -s_ * pts[:, 0] + c * pts[:, 1]
             inside = (np.abs(ps - ss) <= hs) & (np.abs(pv - vv) <= hv) & (sem == canvas)
             if inside.sum() >= _MIN_RAYS:
-                w.rect(ss - hs, ss + hs, vv - hv, vv + hv, cls, _u(rng, 0.35, 0.55), canvas)
+                w.rect(ss - hs, ss + hs, vv - hv, vv + hv, cls, uniform(rng, 0.35, 0.55), canvas)
                 return True
     return False
 
@@ -111,7 +111,7 @@ def compose_scene(seed: int) -> Scene:
     """The street scene of ``generate_scan(seed)``, before the objects that scan may add to make
     every class its street holds visible (those depend on the ray casting). Ground-plane points are
     labelled by ``scene.layout``."""
-    w = _compose(np.random.default_rng(seed))
+    w = compose_street(np.random.default_rng(seed))
     return w.b.freeze(w.salt, w.layout())
 
 
@@ -141,7 +141,7 @@ def generate_scan(seed: int, sensor: str | SensorSpec = DEFAULT_SENSOR) -> Synth
     """
     spec = sensor if isinstance(sensor, SensorSpec) else get_sensor(sensor)
     rng = np.random.default_rng(seed)
-    w = _compose(rng)
+    w = compose_street(rng)
     world_from_sensor = tilt(*draw_tilt(rng))
     dz = spec.height_m - SENSOR_HEIGHT
     caster, cal = make_caster(rng, world_from_sensor, spec, height_offset=dz)

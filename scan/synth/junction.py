@@ -21,10 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scan.synth.objects import _Occupancy
-from scan.synth.scene import PARKING, ROAD, SIDEWALK, TERRAIN, _u
-from scan.synth.street import (MARKED_STREET_SHARE, PARKING_LANE_SHARE, _band, _fill_frontage, _furniture,
-                               _guaranteed, _parked, _Side, _traffic_between, _verge_width, _World)
+from scan.synth.objects import Occupancy
+from scan.synth.scene import PARKING, ROAD, SIDEWALK, TERRAIN, uniform
+from scan.synth.street import (MARKED_STREET_SHARE, PARKING_LANE_SHARE, StreetSide, StreetWorld, band,
+                               draw_verge_width, fill_frontage, place_furniture, place_guaranteed_things,
+                               place_parked_vehicles, place_traffic_between)
 
 #: Share of drives reaching a cross street that turn into it.
 TURN_SHARE = 0.5
@@ -117,7 +118,7 @@ def _arm_section(rng: np.random.Generator, hw: float) -> tuple[tuple[float, floa
     room = 2 * hw - _MIN_LANE * (1 if one_way else 2)
     out = [0.0, 0.0]
     for i in ((0, 1) if rng.random() < 0.5 else (1, 0)):
-        pw = _u(rng, 2.0, 2.4)
+        pw = uniform(rng, 2.0, 2.4)
         if pw <= room and rng.random() < ARM_PARKING_SHARE:
             out[i], room = pw, room - pw
     return (out[0], out[1]), one_way
@@ -144,7 +145,7 @@ class TurnPlan:
     start: float
 
 
-def _inner_corners(w: _World, q: int) -> list[tuple[float, float]]:
+def _inner_corners(w: StreetWorld, q: int) -> list[tuple[float, float]]:
     """(s, |v|) of the corners a turn to side q must pass outside of: the kerb's and, on a street
     with a raised median, the median's end."""
     assert w.cross is not None
@@ -156,17 +157,17 @@ def _inner_corners(w: _World, q: int) -> list[tuple[float, float]]:
     return out
 
 
-def plan_turn(w: _World, rng: np.random.Generator, length: float) -> TurnPlan | None:
+def plan_turn(w: StreetWorld, rng: np.random.Generator, length: float) -> TurnPlan | None:
     """The turn of a drive of ``length`` metres along v = 0 into ``w``'s cross street, or None (no
     cross street, a straight drive, or no turn that fits). The drive starts where it reaches the
     arc after 10-40 % of its length."""
     if w.cross is None or rng.random() >= TURN_SHARE:
         return None
-    share = _u(rng, 0.1, 0.4)
+    share = uniform(rng, 0.1, 0.4)
     sx, hw, _ = w.cross
     parking, one_way = _arm_section(rng, hw)
     lane = _arm_lanes(hw, parking, one_way)[1][0][0]  # the lane the ego turns into, arm frame v
-    r_draw, speed = _u(rng, *TURN_RADIUS), _u(rng, *TURN_SPEED)
+    r_draw, speed = uniform(rng, *TURN_RADIUS), uniform(rng, *TURN_SPEED)
     for q in ((1, -1) if rng.random() < 0.5 else (-1, 1)):
         s_lane = sx - q * lane
         lo, hi = MIN_TURN_RADIUS, math.inf
@@ -184,17 +185,17 @@ def plan_turn(w: _World, rng: np.random.Generator, length: float) -> TurnPlan | 
     return None
 
 
-def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: float) -> _World:
+def compose_arm(w: StreetWorld, rng: np.random.Generator, plan: TurnPlan, length: float) -> StreetWorld:
     """The arm of ``w``'s cross street that ``plan`` turns into, ``length`` metres of drive past
     the junction and the view beyond (see the module). Its things go into ``w``'s builder."""
     assert w.cross is not None
     sx, hw, sww = w.cross
     q = plan.turn.side
-    arm = _World(rng=rng, heading=w.heading + q * math.pi / 2, b=w.b, origin=w.world(sx, 0.0), base=w,
+    arm = StreetWorld(rng=rng, heading=w.heading + q * math.pi / 2, b=w.b, origin=w.world(sx, 0.0), base=w,
                  salt=w.salt, road_refl=w.road_refl, terrain_refl=w.terrain_refl, absent=w.absent,
                  sidewalk_refl=w.sidewalk_refl)
-    arm.S = _World.S + length
-    arm.occ = _Occupancy(arm.S + 15.0)
+    arm.S = StreetWorld.S + length
+    arm.occ = Occupancy(arm.S + 15.0)
     main_side = w.sides[1 if q > 0 else 0]
     mouth, start = abs(main_side.curb_v), abs(main_side.front)  # arm s of the main kerb, of its frontage
     pr, pl = plan.parking
@@ -202,7 +203,7 @@ def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: flo
     arm.occ.place((mouth + arm.S) / 2, arm.lanes[0][0], 0.0, (arm.S - mouth) / 2 + 5.0, 1.0, force=True)
     if arm.S > w.S:  # the cross street goes on past the main street's extent
         arm.rect(w.S, arm.S, -hw, hw, ROAD, w.road_refl)
-    refl_pk = w.road_refl + _u(rng, 0.08, 0.16)
+    refl_pk = w.road_refl + uniform(rng, 0.08, 0.16)
     for sgn, pw in ((-1, pr), (1, pl)):
         edge, kerb = sgn * (hw - pw), sgn * hw
         parking_sem = PARKING if rng.random() < PARKING_LANE_SHARE else ROAD
@@ -212,22 +213,22 @@ def compose_arm(w: _World, rng: np.random.Generator, plan: TurnPlan, length: flo
             arm.raised_box(w.S, arm.S, kerb, kerb + sgn * sww, main_side.curb, SIDEWALK, w.sidewalk_refl)
         front, grass = kerb + sgn * sww, None
         if rng.random() < 0.4:
-            g = _verge_width(rng)
-            grass = _band(front, front + sgn * g)
-            arm.raised_box(start, arm.S, grass[0], grass[1], main_side.curb + _u(rng, -0.05, 0.3), TERRAIN,
+            g = draw_verge_width(rng)
+            grass = band(front, front + sgn * g)
+            arm.raised_box(start, arm.S, grass[0], grass[1], main_side.curb + uniform(rng, -0.05, 0.3), TERRAIN,
                            w.terrain_refl, 0.08)
             front += sgn * g
         kind = str(rng.choice(["buildings", "gardens", "open"], p=[0.4, 0.3, 0.3]))
-        arm.sides.append(_Side(sgn, edge, _band(edge, kerb) if pw > 0 else None, parking_sem,
-                               _band(kerb, kerb + sgn * sww), grass, main_side.curb, front, kind))
+        arm.sides.append(StreetSide(sgn, edge, band(edge, kerb) if pw > 0 else None, parking_sem,
+                               band(kerb, kerb + sgn * sww), grass, main_side.curb, front, kind))
     if not plan.one_way and rng.random() < MARKED_STREET_SHARE:
         mid = sum(arm.road) / 2
-        arm.rect(mouth, arm.S, mid - 0.06, mid + 0.06, ROAD, _u(rng, 0.55, 0.85), ROAD, period=9.0, duty=3.0)
+        arm.rect(mouth, arm.S, mid - 0.06, mid + 0.06, ROAD, uniform(rng, 0.55, 0.85), ROAD, period=9.0, duty=3.0)
     arm.intervals = [(start, arm.S)]
-    _fill_frontage(arm)
-    _furniture(arm)
+    fill_frontage(arm)
+    place_furniture(arm)
     for c in np.arange(start + 25.0, arm.S - 20.0, 60.0):
-        _guaranteed(arm, float(c))
-    _parked(arm)
-    _traffic_between(arm, mouth, arm.S)
+        place_guaranteed_things(arm, float(c))
+    place_parked_vehicles(arm)
+    place_traffic_between(arm, mouth, arm.S)
     return arm

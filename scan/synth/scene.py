@@ -30,7 +30,7 @@ STUFF_RAW_IDS: tuple[int, ...] = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, BUILDIN
 #: classes its street holds).
 CLASS_RAW_IDS: tuple[int, ...] = THING_RAW_IDS + STUFF_RAW_IDS
 
-def _u(rng: np.random.Generator, a: float, b: float) -> float:
+def uniform(rng: np.random.Generator, a: float, b: float) -> float:
     """Uniform in [a, b] (a when the interval is empty)."""
     return float(rng.uniform(a, b)) if b > a else float(a)
 

@@ -30,7 +30,7 @@ from scan.synth.sensors import DEFAULT_SENSOR, SENSORS, SensorSpec
 from scan.synth.scene import (
     BICYCLE, BUILDING, CAR, FENCE, MAX_RANGE, MIN_RANGE, MOTORCYCLE, OTHER_GROUND, OTHER_VEHICLE, OUTLIER,
     PARKING, PERSON, PLANE, POLE, ROAD, SEM_ABSORB, SEM_GROUND, SIDEWALK, TERRAIN, TRAFFIC_SIGN, TRUCK,
-    TRUNK, VEGETATION, BICYCLIST, MOTORCYCLIST, Scene, SynthScan, _u,
+    TRUNK, VEGETATION, BICYCLIST, MOTORCYCLIST, Scene, SynthScan, uniform,
 )
 
 N_AZIMUTH = 2048
@@ -48,7 +48,7 @@ TERRAIN_ROUGHNESS = (0.005, 0.035)
 def terrain_roughness(rng: np.random.Generator) -> float:
     """One surface's per-point height roughness (m, σ), log-uniform over ``TERRAIN_ROUGHNESS``."""
     lo, hi = TERRAIN_ROUGHNESS
-    return float(math.exp(_u(rng, math.log(lo), math.log(hi))))
+    return float(math.exp(uniform(rng, math.log(lo), math.log(hi))))
 
 
 #: Nominal elevation of the 64 beams, degrees, top first: an upper block of 32 lasers at ~1/3
@@ -63,14 +63,14 @@ INTENSITY_STEP = 0.01
 # The ground classes' k is near 0: rough pavement and grass scatter back at grazing incidence, and
 # real HDL-64E intensities of road, sidewalk and terrain are the same at 4-10 m and 10-20 m
 # (incidence 70-85 degrees), where even cos^0.25 takes a quarter off.
-_MATERIAL: dict[int, tuple[float, float]] = {
+MATERIALS: dict[int, tuple[float, float]] = {
     ROAD: (0.35, 0.05), PARKING: (0.25, 0.05), SIDEWALK: (0.1, 0.05), OTHER_GROUND: (0.2, 0.05),
     TERRAIN: (0.22, 0.05), VEGETATION: (0.5, 0.2), TRUNK: (0.35, 0.4), BUILDING: (0.45, 0.5),
     FENCE: (0.5, 0.6), POLE: (0.6, 1.5), TRAFFIC_SIGN: (0.5, 0.8), CAR: (0.6, 1.5),
     TRUCK: (0.5, 1.2), OTHER_VEHICLE: (0.5, 1.2), BICYCLE: (0.6, 1.0), MOTORCYCLE: (0.6, 1.5),
     PERSON: (0.4, 0.5), BICYCLIST: (0.45, 0.6), MOTORCYCLIST: (0.45, 0.8),
 }
-_DEFAULT_MATERIAL = (0.4, 0.5)
+DEFAULT_MATERIAL = (0.4, 0.5)
 #: Ground classes whose per-point spread is linear, ``refl * (1 + spread * N)``. Real ground
 #: intensities are a tight hump with a dark tail and hardly any bright points: at 3-15 m the two
 #: real sets give, per scan, a road median of 0.23-0.27 with an interquartile range of 0.12 and
@@ -146,9 +146,9 @@ def _undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, amplitud
     """A smooth random height field (metres) at x, y (metres), zero at the sensor, |h| <~ amplitude."""
     h = np.zeros_like(x)
     for _ in range(waves):
-        k = 2 * math.pi / _u(rng, *wavelength)
-        a = _u(rng, 0, 2 * math.pi)
-        ph = _u(rng, 0, 2 * math.pi)
+        k = 2 * math.pi / uniform(rng, *wavelength)
+        a = uniform(rng, 0, 2 * math.pi)
+        ph = uniform(rng, 0, 2 * math.pi)
         h += (np.sin(k * (math.cos(a) * x + math.sin(a) * y) + ph) - math.sin(ph)) * (amplitude / waves)
     return h
 
@@ -168,12 +168,12 @@ def ground_relief(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, sem: n
     which then draws everything): a drive keeps ``rng`` the same in every frame, so that the
     relief stays where it is in the world.
     """
-    dz = _undulation(rng, x, y, _u(rng, 0.01, 0.06))
-    dz += _undulation(rng, x, y, _u(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
+    dz = _undulation(rng, x, y, uniform(rng, 0.01, 0.06))
+    dz += _undulation(rng, x, y, uniform(rng, 0.08, 0.15), wavelength=(3.0, 10.0), waves=6)
     terrain = np.where(sem == TERRAIN, 1.0, 0.0)
-    dz += terrain * _undulation(rng, x, y, _u(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
+    dz += terrain * _undulation(rng, x, y, uniform(rng, 0.1, 0.45), wavelength=(3.0, 15.0))
     noise = rng if noise_rng is None else noise_rng
-    dz += noise.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), _u(rng, 0.002, 0.005))
+    dz += noise.normal(0.0, 1.0, x.shape) * np.where(sem == TERRAIN, terrain_roughness(rng), uniform(rng, 0.002, 0.005))
     return dz
 
 
@@ -196,10 +196,10 @@ def reflectance(rng: np.random.Generator, sem: np.ndarray, refl: np.ndarray, cos
     float64[M] cosine of the incidence angle; t: float64[M] range (m); gain: float64[M] the laser's
     gain; porous: bool[M] hits on a porous surface (leaves, mesh: part of the beam only).
     """
-    spread = np.full(sem.shape, _DEFAULT_MATERIAL[0])
-    k = np.full(sem.shape, _DEFAULT_MATERIAL[1])
+    spread = np.full(sem.shape, DEFAULT_MATERIAL[0])
+    k = np.full(sem.shape, DEFAULT_MATERIAL[1])
     linear = np.zeros(sem.shape, dtype=bool)
-    for c, (sd, kk) in _MATERIAL.items():
+    for c, (sd, kk) in MATERIALS.items():
         m = sem == c
         spread[m], k[m] = sd, kk
         linear[m] = c in _LINEAR_SPREAD
@@ -225,7 +225,7 @@ def blind_radius(rng: np.random.Generator, azimuth: np.ndarray) -> np.ndarray:
 
     The sensor sits above the middle of the car: the hidden zone is longer ahead and behind.
     """
-    front, side = _u(rng, 2.6, 3.4), _u(rng, 2.2, 2.8)
+    front, side = uniform(rng, 2.6, 3.4), uniform(rng, 2.2, 2.8)
     c, s = np.cos(azimuth), np.sin(azimuth)
     return 1.0 / np.sqrt((c / front) ** 2 + (s / side) ** 2)
 
@@ -294,7 +294,7 @@ def _rough_ranges(rng: np.random.Generator, scene: Scene, ids: np.ndarray, hitp:
     lawn = sem[slab] == TERRAIN
     dz_slab = rng.normal(0.0, 1.0, int(slab.sum())) * np.where(lawn, terrain_roughness(shape), 0.004)
     # Lawns are not level either: their own undulation, a little flatter than the natural ground's.
-    dz_slab += lawn * _undulation(shape, gx[slab], gy[slab], _u(shape, 0.05, 0.25), wavelength=(3.0, 15.0))
+    dz_slab += lawn * _undulation(shape, gx[slab], gy[slab], uniform(shape, 0.05, 0.25), wavelength=(3.0, 15.0))
     t[slab] = t[slab] + np.clip(dz_slab / np.minimum(d[slab, 2], -0.02), -1.5, 1.5)
     t = t + rng.normal(0.0, RANGE_NOISE_STD, t.shape)
     leafy = (sem == VEGETATION) & porous
