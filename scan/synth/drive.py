@@ -39,12 +39,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from scan.synth.generate import draw_tilt, tilt
+from scan.synth.junction import Turn, TurnPlan, compose_arm, plan_turn, turn_speeds
 from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
                               TRUCK, GroundLayout, Scene, SynthScan, uniform)
 from scan.synth.sensor import GroundTie, LaserCalibration, draw_calibration, make_caster, to_points
-from scan.synth.junction import Turn, TurnPlan, compose_arm, plan_turn, turn_speeds
 from scan.synth.sensors import SensorSpec
-from scan.synth.street import compose_street, place_guaranteed_things, place_traffic_between, StreetWorld
+from scan.synth.street import StreetWorld, compose_street, place_guaranteed_things, place_traffic_between
 
 #: Seconds between frames (10 Hz, as SemanticKITTI).
 FRAME_DT = 0.1
@@ -384,7 +384,8 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
     if plan is not None:  # nothing stands or drives where the turn goes
         drop = _in_the_way(scene, center, row_vel, ego, t)
         scene, center, yaw, row_vel = _drop_rows(scene, drop), center[~drop], yaw[~drop], row_vel[~drop]
-        vel = {i: u for i, u in vel.items() if i in set(np.unique(scene.instance).tolist())}
+        kept = set(np.unique(scene.instance).tolist())
+        vel = {i: u for i, u in vel.items() if i in kept}
     pitch0, roll0 = draw_tilt(rng)
     ph = rng.uniform(0, 2 * math.pi, 2)
     # The body pitches and rolls slowly around the drive's tilt (road grade and cross-fall).
