@@ -1,14 +1,19 @@
 """Synthetic drives: the sensor moves through one street world at 10 Hz, and the traffic moves too.
 
-A drive composes one street (``street._compose``) long enough for the whole path, with the sensor's
+A drive composes one street (``street.compose_street``) long enough for the whole path, with the sensor's
 lane kept free, and then scans it frame after frame with one calibrated sensor:
 
 * **The ego path.** Along its lane, with a gentle sway across it (up to 0.25 m over 40-120 m) that
-  turns the heading by up to ~2 degrees; the street itself is straight and the drive does not turn
-  into the cross street. The speed follows targets drawn every 2-5 s (a stop, a fifth of them;
-  else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive holds stops,
-  starts and cruising from 0 to 15 m/s; most drives that reach a junction stop before it for
-  2-5 s (``JUNCTION_STOP_SHARE``). Pitch and roll drift slowly around the drive's own.
+  turns the heading by up to ~2 degrees. The speed follows targets drawn every 2-5 s (a stop, a
+  fifth of them; else 3-15 m/s), reached at 2.5 m/s^2 at most (3.5 when braking), so a drive
+  holds stops, starts and cruising from 0 to 15 m/s; most drives that reach a junction stop
+  before it for 2-5 s (``JUNCTION_STOP_SHARE``). Pitch and roll drift slowly around the drive's own.
+* **Turns.** Half the drives through a street with a cross street turn into it, left or right,
+  on a quarter circle at 3-6 m/s (``scan.synth.junction``): the drive then starts where it
+  reaches the turn after 10-40 % of its length, and the cross street's arm is composed as a
+  street of its own (frontage, furniture, parked cars, traffic, pedestrians) along the rest of
+  the path. Whatever would stand or drive into the ego's footprint on the way is left out. The
+  other drives go straight, the same as without turns (the turn draws from a stream of its own).
 * **What moves.** Cars, trucks, other vehicles and motorcyclists in a traffic lane drive along it at
   the lane's speed (a stopped queue in a quarter of the lanes, else 3-14 m/s; one speed per lane,
   so nobody drives through anybody); bicyclists ride along the street at 3-7 m/s; persons standing
@@ -34,11 +39,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from scan.synth.generate import draw_tilt, tilt
+from scan.synth.junction import Turn, TurnPlan, compose_arm, plan_turn, turn_speeds
 from scan.synth.scene import (BICYCLIST, CAR, MOTORCYCLIST, OTHER_VEHICLE, PERSON, PLANE, SEM_ABSORB, SENSOR_HEIGHT,
-                              TRUCK, GroundLayout, Scene, SynthScan, _u)
+                              TRUCK, GroundLayout, Scene, SynthScan, uniform)
 from scan.synth.sensor import GroundTie, LaserCalibration, draw_calibration, make_caster, to_points
 from scan.synth.sensors import SensorSpec
-from scan.synth.street import _compose, _guaranteed, _traffic_between, _World
+from scan.synth.street import StreetWorld, compose_street, place_guaranteed_things, place_traffic_between
 
 #: Seconds between frames (10 Hz, as SemanticKITTI).
 FRAME_DT = 0.1
@@ -50,14 +56,14 @@ _VEHICLES = (CAR, TRUCK, OTHER_VEHICLE, MOTORCYCLIST)
 def ego_speeds(rng: np.random.Generator, frames: int) -> np.ndarray:
     """float64[F] ego speed (m/s, 0..MAX_SPEED) at each frame: targets every 2-5 s, a fifth of them
     stops, reached at 2.5 m/s^2 (3.5 m/s^2 braking) at most."""
-    v = 0.0 if rng.random() < 0.2 else _u(rng, 0.0, MAX_SPEED)
+    v = 0.0 if rng.random() < 0.2 else uniform(rng, 0.0, MAX_SPEED)
     out = np.empty(frames)
     target, until = v, 0.0
     for k in range(frames):
         t = k * FRAME_DT
         if t >= until:
-            target = 0.0 if rng.random() < 0.2 else _u(rng, 3.0, MAX_SPEED)
-            until = t + _u(rng, 2.0, 5.0)
+            target = 0.0 if rng.random() < 0.2 else uniform(rng, 3.0, MAX_SPEED)
+            until = t + uniform(rng, 2.0, 5.0)
         dv = target - v
         v += float(np.clip(dv, -3.5 * FRAME_DT, 2.5 * FRAME_DT))
         out[k] = v
@@ -118,14 +124,15 @@ def _ego_path(speeds: np.ndarray, sway: tuple[float, float, float], s0: float | 
     return _Path(s, v, np.arctan(amp * k * np.cos(k * s + ph)), sway)
 
 
-def _junction_stop(w: _World, rng: np.random.Generator, speeds: np.ndarray, path: _Path) -> tuple[np.ndarray, _Path]:
+def _junction_stop(w: StreetWorld, rng: np.random.Generator, speeds: np.ndarray, path: _Path
+                   ) -> tuple[np.ndarray, _Path]:
     """The speeds and path of a drive that stops before the junction its path crosses
     (``JUNCTION_STOP_SHARE`` of them); unchanged otherwise."""
     if w.cross is None or rng.random() >= JUNCTION_STOP_SHARE:
         return speeds, path
     sx, hw, sww = w.cross
-    line = sx - hw - sww - 2.5 - _u(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
-    wait = round(_u(rng, 2.0, 5.0) / FRAME_DT)
+    line = sx - hw - sww - 2.5 - uniform(rng, 0.5, 2.0)  # the sensor rides 2.5 m behind the front bumper
+    wait = round(uniform(rng, 2.0, 5.0) / FRAME_DT)
     if not path.s[0] + 3.0 < line < path.s[-1]:
         return speeds, path
     stopped = stop_before(speeds, line - float(path.s[0]), wait)
@@ -140,24 +147,30 @@ def _instance_rows(scene: Scene) -> dict[int, np.ndarray]:
     return {int(i): np.nonzero(inst == i)[0] for i in np.unique(inst[inst > 0])}
 
 
-def _street_coords(w: _World, xy: np.ndarray) -> np.ndarray:
-    """float64[..., 2] street-frame (s, v) of scene-frame points xy (float64[..., 2])."""
-    c, sn = math.cos(w.heading), math.sin(w.heading)
-    return np.stack([c * xy[..., 0] + sn * xy[..., 1], -sn * xy[..., 0] + c * xy[..., 1]], axis=-1)
-
-
-def _motion(w: _World, scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                         dict[int, np.ndarray]]:
+def _motion(streets: list[tuple[StreetWorld, int]], scene: Scene, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, np.ndarray]]:
     """(centres float64[P, 3], yaws float64[P], row velocities float64[P, 3] m/s, velocity per
-    moving instance) in the scene frame; walking persons are turned to face their way."""
+    moving instance) in the scene frame; walking persons are turned to face their way. ``streets``:
+    each street with the first instance id it placed (the main street first, from 1)."""
     center, yaw = scene.center.copy(), scene.yaw.copy()
     vel = np.zeros_like(center)
     rows = _instance_rows(scene)
     cls = {i: int(np.bincount(scene.semantic[r][scene.semantic[r] > 1]).argmax()) for i, r in rows.items()}
-    sv = {i: _street_coords(w, center[r, :2].mean(axis=0)) for i, r in rows.items()}
-    lane_speed = [0.0 if rng.random() < 0.25 else _u(rng, 3.0, 14.0) for _ in w.lanes]
-    persons = [i for i in rows if cls[i] == PERSON]
     out: dict[int, np.ndarray] = {}
+    ends = [first for _, first in streets[1:]] + [math.inf]
+    for (w, first), end in zip(streets, ends):
+        mine = {i: r for i, r in rows.items() if first <= i < end}
+        _street_motion(w, mine, cls, center, yaw, vel, out, rng)
+    return center, yaw, vel, out
+
+
+def _street_motion(w: StreetWorld, rows: dict[int, np.ndarray], cls: dict[int, int], center: np.ndarray,
+                   yaw: np.ndarray, vel: np.ndarray, out: dict[int, np.ndarray], rng: np.random.Generator) -> None:
+    """The motion of the things ``rows`` of street ``w`` (``_motion``), into center, yaw, vel and
+    out in place."""
+    sv = {i: w.local(center[r, :2].mean(axis=0)) for i, r in rows.items()}
+    lane_speed = [0.0 if rng.random() < 0.25 else uniform(rng, 3.0, 14.0) for _ in w.lanes]
+    persons = [i for i in rows if cls[i] == PERSON]
     for i, r in rows.items():
         s_dir, speed = 0.0, 0.0
         if cls[i] in _VEHICLES:
@@ -166,17 +179,16 @@ def _motion(w: _World, scene: Scene, rng: np.random.Generator) -> tuple[np.ndarr
                 if abs(sv[i][1] - lv) < 0.8 and along * d > 0.9:
                     s_dir, speed = float(d), ls
         elif cls[i] == BICYCLIST:
-            s_dir, speed = math.copysign(1.0, math.cos(float(yaw[r[0]]) - w.heading)), _u(rng, 3.0, 7.0)
+            s_dir, speed = math.copysign(1.0, math.cos(float(yaw[r[0]]) - w.heading)), uniform(rng, 3.0, 7.0)
         elif cls[i] == PERSON:
             alone = all(np.hypot(*(sv[i] - sv[j])) > 1.5 for j in persons if j != i)
             if alone and rng.random() < 0.7:
-                s_dir, speed = float(rng.choice([-1.0, 1.0])), _u(rng, 0.8, 1.6)
+                s_dir, speed = float(rng.choice([-1.0, 1.0])), uniform(rng, 0.8, 1.6)
                 _face(center, yaw, r, w.heading + (0.0 if s_dir > 0 else math.pi) - float(yaw[r[0]]))
         if speed > 0:
             u = np.array([math.cos(w.heading), math.sin(w.heading), 0.0]) * s_dir * speed
             vel[r] = u
             out[i] = u
-    return center, yaw, vel, out
 
 
 def _face(center: np.ndarray, yaw: np.ndarray, rows: np.ndarray, turn: float) -> None:
@@ -189,16 +201,16 @@ def _face(center: np.ndarray, yaw: np.ndarray, rows: np.ndarray, turn: float) ->
     yaw[rows] += turn
 
 
-def _populate(w: _World, s0: float, s1: float) -> None:
+def _populate(w: StreetWorld, s0: float, s1: float) -> None:
     """Things along the whole path as a single street has them around its sensor: the near things
     of every class the street holds every 60 m, traffic and pedestrians past the +-60 m the street
     fills."""
     for c in np.arange(s0, s1 + 30.0, 60.0):
         if abs(c) > 30.0:  # the street placed its own near s = 0
-            _guaranteed(w, float(c))
+            place_guaranteed_things(w, float(c))
     for a, b in ((s0 - 60.0, -60.0), (60.0, s1 + 60.0)):
         if b > a:
-            _traffic_between(w, a, b)
+            place_traffic_between(w, a, b)
 
 
 def _pose(x: float, y: float, yaw: float, rot: np.ndarray, dz: float) -> np.ndarray:
@@ -236,6 +248,7 @@ class DriveWorld:
     times: np.ndarray
     speeds: np.ndarray
     velocities: dict[int, np.ndarray]
+    turn: Turn | None = None
 
     @property
     def frames(self) -> int:
@@ -269,25 +282,112 @@ class DriveWorld:
         return to_points(scene, caster, cal, rng, self.spec, height_offset=dz, renumber=False, tie=tie)
 
 
+#: The stream of the drive's seed that draws its turn and the cross street it turns into (apart,
+#: so that a drive that goes straight is the same as one drawn without turns).
+_TURN_STREAM = 0x7475726E
+#: The ego vehicle's footprint about its sensor (m): ahead, behind, half width, and the room it
+#: keeps to anything in its way.
+_EGO_BOX = (2.5, 2.1, 0.95, 0.5)
+
+
+def _in_the_way(scene: Scene, center: np.ndarray, row_velocity: np.ndarray, ego: np.ndarray,
+                times: np.ndarray) -> np.ndarray:
+    """bool[P]: the rows of the things (whole instances) that stand or move into the ego's
+    footprint at some frame. ego: float64[F, 3] scene-frame x, y (m), yaw (rad); times float64[F] s."""
+    idx = np.nonzero(scene.instance > 0)[0]
+    reach = np.hypot(scene.size[idx, 0], scene.size[idx, 1])
+    ahead, behind, half_width, room = _EGO_BOX
+    hit = np.zeros(idx.size, dtype=bool)
+    for k in range(times.size):
+        p = center[idx, :2] + row_velocity[idx, :2] * times[k] - ego[k, :2]
+        c, s = math.cos(ego[k, 2]), math.sin(ego[k, 2])
+        x, y = c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]
+        hit |= (np.abs(x - (ahead - behind) / 2) < (ahead + behind) / 2 + room + reach) & (
+            np.abs(y) < half_width + room + reach)
+    return np.isin(scene.instance, np.unique(scene.instance[idx[hit]]))
+
+
+def _drop_rows(scene: Scene, drop: np.ndarray) -> Scene:
+    """The scene without the rows ``drop`` (bool[P])."""
+    keep = ~drop
+    return replace(scene, **{f: getattr(scene, f)[keep] for f in (
+        "kind", "center", "size", "yaw", "porosity", "semantic", "instance", "reflectivity", "texture")})
+
+
+def _into_turn(w: StreetWorld, rng: np.random.Generator, speeds: np.ndarray, plan: TurnPlan
+               ) -> tuple[np.ndarray, float]:
+    """The speeds (float64[F], m/s) of a turning drive and the main street's s (m) where it starts.
+
+    It follows ``speeds`` but slows for the turn, stops before the junction as often as a drive
+    that goes straight (``JUNCTION_STOP_SHARE``), and starts where it gets 5 m past the arc (at
+    most 3 m before the arc; without its stop where that is not enough).
+    """
+    assert w.cross is not None
+    turn = plan.turn
+    sx, hw, sww = w.cross
+    stop = rng.random() < JUNCTION_STOP_SHARE
+    line = min(sx - hw - sww - 2.5 - uniform(rng, 0.5, 2.0), turn.a0 - 1.0)
+    wait = round(uniform(rng, 2.0, 5.0) / FRAME_DT)
+    for stops in ((True, False) if stop else (False,)):
+        start = plan.start
+        for _ in range(8):
+            out = turn_speeds(speeds, turn, start, FRAME_DT)
+            stopped = stop_before(out, line - start, wait) if stops and line - start > 3.0 else None
+            if stopped is not None:
+                out = turn_speeds(stopped, turn, start, FRAME_DT)
+            short = turn.a1 + 5.0 - (start + float(np.sum(out[:-1])) * FRAME_DT)
+            if short <= 0 or start >= turn.a0 - 3.0:
+                break
+            start = min(start + short, turn.a0 - 3.0)
+        if short <= 0:
+            break
+    return out, start
+
+
+def _turning(speeds: np.ndarray, plan: TurnPlan, a_start: float) -> _Path:
+    """The path of a turning drive from s = a_start at ``speeds`` (see ``scan.synth.junction``)."""
+    a = a_start + np.concatenate([[0.0], np.cumsum(speeds[:-1] * FRAME_DT)])
+    s, v, psi = plan.turn.at(a)
+    return _Path(s, v, psi, (0.0, 1.0, 0.0))
+
+
 def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
-    """A drive of ``frames`` scans at 10 Hz of sensor ``spec`` through one street (see the module)."""
+    """A drive of ``frames`` scans at 10 Hz of sensor ``spec`` through one street, which may turn
+    into its cross street (see the module)."""
     if int(frames) < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     rng = np.random.default_rng(seed)
     speeds = ego_speeds(rng, int(frames))
-    path = _ego_path(speeds, (_u(rng, 0.0, 0.25), _u(rng, 40.0, 120.0), _u(rng, 0.0, 2 * math.pi)))
-    w = _compose(rng, ego_path=(float(path.s[0]), float(path.s[-1])))
-    _populate(w, float(path.s[0]), float(path.s[-1]))
+    path = _ego_path(speeds, (uniform(rng, 0.0, 0.25), uniform(rng, 40.0, 120.0), uniform(rng, 0.0, 2 * math.pi)))
+    s0, s1 = float(path.s[0]), float(path.s[-1])
+    w = compose_street(rng, ego_path=(s0, s1))
+    turn_rng = np.random.default_rng([int(seed), _TURN_STREAM])
+    plan = plan_turn(w, turn_rng, s1 - s0)
+    streets = [(w, 1)]
+    if plan is None:
+        _populate(w, s0, s1)
+    else:
+        speeds, s0 = _into_turn(w, turn_rng, speeds, plan)
+        path = _turning(speeds, plan, s0)
+        _populate(w, s0, plan.turn.a0)
+        first = w.b.next_instance
+        streets.append((compose_arm(w, turn_rng, plan, float(np.sum(speeds)) * FRAME_DT), first))
     scene = w.b.freeze(w.salt, w.layout())
     if scene.instance.max(initial=0) >= 1 << 16:
         raise ValueError(f"drive seed {seed}: {scene.instance.max()} instances do not fit the label's 16 bits")
-    center, yaw, row_vel, vel = _motion(w, scene, rng)
-    speeds, path = _junction_stop(w, rng, speeds, path)
+    center, yaw, row_vel, vel = _motion(streets, scene, rng)
+    if plan is None:
+        speeds, path = _junction_stop(w, rng, speeds, path)
     xy = np.array([w.world(float(a), float(b)) for a, b in zip(path.s, path.v)])
     ego = np.c_[xy, w.heading + path.psi]
+    t = np.arange(int(frames)) * FRAME_DT
+    if plan is not None:  # nothing stands or drives where the turn goes
+        drop = _in_the_way(scene, center, row_vel, ego, t)
+        scene, center, yaw, row_vel = _drop_rows(scene, drop), center[~drop], yaw[~drop], row_vel[~drop]
+        kept = set(np.unique(scene.instance).tolist())
+        vel = {i: u for i, u in vel.items() if i in kept}
     pitch0, roll0 = draw_tilt(rng)
     ph = rng.uniform(0, 2 * math.pi, 2)
-    t = np.arange(int(frames)) * FRAME_DT
     # The body pitches and rolls slowly around the drive's tilt (road grade and cross-fall).
     tilts = np.stack([tilt(pitch0 + math.radians(0.3) * math.sin(2 * math.pi * tk / 4.0 + ph[0]),
                            roll0 + math.radians(0.2) * math.sin(2 * math.pi * tk / 3.0 + ph[1])) for tk in t])
@@ -298,4 +398,5 @@ def compose_drive(seed: int, frames: int, spec: SensorSpec) -> DriveWorld:
     r0 = scene_from_sensor[0, :3, :3].T
     return DriveWorld(spec=spec, seed=int(seed), scene=scene, center=center, yaw=yaw, row_velocity=row_vel,
                       ego_xy_yaw=ego, ego_sv=np.c_[path.s, path.v], tilts=tilts, cal=draw_calibration(rng, spec),
-                      poses=poses, times=t, speeds=speeds, velocities={i: r0 @ v for i, v in vel.items()})
+                      poses=poses, times=t, speeds=speeds, velocities={i: r0 @ v for i, v in vel.items()},
+                      turn=None if plan is None else plan.turn)
