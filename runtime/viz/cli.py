@@ -10,8 +10,6 @@ from ..clistyle import CONTEXT, require_extra, setup_logging, verbosity_options,
 from ..labels import dataset_of
 from . import MissingExtraError
 
-PNG_HELP = "pip install 'scan-lps[viz]'"
-
 
 def write_picture(scene: object, out: Path, *, extent: float = 48.0, pixel: float = 0.1, point_size: int = 2) -> Path:
     """Render a Scene to ``out`` (PNG, atomic). Raises MissingExtraError without Pillow."""
