@@ -10,6 +10,8 @@ import click
 import pytest
 from click.testing import CliRunner
 
+import scan
+
 from scan.runtime import clistyle
 from scan.runtime.clistyle import AliasOption, plural, require_extra
 
@@ -30,7 +32,9 @@ def commands() -> dict[str, click.Command]:
 def test_every_command_has_version_verbosity_and_help_on_every_option(name):
     cmd = commands()[name]
     r = CliRunner().invoke(cmd, ["--version"])
-    assert r.exit_code == 0 and re.match(rf"{name}: scan-lps \S+, onnxruntime \S+, numpy \S+", r.output), r.output
+    # The installed distribution's version is the package's own (pyproject reads scan.__version__).
+    assert r.exit_code == 0 and re.match(rf"{name}: scan-lps {re.escape(scan.__version__)}, onnxruntime \S+, "
+                                         r"numpy \S+", r.output), r.output
     if name in ("scan-export", "scan-train"):
         assert "torch" in r.output
     opts = {o: p for p in cmd.params if isinstance(p, click.Option) for o in p.opts}
