@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
 
 #: Most cells the padded s-voxel grid may have: voxel keys times a training batch must fit int64.
 MAX_GRID_CELLS = 2 ** 48
-#: Largest top K: instance ids are below 32768 (16 bits in a .label, the sign bit kept clear).
-MAX_TOP_K = 32767
+#: Largest instance id, and so the largest top K: the official SemanticKITTI evaluator reads ids below
+#: 32768 (16 bits in a .label, the sign bit kept clear).
+MAX_INSTANCE_ID = 32767
 #: Budgets of the dense tables whose size the configuration alone sets, so that no model file can
 #: ask a scan for more memory than these: the BEV grid of the centroid NMS (float32 and int64 per
 #: cell: 192 MB at this bound; the paper's is 120 x 120 = 14,400 cells), one x-line of the padded
@@ -40,6 +42,19 @@ def _is_number(v: Any) -> bool:
     return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
 
 
+def check_top_k(k: Any) -> int:
+    """``k`` as an int when it is an integer in 0..MAX_INSTANCE_ID (0: no centroid); ValueError otherwise.
+
+    The one bound on a top K, whether it is a configuration's (which must also be >= 1) or overrides one.
+    """
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+        raise ValueError(f"top_k must be an integer >= 0, got {k!r}")
+    if k > MAX_INSTANCE_ID:
+        raise ValueError(f"top_k must be at most {MAX_INSTANCE_ID} (instance ids must stay below 32768 for the "
+                         f"SemanticKITTI evaluator), got {k}")
+    return int(k)
+
+
 def _check_fields(c: "ScanConfig") -> None:
     """Type and range of every field; ValueError starting with the field's name."""
     for name in ("range_min", "range_max", "voxel_size"):
@@ -58,8 +73,7 @@ def _check_fields(c: "ScanConfig") -> None:
     if c.point_in_features != 7:
         raise ValueError(f"point_in_features must be 7 (x, y, z, intensity, offset in the voxel), "
                          f"got {c.point_in_features}")
-    if c.top_k > MAX_TOP_K:
-        raise ValueError(f"top_k must be at most {MAX_TOP_K} (instance ids are < 32768), got {c.top_k}")
+    check_top_k(c.top_k)
     if not _is_number(c.intensity_scale):
         raise ValueError(f"intensity_scale must be a positive finite number, got {c.intensity_scale!r}")
     if not _is_number(c.score_threshold) or not 0.0 <= c.score_threshold < 1.0:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cleanup import filter_instances
-from .config import ScanConfig
+from .config import MAX_INSTANCE_ID, ScanConfig, check_top_k
 from .validate import check_array
 
 __all__ = [
@@ -44,9 +44,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: Largest instance id the official SemanticKITTI evaluator accepts (ids must lie below 32768).
-MAX_INSTANCE_ID = 32767
 
 # Point/centroid pairs per block of the brute-force distance computation: 2^16 float32 (256 KiB)
 # stays in L2 cache, which is what makes the blocked loop fast; it also bounds the memory.
@@ -87,14 +84,7 @@ class PanopticOutput:
 
 def _resolve_top_k(top_k: int | None, config: ScanConfig) -> int:
     """top_k, or config.top_k when None; an integer in 0..32767 (0: no centroid)."""
-    k = config.top_k if top_k is None else top_k
-    if isinstance(k, bool) or not isinstance(k, numbers.Integral):
-        raise ValueError(f"top_k must be an integer, got {k!r}")
-    if not 0 <= int(k) <= MAX_INSTANCE_ID:
-        raise ValueError(
-            f"top_k must lie in 0..{MAX_INSTANCE_ID} (instance ids must stay below 32768 for the "
-            f"SemanticKITTI evaluator), got {k}")
-    return int(k)
+    return check_top_k(config.top_k if top_k is None else top_k)
 
 
 def _resolve_threshold(threshold: float | None, config: ScanConfig) -> float:
