@@ -35,7 +35,7 @@ import numpy as np
 
 from scan.runtime.clistyle import CONTEXT, AliasOption, require_extra, setup_logging, verbosity_options, version_option
 from scan.runtime.config import ScanConfig
-from scan.runtime.metadata import ModelContractError
+from scan.runtime.metadata import ModelFileError
 from scan.runtime.predictor import Predictor
 from scan.runtime.preprocess import Prepared, compiled_available, preprocess
 from scan.runtime.validate import check_points
@@ -432,7 +432,7 @@ def _torch_twin(model_path: Path, seed: int) -> Any:
         return None
     try:
         config = Predictor(model_path, threads=1).config
-    except ModelContractError as e:
+    except ModelFileError as e:
         raise click.ClickException(str(e)) from e
     return torch_model(config, seed)
 
@@ -462,7 +462,7 @@ def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, s
                                 scan_path=scan_file, passive=passive, pre_processing=pre_processing)
         except ImportError as e:  # --pre-processing compiled without numba
             raise click.ClickException(str(e)) from e
-        except ModelContractError as e:
+        except ModelFileError as e:
             raise click.ClickException(str(e)) from e
         except ValueError as e:
             raise click.ClickException(f"{scan_file or 'the synthetic scan'}: {e}") from e

@@ -130,7 +130,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     _refuse_drive_options(output_format, input_side)
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
-    from .metadata import ModelContractError
+    from .metadata import ModelFileError
     from .parallel import RunAborted, RunSettings, run_scans, shard as take_shard
     from .predictor import Predictor
 
@@ -161,7 +161,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     try:  # load the model here first: a bad file fails once, clearly, before any worker starts
         predictor = Predictor(model_path, threads=1 if in_workers else threads, spin=not no_spin,
                               **settings.predictor_options)
-    except (OSError, ModelContractError) as e:
+    except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     if in_workers:
         predictor = None
@@ -214,7 +214,7 @@ def _refuse_drive_options(output_format: str, input_side: dict) -> None:
 def _run_drive(bag: Path, params: dict, input_side: dict) -> None:
     """Open the model once and run the drive (``scan.runtime.drive_cli``)."""
     from .drive_cli import run_drive
-    from .metadata import ModelContractError
+    from .metadata import ModelFileError
     from .predictor import Predictor
 
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
@@ -222,7 +222,7 @@ def _run_drive(bag: Path, params: dict, input_side: dict) -> None:
     try:
         predictor = Predictor(params["model_path"], threads=params["threads"], spin=not params["no_spin"],
                               **predictor_options(input_side))
-    except (OSError, ModelContractError) as e:
+    except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     run_drive(bag, {**params, **input_side}, predictor)
 

@@ -20,8 +20,17 @@ METADATA_KEY = "scan_lps"
 SUPPORTED_NUM_CLASSES = frozenset({19, 16})
 
 
-class ModelContractError(ValueError):
+class ModelFileError(ValueError):
+    """A model file this runtime cannot use; the message names the file. Catch this for both kinds below."""
+
+
+class ModelContractError(ModelFileError):
     """An ONNX file that is not a SCAN model this runtime can run; the message says what differs."""
+
+
+class ModelLoadError(ModelFileError):
+    """A file onnxruntime cannot load at all (not ONNX, truncated, an operator it lacks); the message
+    names the file and gives onnxruntime's own."""
 
 
 #: Mounting height of the sensor above the ground in the training data, metres (SemanticKITTI's

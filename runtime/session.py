@@ -13,8 +13,8 @@ import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_errors
 
 from .config import ScanConfig
-from .metadata import (MAX_METADATA_CHARS, METADATA_KEY, ModelContractError, ModelMetadata, check_channels,
-                       check_graph_io, check_graph_shapes, parse_metadata)
+from .metadata import (MAX_METADATA_CHARS, METADATA_KEY, ModelContractError, ModelLoadError, ModelMetadata,
+                       check_channels, check_graph_io, check_graph_shapes, parse_metadata)
 from .onnx_weights import initializer_shapes, metadata_sizes
 
 
@@ -60,7 +60,7 @@ def build_session(model: str | os.PathLike | bytes, *, threads: int | None = Non
                   providers: list[str] | None = None, profile_prefix: str | None = None) -> ort.InferenceSession:
     """An onnxruntime session on a model file (or serialized bytes) with ``session_options``.
 
-    Raises ModelContractError naming the file when onnxruntime cannot load it.
+    Raises ModelLoadError naming the file, with onnxruntime's message, when onnxruntime cannot load it.
     """
     src = model if isinstance(model, bytes) else str(model)
     options = session_options(threads, spin=spin, profile_prefix=profile_prefix)
@@ -68,7 +68,7 @@ def build_session(model: str | os.PathLike | bytes, *, threads: int | None = Non
         return ort.InferenceSession(src, options, providers=providers or ["CPUExecutionProvider"])
     except ORT_ERRORS as e:
         what = "the model bytes" if isinstance(model, bytes) else str(model)
-        raise ModelContractError(f"{what}: onnxruntime cannot load it ({type(e).__name__}: {e})") from e
+        raise ModelLoadError(f"{what}: onnxruntime cannot load it ({type(e).__name__}: {e})") from e
 
 
 def check_metadata_size(path: str | os.PathLike) -> None:
@@ -103,7 +103,8 @@ def open_model(path: str | os.PathLike, *, threads: int | None = None, spin: boo
     """Open a SCAN model file: the session (``build_session``) and its metadata, with the graph's
     names, output shapes and weight shapes checked against the config.
 
-    Raises ModelContractError naming the file when it is not a SCAN model this runtime speaks.
+    Raises ModelLoadError when onnxruntime cannot load the file, ModelContractError naming the file when
+    it is not a SCAN model this runtime speaks.
     """
     check_metadata_size(path)
     session = build_session(path, threads=threads, spin=spin, providers=providers, profile_prefix=profile_prefix)

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from scan.runtime import predictor as predictor_module
 from scan.runtime.cli import main as infer_main
-from scan.runtime.metadata import ModelContractError
+from scan.runtime.metadata import ModelLoadError
 from scan.runtime.predictor import BUNDLED_MODELS, NoDefaultModelError, Predictor
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
@@ -52,7 +52,7 @@ def test_bundled_models_are_found_by_name(monkeypatch, tmp_path, no_intensity_on
         Predictor("default")
     # A file of that name in the working folder is a path, not the bundled model's name.
     (tmp_path / "geometry").write_bytes(b"not a model")
-    with pytest.raises(ModelContractError, match="cannot load"):
+    with pytest.raises(ModelLoadError, match="cannot load"):
         Predictor("geometry")
 
 

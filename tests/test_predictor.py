@@ -47,7 +47,7 @@ from scan.runtime.labels import (
     KITTI_THING_IDS,
     map_learning_to_raw,
 )
-from scan.runtime.metadata import METADATA_KEY, ModelContractError
+from scan.runtime.metadata import METADATA_KEY, ModelContractError, ModelFileError, ModelLoadError
 from scan.runtime.postprocess import assemble_labels, postprocess
 from scan.runtime.predictor import NoDefaultModelError, PanopticResult, Predictor
 from scan.runtime.preprocess import preprocess
@@ -509,6 +509,29 @@ def test_contract_v2_file_still_runs(exported_small, predictor, small_scans, tmp
         a, b = old(points), predictor(points)
         np.testing.assert_array_equal(a.labels, b.labels)
         np.testing.assert_allclose(a.confidence, b.confidence, rtol=1e-5)
+
+
+def test_a_file_onnxruntime_cannot_load_is_a_load_error(exported_small, tmp_path):
+    """Not ONNX, or cut short: a ModelLoadError (not a contract error) naming the file, with
+    onnxruntime's own message; the CLIs catch both kinds as ModelFileError."""
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"this is not a protobuf" * 10)
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(exported_small.onnx_path.read_bytes()[:5000])
+    for path in (garbage, truncated):
+        with pytest.raises(ModelLoadError) as e:
+            Predictor(path)
+        assert not isinstance(e.value, ModelContractError) and isinstance(e.value, ModelFileError)
+        msg = str(e.value)
+        assert msg.startswith(f"{path}: onnxruntime cannot load it (") and str(e.value.__cause__) in msg
+    from click.testing import CliRunner
+
+    from scan.runtime.cli import main
+
+    scan = tmp_path / "scan.bin"
+    np.zeros((4, 4), np.float32).tofile(scan)
+    res = CliRunner().invoke(main, [str(scan), "-m", str(garbage), "-o", str(tmp_path / "o")])
+    assert res.exit_code != 0 and "garbage.onnx: onnxruntime cannot load it" in res.output, res.output
 
 
 def test_missing_metadata_is_refused(exported_small, tmp_path):

@@ -115,13 +115,13 @@ def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | 
 
 def _run_model(points: object, model_path: Path | None, threads: int | None) -> tuple[object, str]:
     """Segment the points with the model; returns (its View, its class dataset)."""
-    from ..metadata import ModelContractError
+    from ..metadata import ModelFileError
     from ..predictor import Predictor
     from .scene import result_view
 
     try:
         predictor = Predictor(model_path, threads=threads)
-    except ModelContractError as e:
+    except ModelFileError as e:
         raise click.ClickException(str(e)) from e
     result = predictor(points)
     dataset = dataset_of(predictor.config.num_classes)
