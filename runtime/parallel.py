@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Protocol, Sequence, TypeVar
 
@@ -161,7 +161,7 @@ def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> 
         if tracker is not None:
             t0 = time.perf_counter()
             result = tracker.update(task.scan, result)
-            result.timings["tracking"] = (time.perf_counter() - t0) * 1e3
+            result = replace(result, timings={**result.timings, "tracking": (time.perf_counter() - t0) * 1e3})
     except Exception as e:  # noqa: BLE001 - the batch rule: whatever one scan raises is its error
         raise_if_interrupted(e)
         return ScanOutcome(task, error=_scan_error(task, e))

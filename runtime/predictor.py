@@ -84,7 +84,8 @@ class PanopticResult:
     in_range: int64[M] indices of the in-range points; in_range_xyz: float32[M, 3] their x, y, z
     (metres), what ``objects`` measures.
     class_names: output class id → name.
-    timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess``.
+    timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess`` (a stage added later, such as
+    tracking, makes a new result with ``dataclasses.replace``: a result is never changed once built).
     input_warnings: what the input checks found (e.g. intensities outside the model's range).
     tracks: set by ``tracking.Tracker.update``: track id → (the scan's own instance id, age in
     scans, velocity (vx, vy, vz) m/s).
@@ -99,7 +100,7 @@ class PanopticResult:
     in_range: np.ndarray = field(repr=False)
     in_range_xyz: np.ndarray = field(repr=False)
     class_names: Mapping[int, str] = field(repr=False)
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: Mapping[str, float] = field(default_factory=dict)
     input_warnings: tuple[str, ...] = ()
     tracks: Mapping[int, tuple[int, int, tuple[float, float, float]]] | None = field(default=None, repr=False)
 
@@ -303,9 +304,7 @@ class Predictor:
         result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed),
                                   self.sensor_frame)
         t3 = time.perf_counter()
-        result.timings.update(preprocess=(t1 - t0) * 1e3, graph=(t2 - t1) * 1e3, postprocess=(t3 - t2) * 1e3)
-        if warnings:
-            result = dataclasses.replace(result, input_warnings=tuple(warnings))
-        return result
+        timings = {"preprocess": (t1 - t0) * 1e3, "graph": (t2 - t1) * 1e3, "postprocess": (t3 - t2) * 1e3}
+        return dataclasses.replace(result, timings=timings, input_warnings=tuple(warnings))
 
 
