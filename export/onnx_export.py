@@ -377,8 +377,8 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
             agree += int((ort_out["semantic_logits"].argmax(1) == t_out["semantic_argmax"]).sum())
             t_out = {k: v for k, v in t_out.items() if k not in ("semantic_argmax", "semantic_probability")}
         tot += prep.in_range.shape[0]
-        la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
-        lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
+        la = labels_from_outputs(points.shape[0], prep, ort_out, config, dataset=predictor.dataset).labels
+        lb = labels_from_outputs(points.shape[0], prep, t_out, config, dataset=predictor.dataset).labels
         pan_agree += int((_first_seen_ids(la) == _first_seen_ids(lb))[prep.in_range].sum())
     return ParityReport(scans=compared, max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
                         max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),

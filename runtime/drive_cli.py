@@ -94,7 +94,6 @@ def _sink_and_writer(output: Path | None, output_format: str, objects: bool, sto
 def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
     """The whole ``scan-infer BAG ...`` run; ``params`` are the command's parameters."""
     from .bags import BagError, FrameSelection, choose_topic, drive_info, iter_frames
-    from .labels import dataset_of
 
     _refuse_scan_options(params)
     if params["output"] is None and not params["realtime"]:
@@ -109,7 +108,7 @@ def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
     except (BagError, ImportError) as e:
         raise click.ClickException(str(e)) from None
     sink, holder, shown = _sink_and_writer(params["output"], params["output_format"], params["objects"],
-                                           params["bag_storage"], topic.topic, dataset_of(predictor.config.num_classes))
+                                           params["bag_storage"], topic.topic, predictor.dataset)
     frames = iter_frames(bag, topic.topic, selection)
     allow = params["intensity_mode"] == "none"
     total = _expected_frames(topic.count, selection)

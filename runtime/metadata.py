@@ -14,10 +14,11 @@ from typing import Any
 
 from .config import ScanConfig
 from .contract import CONTRACT_VERSION, SUPPORTED_CONTRACT_VERSIONS, input_names, output_names
+from .labels import DATASET_CLASSES, dataset_of
 
 METADATA_KEY = "scan_lps"
 #: Class counts the runtime has tables for (SemanticKITTI 19, nuScenes challenge 16).
-SUPPORTED_NUM_CLASSES = frozenset({19, 16})
+SUPPORTED_NUM_CLASSES = frozenset(DATASET_CLASSES.values())
 
 
 class ModelFileError(ValueError):
@@ -96,6 +97,14 @@ class ModelMetadata:
     input: InputSpec = LEGACY_INPUT
 
     @property
+    def dataset(self) -> str:
+        """The dataset whose class ids the model writes ("semantickitti" or "nuscenes"): its class
+        tables' ``dataset``, checked against the class count when the file was opened. A file
+        without class tables says nothing more than its class count, so that decides."""
+        tables = self.raw.get("class_tables", {})
+        return tables["dataset"] if "dataset" in tables else dataset_of(self.config.num_classes)
+
+    @property
     def class_names(self) -> list[str]:
         """Class names by learning id (index 0 = unlabeled)."""
         return list(self.raw.get("class_tables", {}).get("names", []))
@@ -167,6 +176,11 @@ def _check_class_tables(raw: dict[str, Any], config: ScanConfig, source: str) ->
                                                    f"{list(config.thing_classes)}")
     if sorted(things + stuff) != list(range(1, config.num_classes + 1)):
         raise _fail(source, "class_tables.stuff", f"things and stuff must split 1..{config.num_classes} exactly")
+    dataset = tables.get("dataset")
+    if "dataset" in tables and (not isinstance(dataset, str) or DATASET_CLASSES.get(dataset) != config.num_classes):
+        known = ", ".join(f"{k} ({n} classes)" for k, n in DATASET_CLASSES.items())
+        raise _fail(source, "class_tables.dataset", f"{dataset!r:.40} with config.num_classes={config.num_classes}; "
+                                                    f"this runtime knows {known}")
 
 
 def _parse_input(raw: dict[str, Any], config: ScanConfig, source: str) -> InputSpec:

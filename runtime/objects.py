@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .labels import KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES, dataset_of
+from .labels import KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES
 
 __all__ = ["SceneObject", "convex_hull", "instance_groups", "min_area_rect", "objects_from_labels",
            "output_class_names"]
@@ -187,9 +187,9 @@ def objects_from_labels(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndar
     return objects
 
 
-def output_class_names(num_classes: int) -> dict[int, str]:
-    """Class id → name for the ids a model of ``num_classes`` classes writes: raw SemanticKITTI ids
-    (19 classes) or nuScenes challenge ids (16)."""
-    if dataset_of(num_classes) == "semantickitti":
+def output_class_names(dataset: str) -> dict[int, str]:
+    """Class id → name for the ids a model of ``dataset`` (``ModelMetadata.dataset``) writes: raw
+    SemanticKITTI ids ("semantickitti") or nuScenes challenge ids ("nuscenes")."""
+    if dataset == "semantickitti":
         return dict(KITTI_RAW_NAMES)
     return dict(enumerate(NUSCENES_CLASS_NAMES))

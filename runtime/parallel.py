@@ -171,7 +171,7 @@ def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> 
             from .viz.cli import render_for_infer
 
             png = picture_path(settings.output_root, settings.render_dir, task.out)
-            render_for_infer(task.scan, points, result, png, predictor.config.num_classes)
+            render_for_infer(task.scan, points, result, png, predictor.dataset)
     except OSError as e:
         where = e.filename or task.out.parent
         return ScanOutcome(task, error=f"{where}: cannot write the outputs of {task.scan} ({e.strerror or e})",

@@ -171,7 +171,7 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared
 
 def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.ndarray],
                         config: ScanConfig, rows: np.ndarray | None = None,
-                        fed_xyz: np.ndarray | None = None) -> PanopticResult:
+                        fed_xyz: np.ndarray | None = None, *, dataset: str | None = None) -> PanopticResult:
     """Post-process graph outputs of one scan into a ``PanopticResult`` (timings left empty).
 
     num_points: points in the original scan; prep: its pre-processing; outputs: the graph outputs.
@@ -180,13 +180,16 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     when given, those outside the voxel range take the class of their nearest in-range point
     when it is within ``config.out_of_range_radius`` metres, with instance 0 and confidence 0
     (the others, and all of them when it is None, keep label 0).
+    dataset: whose class ids to write (``ModelMetadata.dataset``); None, for a graph that comes with
+    no model file (a torch model), takes the class tables of ``config.num_classes``.
     """
     # Contract v3 graphs give the argmax and its probability; v2 graphs leave them to numpy.
     post = postprocess(prep.points_xyz, outputs["semantic_logits"], outputs["offsets"], outputs["heatmap"],
                        prep.bev_coords[:, 1:], config, semantic_argmax=outputs.get("semantic_argmax"),
                        semantic_probability=outputs.get("semantic_probability"))
     # SemanticKITTI models write raw ids (inverse learning map); nuScenes models their challenge ids.
-    kitti = dataset_of(config.num_classes) == "semantickitti"
+    dataset = dataset_of(config.num_classes) if dataset is None else dataset
+    kitti = dataset == "semantickitti"
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
     kept = prep.in_range if rows is None else rows[prep.in_range]
     labels = assemble_labels(num_points, kept, semantic, post.instance)
@@ -198,7 +201,7 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     return PanopticResult(semantic=(labels & 0xFFFF).astype(np.int64), instance=(labels >> 16).astype(np.int64),
                           labels=labels, centroids=post.centroids, centroid_scores=post.scores,
                           confidence=confidence, in_range=kept, in_range_xyz=prep.points_xyz,
-                          class_names=output_class_names(config.num_classes))
+                          class_names=output_class_names(dataset))
 
 
 class Predictor:
@@ -249,6 +252,8 @@ class Predictor:
         overrides = {k: v for k, v in (("min_instance_points", min_instance_points),
                                        ("instance_min_score", instance_min_score)) if v is not None}
         self.config: ScanConfig = self.metadata.config.replace(**overrides)
+        #: Whose class ids the outputs carry ("semantickitti": raw ids; "nuscenes": challenge ids).
+        self.dataset: str = self.metadata.dataset
         self.path = path
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,
                                       strict=strict_input)
@@ -301,8 +306,8 @@ class Predictor:
             except (*ORT_ERRORS, MemoryError) as e:
                 raise graph_error(e, prep, name=name) from e
         t2 = time.perf_counter()
-        result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed),
-                                  self.sensor_frame)
+        result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed,
+                                                      dataset=self.dataset), self.sensor_frame)
         t3 = time.perf_counter()
         timings = {"preprocess": (t1 - t0) * 1e3, "graph": (t2 - t1) * 1e3, "postprocess": (t3 - t2) * 1e3}
         return dataclasses.replace(result, timings=timings, input_warnings=tuple(warnings))

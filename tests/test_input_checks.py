@@ -206,6 +206,8 @@ def edited(path: str, value) -> dict:
     ("postprocess.top_k", 5, "'postprocess.top_k': 5 differs from config.top_k 100"),
     ("class_tables.names", ["a"], "'class_tables.names': expected 20 names"),
     ("class_tables.things", [1, 2], r"'class_tables.things': \[1, 2\] differs from config.thing_classes"),
+    ("class_tables.dataset", "nuscenes", r"'class_tables.dataset': 'nuscenes' with config.num_classes=19"),
+    ("class_tables.dataset", 7, r"'class_tables.dataset': 7 with config.num_classes=19"),
     ("input", {"intensity": "lumens"}, "'input.intensity'"),
     ("input", {"intensity": "reflectance", "intensity_range": [1, 0]}, "'input.intensity_range'"),
 ])
@@ -218,6 +220,19 @@ def test_bad_metadata_fields_are_named(field, value, match):
 
 def test_good_metadata_parses():
     assert parse_metadata(json.dumps(good_meta()), source="m.onnx").config == ScanConfig.small()
+
+
+def test_the_dataset_is_read_from_the_class_tables():
+    """The model's class tables name its dataset; a file without them has only its class count."""
+    from scan.runtime.labels import class_tables
+
+    assert parse_metadata(json.dumps(good_meta()), source="m.onnx").dataset == "semantickitti"
+    nus = good_meta()
+    nus["config"].update(num_classes=16, thing_classes=list(range(1, 11)))
+    nus["class_tables"] = class_tables(16)
+    assert parse_metadata(json.dumps(nus), source="m.onnx").dataset == "nuscenes"
+    del nus["class_tables"]
+    assert parse_metadata(json.dumps(nus), source="m.onnx").dataset == "nuscenes"
 
 
 @pytest.mark.parametrize("text, match", [

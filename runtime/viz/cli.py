@@ -7,7 +7,6 @@ from pathlib import Path
 import click
 
 from ..clistyle import CONTEXT, require_extra, setup_logging, verbosity_options, version_option
-from ..labels import dataset_of
 from . import MissingExtraError
 
 
@@ -21,15 +20,14 @@ def write_picture(scene: object, out: Path, *, extent: float = 48.0, pixel: floa
     return save_png(fig.image, out)
 
 
-def render_for_infer(scan: Path, points: object, result: object, png: Path, num_classes: int = 19) -> Path:
+def render_for_infer(scan: Path, points: object, result: object, png: Path, dataset: str) -> Path:
     """``scan-infer --render``: draw one scan's prediction (beside its ground truth, when the scan
     sits in the SemanticKITTI layout with a labels/ folder) to ``png``.
 
-    num_classes: the model's class count (its ids are nuScenes challenge ids when 16).
+    dataset: whose class ids the result carries (``Predictor.dataset``).
     """
     from .scene import Scene, labels_view, result_view, sibling_labels
 
-    dataset = dataset_of(num_classes)
     label = sibling_labels(scan) if dataset == "semantickitti" else None
     truth = labels_view(label, points.shape[0], "ground truth") if label is not None else None
     scene = Scene(points[:, :3], truth, result_view(result), dataset=dataset, name=str(scan))
@@ -124,7 +122,7 @@ def _run_model(points: object, model_path: Path | None, threads: int | None) -> 
     except ModelFileError as e:
         raise click.ClickException(str(e)) from e
     result = predictor(points)
-    dataset = dataset_of(predictor.config.num_classes)
+    dataset = predictor.dataset
     name = model_path.name if model_path is not None else "bundled model"
     return result_view(result, f"prediction ({name})"), dataset
 
