@@ -12,6 +12,8 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
+from .labels import KITTI_THING_IDS, NUM_KITTI_CLASSES
+
 
 #: Most cells the padded s-voxel grid may have: voxel keys times a training batch must fit int64.
 MAX_GRID_CELLS = 2 ** 48
@@ -151,10 +153,10 @@ class ScanConfig:
     bev_ssc_layers: int = 2
     #: Submanifold layers of each multi-scale sparse supervision head (training only).
     mss_ssc_layers: int = 1
-    #: Semantic classes predicted (SemanticKITTI: 19; nuScenes: 16).
-    num_classes: int = 19
+    #: Semantic classes predicted (SemanticKITTI: 19; nuScenes: 16; ``labels.class_fields``).
+    num_classes: int = NUM_KITTI_CLASSES
     #: Learning ids (1-based) that are things.
-    thing_classes: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    thing_classes: tuple[int, ...] = KITTI_THING_IDS
     #: Post-processing defaults (paper: top K = 100, threshold 0.1).
     top_k: int = 100
     score_threshold: float = 0.1

@@ -127,6 +127,15 @@ def dataset_of(num_classes: int) -> str:
     raise ValueError(f"no class tables for {num_classes} classes (SemanticKITTI 19, nuScenes 16)")
 
 
+def class_fields(dataset: str) -> dict[str, object]:
+    """The ``ScanConfig`` fields of a model trained on ``dataset`` ("semantickitti" or "nuscenes"):
+    ``num_classes`` and ``thing_classes``, from the tables above."""
+    things = {"semantickitti": KITTI_THING_IDS, "nuscenes": NUSCENES_THING_IDS}
+    if dataset not in things:
+        raise ValueError(f"no class tables for dataset {dataset!r} (semantickitti, nuscenes)")
+    return {"num_classes": DATASET_CLASSES[dataset], "thing_classes": things[dataset]}
+
+
 def class_tables(num_classes: int = NUM_KITTI_CLASSES) -> dict[str, object]:
     """The class tables as plain JSON-able data (written into an exported model's metadata).
 

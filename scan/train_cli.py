@@ -55,8 +55,9 @@ def _model_config(preset: str, dataset: str) -> ScanConfig:
     cfg = ScanConfig.preset(preset)
     if dataset == "nuscenes":
         from scan.data import NUSCENES_INTENSITY_SCALE
+        from scan.runtime.labels import class_fields
 
-        cfg = cfg.replace(num_classes=16, thing_classes=tuple(range(1, 11)), intensity_scale=NUSCENES_INTENSITY_SCALE)
+        cfg = cfg.replace(**class_fields("nuscenes"), intensity_scale=NUSCENES_INTENSITY_SCALE)
     return cfg
 
 

@@ -235,6 +235,19 @@ def test_the_dataset_is_read_from_the_class_tables():
     assert parse_metadata(json.dumps(nus), source="m.onnx").dataset == "nuscenes"
 
 
+def test_config_class_fields_agree_with_the_class_tables():
+    from scan.runtime.labels import class_fields, class_tables
+
+    for dataset, n in (("semantickitti", 19), ("nuscenes", 16)):
+        cfg = ScanConfig().replace(**class_fields(dataset))
+        tables = class_tables(cfg.num_classes)
+        assert cfg.num_classes == n and tables["dataset"] == dataset
+        assert list(cfg.thing_classes) == tables["things"] and len(tables["names"]) == n + 1
+    assert ScanConfig().replace(**class_fields("semantickitti")) == ScanConfig()
+    with pytest.raises(ValueError, match="no class tables for dataset 'waymo'"):
+        class_fields("waymo")
+
+
 @pytest.mark.parametrize("text, match", [
     ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
     ('{"a": ' * 100_000 + "1" + "}" * 100_000, "nested too deeply"),
