@@ -30,6 +30,7 @@ import numpy as np
 from .config import ScanConfig
 from .metadata import InputSpec
 from .preprocess import Prepared
+from .voxel_hash import point_keys
 
 logger = logging.getLogger(__name__)
 
@@ -247,12 +248,7 @@ def count_voxels(points: np.ndarray, config: ScanConfig) -> tuple[int, int]:
     xyz = points[:, :3]
     with np.errstate(invalid="ignore"):
         ok = np.all((xyz >= lo) & (xyz < hi), axis=1) & np.isfinite(points[:, 3])
-    grid = config.grid_shape(1)
-    keys = np.zeros(int(ok.sum()), np.int64)
-    for a in range(3):  # in float64, as pre-processing does (float32 moves points near a voxel face)
-        t = (xyz[ok, a].astype(np.float64) - np.float64(config.range_min[a])) / np.float64(config.voxel_size[a])
-        cell = np.clip(np.floor(t), 0, grid[a] - 1).astype(np.int64)
-        keys = keys * grid[a] + cell
+    keys, _ = point_keys(xyz[ok], None, config)  # the pre-processing's own keys
     return int(keys.size), int(np.unique(keys).size)
 
 

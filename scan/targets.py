@@ -49,6 +49,7 @@ from scan.runtime.config import ScanConfig
 from scan.runtime.labels import map_raw_to_learning
 from scan.runtime.preprocess import Prepared
 from scan.runtime.validate import check_array
+from scan.runtime.voxel_hash import coord_keys
 
 logger = logging.getLogger(__name__)
 
@@ -136,10 +137,17 @@ def soft_voxel_labels(learning: np.ndarray, p2v: np.ndarray, num_voxels: int,
     return soft, mask
 
 
+def _bev_keys(cells: np.ndarray, config: ScanConfig) -> np.ndarray:
+    """Keys int64[M] of (batch, ix, iy) int64[M, >=3] BEV cells: the pre-processing's voxel keys
+    (``voxel_hash.coord_keys``) on the BEV grid as a grid of one z layer."""
+    coords = np.zeros((cells.shape[0], 4), np.int64)
+    coords[:, :3] = cells[:, :3]
+    return coord_keys(coords, (*config.bev_shape, 1))[0]
+
+
 def _bev_lookup(bev_coords: np.ndarray, config: ScanConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted BEV keys and the BEV row of each: keys (b * GX + ix) * GY + iy."""
-    gx, gy = config.bev_shape
-    keys = (bev_coords[:, 0] * gx + bev_coords[:, 1]) * gy + bev_coords[:, 2]
+    """Sorted BEV keys (``_bev_keys``) and the BEV row of each."""
+    keys = _bev_keys(bev_coords, config)
     order = np.argsort(keys, kind="stable")
     return keys[order], order
 
@@ -217,15 +225,14 @@ def _peak_cells(inst: _Instances, cent_cells: np.ndarray, prepared: Prepared, co
     """The BEV row of each centroid's cell; a centroid in an empty cell moves to its object's nearest cell."""
     bev = prepared.bev_coords
     sorted_keys, rows = _bev_lookup(bev, config)
-    gx, gy = config.bev_shape
     cij = np.floor(cent_cells).astype(np.int64)
-    peak = _find_rows(sorted_keys, rows, (inst.batch * gx + cij[:, 0]) * gy + cij[:, 1])
+    peak = _find_rows(sorted_keys, rows, _bev_keys(np.column_stack([inst.batch, cij]), config))
     missing = np.flatnonzero(peak < 0)
     if missing.size:
         last = len(config.scales) - 1
         p2v = prepared.feeds[contract.point_to_voxel(last)]
         vc = prepared.voxel_coords[last][p2v[inst.idx]]  # (b, x, y, z) at the BEV scale
-        prow = _find_rows(sorted_keys, rows, (vc[:, 0] * gx + vc[:, 1]) * gy + vc[:, 2])
+        prow = _find_rows(sorted_keys, rows, _bev_keys(vc, config))
         for m in missing:
             cand = np.unique(prow[inst.inv == m])
             d2 = (((bev[cand, 1:3] + 0.5) - cent_cells[m]) ** 2).sum(axis=1)
