@@ -196,20 +196,9 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[ScanModel, str]:
     Returns (model in eval mode, the file's SHA-256). Raises ValueError naming the file when it is
     not a SCAN checkpoint.
     """
-    from scan.checkpoint import checkpoint_config
+    from scan.checkpoint import load_model
 
-    path = Path(path)
-    config_dict, state = checkpoint_config(path)
-    try:
-        config = ScanConfig.from_dict(config_dict)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: the checkpoint's config is not valid ({e})") from None
-    model = ScanModel(config)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ValueError(f"{path}: its weights do not fit its config ({e})") from None
-    return model.eval(), file_sha256(path)
+    return load_model(path), file_sha256(path)
 
 
 def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None,

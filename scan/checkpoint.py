@@ -8,8 +8,9 @@ the RNG states (numpy's as plain numbers, see ``numpy_rng_state``), settings and
 Plain numpy arrays are also let through (their unpickling builds arrays and calls nothing else), so
 checkpoints written before that still load.
 
-Used by training (``scan/train.py``: save, resume), export (``export/onnx_export.py``) and
-fine-tuning (``load_model_weights``: the weights of any of our checkpoint kinds).
+Used by training (``scan/train.py``: save, resume), export and evaluation (``load_model``: the
+model a checkpoint describes) and fine-tuning (``load_model_weights`` + ``load_weights_into``: the
+weights of any of our checkpoint kinds into a model of today's config).
 
 Checkpoint kinds read here:
 
@@ -32,6 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from scan.model import ScanModel
+from scan.runtime.config import ScanConfig
 from scan.runtime.io import atomic_write_bytes
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "read_checkpoint",
@@ -158,6 +161,31 @@ def checkpoint_config(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dic
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("config"), dict):
         raise CheckpointError(f"{path}: not a SCAN checkpoint (expected a dict with 'model' and 'config')")
     return ckpt["config"], _state_dict_of(ckpt, path, bare_ok=False)
+
+
+def load_weights_into(model: torch.nn.Module, state: dict[str, torch.Tensor], path: str | os.PathLike[str]) -> None:
+    """``model.load_state_dict(state)`` (strict); ValueError naming ``path`` when the weights do not fit."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        raise ValueError(f"{path}: its weights do not fit the model config ({e})") from None
+
+
+def load_model(path: str | os.PathLike[str]) -> ScanModel:
+    """The ``ScanModel`` a checkpoint that carries its config describes (training checkpoint or
+    weights file), in eval mode on the CPU: the one loader of a trained model (export, evaluation).
+
+    The attention's redraw schedule, training state only, is restored by resuming, not here.
+    Raises ValueError (CheckpointError) naming the file when it is not a SCAN checkpoint.
+    """
+    config_dict, state = checkpoint_config(path)
+    try:
+        config = ScanConfig.from_dict(config_dict)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: the checkpoint's config is not valid ({e})") from None
+    model = ScanModel(config)
+    load_weights_into(model, state, path)
+    return model.eval()
 
 
 def numpy_rng_state() -> dict[str, Any]:

@@ -70,6 +70,7 @@ from scan.checkpoint import (
     CHECKPOINT_VERSION,
     load_model_weights,
     load_training_checkpoint,
+    load_weights_into,
     numpy_rng_state,
     save_checkpoint,
     set_numpy_rng_state,
@@ -88,7 +89,6 @@ __all__ = [
     "scheduled_steps",
     "train_step",
     "validate",
-    "model_from_checkpoint",
     "read_run_config",
     "CHECKPOINT_NAME",
     "METRICS_NAME",
@@ -341,20 +341,7 @@ def load_init_weights(model: ScanModel, path: str | os.PathLike[str]) -> None:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file (--init-weights)")
-    state = load_model_weights(path)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ValueError(f"{path}: its weights do not fit this model config ({e})") from e
-
-
-def model_from_checkpoint(path: str | os.PathLike[str]) -> ScanModel:
-    """The trained ``ScanModel`` of a checkpoint (eval mode, on the CPU), e.g. for export."""
-    ckpt = load_training_checkpoint(path)
-    model = ScanModel(ScanConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
-    _load_attention_state(model, ckpt["attention"])
-    return model.eval()
+    load_weights_into(model, load_model_weights(path), path)
 
 
 def _attention_state(model: nn.Module) -> dict[str, Any]:

@@ -44,8 +44,8 @@ from scan.runtime.contract import point_to_voxel
 from scan.runtime.io import pack_label, write_bin, write_label
 from scan.runtime.preprocess import preprocess
 from scan.targets import block_scale_indices, build_targets, instance_keys_kitti, kitti_targets
-from scan.train import TrainSettings, model_from_checkpoint, train, train_step, validate
-from scan.checkpoint import load_training_checkpoint
+from scan.train import TrainSettings, train, train_step, validate
+from scan.checkpoint import load_model, load_training_checkpoint
 
 SMALL = ScanConfig.small()
 REPO = Path(__file__).resolve().parents[1]
@@ -624,7 +624,11 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     assert cfg["train"]["batch_size"] == 2 and cfg["data"]["frames"] == 3
     ckpt = load_training_checkpoint(run / "checkpoint.pt")
     assert ckpt["step"] == 2 and ckpt["epoch"] == 1
-    assert isinstance(model_from_checkpoint(run / "checkpoint.pt"), ScanModel)
+    # The one loader rebuilds the trained model: the checkpoint's config and every weight, in eval mode.
+    model = load_model(run / "checkpoint.pt")
+    assert not model.training and model.config == SMALL
+    got = model.state_dict()
+    assert set(got) == set(ckpt["model"]) and all(torch.equal(got[k], ckpt["model"][k]) for k in got)
 
     # Resuming a finished run does nothing; resuming with another batch size is refused.
     again = CliRunner().invoke(main, ["--out", str(run), "--resume", "--threads", "1"])
