@@ -85,6 +85,7 @@ __all__ = [
     "TrainResult",
     "DistInfo",
     "init_distributed",
+    "shutdown_distributed",
     "train",
     "scheduled_steps",
     "train_step",
@@ -250,6 +251,18 @@ def init_distributed(device: str = "cpu", *, timeout_s: float = 1800.0) -> DistI
     info = DistInfo(dist.get_rank(), dist.get_world_size(), local_rank, local_world)
     logger.info("rank %d of %d (%s)", info.rank, info.world_size, backend)
     return info
+
+
+def shutdown_distributed() -> None:
+    """Leave the process group cleanly: wait for every rank, then destroy the group.
+
+    A rank that exits with the group still alive closes its gloo connections under the others, whose
+    gloo threads may then abort the process (SIGABRT) when they see the closed peer; a loaded
+    machine, where ranks finish far apart, makes that likely. No-op without a group.
+    """
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 def _dist_info() -> DistInfo:

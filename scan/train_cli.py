@@ -201,7 +201,7 @@ def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_sp
     require_extra("scan-train", "train", ["torch"])
     if passive_wait:
         _set_passive_wait()
-    from scan.train import TrainSettings, init_distributed, scheduled_steps, train
+    from scan.train import TrainSettings, init_distributed, scheduled_steps, shutdown_distributed, train
 
     opts: dict[str, Any] = dict(epochs=epochs, batch_size=batch_size, max_steps=max_steps, seed=seed, lr=lr,
                                 grad_clip=grad_clip, sigma=sigma, augment=augment,
@@ -243,6 +243,7 @@ def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_sp
     finally:
         if bar_cm is not None:
             bar_cm.__exit__(None, None, None)
+    shutdown_distributed()  # after a failure torchrun ends the other ranks; a barrier would wait for them
     if main_rank:
         loss = f"{result.last['loss']:.4f}" if result.last else "n/a"
         click.echo(f"done: step {result.step}/{result.total_steps}, last loss {loss}; "

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
 from functools import lru_cache
@@ -79,12 +78,6 @@ def write_tiny_tree(root: Path, frames: dict[str, list[int]]) -> Path:
             write_bin(root / "sequences" / seq / "velodyne" / f"{f:06d}.bin", points)
             write_label(root / "sequences" / seq / "labels" / f"{f:06d}.label", labels)
     return root
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -548,12 +541,13 @@ def test_training_follows_the_papers_one_cycle_schedule(tmp_path: Path) -> None:
     assert all(a > b for a, b in zip(lrs[3:], lrs[4:])) and lrs[-1] < 0.003  # ... then decaying
 
 
-def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
+def _ddp_worker(rank: int, world: int, out: str) -> None:
     """Spawned process: join a 2-rank gloo group, train 2 steps on its shard, save its final parameters."""
     import torch.distributed as dist
 
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    # A file store, not a TCP port picked beforehand: nothing else on a busy machine can take it.
+    dist.init_process_group("gloo", init_method=f"file://{out}/store", rank=rank, world_size=world)
     try:
         src = MemorySource([tiny_sample(s, stride=64) for s in (31, 32, 33, 34)])
         settings = TrainSettings(epochs=1, batch_size=1, seed=5, threads=1)  # 2 steps per rank
@@ -566,7 +560,7 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
 def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
     import torch.multiprocessing as mp
 
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path)), nprocs=2, join=True)
     s0 = torch.load(tmp_path / "rank0.pt")
     s1 = torch.load(tmp_path / "rank1.pt")
     torch.manual_seed(5)
@@ -585,10 +579,12 @@ def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
 
 
 def test_torchrun_cli_two_ranks(tmp_path: Path) -> None:
+    """torchrun, 2 CPU ranks. Robust on a loaded machine: --standalone lets torchrun bind a free port
+    itself (a port chosen here and closed again can be taken by another job before torchrun binds
+    it), and scan-train leaves the group with a barrier, so no rank exits under another's gloo."""
     root = write_tiny_tree(tmp_path / "data", {"00": [41, 42, 43, 44]})
-    port = _free_port()
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-           "--master-port", str(port), "-m", "scan.train_cli", "--data", str(root), "--split", "train",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "scan.train_cli", "--data", str(root), "--split", "train",
            "--config", "small", "--epochs", "1", "--batch-size", "1", "--out", str(tmp_path / "run"),
            "--threads", "1"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
