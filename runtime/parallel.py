@@ -168,7 +168,7 @@ def _process(predictor, settings: RunSettings, task: ScanTask, tracker=None) -> 
     try:
         write_outputs(task.out, points, result, settings.output_format, objects=settings.objects)
         if settings.render_dir is not None:
-            from .viz.cli import render_for_infer
+            from .viz.scene import render_for_infer
 
             png = picture_path(settings.output_root, settings.render_dir, task.out)
             render_for_infer(task.scan, points, result, png, predictor.dataset)

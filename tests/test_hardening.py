@@ -233,7 +233,8 @@ def test_pointcloud2_data_that_are_not_bytes_are_value_errors(data, match):
 def test_scan_render_reads_a_pcd_as_its_points(tmp_path, tiny_scans):
     """The picture of a .pcd is that of its points (read from a .bin, drawn under the .pcd's name)."""
     pytest.importorskip("PIL", reason="Pillow not installed: pip install 'scan-lps[viz]'")
-    from scan.runtime.viz.cli import main as render_main, write_picture
+    from scan.runtime.viz.cli import main as render_main
+    from scan.runtime.viz.scene import write_picture
     from scan.runtime.viz.scene import Scene, labels_view
 
     pts = tiny_scans[0]

@@ -8,30 +8,7 @@ import click
 
 from ..clistyle import CONTEXT, require_extra, setup_logging, verbosity_options, version_option
 from . import MissingExtraError
-
-
-def write_picture(scene: object, out: Path, *, extent: float = 48.0, pixel: float = 0.1, point_size: int = 2) -> Path:
-    """Render a Scene to ``out`` (PNG, atomic). Raises MissingExtraError without Pillow."""
-    from .raster import BevGrid
-    from .render import render, save_png
-
-    fig = render(scene.xyz, scene.views, grid=BevGrid(extent, pixel), dataset=scene.dataset,
-                 point_size=point_size, footer=scene.name)
-    return save_png(fig.image, out)
-
-
-def render_for_infer(scan: Path, points: object, result: object, png: Path, dataset: str) -> Path:
-    """``scan-infer --render``: draw one scan's prediction (beside its ground truth, when the scan
-    sits in the SemanticKITTI layout with a labels/ folder) to ``png``.
-
-    dataset: whose class ids the result carries (``Predictor.dataset``).
-    """
-    from .scene import Scene, labels_view, result_view, sibling_labels
-
-    label = sibling_labels(scan) if dataset == "semantickitti" else None
-    truth = labels_view(label, points.shape[0], "ground truth") if label is not None else None
-    scene = Scene(points[:, :3], truth, result_view(result), dataset=dataset, name=str(scan))
-    return write_picture(scene, png)
+from .scene import write_picture
 
 
 def check_viz(command: str = "scan-infer --render") -> None:

@@ -1,6 +1,7 @@
 """What a picture or recording shows of one scan: its points and up to two labellings (numpy only).
 
-Shared by ``scan-render`` and ``scan-infer --render`` so that both draw the same thing.
+Shared by ``scan-render`` and ``scan-infer --render`` so that both draw the same thing; the batch
+runner draws its pictures through ``render_for_infer`` here, not through the command's module.
 """
 
 from __future__ import annotations
@@ -55,3 +56,25 @@ def sibling_labels(scan: str | Path) -> Path | None:
         return None
     label = scan.parent.parent / "labels" / (scan.stem + ".label")
     return label if label.is_file() else None
+
+
+def write_picture(scene: Scene, out: Path, *, extent: float = 48.0, pixel: float = 0.1, point_size: int = 2) -> Path:
+    """Render a Scene to ``out`` (PNG, atomic). Raises MissingExtraError without Pillow."""
+    from .raster import BevGrid
+    from .render import render, save_png
+
+    fig = render(scene.xyz, scene.views, grid=BevGrid(extent, pixel), dataset=scene.dataset,
+                 point_size=point_size, footer=scene.name)
+    return save_png(fig.image, out)
+
+
+def render_for_infer(scan: Path, points: object, result: object, png: Path, dataset: str) -> Path:
+    """``scan-infer --render``: draw one scan's prediction (beside its ground truth, when the scan
+    sits in the SemanticKITTI layout with a labels/ folder) to ``png``.
+
+    dataset: whose class ids the result carries (``Predictor.dataset``).
+    """
+    label = sibling_labels(scan) if dataset == "semantickitti" else None
+    truth = labels_view(label, points.shape[0], "ground truth") if label is not None else None
+    scene = Scene(points[:, :3], truth, result_view(result), dataset=dataset, name=str(scan))
+    return write_picture(scene, png)
