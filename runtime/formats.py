@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import ScanFileError, file_size
+from .files import ScanFileError, file_size
 from .pointcloud2 import from_structured
 
 __all__ = ["read_pcd", "read_ply", "read_npy", "lzf_decompress"]

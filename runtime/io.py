@@ -36,6 +36,8 @@ from typing import Callable, Iterable, Union
 
 import numpy as np
 
+from .files import ScanFileError, ScanFileNotFoundError, file_size
+from .formats import read_npy, read_pcd, read_ply
 from .labels import map_nuscenes_general
 from .validate import check_array
 
@@ -75,14 +77,6 @@ NUSCENES_PANOPTIC_DIVISOR = 1000
 _NUSCENES_NUM_GENERAL = 32
 #: Suffix of the temporary files of ``atomic_write``.
 TEMP_SUFFIX = ".tmp"
-
-class ScanFileError(ValueError):
-    """A scan or label file that cannot be read as its format says (message: path, problem, numbers)."""
-
-
-class ScanFileNotFoundError(ScanFileError, FileNotFoundError):
-    """A scan, label or dataset path that does not exist (also a ``FileNotFoundError``)."""
-
 
 # --------------------------------------------------------------------------------------------------
 # Atomic writing
@@ -189,19 +183,6 @@ def remove_stale_temps(targets: Iterable[PathLike]) -> list[Path]:
 # --------------------------------------------------------------------------------------------------
 # Reading helpers
 # --------------------------------------------------------------------------------------------------
-
-
-def file_size(path: Path) -> int:
-    """Size of a regular file in bytes; ScanFileError (or its not-found subclass) otherwise."""
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise ScanFileNotFoundError(f"{path}: no such file") from None
-    except OSError as e:
-        raise ScanFileError(f"{path}: cannot stat ({e.strerror or e})") from e
-    if path.is_dir():
-        raise ScanFileError(f"{path}: is a directory, expected a file")
-    return st.st_size
 
 
 def _read_flat(path: PathLike, dtype: np.dtype, item_count: int, what: str) -> np.ndarray:
@@ -434,20 +415,14 @@ def _read_nuscenes(path: Path, allow_no_intensity: bool) -> np.ndarray:
 
 
 def _read_pcd(path: Path, allow_no_intensity: bool) -> np.ndarray:
-    from .formats import read_pcd
-
     return read_pcd(path, allow_no_intensity=allow_no_intensity)
 
 
 def _read_ply(path: Path, allow_no_intensity: bool) -> np.ndarray:
-    from .formats import read_ply
-
     return read_ply(path, allow_no_intensity=allow_no_intensity)
 
 
 def _read_npy(path: Path, allow_no_intensity: bool) -> np.ndarray:
-    from .formats import read_npy
-
     return read_npy(path, allow_no_intensity=allow_no_intensity)
 
 
