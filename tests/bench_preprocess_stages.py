@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import oracle_preprocess as before  # noqa: E402
-from conftest import REAL_SCAN  # noqa: E402
+from helpers import REAL_SCAN  # noqa: E402
 
 from scan.runtime import preprocess as after  # noqa: E402
 from scan.runtime import preprocess as numpy_path  # noqa: E402

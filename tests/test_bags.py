@@ -26,7 +26,7 @@ from rosbags.highlevel import AnyReader  # noqa: E402
 from scan.runtime.cli import main  # noqa: E402
 from scan.runtime.io import read_label, write_bin  # noqa: E402
 from scan.synth_bag import STAMP_LAG_NS, START_NS, write_drive  # noqa: E402
-from test_pointcloud2 import LAYOUTS, expected, pack, sample_rows  # noqa: E402
+from helpers import LAYOUTS, expected, pack, sample_rows  # noqa: E402
 
 SCALE = str(1 / 255)
 PERIOD_NS = 100_000_000

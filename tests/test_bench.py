@@ -59,7 +59,7 @@ def test_bench_json(tmp_path: Path, exported_small: Any, tiny_scans: list[np.nda
     repeats = 2
     doc, report = _run_bench_report(tmp_path, scan, exported_small.onnx_path, "--threads", "1,2",
                                     "--repeats", str(repeats), "--no-torch")
-    from conftest import SESSION_CONFIG_CHANGES
+    from helpers import SESSION_CONFIG_CHANGES
 
     config = ScanConfig.small().replace(**SESSION_CONFIG_CHANGES)
     assert doc["model"]["config"] == config.to_dict()

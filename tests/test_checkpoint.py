@@ -76,7 +76,7 @@ def test_scan_train_resume_refuses_a_malicious_checkpoint(tmp_path):
     from scan.train import CHECKPOINT_NAME, CONFIG_NAME
     from scan.train_cli import main as train_main
 
-    from test_train import write_tiny_tree  # the tiny SemanticKITTI tree of the training tests
+    from helpers import write_tiny_tree  # the tiny SemanticKITTI tree of the training tests
 
     root = write_tiny_tree(tmp_path / "data", {"00": [1, 2]})
     run = tmp_path / "run"

@@ -94,7 +94,7 @@ def test_default_model_parity_with_its_torch_weights() -> None:
     predictor = Predictor()
     assert predictor.metadata.raw["checkpoint_sha256"] == sha == hashlib.sha256(weights.read_bytes()).hexdigest()
     scans = [generate_scan(seed=s).points[::2] for s in (7001, 7002, 7003)]
-    from conftest import REAL_SCAN as real
+    from helpers import REAL_SCAN as real
 
     if real.is_file():
         from scan.runtime.io import read_bin

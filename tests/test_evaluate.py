@@ -21,7 +21,7 @@ from scan.evaluate import PanopticEvaluator, evaluate_kitti
 from scan.runtime.io import ScanFileError, read_label, write_bin, write_label
 from scan.runtime.labels import KITTI_CLASS_NAMES, map_raw_to_learning
 
-from conftest import NO_SAMPLE, SAMPLE_ROOT as SAMPLE
+from helpers import NO_SAMPLE, SAMPLE_ROOT as SAMPLE
 
 CAR, TRUCK, ROAD, SIDEWALK, VEGETATION = 1, 4, 9, 11, 15
 TOL = dict(rel=1e-12, abs=1e-12)

@@ -25,7 +25,7 @@ from scan.runtime.labels import KITTI_CLASS_NAMES, class_tables
 from scan.runtime.metadata import METADATA_KEY
 from scan.runtime.predictor import Predictor
 
-from conftest import SESSION_CONFIG_CHANGES, SESSION_EXTRA_METADATA, ExportedModel
+from helpers import SESSION_CONFIG_CHANGES, SESSION_EXTRA_METADATA, ExportedModel
 
 
 @pytest.fixture(scope="module")
@@ -294,7 +294,7 @@ def test_fold_batchnorm_keeps_the_function(tiny_scans) -> None:
     import torch
 
     from scan.export.onnx_export import fold_batchnorm
-    from conftest import feeds_to_torch
+    from helpers import feeds_to_torch
     from scan.model import ScanModel
     from scan.runtime.config import ScanConfig
     from scan.runtime.preprocess import preprocess

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import NO_SAMPLE, REAL_LABEL, REAL_SCAN, SAMPLE_ROOT
+from helpers import NO_SAMPLE, REAL_LABEL, REAL_SCAN, SAMPLE_ROOT
 from scan.runtime import io as sio
 from scan.runtime.dataset import (
     DatasetNotFoundError,

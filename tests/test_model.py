@@ -28,7 +28,7 @@ from scan.model import (
     position_encoding,
     softmax_kernel,
 )
-from conftest import check_feeds, feeds_to_torch, points_in_cells
+from helpers import check_feeds, feeds_to_torch, points_in_cells
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import BEV, OFFSETS_2D, OFFSETS_3D, KernelMap, input_specs, kernel_map
 from scan.runtime.preprocess import preprocess

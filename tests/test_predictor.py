@@ -52,7 +52,7 @@ from scan.runtime.postprocess import assemble_labels, postprocess
 from scan.runtime.predictor import NoDefaultModelError, PanopticResult, Predictor
 from scan.runtime.preprocess import preprocess
 
-from conftest import ExportedModel
+from helpers import ExportedModel
 
 #: bev_out bias of the perturbed model: sigmoid(2 + w·x) is far above the 0.1 threshold.
 PERTURBED_BIAS = 2.0

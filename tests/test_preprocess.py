@@ -23,7 +23,7 @@ import torch
 
 from scan.model import segment_max
 from scan.runtime import voxel_hash
-from conftest import check_feeds, points_in_cells
+from helpers import check_feeds, points_in_cells
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import (
     BEV,

@@ -19,7 +19,7 @@ import pytest
 
 pytest.importorskip("numba", reason="numba is not installed (pip install 'scan-lps[fast]'): no compiled path")
 
-from test_preprocess_oracle import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
+from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
 
 from scan.runtime import preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402

@@ -14,29 +14,9 @@ import numpy as np
 import pytest
 
 import oracle_preprocess
+from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points
 from scan.runtime.config import ScanConfig
 from scan.runtime.preprocess import Prepared, preprocess
-
-SMALL = ScanConfig.small()
-PAPER = ScanConfig.paper()
-CONFIGS = {"small": SMALL, "paper": PAPER}
-
-
-def assert_same(got: Prepared, want: Prepared) -> None:
-    """Every field and feed of ``got`` equals ``want``'s: names and order, dtype, shape and bytes."""
-    assert list(got.feeds) == list(want.feeds)
-    for name in want.feeds:
-        g, w = got.feeds[name], want.feeds[name]
-        assert (g.dtype, g.shape) == (w.dtype, w.shape), name
-        assert g.tobytes() == w.tobytes(), f"{name}: values differ"
-    for field in ("in_range", "points_xyz", "batch", "bev_coords"):
-        g, w = getattr(got, field), getattr(want, field)
-        assert (g.dtype, g.shape) == (w.dtype, w.shape), field
-        assert g.tobytes() == w.tobytes(), f"{field}: values differ"
-    assert len(got.voxel_coords) == len(want.voxel_coords)
-    for k, (g, w) in enumerate(zip(got.voxel_coords, want.voxel_coords)):
-        assert (g.dtype, g.shape) == (w.dtype, w.shape), f"voxel_coords[{k}]"
-        assert g.tobytes() == w.tobytes(), f"voxel_coords[{k}]: values differ"
 
 
 def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = None) -> Prepared:
@@ -44,38 +24,6 @@ def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = Non
     got = preprocess(points, config, batch=batch)
     assert_same(got, oracle_preprocess.preprocess(points, config, batch=batch))
     return got
-
-
-def face_points(config: ScanConfig, rng: np.random.Generator, n: int = 4000) -> np.ndarray:
-    """Points exactly on s-cell faces (and one float32 step either side), the range's bounds, and
-    out-of-range and non-finite values: float32[~3n, 4]."""
-    lo = np.asarray(config.range_min, np.float64)
-    vs = np.asarray(config.voxel_size, np.float64)
-    grid = np.asarray(config.grid_shape(1))
-    # A patch near the origin plus some cells anywhere in the grid.
-    cells = np.concatenate([rng.integers(grid // 2 - 6, grid // 2 + 6, (n // 2, 3)),
-                            rng.integers(0, grid + 1, (n // 2, 3))])
-    on = (lo + cells * vs).astype(np.float32)
-    pts = [on, np.nextafter(on, np.float32(-np.inf)), np.nextafter(on, np.float32(np.inf))]
-    xyz = np.concatenate(pts)
-    edges = np.array([config.range_min, config.range_max,
-                      np.nextafter(np.asarray(config.range_max, np.float32), np.float32(-np.inf)),
-                      [np.nan, 0, 0], [0, np.inf, 0], [0, 0, -np.inf]], np.float32)
-    xyz = np.concatenate([xyz, edges])
-    inten = rng.uniform(-0.2, 1.3, (xyz.shape[0], 1)).astype(np.float32)
-    inten[::97] = np.nan
-    return np.concatenate([xyz, inten], axis=1)
-
-
-def crowded_scan(rng: np.random.Generator) -> np.ndarray:
-    """3,000 points in one s-voxel, 1,100 in another and 2,000 spread around: float32[6100, 4]."""
-    vs = np.asarray(SMALL.voxel_size, np.float32)
-    lo = np.asarray(SMALL.range_min, np.float32)
-    a = lo + (np.array([240, 240, 20]) + rng.uniform(0.1, 0.9, (3000, 3))) * vs
-    b = lo + (np.array([241, 240, 20]) + rng.uniform(0.1, 0.9, (1100, 3))) * vs
-    c = rng.uniform([-20, -20, -2], [20, 20, 1], (2000, 3))
-    xyz = np.concatenate([a, b, c]).astype(np.float32)
-    return np.concatenate([xyz, rng.uniform(0, 1, (xyz.shape[0], 1)).astype(np.float32)], axis=1)
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))

@@ -7,13 +7,13 @@ import math
 import os
 import subprocess
 import sys
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers import box_points, tiny_arrays, tiny_sample, write_tiny_tree
 
 from scan.data import (
     Augmentation,
@@ -21,7 +21,6 @@ from scan.data import (
     KittiSource,
     MemorySource,
     NuScenesSource,
-    Sample,
     apply_augmentation,
     epoch_batches,
     make_batch,
@@ -40,7 +39,7 @@ from scan.losses import (
 from scan.model import ScanModel
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import point_to_voxel
-from scan.runtime.io import pack_label, write_bin, write_label
+from scan.runtime.io import pack_label, write_bin
 from scan.runtime.preprocess import preprocess
 from scan.targets import block_scale_indices, build_targets, instance_keys_kitti, kitti_targets
 from scan.train import TrainSettings, train, train_step, validate
@@ -48,36 +47,6 @@ from scan.checkpoint import load_model, load_training_checkpoint
 
 SMALL = ScanConfig.small()
 REPO = Path(__file__).resolve().parents[1]
-
-
-# ------------------------------------------------------------------------------------------------
-# Tiny data
-# ------------------------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def _tiny_arrays(seed: int, stride: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    from scan.synth import generate_scan
-
-    s = generate_scan(seed)
-    p = s.points
-    idx = np.flatnonzero((np.abs(p[:, 0]) < radius) & (np.abs(p[:, 1]) < radius))[::stride]
-    return np.ascontiguousarray(p[idx]), np.ascontiguousarray(s.labels[idx])
-
-
-def tiny_sample(seed: int, stride: int = 32, radius: float = 20.0) -> Sample:
-    """A synthetic scan cropped to |x|, |y| < radius and every stride-th point (~3k points)."""
-    points, labels = _tiny_arrays(seed, stride, radius)
-    sem, key = instance_keys_kitti(labels)
-    return Sample(points.copy(), sem, key, f"synth-{seed}")
-
-
-def write_tiny_tree(root: Path, frames: dict[str, list[int]]) -> Path:
-    """A SemanticKITTI tree of tiny synthetic scans: {sequence: [seeds]}."""
-    for seq, seeds in frames.items():
-        for f, seed in enumerate(seeds):
-            points, labels = _tiny_arrays(seed, 32, 20.0)
-            write_bin(root / "sequences" / seq / "velodyne" / f"{f:06d}.bin", points)
-            write_label(root / "sequences" / seq / "labels" / f"{f:06d}.label", labels)
-    return root
 
 
 # ------------------------------------------------------------------------------------------------
@@ -213,21 +182,15 @@ def test_scan_losses_total_is_the_sum_of_the_terms() -> None:
 # ------------------------------------------------------------------------------------------------
 # Targets
 # ------------------------------------------------------------------------------------------------
-def _box_points(cx: float, cy: float, z: float, nx: int, ny: int, step: float) -> np.ndarray:
-    """A grid of nx x ny points centred on (cx, cy) (its mean is exactly (cx, cy) up to rounding)."""
-    xs = cx + (np.arange(nx) - (nx - 1) / 2) * step
-    ys = cy + (np.arange(ny) - (ny - 1) / 2) * step
-    g = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-    return np.concatenate([g, np.full((g.shape[0], 1), z), np.full((g.shape[0], 1), 0.5)], 1)
 
 
 def _two_cars_scan() -> tuple[np.ndarray, np.ndarray]:
     """Hand-made scan: car (raw 10, instance 1) at (10.2, 5.0), moving car (raw 252, instance 1, the
     same instance id: another object) at (-20.2, 7.0), a car point without instance, road points,
     and one voxel shared by 3 road and 1 car point."""
-    car_a = _box_points(10.2, 5.0, -1.0, 5, 3, 0.3)
-    car_b = _box_points(-20.2, 7.0, -1.0, 4, 4, 0.25)
-    road = _box_points(0.4, -10.4, -1.7, 6, 6, 1.0)
+    car_a = box_points(10.2, 5.0, -1.0, 5, 3, 0.3)
+    car_b = box_points(-20.2, 7.0, -1.0, 4, 4, 0.25)
+    road = box_points(0.4, -10.4, -1.7, 6, 6, 1.0)
     lone_car = np.array([[30.1, -30.1, -1.0, 0.5]])
     # One s-voxel (0.2 x 0.2 x 0.1 m) with three road points and one car point.
     mixed = np.array([[5.02, 5.02, -1.68, 0.5], [5.05, 5.04, -1.68, 0.5],
@@ -299,8 +262,8 @@ def test_targets_of_two_hand_made_cars() -> None:
 
 def test_peak_moves_onto_the_object_when_the_centroid_cell_is_empty() -> None:
     # One instance in two clusters 4 m apart: its centroid cell (between them) holds no point.
-    left = _box_points(-2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
-    right = _box_points(2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
+    left = box_points(-2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
+    right = box_points(2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
     points = np.concatenate([left, right[:3]]).astype(np.float32)  # 4 + 3 points
     labels = pack_label(np.full(7, 30), np.full(7, 5))  # person, instance 5
     prep = preprocess(points, SMALL)
@@ -450,7 +413,7 @@ def test_sources_read_kitti_and_nuscenes(tmp_path: Path) -> None:
     src = KittiSource(root, "train")
     assert len(src) == 2
     s = src[1]
-    pts, labels = _tiny_arrays(12, 32, 20.0)
+    pts, labels = tiny_arrays(12, 32, 20.0)
     np.testing.assert_array_equal(s.points, pts)
     sem, key = instance_keys_kitti(labels)
     np.testing.assert_array_equal(s.semantic, sem)

@@ -21,7 +21,7 @@ from scan.runtime.config import ScanConfig
 from scan.runtime.io import write_bin
 from scan.train import TrainSettings, train, train_step, validate
 from scan.checkpoint import load_training_checkpoint
-from test_train import SMALL, _box_points, tiny_sample, write_tiny_tree
+from helpers import SMALL, box_points, tiny_sample, write_tiny_tree
 
 
 @pytest.fixture(autouse=True)
@@ -52,9 +52,9 @@ class PerfectModel(nn.Module):
 
 def _hand_made_scene() -> Sample:
     """Three cars and a person metres apart on a road, beside a building (learning ids, instance keys)."""
-    parts = [(_box_points(10.2, 5.0, -1.0, 6, 3, 0.3), 1, 1), (_box_points(-20.2, 7.0, -1.0, 6, 3, 0.3), 1, 2),
-             (_box_points(3.0, -15.0, -1.0, 6, 3, 0.3), 1, 3), (_box_points(-5.0, -4.0, -0.5, 3, 3, 0.1), 6, 4),
-             (_box_points(0.4, -0.4, -1.7, 12, 12, 1.0), 9, -1), (_box_points(20.0, 20.0, 0.5, 8, 8, 0.5), 13, -1)]
+    parts = [(box_points(10.2, 5.0, -1.0, 6, 3, 0.3), 1, 1), (box_points(-20.2, 7.0, -1.0, 6, 3, 0.3), 1, 2),
+             (box_points(3.0, -15.0, -1.0, 6, 3, 0.3), 1, 3), (box_points(-5.0, -4.0, -0.5, 3, 3, 0.1), 6, 4),
+             (box_points(0.4, -0.4, -1.7, 12, 12, 1.0), 9, -1), (box_points(20.0, 20.0, 0.5, 8, 8, 0.5), 13, -1)]
     points = np.concatenate([p for p, _, _ in parts]).astype(np.float32)
     semantic = np.concatenate([np.full(len(p), c) for p, c, _ in parts]).astype(np.int64)
     key = np.concatenate([np.full(len(p), k) for p, _, k in parts]).astype(np.int64)
