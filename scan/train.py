@@ -43,7 +43,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
@@ -77,6 +77,7 @@ from scan.checkpoint import (
 )
 from scan.runtime.io import atomic_write_bytes
 from scan.targets import HEATMAP_SIGMA_CELLS
+from scan.train_settings import TrainSettings
 
 logger = logging.getLogger(__name__)
 
@@ -103,101 +104,6 @@ CONFIG_NAME = "config.json"
 #: Settings that must not change when a run is resumed (they change the schedule or the data).
 _RESUME_FIXED = ("epochs", "batch_size", "max_steps", "seed", "lr", "lr_factor", "pct_start",
                  "heatmap_sigma", "augment", "grad_clip", "randomise", "init_weights")
-
-
-#: The JSON type each TrainSettings field takes (None also allowed for the Optional ones).
-_SETTING_TYPES: dict[str, tuple[type, bool]] = {
-    "epochs": (int, False), "batch_size": (int, False), "max_steps": (int, True), "seed": (int, False),
-    "lr": (float, False), "lr_factor": (float, False), "pct_start": (float, False), "heatmap_sigma": (float, False),
-    "augment": (bool, False), "randomise": (bool, False), "init_weights": (str, True), "grad_clip": (float, True),
-    "checkpoint_every": (int, False), "log_every": (int, False), "workers": (int, False), "threads": (int, True),
-    "device": (str, False), "val_max_scans": (int, True)}
-
-
-def _check_setting_types(settings: "TrainSettings") -> None:
-    """ValueError naming the first field whose value has the wrong type (ints for floats are fine)."""
-    for name, (kind, optional) in _SETTING_TYPES.items():
-        v = getattr(settings, name)
-        if v is None and optional:
-            continue
-        if kind is float:
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-        elif kind is int:
-            ok = isinstance(v, int) and not isinstance(v, bool)
-        else:
-            ok = isinstance(v, kind)
-        if not ok:
-            want = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}[kind]
-            raise ValueError(f"{name} must be {want}{' or null' if optional else ''}, got {v!r:.60}")
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    """How to train (the model itself is described by ``ScanConfig``).
-
-    epochs: passes over the training set (paper: 40). batch_size: scans per step and rank (paper: 4).
-    max_steps: cap on the optimiser steps; the one-cycle schedule spans min(epochs x steps per
-    epoch, max_steps) steps. seed: model initialisation, data order and augmentation.
-    lr: initial learning rate (paper: 0.003); lr_factor: the peak is lr x lr_factor (paper: tenfold),
-    reached at pct_start of training (paper: epoch 16 of 40 = 0.4).
-    heatmap_sigma: Gaussian σ of the centroid heatmap, BEV cells. augment: rotation + flips.
-    randomise: sensor domain randomisation (``scan.data.random_sensor_randomisation``: intensity
-    scale, gamma, noise and dropout, point dropout, range thinning, tilt and height).
-    init_weights: start from the model weights of this file (fine-tuning) instead of a random init.
-    grad_clip: max global gradient norm, or None (the paper clips nothing).
-    checkpoint_every: steps between checkpoints (also written after each epoch and at the end).
-    log_every: steps between progress log lines. workers: data-loader processes (0 = in the
-    training process). threads: torch intra-op threads (None: the cores divided by the ranks on this
-    machine). device: "cpu" or "cuda". val_max_scans: validate on at most this many scans.
-    """
-
-    epochs: int = 40
-    batch_size: int = 4
-    max_steps: int | None = None
-    seed: int = 0
-    lr: float = 0.003
-    lr_factor: float = 10.0
-    pct_start: float = 0.4
-    heatmap_sigma: float = HEATMAP_SIGMA_CELLS
-    augment: bool = True
-    randomise: bool = False
-    init_weights: str | None = None
-    grad_clip: float | None = None
-    checkpoint_every: int = 100
-    log_every: int = 10
-    workers: int = 0
-    threads: int | None = None
-    device: str = "cpu"
-    val_max_scans: int | None = None
-
-    def __post_init__(self) -> None:
-        _check_setting_types(self)
-        if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.lr_factor) and self.lr_factor > 0):
-            raise ValueError(f"lr and lr_factor must be positive finite numbers, got {self.lr!r}, {self.lr_factor!r}")
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if not 0.0 < self.pct_start < 1.0:
-            raise ValueError(f"pct_start must lie in (0, 1), got {self.pct_start}")
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
-        if self.checkpoint_every < 1 or self.log_every < 1:
-            raise ValueError("checkpoint_every and log_every must be >= 1")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TrainSettings":
-        """Inverse of ``to_dict``. Unknown keys are an error naming them (as ``ScanConfig.from_dict``)."""
-        if not isinstance(data, dict):
-            raise ValueError(f"training settings are a JSON object of fields, got {type(data).__name__}")
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainSettings fields: {unknown}")
-        return cls(**data)
 
 
 @dataclass(frozen=True)

@@ -28,16 +28,33 @@ from scan.runtime.clistyle import (CONTEXT, AliasOption, plural, require_extra, 
                                    version_option)
 from scan.runtime.config import ScanConfig
 from scan.runtime.io import ScanFileError
+from scan.train_settings import TrainSettings, cli_fields, field_type
 
 logger = logging.getLogger(__name__)
 
-# CLI option name → TrainSettings field, for the options a resumed run takes from config.json.
-_SETTING_OPTIONS = {
-    "epochs": "epochs", "batch_size": "batch_size", "max_steps": "max_steps", "seed": "seed",
-    "lr": "lr", "grad_clip": "grad_clip", "sigma": "heatmap_sigma", "augment": "augment",
-    "checkpoint_every": "checkpoint_every", "val_max_scans": "val_max_scans", "randomise": "randomise",
-    "init_weights": "init_weights",
-}
+
+def settings_options(f: Callable) -> Callable:
+    """One option per ``TrainSettings`` field that has a help text (``train_settings.cli_fields``):
+    the field's name (``--heatmap-sigma``), its default and its type, so the command cannot drift
+    from the settings. The command receives them as keyword arguments named as the fields."""
+    for fld in reversed(cli_fields()):
+        meta, flag = fld.metadata, "--" + fld.name.replace("_", "-")
+        kind, _ = field_type(fld)
+        if kind is bool:
+            decls, kwargs = [f"{flag}/--no-{flag[2:]}", fld.name], {}
+        else:
+            decls = [flag, fld.name]
+            if "choices" in meta:
+                kwargs = {"type": click.Choice(list(meta["choices"]))}
+            elif meta.get("path"):
+                kwargs = {"type": click.Path(exists=True, dir_okay=False)}
+            elif "min" in meta:
+                kwargs = {"type": click.IntRange(min=meta["min"])}
+            else:
+                kwargs = {"type": kind}
+        f = click.option(*decls, cls=AliasOption, hidden_aliases=meta.get("aliases", ()), default=fld.default,
+                         show_default=fld.default is not None, help=meta["help"], **kwargs)(f)
+    return f
 
 
 def _source(dataset: str, data: Path, split: str, limit: int | None) -> Any:
@@ -101,9 +118,9 @@ def _from_run(ctx: click.Context, run_dir: Path, opts: dict[str, Any], choice: _
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     config = ScanConfig.from_dict(stored["model"])
-    for opt, field in _SETTING_OPTIONS.items():
-        if _is_default(ctx, opt):
-            opts[opt] = stored["train"].get(field, opts[opt])
+    for fld in cli_fields():
+        if fld.metadata["stored"] and _is_default(ctx, fld.name):
+            opts[fld.name] = stored["train"].get(fld.name, opts[fld.name])
     data_doc = stored.get("data", {})
     if data_doc.get("dataset") == "nuscenes":
         choice.dataset = "nuscenes"
@@ -154,59 +171,31 @@ def _progress(total: int, quiet: bool, log_every: int, show_bar: bool
 @click.option("--val-split", default=None, help="Validated after every epoch (e.g. valid).")
 @click.option("--config", "preset", type=click.Choice(["small", "paper"]), default="small",
               help="Model preset (ScanConfig.small() or the paper's).")
-@click.option("--epochs", type=click.IntRange(min=1), default=40, help="Passes over the training scans.")
-@click.option("--batch-size", type=click.IntRange(min=1), default=4, help="Scans per step and process.")
 @click.option("-o", "--output", "run_dir", cls=AliasOption, hidden_aliases=("--out",),
               type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Run folder: checkpoint.pt, metrics.jsonl, config.json.")
 @click.option("--resume", is_flag=True, help="Continue the run in -o/--output from its checkpoint.")
-@click.option("--max-steps", type=click.IntRange(min=1), default=None,
-              help="Cap on optimiser steps; the one-cycle schedule spans the capped run.")
-@click.option("--threads", type=click.IntRange(min=1), default=None,
-              help="torch threads per process [default: cores / processes on this machine].")
-@click.option("--seed", type=int, default=0, help="Seed of the initialisation, the data order and the augmentation.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", help="Where to train (cuda: NCCL ranks).")
-@click.option("--lr", type=float, default=0.003, help="Initial learning rate (peak: ten times it).")
-@click.option("--grad-clip", type=float, default=None, help="Clip the gradient norm to this.")
-@click.option("--sigma", type=float, default=1.0, help="Heatmap Gaussian sigma, BEV cells.")
-@click.option("--augment/--no-augment", default=True, help="Rotation and flips.")
-@click.option("--randomise/--no-randomise", default=False,
-              help="Sensor domain randomisation for sim-to-real: intensity scale, gamma, noise and "
-                   "dropout (some scans without intensity), point dropout, range thinning, tilt, height.")
-@click.option("--init-weights", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="Fine-tune: start from the model weights of this file (a weights file such as "
-                   "models/scan_default.pt, a training checkpoint or a bare state dict) instead of a random "
-                   "initialisation.")
 @click.option("--no-intensity", is_flag=True,
               help="Train an intensity-free model (config use_intensity=False: x, y, z only).")
-@click.option("--workers", type=click.IntRange(min=0), default=0, help="Data-loader processes.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Use only the first N training scans.")
-@click.option("--val-max-scans", type=click.IntRange(min=1), default=None, help="Validate on at most N scans.")
-@click.option("--checkpoint-every", type=click.IntRange(min=1), default=100, help="Steps between checkpoints.")
-@click.option("--log-every", type=click.IntRange(min=1), default=10, help="Steps between progress lines.")
 @click.option("--passive-wait", is_flag=True,
               help="torch's idle OpenMP threads sleep at once (OMP_WAIT_POLICY=PASSIVE): for a machine "
                    "shared with other work. Default: they spin briefly, as libgomp does.")
+@settings_options
 @verbosity_options
 @version_option("scan-train", torch=True)
 @click.pass_context
 def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_split: str | None, preset: str,
-         epochs: int, batch_size: int, run_dir: Path, resume: bool, max_steps: int | None,
-         threads: int | None, seed: int, device: str, lr: float, grad_clip: float | None, sigma: float,
-         augment: bool, randomise: bool, init_weights: Path | None, no_intensity: bool, workers: int,
-         limit: int | None, val_max_scans: int | None, checkpoint_every: int, log_every: int, passive_wait: bool,
-         verbose: int, quiet: bool) -> None:
+         run_dir: Path, resume: bool, no_intensity: bool, limit: int | None, passive_wait: bool,
+         verbose: int, quiet: bool, **opts: Any) -> None:
     """Train SCAN; write OUTPUT/checkpoint.pt (latest), OUTPUT/metrics.jsonl and OUTPUT/config.json."""
     setup_logging(verbose, quiet, fmt="%(asctime)s %(levelname)s %(name)s: %(message)s")
     require_extra("scan-train", "train", ["torch"])
     if passive_wait:
         _set_passive_wait()
-    from scan.train import TrainSettings, init_distributed, scheduled_steps, shutdown_distributed, train
+    from scan.train import init_distributed, scheduled_steps, shutdown_distributed, train
 
-    opts: dict[str, Any] = dict(epochs=epochs, batch_size=batch_size, max_steps=max_steps, seed=seed, lr=lr,
-                                grad_clip=grad_clip, sigma=sigma, augment=augment,
-                                checkpoint_every=checkpoint_every, val_max_scans=val_max_scans,
-                                randomise=randomise, init_weights=str(init_weights) if init_weights else None)
+    # opts: the settings options (``settings_options``), by TrainSettings field name.
     choice = _DataChoice(dataset=dataset, data=data, split=split, val_split=val_split, limit=limit)
     config = _from_run(ctx, run_dir, opts, choice, preset) if resume else None
     if choice.data is None:
@@ -216,14 +205,9 @@ def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_sp
         if no_intensity:
             config = config.replace(use_intensity=False)
 
-    info = init_distributed(device)
+    info = init_distributed(opts["device"])
     try:
-        settings = TrainSettings(
-            epochs=opts["epochs"], batch_size=opts["batch_size"], max_steps=opts["max_steps"], seed=opts["seed"],
-            lr=opts["lr"], grad_clip=opts["grad_clip"], heatmap_sigma=opts["sigma"], augment=opts["augment"],
-            checkpoint_every=opts["checkpoint_every"], val_max_scans=opts["val_max_scans"],
-            randomise=opts["randomise"], init_weights=opts["init_weights"],
-            log_every=log_every, workers=workers, threads=threads, device=device)
+        settings = TrainSettings(**opts)
         source = _source(choice.dataset, choice.data, choice.split, choice.limit)
         val_source = _source(choice.dataset, choice.data, choice.val_split, None) if choice.val_split else None
     except (ValueError, ScanFileError, FileNotFoundError) as e:
@@ -234,7 +218,8 @@ def main(ctx: click.Context, data: Path | None, dataset: str, split: str, val_sp
     if main_rank:
         click.echo(f"training {plural(len(source), 'scan')} ({choice.dataset} {choice.split}) for {total} steps on "
                    f"{info.world_size} process(es), {settings.device}; run folder {run_dir}")
-    on_step, bar_cm = _progress(total, quiet, log_every, show_bar=main_rank and sys.stdout.isatty() and not quiet)
+    on_step, bar_cm = _progress(total, quiet, settings.log_every,
+                                show_bar=main_rank and sys.stdout.isatty() and not quiet)
     try:
         result = train(config, settings, source, run_dir, val_source=val_source, resume=resume,
                        on_step=on_step if main_rank else None)

@@ -566,7 +566,8 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     root = write_tiny_tree(tmp_path / "data", {"00": [51, 52, 53], "08": [54]})
     run = tmp_path / "run"
     args = ["--data", str(root), "--split", "train", "--val-split", "valid", "--config", "small",
-            "--epochs", "1", "--batch-size", "2", "--out", str(run), "--threads", "1", "--seed", "1"]
+            "--epochs", "1", "--batch-size", "2", "--out", str(run), "--threads", "1", "--seed", "1",
+            "--sigma", "1.5"]  # the option's older spelling of --heatmap-sigma
     res = CliRunner().invoke(main, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "done: step 2/2" in res.output
@@ -580,7 +581,7 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     assert len(val) == 1 and 0.0 <= val[0]["pq"] <= 1.0 and val[0]["scans"] == 1
     cfg = json.loads((run / "config.json").read_text())
     assert ScanConfig.from_dict(cfg["model"]) == SMALL
-    assert cfg["train"]["batch_size"] == 2 and cfg["data"]["frames"] == 3
+    assert cfg["train"]["batch_size"] == 2 and cfg["data"]["frames"] == 3 and cfg["train"]["heatmap_sigma"] == 1.5
     ckpt = load_training_checkpoint(run / "checkpoint.pt")
     assert ckpt["step"] == 2 and ckpt["epoch"] == 1
     # The one loader rebuilds the trained model: the checkpoint's config and every weight, in eval mode.
@@ -589,7 +590,11 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     got = model.state_dict()
     assert set(got) == set(ckpt["model"]) and all(torch.equal(got[k], ckpt["model"][k]) for k in got)
 
-    # Resuming a finished run does nothing; resuming with another batch size is refused.
+    # Resuming a finished run does nothing, also from the config.json of an older run (without the
+    # settings added since: they take their defaults); its stored sigma is used (the default would
+    # differ from the checkpoint's and be refused). Resuming with another batch size is refused.
+    old = {k: v for k, v in cfg["train"].items() if k not in ("randomise", "init_weights", "val_max_scans")}
+    (run / "config.json").write_text(json.dumps({**cfg, "train": old}))
     again = CliRunner().invoke(main, ["--out", str(run), "--resume", "--threads", "1"])
     assert again.exit_code == 0, again.output
     assert "done: step 2/2" in again.output
