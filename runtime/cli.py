@@ -131,8 +131,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
     from .metadata import ModelFileError
-    from .parallel import RunAborted, RunSettings, run_scans, shard as take_shard
-    from .predictor import Predictor
+    from .parallel import RunAborted, RunSettings, open_predictor, run_scans, shard as take_shard
 
     if render_dir is not None:
         from .viz.cli import check_viz
@@ -159,8 +158,7 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
         tracker = DriveTracker()
     in_workers = jobs > 1 and len(all_jobs) > 1
     try:  # load the model here first: a bad file fails once, clearly, before any worker starts
-        predictor = Predictor(model_path, threads=1 if in_workers else threads, spin=not no_spin,
-                              **settings.predictor_options)
+        predictor = open_predictor(settings, 1 if in_workers else threads)
     except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     if in_workers:
@@ -221,7 +219,7 @@ def _run_drive(bag: Path, params: dict, input_side: dict) -> None:
     logging.getLogger("scan.runtime.stream").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
     try:
         predictor = Predictor(params["model_path"], threads=params["threads"], spin=not params["no_spin"],
-                              **predictor_options(input_side))
+                              **predictor_options(input_side).kwargs())
     except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     run_drive(bag, {**params, **input_side}, predictor)

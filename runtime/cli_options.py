@@ -10,8 +10,13 @@ from __future__ import annotations
 import functools
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
+
+if TYPE_CHECKING:
+    from .predictor import PredictorOptions
+
 
 def input_options(f):
     """scan-infer's input-side options, grouped (what is read, how it is checked, the memory budget)."""
@@ -81,14 +86,16 @@ def ctrl_c_exits_130(f):
     return wrapper
 
 
-def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
-    """The Predictor keyword arguments of the input-side options."""
-    return dict(intensity_scale=input_side["intensity_scale"], intensity=input_side["intensity_mode"],
-                strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
-                max_points=input_side["max_points"], sensor_height=input_side["sensor_height"],
-                min_instance_points=input_side["min_instance_points"],
-                instance_min_score=input_side["instance_min_score"],
-                pre_processing=input_side["pre_processing"])
+def predictor_options(input_side: dict[str, object]) -> "PredictorOptions":
+    """The ``PredictorOptions`` of the input-side options (click's values, by option name)."""
+    from .predictor import PredictorOptions
+
+    return PredictorOptions(intensity_scale=input_side["intensity_scale"], intensity=input_side["intensity_mode"],
+                            strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
+                            max_points=input_side["max_points"], sensor_height=input_side["sensor_height"],
+                            min_instance_points=input_side["min_instance_points"],
+                            instance_min_score=input_side["instance_min_score"],
+                            pre_processing=input_side["pre_processing"])
 
 
 def output_files(job, output_format: str, objects: bool, pictures: tuple[Path, Path] | None) -> list[Path]:

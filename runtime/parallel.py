@@ -25,11 +25,14 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Protocol, Sequence, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence, TypeVar
 
 from .inputs import GraphRunError, InputRangeError, ScanTooLargeError
 from .io import ScanFileError, read_scan
 from .outputs import write_outputs
+
+if TYPE_CHECKING:
+    from .predictor import PredictorOptions
 
 __all__ = ["ScanTask", "ScanOutcome", "RunSettings", "RunAborted", "usable_cores", "worker_threads", "parse_shard",
            "shard", "picture_path", "run_scans"]
@@ -81,7 +84,8 @@ class RunSettings:
     threads spin. output_format: a key of ``scan.runtime.outputs.OUTPUT_FORMATS``. objects: also
     write the objects JSON. input_format: a key of ``scan.runtime.io.SCAN_FORMATS``, None for each
     file's name. allow_no_intensity: files without intensity read as 0 there (``--intensity none``).
-    predictor_options: further ``Predictor`` keyword arguments (intensity policy, memory budget).
+    predictor_options: the further ``Predictor`` settings (intensity policy, memory budget); None:
+    the Predictor's defaults. ``open_predictor`` opens the model with all of these.
     render_dir: draw each scan into this folder, its PNG at the label's path below ``output_root``.
     """
 
@@ -92,9 +96,17 @@ class RunSettings:
     objects: bool = False
     input_format: str | None = None
     allow_no_intensity: bool = False
-    predictor_options: dict = field(default_factory=dict)
+    predictor_options: PredictorOptions | None = None
     output_root: Path | None = None
     render_dir: Path | None = None
+
+
+def open_predictor(settings: RunSettings, threads: int | None) -> Any:
+    """The ``Predictor`` of a run: its model, ``threads`` intra-op threads and its settings."""
+    from .predictor import Predictor
+
+    options = {} if settings.predictor_options is None else settings.predictor_options.kwargs()
+    return Predictor(settings.model_path, threads=threads, spin=settings.spin, **options)
 
 
 def usable_cores() -> int:
@@ -207,10 +219,7 @@ def run_scans(tasks: Sequence[ScanTask], settings: RunSettings, *, jobs: int = 1
         logger.info("%d worker processes, %d intra-op threads each", jobs, per.threads)
         return run_in_workers(tasks, per, jobs, on_done)
     if predictor is None:
-        from .predictor import Predictor
-
-        predictor = Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
-                              **settings.predictor_options)
+        predictor = open_predictor(settings, settings.threads)
     done: list[ScanOutcome] = []
     for task in tasks:
         done.append(_process(predictor, settings, task, tracker))

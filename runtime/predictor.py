@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -51,7 +51,8 @@ from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
-__all__ = ["Predictor", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError", "OutOfViewError",
+__all__ = ["Predictor", "PredictorOptions", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError",
+           "OutOfViewError",
            "ScanTooLargeError", "BUNDLED_MODELS", "bundled_model_path", "default_model_path",
            "labels_from_outputs", "resolve_model_path"]
 
@@ -202,6 +203,26 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
                           labels=labels, centroids=post.centroids, centroid_scores=post.scores,
                           confidence=confidence, in_range=kept, in_range_xyz=prep.points_xyz,
                           class_names=output_class_names(dataset))
+
+
+@dataclass(frozen=True)
+class PredictorOptions:
+    """The ``Predictor`` keywords a command sets, typed, as one value that also travels to worker
+    processes. Each field is the ``Predictor`` argument of the same name (meaning and defaults there)."""
+
+    intensity_scale: float
+    intensity: str
+    strict_input: bool
+    max_voxels: int
+    max_points: int
+    sensor_height: float | None
+    min_instance_points: int | None
+    instance_min_score: float | None
+    pre_processing: str
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``Predictor``."""
+        return dataclasses.asdict(self)
 
 
 class Predictor:

@@ -32,7 +32,7 @@ from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from typing import Callable, Sequence
 
-from .parallel import RunAborted, RunSettings, ScanOutcome, ScanTask, _process
+from .parallel import RunAborted, RunSettings, ScanOutcome, ScanTask, _process, open_predictor
 
 __all__ = ["run_in_workers", "die_with_parent"]
 
@@ -68,11 +68,9 @@ def _worker_main(conn: Connection, settings: RunSettings, parent_pid: int) -> No
     """A worker: open the model, then segment each (index, task) received until None or EOF."""
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from .predictor import Predictor
 
     try:
-        predictor = Predictor(settings.model_path, threads=settings.threads, spin=settings.spin,
-                              **settings.predictor_options)
+        predictor = open_predictor(settings, settings.threads)
     except Exception as e:  # noqa: BLE001 - reported to the parent, which ends the run
         conn.send(("failed", f"{type(e).__name__}: {e}"))
         return
