@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -369,8 +370,9 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         bench_log.setLevel(logging.INFO)
         bench_log.propagate = False
     try:
-        _main(scan_file, model_path, preset, seed, repeats, warmup, threads, scaling_repeats, no_torch,
-              json_path, passive, pre_processing)
+        _main(BenchRequest(scan_file=scan_file, model_path=model_path, preset=preset, seed=seed, repeats=repeats,
+                           warmup=warmup, threads=threads, scaling_repeats=scaling_repeats, no_torch=no_torch,
+                           json_path=json_path, passive=passive, pre_processing=pre_processing))
     finally:
         if handler is not None:
             bench_log.removeHandler(handler)
@@ -437,47 +439,64 @@ def _torch_twin(model_path: Path, seed: int) -> Any:
     return torch_model(config, seed)
 
 
-def _main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int,
-          warmup: int, threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool,
-          json_path: Path | None, passive: bool = False, pre_processing: str = "auto") -> None:
-    if not no_torch and passive:
+@dataclass(frozen=True)
+class BenchRequest:
+    """What one ``scan-bench`` run measures: its options by name (their meaning in the options' help)."""
+
+    scan_file: Path | None
+    model_path: Path | None
+    preset: str | None
+    seed: int
+    repeats: int
+    warmup: int
+    threads: tuple[int, ...]
+    scaling_repeats: int | None
+    no_torch: bool
+    json_path: Path | None
+    passive: bool
+    pre_processing: str
+
+
+def _main(req: BenchRequest) -> None:
+    """Run the benchmark ``req`` asks for, print its report and write its JSON."""
+    if not req.no_torch and req.passive:
         passive_openmp()
-    elif not no_torch:
+    elif not req.no_torch:
         check_spinning_openmp()
-    model_path = _model_path(model_path, preset)
-    points = _points(scan_file)
+    model_path = _model_path(req.model_path, req.preset)
+    points = _points(req.scan_file)
     with tempfile.TemporaryDirectory(prefix="scan-bench-") as tmp:
         module, weights = None, None
-        if preset is not None:
-            module, model_path = _export_preset(preset, seed, Path(tmp))
+        if req.preset is not None:
+            module, model_path = _export_preset(req.preset, req.seed, Path(tmp))
             weights = "the same model as the ONNX graph (same weights)"
-            module = None if no_torch else module
-        elif not no_torch:
-            module = _torch_twin(model_path, seed)
+            module = None if req.no_torch else module
+        elif not req.no_torch:
+            module = _torch_twin(model_path, req.seed)
             weights = ("a random-init torch model of the model file's config (an ONNX file cannot "
                        "rebuild torch weights): the same FLOPs, other weights")
         try:
-            res = run_benchmark(points, model_path, threads=threads, repeats=repeats, warmup=warmup,
-                                torch_module=module, torch_weights=weights, scaling_repeats=scaling_repeats,
-                                scan_path=scan_file, passive=passive, pre_processing=pre_processing)
+            res = run_benchmark(points, model_path, threads=req.threads, repeats=req.repeats, warmup=req.warmup,
+                                torch_module=module, torch_weights=weights, scaling_repeats=req.scaling_repeats,
+                                scan_path=req.scan_file, passive=req.passive, pre_processing=req.pre_processing)
         except ImportError as e:  # --pre-processing compiled without numba
             raise click.ClickException(str(e)) from e
         except ModelFileError as e:
             raise click.ClickException(str(e)) from e
         except ValueError as e:
-            raise click.ClickException(f"{scan_file or 'the synthetic scan'}: {e}") from e
+            raise click.ClickException(f"{req.scan_file or 'the synthetic scan'}: {e}") from e
         except RuntimeError as e:  # the scan-infer child of the memory measurement failed
             raise click.ClickException(f"benchmark failed: {e}") from e
-        if preset is not None:
-            res["model"]["path"] = f"(temporary) random-init {preset} export"
-            res["model"]["exported_preset"] = preset
+        if req.preset is not None:
+            res["model"]["path"] = f"(temporary) random-init {req.preset} export"
+            res["model"]["exported_preset"] = req.preset
     click.echo(format_report(res))
-    if json_path is not None:
+    if req.json_path is not None:
         try:
-            write_json(json_path, res)
+            write_json(req.json_path, res)
         except OSError as e:
-            raise click.ClickException(f"{json_path}: cannot write the results ({e.strerror or e})") from e
-        click.echo(f"wrote {json_path}")
+            raise click.ClickException(f"{req.json_path}: cannot write the results ({e.strerror or e})") from e
+        click.echo(f"wrote {req.json_path}")
 
 
 if __name__ == "__main__":
