@@ -121,6 +121,9 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     root (with --split or --sequences), or one recorded drive (.mcap, .db3, a rosbag2 folder, a
     ROS 1 .bag: its PointCloud2 messages).
     """
+    # input_side stays click's keyword arguments of the input and drive option groups (cli_options),
+    # read by option name: typing it would list every option a second time. What leaves this module
+    # is typed: predictor_options() makes the Predictor part a PredictorOptions.
     setup_logging(verbose, quiet)
     drive = _drive_input(inputs)
     if drive is not None:
