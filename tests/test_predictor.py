@@ -592,7 +592,7 @@ def test_config_wanting_other_inputs_is_refused(exported_small, tmp_path):
 def test_not_onnx_file_is_refused(tmp_path):
     path = tmp_path / "garbage.onnx"
     path.write_bytes(b"this is not an ONNX model\x00\x01\x02" * 10)
-    with pytest.raises(ModelContractError) as e:
+    with pytest.raises(ModelLoadError) as e:
         Predictor(path)
     assert str(path) in str(e.value) and "cannot load" in str(e.value)
     with pytest.raises(FileNotFoundError, match=r"absent\.onnx: no such model file"):
