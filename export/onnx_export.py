@@ -196,20 +196,9 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[ScanModel, str]:
     Returns (model in eval mode, the file's SHA-256). Raises ValueError naming the file when it is
     not a SCAN checkpoint.
     """
-    from scan.checkpoint import checkpoint_config
+    from scan.checkpoint import load_model
 
-    path = Path(path)
-    config_dict, state = checkpoint_config(path)
-    try:
-        config = ScanConfig.from_dict(config_dict)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: the checkpoint's config is not valid ({e})") from None
-    model = ScanModel(config)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ValueError(f"{path}: its weights do not fit its config ({e})") from None
-    return model.eval(), file_sha256(path)
+    return load_model(path), file_sha256(path)
 
 
 def build_metadata(config: ScanConfig, *, checkpoint_sha256: str | None,
@@ -377,8 +366,8 @@ def verify_parity(model: ScanModel, onnx_path: str | os.PathLike, scans: list[np
             agree += int((ort_out["semantic_logits"].argmax(1) == t_out["semantic_argmax"]).sum())
             t_out = {k: v for k, v in t_out.items() if k not in ("semantic_argmax", "semantic_probability")}
         tot += prep.in_range.shape[0]
-        la = labels_from_outputs(points.shape[0], prep, ort_out, config).labels
-        lb = labels_from_outputs(points.shape[0], prep, t_out, config).labels
+        la = labels_from_outputs(points.shape[0], prep, ort_out, config, dataset=predictor.dataset).labels
+        lb = labels_from_outputs(points.shape[0], prep, t_out, config, dataset=predictor.dataset).labels
         pan_agree += int((_first_seen_ids(la) == _first_seen_ids(lb))[prep.in_range].sum())
     return ParityReport(scans=compared, max_abs_logits=worst["logits"], max_abs_offsets=worst["offsets"],
                         max_abs_heatmap=worst["heatmap"], argmax_agreement=agree / max(tot, 1),

@@ -121,6 +121,9 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     root (with --split or --sequences), or one recorded drive (.mcap, .db3, a rosbag2 folder, a
     ROS 1 .bag: its PointCloud2 messages).
     """
+    # input_side stays click's keyword arguments of the input and drive option groups (cli_options),
+    # read by option name: typing it would list every option a second time. What leaves this module
+    # is typed: predictor_options() makes the Predictor part a PredictorOptions.
     setup_logging(verbose, quiet)
     drive = _drive_input(inputs)
     if drive is not None:
@@ -130,9 +133,8 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
     _refuse_drive_options(output_format, input_side)
     # The input checks' warnings are printed by this command (below); the library logs them too.
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if verbose else logging.ERROR)
-    from .metadata import ModelContractError
-    from .parallel import RunAborted, RunSettings, run_scans, shard as take_shard
-    from .predictor import Predictor
+    from .metadata import ModelFileError
+    from .parallel import RunAborted, RunSettings, open_predictor, run_scans, shard as take_shard
 
     if render_dir is not None:
         from .viz.cli import check_viz
@@ -159,9 +161,8 @@ def main(inputs: tuple[Path, ...], model_path: Path | None, output: Path | None,
         tracker = DriveTracker()
     in_workers = jobs > 1 and len(all_jobs) > 1
     try:  # load the model here first: a bad file fails once, clearly, before any worker starts
-        predictor = Predictor(model_path, threads=1 if in_workers else threads, spin=not no_spin,
-                              **settings.predictor_options)
-    except (OSError, ModelContractError) as e:
+        predictor = open_predictor(settings, 1 if in_workers else threads)
+    except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     if in_workers:
         predictor = None
@@ -214,15 +215,15 @@ def _refuse_drive_options(output_format: str, input_side: dict) -> None:
 def _run_drive(bag: Path, params: dict, input_side: dict) -> None:
     """Open the model once and run the drive (``scan.runtime.drive_cli``)."""
     from .drive_cli import run_drive
-    from .metadata import ModelContractError
+    from .metadata import ModelFileError
     from .predictor import Predictor
 
     logging.getLogger("scan.runtime.inputs").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
     logging.getLogger("scan.runtime.stream").setLevel(logging.INFO if params["verbose"] else logging.ERROR)
     try:
         predictor = Predictor(params["model_path"], threads=params["threads"], spin=not params["no_spin"],
-                              **predictor_options(input_side))
-    except (OSError, ModelContractError) as e:
+                              **predictor_options(input_side).kwargs())
+    except (OSError, ModelFileError) as e:
         raise click.ClickException(str(e)) from e
     run_drive(bag, {**params, **input_side}, predictor)
 

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .labels import KITTI_LEARNING_MAP, KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES, dataset_of
+from .labels import KITTI_LEARNING_MAP, KITTI_RAW_NAMES, NUSCENES_CLASS_NAMES
 
 __all__ = ["SceneObject", "convex_hull", "instance_groups", "min_area_rect", "objects_from_labels",
            "output_class_names", "output_learning_ids"]
@@ -191,17 +191,18 @@ def objects_from_labels(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndar
     return objects
 
 
-def output_class_names(num_classes: int) -> dict[int, str]:
-    """Label id → name for the ids a model of ``num_classes`` classes writes: raw SemanticKITTI ids
-    (19 classes) or nuScenes challenge ids (16)."""
-    if dataset_of(num_classes) == "semantickitti":
+def output_class_names(dataset: str) -> dict[int, str]:
+    """Class id → name for the ids a model of ``dataset`` (``ModelMetadata.dataset``) writes: raw
+    SemanticKITTI ids ("semantickitti") or nuScenes challenge ids ("nuscenes")."""
+    if dataset == "semantickitti":
         return dict(KITTI_RAW_NAMES)
     return dict(enumerate(NUSCENES_CLASS_NAMES))
 
 
-def output_learning_ids(num_classes: int) -> dict[int, int]:
-    """Label id → learning id for the ids a model of ``num_classes`` classes writes: SemanticKITTI raw
-    ids through the learning map (10 car → 1, 11 bicycle → 2), nuScenes challenge ids unchanged."""
-    if dataset_of(num_classes) == "semantickitti":
+def output_learning_ids(dataset: str) -> dict[int, int]:
+    """Label id → learning id for the ids a model of ``dataset`` (``ModelMetadata.dataset``) writes:
+    SemanticKITTI raw ids through the learning map (10 car → 1, 11 bicycle → 2), nuScenes challenge
+    ids unchanged."""
+    if dataset == "semantickitti":
         return dict(KITTI_LEARNING_MAP)
     return {i: i for i in range(len(NUSCENES_CLASS_NAMES))}

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -51,7 +51,8 @@ from .sensor_frame import SensorFrame, result_to_sensor
 from .session import ORT_ERRORS, open_model
 from .validate import check_points
 
-__all__ = ["Predictor", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError", "OutOfViewError",
+__all__ = ["Predictor", "PredictorOptions", "PanopticResult", "NoDefaultModelError", "GraphRunError", "InputRangeError",
+           "OutOfViewError",
            "ScanTooLargeError", "BUNDLED_MODELS", "bundled_model_path", "default_model_path",
            "labels_from_outputs", "resolve_model_path"]
 
@@ -84,7 +85,8 @@ class PanopticResult:
     in_range: int64[M] indices of the in-range points; in_range_xyz: float32[M, 3] their x, y, z
     (metres), what ``objects`` measures.
     class_names: label id (as ``semantic`` holds it) → name; learning_ids: label id → learning id.
-    timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess``.
+    timings: milliseconds of ``preprocess``, ``graph`` and ``postprocess`` (a stage added later, such as
+    tracking, makes a new result with ``dataclasses.replace``: a result is never changed once built).
     input_warnings: what the input checks found (e.g. intensities outside the model's range).
     tracks: set by ``tracking.Tracker.update``: track id → (the scan's own instance id, age in
     scans, velocity (vx, vy, vz) m/s).
@@ -100,7 +102,7 @@ class PanopticResult:
     in_range_xyz: np.ndarray = field(repr=False)
     class_names: Mapping[int, str] = field(repr=False)
     learning_ids: Mapping[int, int] = field(repr=False)
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: Mapping[str, float] = field(default_factory=dict)
     input_warnings: tuple[str, ...] = ()
     tracks: Mapping[int, tuple[int, int, tuple[float, float, float]]] | None = field(default=None, repr=False)
 
@@ -162,7 +164,7 @@ def _fill_out_of_range(semantic: np.ndarray, fed_xyz: np.ndarray, prep: Prepared
 
 def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.ndarray],
                         config: ScanConfig, rows: np.ndarray | None = None,
-                        fed_xyz: np.ndarray | None = None) -> PanopticResult:
+                        fed_xyz: np.ndarray | None = None, *, dataset: str | None = None) -> PanopticResult:
     """Post-process graph outputs of one scan into a ``PanopticResult`` (timings left empty).
 
     num_points: points in the original scan; prep: its pre-processing; outputs: the graph outputs.
@@ -171,13 +173,16 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     when given, those outside the voxel range take the class of their nearest in-range point
     when it is within ``config.out_of_range_radius`` metres, with instance 0 and confidence 0
     (the others, and all of them when it is None, keep label 0).
+    dataset: whose class ids to write (``ModelMetadata.dataset``); None, for a graph that comes with
+    no model file (a torch model), takes the class tables of ``config.num_classes``.
     """
     # Contract v3 graphs give the argmax and its probability; v2 graphs leave them to numpy.
     post = postprocess(prep.points_xyz, outputs["semantic_logits"], outputs["offsets"], outputs["heatmap"],
                        prep.bev_coords[:, 1:], config, semantic_argmax=outputs.get("semantic_argmax"),
                        semantic_probability=outputs.get("semantic_probability"))
     # SemanticKITTI models write raw ids (inverse learning map); nuScenes models their challenge ids.
-    kitti = dataset_of(config.num_classes) == "semantickitti"
+    dataset = dataset_of(config.num_classes) if dataset is None else dataset
+    kitti = dataset == "semantickitti"
     semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
     kept = prep.in_range if rows is None else rows[prep.in_range]
     idx = cls = np.zeros(0, dtype=np.int64)
@@ -187,8 +192,28 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
     labels, sem, inst, confidence = scan_outputs(num_points, kept, semantic, post.instance, post.confidence, idx, cls)
     return PanopticResult(semantic=sem, instance=inst, labels=labels, centroids=post.centroids,
                           centroid_scores=post.scores, confidence=confidence, in_range=kept,
-                          in_range_xyz=prep.points_xyz, class_names=output_class_names(config.num_classes),
-                          learning_ids=output_learning_ids(config.num_classes))
+                          in_range_xyz=prep.points_xyz, class_names=output_class_names(dataset),
+                          learning_ids=output_learning_ids(dataset))
+
+
+@dataclass(frozen=True)
+class PredictorOptions:
+    """The ``Predictor`` keywords a command sets, typed, as one value that also travels to worker
+    processes. Each field is the ``Predictor`` argument of the same name (meaning and defaults there)."""
+
+    intensity_scale: float
+    intensity: str
+    strict_input: bool
+    max_voxels: int
+    max_points: int
+    sensor_height: float | None
+    min_instance_points: int | None
+    instance_min_score: float | None
+    pre_processing: str
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``Predictor``."""
+        return dataclasses.asdict(self)
 
 
 class Predictor:
@@ -239,6 +264,8 @@ class Predictor:
         overrides = {k: v for k, v in (("min_instance_points", min_instance_points),
                                        ("instance_min_score", instance_min_score)) if v is not None}
         self.config: ScanConfig = self.metadata.config.replace(**overrides)
+        #: Whose class ids the outputs carry ("semantickitti": raw ids; "nuscenes": challenge ids).
+        self.dataset: str = self.metadata.dataset
         self.path = path
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,
                                       strict=strict_input)
@@ -287,12 +314,10 @@ class Predictor:
             except (*ORT_ERRORS, MemoryError) as e:
                 raise graph_error(e, prep, name=name) from e
         t2 = time.perf_counter()
-        result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed),
-                                  self.sensor_frame)
+        result = result_to_sensor(labels_from_outputs(points.shape[0], prep, outputs, self.config, rows, fed,
+                                                      dataset=self.dataset), self.sensor_frame)
         t3 = time.perf_counter()
-        result.timings.update(preprocess=(t1 - t0) * 1e3, graph=(t2 - t1) * 1e3, postprocess=(t3 - t2) * 1e3)
-        if warnings:
-            result = dataclasses.replace(result, input_warnings=tuple(warnings))
-        return result
+        timings = {"preprocess": (t1 - t0) * 1e3, "graph": (t2 - t1) * 1e3, "postprocess": (t3 - t2) * 1e3}
+        return dataclasses.replace(result, timings=timings, input_warnings=tuple(warnings))
 
 

@@ -110,7 +110,7 @@ def test_objects_of_a_hand_built_scene():
     semantic = np.concatenate([np.full(100, 40), np.full(len(car), 10), np.full(len(person), 30)])
     instance = np.concatenate([np.zeros(100, int), np.full(len(car), 2), np.full(len(person), 1)])
     scores = np.float32([0.8, 0.6])
-    objs = objects_from_labels(xyz, semantic, instance, scores, KITTI_RAW_NAMES, output_learning_ids(19))
+    objs = objects_from_labels(xyz, semantic, instance, scores, KITTI_RAW_NAMES, output_learning_ids("semantickitti"))
     assert [o.id for o in objs] == [1, 2]
     p, c = objs
     # label ids as the .label holds them (raw: 30 person, 10 car), learning ids as --info prints them (6, 1)
@@ -129,7 +129,7 @@ def test_objects_of_a_hand_built_scene():
     assert list(d)[:4] == ["id", "label_id", "learning_id", "class_name"] and "class_id" not in d
     assert (d["label_id"], d["learning_id"]) == (10, 1)
     assert objects_from_labels(xyz, semantic, np.zeros(len(xyz), int), scores, KITTI_RAW_NAMES,
-                               output_learning_ids(19)) == []
+                               output_learning_ids("semantickitti")) == []
 
 
 def softmax64(logits: np.ndarray) -> np.ndarray:

@@ -47,12 +47,12 @@ from scan.runtime.labels import (
     KITTI_THING_IDS,
     map_learning_to_raw,
 )
-from scan.runtime.metadata import METADATA_KEY, ModelContractError
+from scan.runtime.metadata import METADATA_KEY, ModelContractError, ModelFileError, ModelLoadError
 from scan.runtime.postprocess import assemble_labels, postprocess
 from scan.runtime.predictor import NoDefaultModelError, PanopticResult, Predictor
 from scan.runtime.preprocess import preprocess
 
-from conftest import ExportedModel
+from helpers import ExportedModel
 
 #: bev_out bias of the perturbed model: sigmoid(2 + w·x) is far above the 0.1 threshold.
 PERTURBED_BIAS = 2.0
@@ -511,6 +511,29 @@ def test_contract_v2_file_still_runs(exported_small, predictor, small_scans, tmp
         np.testing.assert_allclose(a.confidence, b.confidence, rtol=1e-5)
 
 
+def test_a_file_onnxruntime_cannot_load_is_a_load_error(exported_small, tmp_path):
+    """Not ONNX, or cut short: a ModelLoadError (not a contract error) naming the file, with
+    onnxruntime's own message; the CLIs catch both kinds as ModelFileError."""
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"this is not a protobuf" * 10)
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(exported_small.onnx_path.read_bytes()[:5000])
+    for path in (garbage, truncated):
+        with pytest.raises(ModelLoadError) as e:
+            Predictor(path)
+        assert not isinstance(e.value, ModelContractError) and isinstance(e.value, ModelFileError)
+        msg = str(e.value)
+        assert msg.startswith(f"{path}: onnxruntime cannot load it (") and str(e.value.__cause__) in msg
+    from click.testing import CliRunner
+
+    from scan.runtime.cli import main
+
+    scan = tmp_path / "scan.bin"
+    np.zeros((4, 4), np.float32).tofile(scan)
+    res = CliRunner().invoke(main, [str(scan), "-m", str(garbage), "-o", str(tmp_path / "o")])
+    assert res.exit_code != 0 and "garbage.onnx: onnxruntime cannot load it" in res.output, res.output
+
+
 def test_missing_metadata_is_refused(exported_small, tmp_path):
     path = onnx_copy(exported_small.onnx_path, tmp_path / "nometa.onnx", lambda p: p.metadata_props.clear())
     with pytest.raises(ModelContractError, match=rf"nometa\.onnx.*no '{METADATA_KEY}' entry"):
@@ -569,7 +592,7 @@ def test_config_wanting_other_inputs_is_refused(exported_small, tmp_path):
 def test_not_onnx_file_is_refused(tmp_path):
     path = tmp_path / "garbage.onnx"
     path.write_bytes(b"this is not an ONNX model\x00\x01\x02" * 10)
-    with pytest.raises(ModelContractError) as e:
+    with pytest.raises(ModelLoadError) as e:
         Predictor(path)
     assert str(path) in str(e.value) and "cannot load" in str(e.value)
     with pytest.raises(FileNotFoundError, match=r"absent\.onnx: no such model file"):

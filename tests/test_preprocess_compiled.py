@@ -15,7 +15,7 @@ from compiled_path import require_compiled
 
 require_compiled(module_level=True)
 
-from test_preprocess_oracle import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
+from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
 
 from scan.runtime import _preprocess_c, preprocess_compiled, voxel_hash  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import NO_SAMPLE, REAL_SCAN, SAMPLE_ROOT
+from helpers import NO_SAMPLE, REAL_SCAN, SAMPLE_ROOT
 
 from scan.runtime.sensor_frame import DEFAULT_MODEL_HEIGHT_M, SensorFrame, ground_height, model_height
 from scan.synth import frame_seed, generate_scan

@@ -145,7 +145,7 @@ def _result(centres: list[tuple[float, float]], n: int = 30) -> PanopticResult:
     return PanopticResult(semantic=sem, instance=inst, labels=labels,
                           centroids=np.array(centres, np.float32), centroid_scores=np.ones(len(centres), np.float32),
                           confidence=np.ones(m, np.float32), in_range=np.arange(m), in_range_xyz=xyz,
-                          class_names=dict(KITTI_RAW_NAMES), learning_ids=output_learning_ids(19))
+                          class_names=dict(KITTI_RAW_NAMES), learning_ids=output_learning_ids("semantickitti"))
 
 
 def test_update_writes_track_ids_into_labels_and_objects() -> None:

@@ -5,16 +5,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers import box_points, tiny_arrays, tiny_sample, write_tiny_tree
 
 from scan.data import (
     Augmentation,
@@ -22,7 +21,6 @@ from scan.data import (
     KittiSource,
     MemorySource,
     NuScenesSource,
-    Sample,
     apply_augmentation,
     epoch_batches,
     make_batch,
@@ -41,50 +39,14 @@ from scan.losses import (
 from scan.model import ScanModel
 from scan.runtime.config import ScanConfig
 from scan.runtime.contract import point_to_voxel
-from scan.runtime.io import pack_label, write_bin, write_label
+from scan.runtime.io import pack_label, write_bin
 from scan.runtime.preprocess import preprocess
 from scan.targets import block_scale_indices, build_targets, instance_keys_kitti, kitti_targets
-from scan.train import TrainSettings, model_from_checkpoint, train, train_step, validate
-from scan.checkpoint import load_training_checkpoint
+from scan.train import TrainSettings, train, train_step, validate
+from scan.checkpoint import load_model, load_training_checkpoint
 
 SMALL = ScanConfig.small()
 REPO = Path(__file__).resolve().parents[1]
-
-
-# ------------------------------------------------------------------------------------------------
-# Tiny data
-# ------------------------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def _tiny_arrays(seed: int, stride: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    from scan.synth import generate_scan
-
-    s = generate_scan(seed)
-    p = s.points
-    idx = np.flatnonzero((np.abs(p[:, 0]) < radius) & (np.abs(p[:, 1]) < radius))[::stride]
-    return np.ascontiguousarray(p[idx]), np.ascontiguousarray(s.labels[idx])
-
-
-def tiny_sample(seed: int, stride: int = 32, radius: float = 20.0) -> Sample:
-    """A synthetic scan cropped to |x|, |y| < radius and every stride-th point (~3k points)."""
-    points, labels = _tiny_arrays(seed, stride, radius)
-    sem, key = instance_keys_kitti(labels)
-    return Sample(points.copy(), sem, key, f"synth-{seed}")
-
-
-def write_tiny_tree(root: Path, frames: dict[str, list[int]]) -> Path:
-    """A SemanticKITTI tree of tiny synthetic scans: {sequence: [seeds]}."""
-    for seq, seeds in frames.items():
-        for f, seed in enumerate(seeds):
-            points, labels = _tiny_arrays(seed, 32, 20.0)
-            write_bin(root / "sequences" / seq / "velodyne" / f"{f:06d}.bin", points)
-            write_label(root / "sequences" / seq / "labels" / f"{f:06d}.label", labels)
-    return root
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -220,21 +182,15 @@ def test_scan_losses_total_is_the_sum_of_the_terms() -> None:
 # ------------------------------------------------------------------------------------------------
 # Targets
 # ------------------------------------------------------------------------------------------------
-def _box_points(cx: float, cy: float, z: float, nx: int, ny: int, step: float) -> np.ndarray:
-    """A grid of nx x ny points centred on (cx, cy) (its mean is exactly (cx, cy) up to rounding)."""
-    xs = cx + (np.arange(nx) - (nx - 1) / 2) * step
-    ys = cy + (np.arange(ny) - (ny - 1) / 2) * step
-    g = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-    return np.concatenate([g, np.full((g.shape[0], 1), z), np.full((g.shape[0], 1), 0.5)], 1)
 
 
 def _two_cars_scan() -> tuple[np.ndarray, np.ndarray]:
     """Hand-made scan: car (raw 10, instance 1) at (10.2, 5.0), moving car (raw 252, instance 1, the
     same instance id: another object) at (-20.2, 7.0), a car point without instance, road points,
     and one voxel shared by 3 road and 1 car point."""
-    car_a = _box_points(10.2, 5.0, -1.0, 5, 3, 0.3)
-    car_b = _box_points(-20.2, 7.0, -1.0, 4, 4, 0.25)
-    road = _box_points(0.4, -10.4, -1.7, 6, 6, 1.0)
+    car_a = box_points(10.2, 5.0, -1.0, 5, 3, 0.3)
+    car_b = box_points(-20.2, 7.0, -1.0, 4, 4, 0.25)
+    road = box_points(0.4, -10.4, -1.7, 6, 6, 1.0)
     lone_car = np.array([[30.1, -30.1, -1.0, 0.5]])
     # One s-voxel (0.2 x 0.2 x 0.1 m) with three road points and one car point.
     mixed = np.array([[5.02, 5.02, -1.68, 0.5], [5.05, 5.04, -1.68, 0.5],
@@ -306,8 +262,8 @@ def test_targets_of_two_hand_made_cars() -> None:
 
 def test_peak_moves_onto_the_object_when_the_centroid_cell_is_empty() -> None:
     # One instance in two clusters 4 m apart: its centroid cell (between them) holds no point.
-    left = _box_points(-2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
-    right = _box_points(2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
+    left = box_points(-2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
+    right = box_points(2.0 + 0.4, 0.4, -1.0, 2, 2, 0.1)
     points = np.concatenate([left, right[:3]]).astype(np.float32)  # 4 + 3 points
     labels = pack_label(np.full(7, 30), np.full(7, 5))  # person, instance 5
     prep = preprocess(points, SMALL)
@@ -457,7 +413,7 @@ def test_sources_read_kitti_and_nuscenes(tmp_path: Path) -> None:
     src = KittiSource(root, "train")
     assert len(src) == 2
     s = src[1]
-    pts, labels = _tiny_arrays(12, 32, 20.0)
+    pts, labels = tiny_arrays(12, 32, 20.0)
     np.testing.assert_array_equal(s.points, pts)
     sem, key = instance_keys_kitti(labels)
     np.testing.assert_array_equal(s.semantic, sem)
@@ -548,12 +504,13 @@ def test_training_follows_the_papers_one_cycle_schedule(tmp_path: Path) -> None:
     assert all(a > b for a, b in zip(lrs[3:], lrs[4:])) and lrs[-1] < 0.003  # ... then decaying
 
 
-def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
+def _ddp_worker(rank: int, world: int, out: str) -> None:
     """Spawned process: join a 2-rank gloo group, train 2 steps on its shard, save its final parameters."""
     import torch.distributed as dist
 
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    # A file store, not a TCP port picked beforehand: nothing else on a busy machine can take it.
+    dist.init_process_group("gloo", init_method=f"file://{out}/store", rank=rank, world_size=world)
     try:
         src = MemorySource([tiny_sample(s, stride=64) for s in (31, 32, 33, 34)])
         settings = TrainSettings(epochs=1, batch_size=1, seed=5, threads=1)  # 2 steps per rank
@@ -566,7 +523,7 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
 def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
     import torch.multiprocessing as mp
 
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path)), nprocs=2, join=True)
     s0 = torch.load(tmp_path / "rank0.pt")
     s1 = torch.load(tmp_path / "rank1.pt")
     torch.manual_seed(5)
@@ -585,10 +542,12 @@ def test_two_cpu_ranks_keep_identical_parameters(tmp_path: Path) -> None:
 
 
 def test_torchrun_cli_two_ranks(tmp_path: Path) -> None:
+    """torchrun, 2 CPU ranks. Robust on a loaded machine: --standalone lets torchrun bind a free port
+    itself (a port chosen here and closed again can be taken by another job before torchrun binds
+    it), and scan-train leaves the group with a barrier, so no rank exits under another's gloo."""
     root = write_tiny_tree(tmp_path / "data", {"00": [41, 42, 43, 44]})
-    port = _free_port()
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-           "--master-port", str(port), "-m", "scan.train_cli", "--data", str(root), "--split", "train",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "scan.train_cli", "--data", str(root), "--split", "train",
            "--config", "small", "--epochs", "1", "--batch-size", "1", "--out", str(tmp_path / "run"),
            "--threads", "1"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
@@ -607,7 +566,8 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     root = write_tiny_tree(tmp_path / "data", {"00": [51, 52, 53], "08": [54]})
     run = tmp_path / "run"
     args = ["--data", str(root), "--split", "train", "--val-split", "valid", "--config", "small",
-            "--epochs", "1", "--batch-size", "2", "--out", str(run), "--threads", "1", "--seed", "1"]
+            "--epochs", "1", "--batch-size", "2", "--out", str(run), "--threads", "1", "--seed", "1",
+            "--sigma", "1.5"]  # the option's older spelling of --heatmap-sigma
     res = CliRunner().invoke(main, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "done: step 2/2" in res.output
@@ -621,12 +581,20 @@ def test_cli_trains_two_steps_and_writes_the_run(tmp_path: Path) -> None:
     assert len(val) == 1 and 0.0 <= val[0]["pq"] <= 1.0 and val[0]["scans"] == 1
     cfg = json.loads((run / "config.json").read_text())
     assert ScanConfig.from_dict(cfg["model"]) == SMALL
-    assert cfg["train"]["batch_size"] == 2 and cfg["data"]["frames"] == 3
+    assert cfg["train"]["batch_size"] == 2 and cfg["data"]["frames"] == 3 and cfg["train"]["heatmap_sigma"] == 1.5
     ckpt = load_training_checkpoint(run / "checkpoint.pt")
     assert ckpt["step"] == 2 and ckpt["epoch"] == 1
-    assert isinstance(model_from_checkpoint(run / "checkpoint.pt"), ScanModel)
+    # The one loader rebuilds the trained model: the checkpoint's config and every weight, in eval mode.
+    model = load_model(run / "checkpoint.pt")
+    assert not model.training and model.config == SMALL
+    got = model.state_dict()
+    assert set(got) == set(ckpt["model"]) and all(torch.equal(got[k], ckpt["model"][k]) for k in got)
 
-    # Resuming a finished run does nothing; resuming with another batch size is refused.
+    # Resuming a finished run does nothing, also from the config.json of an older run (without the
+    # settings added since: they take their defaults); its stored sigma is used (the default would
+    # differ from the checkpoint's and be refused). Resuming with another batch size is refused.
+    old = {k: v for k, v in cfg["train"].items() if k not in ("randomise", "init_weights", "val_max_scans")}
+    (run / "config.json").write_text(json.dumps({**cfg, "train": old}))
     again = CliRunner().invoke(main, ["--out", str(run), "--resume", "--threads", "1"])
     assert again.exit_code == 0, again.output
     assert "done: step 2/2" in again.output

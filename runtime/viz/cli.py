@@ -7,35 +7,8 @@ from pathlib import Path
 import click
 
 from ..clistyle import CONTEXT, require_extra, scan_format_option, setup_logging, verbosity_options, version_option
-from ..labels import dataset_of
 from . import MissingExtraError
-
-PNG_HELP = "pip install 'scan-lps[viz]'"
-
-
-def write_picture(scene: object, out: Path, *, extent: float = 48.0, pixel: float = 0.1, point_size: int = 2) -> Path:
-    """Render a Scene to ``out`` (PNG, atomic). Raises MissingExtraError without Pillow."""
-    from .raster import BevGrid
-    from .render import render, save_png
-
-    fig = render(scene.xyz, scene.views, grid=BevGrid(extent, pixel), dataset=scene.dataset,
-                 point_size=point_size, footer=scene.name)
-    return save_png(fig.image, out)
-
-
-def render_for_infer(scan: Path, points: object, result: object, png: Path, num_classes: int = 19) -> Path:
-    """``scan-infer --render``: draw one scan's prediction (beside its ground truth, when the scan
-    sits in the SemanticKITTI layout with a labels/ folder) to ``png``.
-
-    num_classes: the model's class count (its ids are nuScenes challenge ids when 16).
-    """
-    from .scene import Scene, labels_view, result_view, sibling_labels
-
-    dataset = dataset_of(num_classes)
-    label = sibling_labels(scan) if dataset == "semantickitti" else None
-    truth = labels_view(label, points.shape[0], "ground truth") if label is not None else None
-    scene = Scene(points[:, :3], truth, result_view(result), dataset=dataset, name=str(scan))
-    return write_picture(scene, png)
+from .scene import write_picture
 
 
 def check_viz(command: str = "scan-infer --render") -> None:
@@ -118,16 +91,16 @@ def main(scan: Path, labels: Path | None, pred: Path | None, model_path: Path | 
 
 def _run_model(points: object, model_path: Path | None, threads: int | None) -> tuple[object, str]:
     """Segment the points with the model; returns (its View, its class dataset)."""
-    from ..metadata import ModelContractError
+    from ..metadata import ModelFileError
     from ..predictor import Predictor
     from .scene import result_view
 
     try:
         predictor = Predictor(model_path, threads=threads)
-    except ModelContractError as e:
+    except ModelFileError as e:
         raise click.ClickException(str(e)) from e
     result = predictor(points)
-    dataset = dataset_of(predictor.config.num_classes)
+    dataset = predictor.dataset
     name = model_path.name if model_path is not None else "bundled model"
     return result_view(result, f"prediction ({name})"), dataset
 
