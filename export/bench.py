@@ -324,7 +324,7 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
 
 
 @click.command(context_settings=CONTEXT)
-@click.argument("scan_file", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scan_file", required=False, type=click.Path(path_type=Path))
 @click.option("-m", "--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
               help="ONNX model from scan-export (its torch comparison uses a random-init model of the same config).")
 @click.option("--config", "preset", type=click.Choice(["paper", "small"]),
@@ -345,19 +345,26 @@ def _parse_threads(ctx: click.Context, param: click.Parameter, value: str) -> tu
               default="auto", show_default=True,
               help="The Predictor's pre-processing path (auto: compiled when numba is installed); with both "
                    "installed the other path is timed beside it.")
+@click.option("--track", is_flag=True,
+              help="SCAN_FILE is a drive's sequence folder (velodyne/*.bin, poses.txt): time the tracker beside "
+                   "the Predictor's stages over its scans, at the first --threads count.")
+@click.option("--max-frames", type=click.IntRange(min=1), help="With --track: the first N scans of the drive.")
 @click.option("-o", "--output", "json_path", cls=AliasOption, hidden_aliases=("--json",),
               type=click.Path(dir_okay=False, path_type=Path), help="Write the results to this JSON file.")
 @verbosity_options
 @version_option("scan-bench")
 def main(scan_file: Path | None, model_path: Path | None, preset: str | None, seed: int, repeats: int, warmup: int,
          threads: tuple[int, ...], scaling_repeats: int | None, no_torch: bool, passive: bool,
-         pre_processing: str, json_path: Path | None, verbose: int, quiet: bool) -> None:
+         pre_processing: str, track: bool, max_frames: int | None, json_path: Path | None, verbose: int,
+         quiet: bool) -> None:
     """Benchmark pre-processing, graph and post-processing of SCAN_FILE (.bin; default: a synthetic scan).
 
     Measures the runtime at each --threads count against the torch eager forward of the same model,
     the growth of time with 1x, 2x and 4x the points, and the peak memory of scan-infer.
     """
     setup_logging(verbose, quiet)
+    if track or (scan_file is not None and scan_file.is_dir()):
+        return _drive_main(scan_file, model_path, threads, passive, track, max_frames, json_path, quiet)
     if preset is not None:
         require_extra("scan-bench --config", "export", ["torch", "onnx", "onnxscript"])
     handler = None
@@ -375,6 +382,29 @@ def main(scan_file: Path | None, model_path: Path | None, preset: str | None, se
         if handler is not None:
             bench_log.removeHandler(handler)
             bench_log.propagate = True
+
+
+def _drive_main(sequence: Path | None, model_path: Path | None, threads: tuple[int, ...], passive: bool, track: bool,
+                max_frames: int | None, json_path: Path | None, quiet: bool) -> None:
+    """``scan-bench SEQUENCE --track`` (``bench_drive``)."""
+    from scan.runtime.clistyle import progressbar
+
+    from .bench_drive import drive_scans, format_drive_report, run_drive_benchmark
+
+    if not track or sequence is None or not sequence.is_dir():
+        raise click.UsageError("--track times a drive: give its sequence folder (and a folder only with --track)")
+    try:
+        total = len(drive_scans(sequence)[:max_frames])
+        with progressbar(length=total, label="scan-bench --track", quiet=quiet) as bar:
+            res = run_drive_benchmark(sequence, _model_path(model_path, None), threads=threads[0], spin=not passive,
+                                      max_frames=max_frames, progress=lambda done, total: bar.update(1))
+    except (ValueError, ModelContractError) as e:
+        raise click.ClickException(str(e)) from e
+    res["machine"] = machine_info()
+    click.echo(format_drive_report(res))
+    if json_path is not None:
+        write_json(json_path, res)
+        click.echo(f"wrote {json_path}")
 
 
 def _model_path(model_path: Path | None, preset: str | None) -> Path | None:

@@ -219,6 +219,11 @@ class BagWriter:
                 from rosbags.rosbag1 import Writer as Writer1
 
                 self.store = get_typestore(Stores.ROS1_NOETIC)
+                if "tf2_msgs/msg/TFMessage" not in self.store.types:  # Noetic's store lacks tf2_msgs
+                    from rosbags.typesys import get_types_from_msg
+
+                    self.store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                                           "tf2_msgs/msg/TFMessage"))
                 self._writer = Writer1(self._inner)
             else:
                 from rosbags.rosbag2 import StoragePlugin, Writer

@@ -21,7 +21,7 @@ from .inputs import GraphRunError
 from .outputs import write_outputs
 from .stream import LatestFrameLoop, StreamResult
 
-__all__ = ["FrameOutcome", "Sink", "file_sink", "segment_drive", "replay_realtime", "stream_sink"]
+__all__ = ["FrameOutcome", "Sink", "file_sink", "tracked_sink", "segment_drive", "replay_realtime", "stream_sink"]
 
 #: Where a segmented frame goes: ``sink(frame, points float32[N, 4] as read, PanopticResult)``.
 Sink = Callable[[Frame, np.ndarray, Any], None]
@@ -53,6 +53,22 @@ def file_sink(out: Path, output_format: str, objects: bool = False) -> Sink:
         write_outputs(out / f"{frame.stem}.label", points, result, output_format, objects=objects)
 
     return sink
+
+
+def tracked_sink(sink: Sink, tracker: Any, poses: Any = None) -> Sink:
+    """A sink that tracks each frame's objects before ``sink`` writes them: ``tracker`` (a
+    ``tracking.Tracker``) updates the result at the frame's header stamp, in the world frame when
+    ``poses`` (a ``bag_tf.TransformTree``) gives the frame's sensor a pose at that stamp, else in the
+    sensor frame. Frames come in bag order; the tracker's time goes into the result's timings
+    (``tracking``, ms)."""
+    def sink_tracked(frame: Frame, points: np.ndarray, result: Any) -> None:
+        t0 = time.perf_counter()
+        pose = None if poses is None else poses.pose(frame.frame_id, frame.stamp_ns)
+        tracked = tracker.update(result, pose=pose, stamp=frame.stamp_ns / 1e9)
+        result.timings["tracking"] = (time.perf_counter() - t0) * 1e3
+        sink(frame, points, tracked)
+
+    return sink_tracked
 
 
 def _named(error: BaseException | str, frame: Frame) -> str:

@@ -56,8 +56,7 @@ def _refuse_scan_options(params: dict[str, Any]) -> None:
     for flag, bad in (("--jobs", params["jobs"] > 1), ("--shard", params["shard"] is not None),
                       ("--split / --sequences", params["split"] is not None or params["sequences"]),
                       ("--skip-existing", params["skip_existing"]), ("--render", params["render_dir"] is not None),
-                      ("--format", params["input_format"] is not None),
-                      ("--track", params.get("track", False))):
+                      ("--format", params["input_format"] is not None)):
         if bad:
             raise click.UsageError(f"{flag} applies to scan files, not to a bag input")
 
@@ -110,6 +109,8 @@ def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
         raise click.ClickException(str(e)) from None
     sink, holder, shown = _sink_and_writer(params["output"], params["output_format"], params["objects"],
                                            params["bag_storage"], topic.topic, dataset_of(predictor.config.num_classes))
+    if sink is not None and params.get("track", False):
+        sink = _tracking(bag, sink, params["quiet"])
     frames = iter_frames(bag, topic.topic, selection)
     allow = params["intensity_mode"] == "none"
     total = _expected_frames(topic.count, selection)
@@ -131,6 +132,26 @@ def run_drive(bag: Path, params: dict[str, Any], predictor: Any) -> None:
         from .cli import report
 
         report(outcomes, shown, unit="frame")
+
+
+def _tracking(bag: Path, sink: Any, quiet: bool) -> Any:
+    """``sink`` behind a tracker: in the world frame when the bag's transforms (/tf, /tf_static) give
+    the clouds' frame a pose, else in the sensor frame (constant velocity)."""
+    from .bag_tf import TransformTree
+    from .bags import BagError
+    from .drive import tracked_sink
+    from .tracking import Tracker
+
+    try:
+        tree = TransformTree.from_bag(bag)
+    except (BagError, ValueError) as e:
+        raise click.ClickException(f"{bag}: cannot read its transforms for --track ({e})") from None
+    if not quiet:
+        roots = sorted({e.parent for e in tree.edges.values()} - set(tree.edges))
+        where = f"the world frame ({', '.join(roots)}, from the bag's /tf)" if tree.edges else \
+            "the sensor frame (the bag has no /tf)"
+        click.echo(f"tracking in {where}", err=True)
+    return tracked_sink(sink, Tracker(), tree if tree.edges else None)
 
 
 def _expected_frames(count: int, selection: Any) -> int:

@@ -27,13 +27,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from .postprocess import MAX_INSTANCE_ID
 
-__all__ = ["Tracker", "DriveTracker", "Track", "assign", "hungarian", "read_kitti_poses", "read_kitti_times"]
+__all__ = ["CLASS_GROUPS", "Tracker", "DriveTracker", "Track", "assign", "class_groups", "hungarian",
+           "instance_centroids", "read_kitti_poses", "read_kitti_times"]
 
 # Cost of a forbidden pair in the assignment matrix: far above any gated distance.
 _FORBIDDEN = 1e9
@@ -43,7 +45,8 @@ _FORBIDDEN = 1e9
 class Track:
     """One tracked object. position / velocity: float64[2] metres and m/s in the tracking frame
     (world with poses, sensor otherwise). age: scans since birth; hits: scans matched;
-    misses: scans unmatched since the last match; stamp: seconds of the last update."""
+    misses: scans unmatched since the last match; stamp: seconds of the last update; group: the
+    key that gates its association (its class, or the class's group)."""
 
     id: int
     class_id: int
@@ -53,6 +56,21 @@ class Track:
     age: int = 0
     hits: int = 1
     misses: int = 0
+    group: int = 0
+
+
+#: Classes one object may flip between from scan to scan (a van seen as a car, then as a truck; a
+#: bicyclist as a bicycle): ``Tracker(gate="group")`` associates within these groups, by class name.
+CLASS_GROUPS = {"vehicle": ("car", "truck", "bus", "other-vehicle", "on-rails", "trailer", "construction_vehicle"),
+                "two-wheeler": ("bicycle", "motorcycle", "bicyclist", "motorcyclist"),
+                "person": ("person", "pedestrian")}
+
+
+def class_groups(class_names: Mapping[int, str]) -> dict[int, int]:
+    """Class id → association group: 1, 2, 3 for the groups of ``CLASS_GROUPS`` (a ``moving-``
+    class with its static twin), 1000 + id for a class outside them (its own group)."""
+    member = {name: k + 1 for k, names in enumerate(CLASS_GROUPS.values()) for name in names}
+    return {int(c): member.get(str(n).removeprefix("moving-"), 1000 + int(c)) for c, n in class_names.items()}
 
 
 def hungarian(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,24 +182,57 @@ def read_kitti_poses(poses: str | Path, calib: str | Path | None = None) -> np.n
     return p
 
 
+def instance_centroids(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The instances of one scan: (int64[D] their ids > 0, increasing; float64[D, 3] the mean of their
+    points, metres; int64[D] the class of each, read at one of its points).
+
+    xyz: float[M, 3] metres; semantic: int[M] classes; instance: int[M] ids >= 0 (0: none).
+    """
+    inst = np.asarray(instance, dtype=np.int64)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    k = int(inst.max(initial=0))
+    counts = np.bincount(inst, minlength=k + 1)
+    present = np.flatnonzero(counts[1:] > 0) + 1
+    cent = np.stack([np.bincount(inst, weights=xyz[:, a], minlength=k + 1) for a in range(3)], axis=1)
+    cent = cent[present] / counts[present, None]
+    first = np.zeros(k + 1, dtype=np.int64)
+    first[inst[::-1]] = np.arange(inst.size)[::-1]
+    return present, cent, np.asarray(semantic, dtype=np.int64)[first[present]]
+
+
 class Tracker:
     """Tracks objects over the scans of one drive (see the module's docstring).
 
     max_distance: metres between an object and a track's prediction for them to match.
     max_speed: m/s an object may move between a track's first and second scan (its velocity is not
     known yet): widens that track's gate by max_speed x dt. max_misses: scans a track survives
-    unmatched. period: seconds between scans when no stamps are given (10 Hz). smoothing: weight of
-    the newest velocity measurement. solver: the assignment ("auto", "scipy", "numpy").
+    unmatched. max_misses_static: the same for a track slower than ``static_speed`` m/s (a parked
+    car hidden behind a passing one; None: max_misses). merge_radius: metres within which an
+    object that no track takes joins the object of its group matched nearest to it (a fragment of
+    a split object; 0: never). gate: "class" (an object matches tracks of its class) or "group"
+    (of its ``CLASS_GROUPS`` group; ``update`` reads the groups from the result's class names).
+    period: seconds between scans when no stamps are given (10 Hz).
+    smoothing: weight of the newest velocity measurement. solver: the assignment ("auto", "scipy",
+    "numpy").
     """
 
     def __init__(self, *, max_distance: float = 2.0, max_speed: float = 20.0, max_misses: int = 3,
-                 period: float = 0.1, smoothing: float = 0.5, solver: str = "auto") -> None:
-        if not (max_distance > 0 and max_speed >= 0 and max_misses >= 0 and period > 0 and 0 < smoothing <= 1):
-            raise ValueError("max_distance and period must be > 0, max_speed and max_misses >= 0, "
-                             f"smoothing in (0, 1]; got {max_distance}, {period}, {max_speed}, {max_misses}, "
-                             f"{smoothing}")
+                 max_misses_static: int | None = None, static_speed: float = 1.0, merge_radius: float = 0.0,
+                 gate: str = "class", period: float = 0.1, smoothing: float = 0.5, solver: str = "auto") -> None:
+        if not (max_distance > 0 and max_speed >= 0 and max_misses >= 0 and period > 0 and 0 < smoothing <= 1
+                and merge_radius >= 0 and static_speed >= 0
+                and (max_misses_static is None or max_misses_static >= 0)):
+            raise ValueError("max_distance and period must be > 0, max_speed, max_misses, max_misses_static, "
+                             f"static_speed and merge_radius >= 0, smoothing in (0, 1]; got {max_distance}, "
+                             f"{period}, {max_speed}, {max_misses}, {max_misses_static}, {static_speed}, "
+                             f"{merge_radius}, {smoothing}")
         self.max_distance, self.max_speed, self.max_misses = float(max_distance), float(max_speed), int(max_misses)
-        self.period, self.smoothing, self.solver = float(period), float(smoothing), solver
+        self.max_misses_static = self.max_misses if max_misses_static is None else int(max_misses_static)
+        self.static_speed, self.merge_radius = float(static_speed), float(merge_radius)
+        if gate not in ("class", "group"):
+            raise ValueError(f"gate must be 'class' or 'group', got {gate!r}")
+        self.period, self.smoothing, self.solver, self.gate = float(period), float(smoothing), solver, gate
         self.tracks: list[Track] = []
         self._next_id = 1
         self._stamp: float | None = None
@@ -196,28 +247,33 @@ class Tracker:
         live[0] = True
         return int(np.argmin(live))
 
+    def _frame_xy(self, centroids: np.ndarray, n: int, pose: np.ndarray | None) -> np.ndarray:
+        """float64[n, 2]: the objects' x, y in the tracking frame (world with a pose)."""
+        xyz = np.asarray(centroids, dtype=np.float64)
+        xyz = xyz.reshape(n, xyz.shape[-1] if xyz.ndim == 2 else 2)
+        if xyz.shape[1] < 2 or not np.isfinite(xyz).all():
+            raise ValueError(f"centroids must be finite float[{n}, >=2] metres, got shape {xyz.shape}")
+        if pose is None:
+            return xyz[:, :2]
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise ValueError(f"pose must be a finite 4 x 4 sensor-to-world matrix, got shape {pose.shape}")
+        pts = np.zeros((n, 3))
+        pts[:, :xyz.shape[1]] = xyz[:, :3]
+        return (pts @ pose[:3, :3].T + pose[:3, 3])[:, :2]
+
     def step(self, centroids: np.ndarray, classes: np.ndarray, *, pose: np.ndarray | None = None,
-             stamp: float | None = None) -> np.ndarray:
+             stamp: float | None = None, groups: np.ndarray | None = None) -> np.ndarray:
         """Associate one scan's objects; returns int64[D] their track ids.
 
         centroids: float[D, >=2] metres in the sensor frame (x, y used); classes: int[D];
         pose: float[4, 4] sensor → world, or None (sensor frame: give all scans a pose or none);
-        stamp: seconds (None: the last stamp + ``period``).
+        stamp: seconds (None: the last stamp + ``period``); groups: int[D], the key that gates
+        association (objects only match tracks of their group; None: the class itself).
         """
         cls = np.asarray(classes, dtype=np.int64).reshape(-1)
-        xyz = np.asarray(centroids, dtype=np.float64)
-        xyz = xyz.reshape(cls.shape[0], xyz.shape[-1] if xyz.ndim == 2 else 2)
-        if xyz.shape[1] < 2 or not np.isfinite(xyz).all():
-            raise ValueError(f"centroids must be finite float[{cls.shape[0]}, >=2] metres, got shape {xyz.shape}")
-        if pose is not None:
-            pose = np.asarray(pose, dtype=np.float64)
-            if pose.shape != (4, 4) or not np.isfinite(pose).all():
-                raise ValueError(f"pose must be a finite 4 x 4 sensor-to-world matrix, got shape {pose.shape}")
-            pts = np.zeros((xyz.shape[0], 3))
-            pts[:, :xyz.shape[1]] = xyz[:, :3]
-            xy = (pts @ pose[:3, :3].T + pose[:3, 3])[:, :2]
-        else:
-            xy = xyz[:, :2]
+        grp = cls if groups is None else np.asarray(groups, dtype=np.int64).reshape(-1)
+        xy = self._frame_xy(centroids, cls.shape[0], pose)
         now = (self._stamp + self.period if self._stamp is not None else 0.0) if stamp is None else float(stamp)
         dt = self.period if self._stamp is None else max(now - self._stamp, 1e-6)
         self._stamp = now
@@ -228,28 +284,46 @@ class Tracker:
             cost = np.linalg.norm(xy[:, None, :] - pred[None], axis=2)
             fresh = np.array([t.hits == 1 for t in self.tracks])
             gate = self.max_distance + np.where(fresh, self.max_speed * dt, 0.0)[None, :]
-            same = cls[:, None] == np.array([t.class_id for t in self.tracks])[None, :]
+            same = grp[:, None] == np.array([t.group for t in self.tracks])[None, :]
             rows, cols = assign(np.where(same, cost, np.inf), np.where(same, gate, -1.0), solver=self.solver)
             for d, k in zip(rows.tolist(), cols.tolist()):
-                self._update(self.tracks[k], xy[d], now)
+                self._update(self.tracks[k], xy[d], now, int(cls[d]))
                 ids[d] = self.tracks[k].id
                 matched_tracks.add(k)
+        self._merge_fragments(ids, xy, grp)
         survivors = []
         for k, t in enumerate(self.tracks):
             if k not in matched_tracks:
                 t.misses += 1
                 t.age += 1
-            if t.misses <= self.max_misses:
+            static = t.hits > 1 and float(np.hypot(*t.velocity)) < self.static_speed
+            if t.misses <= (self.max_misses_static if static else self.max_misses):
                 survivors.append(t)
         self.tracks = survivors
         for d in np.flatnonzero(ids == 0).tolist():
-            t = Track(id=self._new_id(), class_id=int(cls[d]), position=xy[d].copy(), velocity=np.zeros(2), stamp=now)
+            t = Track(id=self._new_id(), class_id=int(cls[d]), position=xy[d].copy(), velocity=np.zeros(2),
+                      stamp=now, group=int(grp[d]))
             self.tracks.append(t)
             ids[d] = t.id
         return ids
 
-    def _update(self, t: Track, xy: np.ndarray, now: float) -> None:
-        """A track matched at ``xy`` (tracking frame) at time ``now``."""
+    def _merge_fragments(self, ids: np.ndarray, xy: np.ndarray, grp: np.ndarray) -> None:
+        """Unmatched objects (id 0) within ``merge_radius`` of a matched object of their group take
+        its id (in place): a split object stays one track."""
+        if self.merge_radius <= 0:
+            return
+        matched, free = np.flatnonzero(ids > 0), np.flatnonzero(ids == 0)
+        if not matched.size or not free.size:
+            return
+        d = np.linalg.norm(xy[free][:, None] - xy[matched][None], axis=2)
+        d[grp[free][:, None] != grp[matched][None, :]] = np.inf
+        near = d.argmin(axis=1)
+        ok = d[np.arange(free.size), near] <= self.merge_radius
+        ids[free[ok]] = ids[matched[near[ok]]]
+
+    def _update(self, t: Track, xy: np.ndarray, now: float, class_id: int) -> None:
+        """A track matched at ``xy`` (tracking frame) at time ``now`` by an object of ``class_id``."""
+        t.class_id = class_id
         measured = (xy - t.position) / max(now - t.stamp, 1e-6)
         t.velocity = measured if t.hits == 1 else (1 - self.smoothing) * t.velocity + self.smoothing * measured
         t.position, t.stamp = xy.copy(), now
@@ -266,17 +340,13 @@ class Tracker:
         track ids and whose ``objects()`` carry ``track_id``, ``age`` and ``velocity`` (m/s, x y z
         in the scan's sensor axes: the object's own velocity over the ground with poses, relative
         to the sensor without). Objects are associated on the mean of their points."""
-        inst = np.asarray(result.instance)[result.in_range]
-        xyz = np.asarray(result.in_range_xyz, dtype=np.float64)
-        k = int(inst.max(initial=0))
-        counts = np.bincount(inst, minlength=k + 1)
-        present = np.flatnonzero(counts[1:] > 0) + 1
-        cent = np.stack([np.bincount(inst, weights=xyz[:, a], minlength=k + 1) for a in range(3)], axis=1)
-        cent = cent[present] / counts[present, None]
-        first = np.zeros(k + 1, dtype=np.int64)
-        first[inst[::-1]] = np.arange(inst.size)[::-1]  # a point of each instance (one class each)
-        classes = np.asarray(result.semantic)[result.in_range][first[present]]
-        ids = self.step(cent, classes, pose=pose, stamp=stamp)
+        present, cent, classes = instance_centroids(result.in_range_xyz, np.asarray(result.semantic)[result.in_range],
+                                                    np.asarray(result.instance)[result.in_range])
+        groups = None
+        if self.gate == "group":
+            table = class_groups(result.class_names)
+            groups = np.array([table.get(int(c), 1000 + int(c)) for c in classes], dtype=np.int64)
+        ids = self.step(cent, classes, pose=pose, stamp=stamp, groups=groups)
         lut = np.zeros(int(np.asarray(result.instance).max(initial=0)) + 1, dtype=np.int64)
         lut[present] = ids
         rot = np.eye(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, :3]

@@ -22,14 +22,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from scan.runtime.bag_tf import TFMESSAGE, matrix_quaternion
 from scan.runtime.bag_writer import BagWriter
 from scan.runtime.io import read_bin
 
-__all__ = ["DriverLayout", "DRIVERS", "START_NS", "STAMP_LAG_NS", "driver_cloud", "write_drive", "sequence_scans"]
+__all__ = ["DriverLayout", "DRIVERS", "START_NS", "STAMP_LAG_NS", "driver_cloud", "write_drive", "sequence_scans",
+           "sequence_poses"]
 
 F32, U8, U16, U32 = 7, 2, 4, 6
 #: Bag time of the first message (ns): 2023-11-14 22:13:20 UTC, fixed so that bags are reproducible.
@@ -115,11 +117,26 @@ def _message(bag: BagWriter, cloud: np.ndarray, layout: DriverLayout, stamp: int
                             is_dense=True)
 
 
+def _tf_message(bag: BagWriter, pose: np.ndarray, stamp: int, parent: str, child: str):
+    """A ``tf2_msgs/TFMessage`` holding one transform child → parent (float[4, 4] ``pose``)."""
+    t = bag.store.types
+    x, y, z, w = matrix_quaternion(pose[:3, :3])
+    tr = t["geometry_msgs/msg/Transform"](
+        translation=t["geometry_msgs/msg/Vector3"](x=float(pose[0, 3]), y=float(pose[1, 3]), z=float(pose[2, 3])),
+        rotation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
+    stamped = t["geometry_msgs/msg/TransformStamped"](header=bag.header(stamp, parent), child_frame_id=child,
+                                                      transform=tr)
+    return t[TFMESSAGE](transforms=[stamped])
+
+
 def write_drive(target: Path, scans: Iterable[np.ndarray], *, driver: str = "velodyne", topic: str = "/points",
                 frame_id: str = "lidar", rate_hz: float = 10.0, storage: str = "sqlite3",
-                start_ns: int = START_NS) -> int:
+                start_ns: int = START_NS, poses: Sequence[np.ndarray] | None = None,
+                world_frame: str = "odom") -> int:
     """Write ``scans`` (float32[N, 4] each) as a drive at ``target`` (``.mcap``, ``.db3``, ROS 1
-    ``.bag``, or a rosbag2 folder of ``storage``), one PointCloud2 per scan; returns the count."""
+    ``.bag``, or a rosbag2 folder of ``storage``), one PointCloud2 per scan; returns the count.
+    poses: float[4, 4] sensor → world of each scan, written on ``/tf`` (``frame_id`` in
+    ``world_frame``, at the cloud's stamp and bag time) as a vehicle's odometry is."""
     if driver not in DRIVERS:
         raise ValueError(f"unknown driver layout {driver!r}; known: {', '.join(DRIVERS)}")
     if not rate_hz > 0:
@@ -128,8 +145,14 @@ def write_drive(target: Path, scans: Iterable[np.ndarray], *, driver: str = "vel
     n = 0
     with BagWriter(Path(target), storage=storage) as bag:
         conn = bag.add_connection(topic, "sensor_msgs/msg/PointCloud2")
+        tf_conn = None if poses is None else bag.add_connection("/tf", TFMESSAGE)
         for i, points in enumerate(scans):
             log_ns = start_ns + int(round(i * period * 1e9))
+            if tf_conn is not None:
+                if i >= len(poses):
+                    raise ValueError(f"{len(poses)} poses for more scans than that")
+                bag.write(tf_conn, log_ns, _tf_message(bag, np.asarray(poses[i], np.float64), log_ns - STAMP_LAG_NS,
+                                                       world_frame, frame_id))
             cloud = driver_cloud(np.asarray(points, np.float32), driver, period)
             bag.write(conn, log_ns, _message(bag, cloud, layout, log_ns - STAMP_LAG_NS, frame_id, i))
             n += 1
@@ -145,3 +168,15 @@ def sequence_scans(folder: Path) -> Iterator[np.ndarray]:
     if not files:
         raise ValueError(f"{folder}: no .bin scans (looked in {scan_dir})")
     return (read_bin(f) for f in files)
+
+
+def sequence_poses(folder: Path) -> np.ndarray | None:
+    """float64[F, 4, 4] sensor poses of a SemanticKITTI sequence folder (``poses.txt``, through
+    ``calib.txt``'s ``Tr`` when it has one), or None when it has no ``poses.txt``."""
+    from scan.runtime.tracking import read_kitti_poses
+
+    folder = Path(folder)
+    if not (folder / "poses.txt").is_file():
+        return None
+    calib = folder / "calib.txt"
+    return read_kitti_poses(folder / "poses.txt", calib if calib.is_file() else None)

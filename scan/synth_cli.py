@@ -100,7 +100,7 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
     """scan-synth --bag: generated scans of ``sensor`` (a moving sensor with ``drive``), or those of
     --from, as a drive."""
     try:
-        from scan.synth_bag import sequence_scans, write_drive
+        from scan.synth_bag import sequence_poses, sequence_scans, write_drive
     except ImportError as e:
         raise click.ClickException(str(e)) from None
     from scan.synth import get_sensor, synthetic_sequence
@@ -110,9 +110,10 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
     try:
         with progressbar(length=frames, label=f"synthesising {plural(frames, 'scan')}",
                          quiet=quiet or from_dir is not None, show_pos=True) as bar:
+            spec = get_sensor(sensor)
+            made, world = synthetic_sequence(sequence, frames, seed, spec, drive) if from_dir is None else (None, None)
+
             def generated():
-                spec = get_sensor(sensor)
-                made, _ = synthetic_sequence(sequence, frames, seed, spec, drive)
                 # The bag layouts carry reflectance x 255, as the drivers report it: back from the
                 # sensor's own unit first.
                 to_reflectance = np.float32(KITTI_INTENSITY_MAX / spec.intensity_max)
@@ -123,7 +124,8 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
                     bar.update(1)
 
             scans = sequence_scans(from_dir) if from_dir is not None else generated()
-            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
+            poses = world.poses if world is not None else sequence_poses(from_dir) if from_dir is not None else None
+            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate, poses=poses)
     except (ValueError, OSError, ImportError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"wrote {plural(n, 'message')} on {topic} ({layout} layout, {rate:g} Hz) to {bag} "

@@ -214,3 +214,51 @@ def test_scan_infer_track_keeps_ids_over_a_static_sequence(tmp_path, small_scans
     bad = CliRunner().invoke(main, [str(tmp_path / "data"), "--sequences", "08", "-o", str(tmp_path / "o2"),
                                     "--track", "--jobs", "2"])
     assert bad.exit_code != 0 and "--track" in bad.output
+
+
+def test_class_groups_join_the_classes_an_object_flips_between() -> None:
+    from scan.runtime.objects import output_class_names
+    from scan.runtime.tracking import class_groups
+
+    kitti = class_groups(output_class_names(19))
+    assert kitti[10] == kitti[18] == kitti[20] == kitti[252] == kitti[13]  # car, truck, other-vehicle, moving-car, bus
+    assert kitti[11] == kitti[31] == kitti[15] != kitti[10]                # bicycle, bicyclist, motorcycle
+    assert kitti[30] == kitti[254] not in (kitti[10], kitti[11])           # person, moving-person
+    assert kitti[40] == 1040 and kitti[50] == 1050                         # stuff: a group of its own
+    nus = class_groups(output_class_names(16))
+    assert nus[4] == nus[10] == nus[3] == kitti[10] and nus[7] == kitti[30]  # car, truck, bus; pedestrian
+
+
+@pytest.mark.parametrize("gate,same", [("class", False), ("group", True)])
+def test_an_object_whose_class_flips_keeps_its_id_with_group_gating(gate: str, same: bool) -> None:
+    tr = Tracker(gate=gate)
+    classes = [CAR, CAR, 18, CAR, 18]  # car, car, truck, car, truck
+    groups = [1, 1, 1, 1, 1]
+    ids = [int(tr.step(np.array([(5.0 + 0.5 * t, 2.0)]), np.array([c]),
+                       groups=np.array([g]) if gate == "group" else None)[0])
+           for t, (c, g) in enumerate(zip(classes, groups))]
+    assert (ids == [1] * 5) is same, ids
+
+
+def test_a_fragment_of_a_split_object_takes_its_id_but_neighbours_do_not() -> None:
+    """Scan 1 splits the car into two fragments 0.9 m apart; two persons 1.6 m apart stay two."""
+    tr = Tracker(merge_radius=1.2)
+    tr.step(np.array([(10.0, 0.0), (20.0, 0.0), (21.6, 0.0)]), np.array([CAR, PERSON, PERSON]))
+    ids = tr.step(np.array([(10.3, 0.2), (9.5, -0.5), (20.0, 0.0), (21.6, 0.0)]),
+                  np.array([CAR, CAR, PERSON, PERSON])).tolist()
+    assert ids[:2] == [1, 1] and ids[2:] == [2, 3]
+    ids = Tracker().step(np.array([(10.3, 0.2), (9.5, -0.5)]), np.array([CAR, CAR])).tolist()
+    assert ids == [1, 2]  # merging is off by default
+
+
+@pytest.mark.parametrize("speed,same", [(0.0, True), (5.0, False)])
+def test_a_parked_car_lives_longer_behind_an_occluder(speed: float, same: bool) -> None:
+    """Hidden for 6 scans: a parked car (world frame) survives with max_misses_static=10, a car
+    at 5 m/s does not (max_misses 3)."""
+    tr = Tracker(max_misses=3, max_misses_static=10)
+    for t in range(4):
+        tr.step(np.array([(speed * 0.1 * t, 3.0)]), np.array([CAR]))
+    for _t in range(6):
+        tr.step(np.zeros((0, 2)), np.zeros(0, np.int64))
+    back = int(tr.step(np.array([(speed * 0.1 * 10, 3.0)]), np.array([CAR]))[0])
+    assert (back == 1) is same
