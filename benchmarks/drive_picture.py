@@ -76,8 +76,10 @@ def render_strip(data: Path, pred: Path, sequence: str, frames: list[int], *, ex
     size, gap, head = grid.size, 8, 28
     out = Image.new("RGB", (len(frames) * size + (len(frames) - 1) * gap, size + head), BACKGROUND)
     draw = ImageDraw.Draw(out)
-    font = ImageFont.load_default(size=16)
-    small = ImageFont.load_default(size=12)
+    try:
+        font, small = ImageFont.load_default(size=16), ImageFont.load_default(size=12)
+    except TypeError:  # Pillow built without FreeType: the fixed bitmap font
+        font = small = ImageFont.load_default()
     for n, k in enumerate(frames):
         xyz, inst, ids, cent = scans[k]
         centre = poses[k][:2, 3]

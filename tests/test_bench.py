@@ -236,3 +236,27 @@ def test_bench_exports_a_preset(tmp_path: Path, tiny_scans: list[np.ndarray]) ->
     assert doc["model"]["exported_preset"] == "small"
     assert doc["formulation"]["torch_weights"].startswith("the same model")
     assert _positive(doc["torch_eager_ms"]) and _positive(doc["speedup_vs_torch"])
+
+
+def test_bench_track_times_the_tracker_beside_the_stages(tmp_path: Path, exported_small: Any,
+                                                         tiny_scans: list[np.ndarray]) -> None:
+    seq = tmp_path / "sequences" / "00"
+    for k in range(3):
+        write_bin(seq / "velodyne" / f"{k:06d}.bin", tiny_scans[0])
+    (seq / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 3)
+    out = tmp_path / "drive.json"
+    res = CliRunner().invoke(main, [str(seq), "--track", "-m", str(exported_small.onnx_path), "--threads", "1",
+                                    "-o", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "3 scans of" in res.output and "world frame" in res.output and "of the end-to-end time" in res.output
+    doc = json.loads(out.read_text())
+    assert doc["frames"] == 3 and doc["poses"] is True
+    for k in ("preprocess", "graph", "postprocess", "tracking", "end_to_end"):
+        assert len(doc["samples_ms"][k]) == 3 and all(_positive(v) for v in doc["samples_ms"][k])
+    for a, b, c, t, e in zip(*(doc["samples_ms"][k] for k in ("preprocess", "graph", "postprocess", "tracking",
+                                                              "end_to_end"))):
+        assert a + b + c + t <= e * 1.001  # the stages lie inside the end-to-end span
+    assert 0 < doc["tracking_share"] < 1
+    bad = CliRunner().invoke(main, [str(seq / "velodyne" / "000000.bin"), "--track", "-m",
+                                    str(exported_small.onnx_path)])
+    assert bad.exit_code == 2 and "sequence folder" in bad.output

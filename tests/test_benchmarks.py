@@ -200,3 +200,48 @@ def test_track_sequence_drive_is_rigid_and_written_as_kitti(tmp_path) -> None:
         np.testing.assert_allclose(world[50:], pts[50:, :3], atol=1e-4)  # the static points stay put
         np.testing.assert_allclose(world[:50, 1], pts[:50, 1] + 0.5 * k, atol=1e-4)  # the car moves 5 m/s
         np.testing.assert_array_equal(np.fromfile(seq / "labels" / f"{k:06d}.label", np.uint32), labels)
+
+
+def test_drive_assoc_oracle_and_shuffled_ids() -> None:
+    from drive_assoc import oracle_ids, shuffled_ids
+
+    gt_sem = np.array([1, 1, 1, 6, 6, 9, 9, 1])
+    gt_inst = np.array([3, 3, 3, 4, 4, 0, 0, 0])
+    pred = np.array([1, 1, 2, 2, 2, 5, 0, 7])
+    got, fresh = oracle_ids(pred, gt_sem, gt_inst, 100)
+    # instance 1 lies on car 3; 2 on car 3 (1 point) and person 4 (2 points); 5 on stuff; 7 on a car without id
+    assert got.tolist() == [(1 << 16) | 3] * 2 + [(6 << 16) | 4] * 3 + [100, 0, 101] and fresh == 102
+    rng = np.random.default_rng(1)
+    inst = np.array([0, 5, 5, 9, 0, 2])
+    s = shuffled_ids(inst, rng)
+    assert (s == 0).tolist() == (inst == 0).tolist() and sorted(set(s[s > 0].tolist())) == [1, 2, 3]
+    assert s[1] == s[2] and len({s[1], s[3], s[5]}) == 3
+
+
+def test_drive_picture_colours_tracks(tmp_path) -> None:
+    pytest.importorskip("PIL", reason="the viz extra (Pillow) is not installed")
+    from drive_picture import render_strip
+
+    from scan.runtime.viz.palette import instance_colours
+
+    seq, pred = tmp_path / "sequences" / "00", tmp_path / "pred" / "sequences" / "00" / "predictions"
+    (seq / "velodyne").mkdir(parents=True)
+    pred.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    poses = []
+    for k in range(3):
+        road = np.c_[rng.uniform(-20, 20, (400, 2)), np.full(400, -1.7), np.zeros(400)]
+        car = np.c_[rng.uniform(4, 6, (100, 1)), rng.uniform(2, 3.5, (100, 1)), rng.uniform(-1.5, 0, (100, 1)),
+                    np.zeros((100, 1))]
+        car[:, 0] -= k  # a parked car seen from a sensor 1 m further along x each scan
+        np.r_[road, car].astype(np.float32).tofile(seq / "velodyne" / f"{k:06d}.bin")
+        np.r_[np.full(400, 40), np.full(100, (7 << 16) | 10)].astype(np.uint32).tofile(pred / f"{k:06d}.label")
+        poses.append(f"1 0 0 {k} 0 1 0 0 0 0 1 0")
+    (seq / "poses.txt").write_text("\n".join(poses) + "\n")
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    img = np.asarray(render_strip(tmp_path, tmp_path / "pred", "00", [0, 2], extent=10.0, pixel=0.1))
+    colour = instance_colours(np.array([7]))[0]
+    panel = img[28:, :200]
+    rows, cols = np.nonzero((panel == colour).all(axis=2))
+    assert rows.size > 50  # track 7 is drawn in its colour: x 4..6 m ahead (rows 40-60), y 2..3.5 m left
+    assert 38 <= np.median(rows) <= 62 and 63 <= np.median(cols) <= 82
