@@ -202,68 +202,74 @@ def _row(name: str, ev: LSTQEvaluator) -> dict[str, float]:
     return {"name": name, **{k: r[k] for k in ("lstq", "s_assoc", "s_cls", "num_tubes", "id_switches")}}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("root", type=Path)
-    ap.add_argument("--sequences", required=True, help="comma-separated")
-    ap.add_argument("--frames", type=int, default=None, help="the first N frames of each drive")
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--setting", action="append", default=[], help="post-processing overrides, key=value[,…]")
-    ap.add_argument("--tracker", action="append", default=[], help="Tracker keyword arguments, key=value[,…]")
-    ap.add_argument("--cache", type=Path, default=None)
-    ap.add_argument("-o", "--output", type=Path, default=None)
-    args = ap.parse_args(argv)
-    settings = _parse(args.setting) or [{}]
-    trackers = _parse(args.tracker) or [{}]
+def _fill(args: argparse.Namespace) -> int:
+    """--fill-only: the graph outputs and labels of every drive into --cache, nothing scored."""
+    if args.cache is None:
+        raise SystemExit("--fill-only needs --cache")
     predictor = Predictor(args.model)
-    min_pts = int(predictor.config.min_instance_points)
-    gt_runs = [("GT segmentation, oracle ids", None, 0)] + [
-        (f"GT segmentation, tracker {_name(t)}", t, 0) for t in trackers] + [
-        (f"GT >= {min_pts} points a scan, tracker {_name(t)}", t, min_pts) for t in trackers]
-    evs: dict[str, LSTQEvaluator] = {}
-    sizes: dict[tuple[str, int, int], float] = {}
-    rng = np.random.default_rng(0)
     for seq in args.sequences.split(","):
-        drive = Drive(args.root, seq, args.frames)
-        pts = [read_scan(f.scan_path) for f in drive.frames]
-        gt = [read_label(f.label_path) for f in drive.frames]
-        gs = [map_raw_to_learning(g & 0xFFFF).astype(np.int64) for g in gt]
-        gi = [np.where(np.isin(s, KITTI_THING_IDS), (g >> 16).astype(np.int64), 0) for s, g in zip(gs, gt)]
-        seen: dict[tuple[int, int], list[int]] = {}
-        for s, i in zip(gs, gi):
-            keys, n = np.unique(np.stack([s[i > 0], i[i > 0]], 1), axis=0, return_counts=True)
-            for key, c in zip(map(tuple, keys.tolist()), n.tolist()):
-                seen.setdefault(key, []).append(c)
-        sizes.update({(seq, c, g): float(np.mean(v)) for (c, g), v in seen.items()})
-        runs: list[tuple[str, list[np.ndarray], list[np.ndarray]]] = []
-        for name, opts, floor in gt_runs:
-            if opts is None:
-                inst = gi
-            else:
-                kept = []
-                for i in gi:
-                    ids, n = np.unique(i, return_counts=True)
-                    kept.append(np.where(np.isin(i, ids[n >= floor]), i, 0))
-                inst = track(drive, pts, [g & 0xFFFF for g in gt], [shuffled_ids(i, rng) for i in kept], opts)
-            runs.append((name, gs, inst))
-        for setting, labels in zip(settings, predicted_labels(drive, predictor, settings, args.cache)):
-            ps = [map_raw_to_learning(la & 0xFFFF).astype(np.int64) for la in labels]
-            pi = [(la >> 16).astype(np.int64) for la in labels]
-            sn = _name(setting)
-            runs.append((f"model [{sn}], scan ids", ps, pi))
-            for t in trackers:
-                runs.append((f"model [{sn}], tracker {_name(t)}", ps,
-                             track(drive, pts, [la & 0xFFFF for la in labels], pi, t)))
-            fresh, oracle = 1 << 24, []
-            for p, s, i in zip(pi, gs, gi):
-                o, fresh = oracle_ids(p, s, i, fresh)
-                oracle.append(o)
-            runs.append((f"model [{sn}], oracle association", ps, oracle))
-        for name, ps, pi in runs:
-            ev = evs.setdefault(name, LSTQEvaluator())
-            for p, q, s, i in zip(ps, pi, gs, gi):
-                ev.add(seq, p, q, s, i)
-    print(f"{args.sequences}: {sum(e.num_scans for e in evs.values()) // max(len(evs), 1)} scans")
+        predicted_labels(Drive(args.root, seq, args.frames), predictor, _parse(args.setting) or [{}], args.cache)
+    return 0
+
+
+Run = tuple[str, list[np.ndarray], list[np.ndarray]]
+
+
+def gt_runs(drive: Drive, pts: list[np.ndarray], gt: list[np.ndarray], gi: list[np.ndarray],
+            trackers: list[dict[str, float]], floor: int, rng: np.random.Generator) -> list[Run]:
+    """The ground-truth rows: (name, semantic, instance ids per frame) with the GT ids, through each
+    tracker under ids drawn per scan, and the same without the instances under ``floor`` points."""
+    gs = [map_raw_to_learning(g & 0xFFFF).astype(np.int64) for g in gt]
+    runs: list[Run] = [("GT segmentation, oracle ids", gs, gi)]
+    kept = []
+    for i in gi:
+        ids, n = np.unique(i, return_counts=True)
+        kept.append(np.where(np.isin(i, ids[n >= floor]), i, 0))
+    for name, inst in (("GT segmentation", gi), (f"GT >= {floor} points a scan", kept)):
+        for t in trackers:
+            runs.append((f"{name}, tracker {_name(t)}", gs,
+                         track(drive, pts, [g & 0xFFFF for g in gt], [shuffled_ids(i, rng) for i in inst], t)))
+    return runs
+
+
+def model_runs(drive: Drive, pts: list[np.ndarray], labels: list[np.ndarray], setting: str,
+               trackers: list[dict[str, float]], gs: list[np.ndarray], gi: list[np.ndarray],
+               write: Path | None) -> list[Run]:
+    """The model's rows for one setting: scan ids, each tracker, oracle association. ``write``: the
+    first tracker's labels go to ``write/<setting>/sequences/XX/predictions`` (for scan-eval --4d)."""
+    ps = [map_raw_to_learning(la & 0xFFFF).astype(np.int64) for la in labels]
+    pi = [(la >> 16).astype(np.int64) for la in labels]
+    runs: list[Run] = [(f"model [{setting}], scan ids", ps, pi)]
+    for n, t in enumerate(trackers):
+        ids = track(drive, pts, [la & 0xFFFF for la in labels], pi, t)
+        runs.append((f"model [{setting}], tracker {_name(t)}", ps, ids))
+        if write is not None and n == 0:
+            folder = write / setting / "sequences" / drive.sequence / "predictions"
+            folder.mkdir(parents=True, exist_ok=True)
+            for frame, la, i in zip(drive.frames, labels, ids):
+                ((la & 0xFFFF) | (i.astype(np.uint32) << np.uint32(16))).astype(np.uint32).tofile(
+                    folder / f"{frame.frame}.label")
+    fresh, oracle = 1 << 24, []
+    for p, s, i in zip(pi, gs, gi):
+        o, fresh = oracle_ids(p, s, i, fresh)
+        oracle.append(o)
+    runs.append((f"model [{setting}], oracle association", ps, oracle))
+    return runs
+
+
+def _tube_sizes(seq: str, gs: list[np.ndarray], gi: list[np.ndarray]) -> dict[tuple[str, int, int], float]:
+    """(sequence, class, id) → mean points of the tube in the scans where it is seen."""
+    seen: dict[tuple[int, int], list[int]] = {}
+    for s, i in zip(gs, gi):
+        keys, n = np.unique(np.stack([s[i > 0], i[i > 0]], 1), axis=0, return_counts=True)
+        for key, c in zip(map(tuple, keys.tolist()), n.tolist()):
+            seen.setdefault(key, []).append(c)
+    return {(seq, c, g): float(np.mean(v)) for (c, g), v in seen.items()}
+
+
+def _report(evs: dict[str, LSTQEvaluator], sizes: dict, title: str) -> dict:
+    """Print the table and the tube breakdowns; returns them for the JSON."""
+    print(f"{title}: {sum(e.num_scans for e in evs.values()) // max(len(evs), 1)} scans")
     print(f"{'':<62}{'LSTQ':>7}{'S_assoc':>9}{'S_cls':>7}{'tubes':>7}{'id sw':>7}")
     table = [_row(name, ev) for name, ev in evs.items()]
     breakdown = {}
@@ -277,8 +283,53 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             print(f"{r['points per scan']:<12}{r['tubes']:>7}{r['untouched']:>11}{100 * r['assoc']:>8.2f}"
                   f"{100 * r['share of loss']:>15.1f}")
+    return {"table": table, "breakdown": breakdown}
+
+
+def _arguments(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path)
+    ap.add_argument("--sequences", required=True, help="comma-separated")
+    ap.add_argument("--frames", type=int, default=None, help="the first N frames of each drive")
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--setting", action="append", default=[], help="post-processing overrides, key=value[,…]")
+    ap.add_argument("--tracker", action="append", default=[], help="Tracker keyword arguments, key=value[,…]")
+    ap.add_argument("--gt-floor", type=int, default=40, help="points a scan of the 'GT >= N points' rows")
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--write", type=Path, default=None, help="write each setting's tracked labels under this root")
+    ap.add_argument("--fill-only", action="store_true", help="only fill --cache (graph outputs, labels); no scores")
+    ap.add_argument("-o", "--output", type=Path, default=None)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _arguments(argv)
+    if args.fill_only:
+        return _fill(args)
+    settings = _parse(args.setting) or [{}]
+    trackers = _parse(args.tracker) or [{}]
+    predictor = Predictor(args.model)
+    evs: dict[str, LSTQEvaluator] = {}
+    sizes: dict[tuple[str, int, int], float] = {}
+    rng = np.random.default_rng(0)
+    for seq in args.sequences.split(","):
+        drive = Drive(args.root, seq, args.frames)
+        pts = [read_scan(f.scan_path) for f in drive.frames]
+        gt = [read_label(f.label_path) for f in drive.frames]
+        gs = [map_raw_to_learning(g & 0xFFFF).astype(np.int64) for g in gt]
+        gi = [np.where(np.isin(s, KITTI_THING_IDS), (g >> 16).astype(np.int64), 0) for s, g in zip(gs, gt)]
+        sizes.update(_tube_sizes(seq, gs, gi))
+        runs = gt_runs(drive, pts, gt, gi, trackers, args.gt_floor, rng)
+        for setting, labels in zip(settings, predicted_labels(drive, predictor, settings, args.cache)):
+            runs += model_runs(drive, pts, labels, _name(setting), trackers, gs, gi, args.write)
+        for name, ps, pi in runs:
+            ev = evs.setdefault(name, LSTQEvaluator())
+            for p, q, s, i in zip(ps, pi, gs, gi):
+                ev.add(seq, p, q, s, i)
+        print(f"  drive {seq} scored", file=sys.stderr, flush=True)
+    doc = _report(evs, sizes, args.sequences)
     if args.output:
-        args.output.write_text(json.dumps({"table": table, "breakdown": breakdown}, indent=1) + "\n")
+        args.output.write_text(json.dumps(doc, indent=1) + "\n")
     return 0
 
 

@@ -1,10 +1,11 @@
 """What the post-processing does after grouping: drop instances a stack should not see, and give
 every point of a scan a class. numpy only.
 
-``filter_instances`` removes instances with fewer than ``min_points`` points or a centroid score
-below ``min_score``. Their points keep their class; within ``join_radius`` metres of a point of a
-kept instance of the same class they join the nearest such instance, otherwise they get instance
-0. Kept instances are renumbered 1..K'' in their original (score) order.
+``filter_instances`` removes instances with fewer than ``min_points`` points, a centroid score
+below ``min_score``, or fewer than ``small_points`` points and a score below ``small_min_score``.
+Their points keep their class; within ``join_radius`` metres of a point of a kept instance of the
+same class they join the nearest such instance, otherwise they get instance 0. Kept instances are
+renumbered 1..K'' in their original (score) order.
 
 ``nearest_index`` finds, for the points outside the voxel range, the nearest in-range point within
 a radius (3-D distance, lowest index on ties), exactly as a brute-force search would; the
@@ -164,20 +165,24 @@ def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, d
 
 
 def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, scores: np.ndarray, *,
-                     min_points: int, min_score: float, join_radius: float) -> tuple[np.ndarray, np.ndarray]:
+                     min_points: int, min_score: float, join_radius: float, small_points: int = 0,
+                     small_min_score: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Drop small and low-score instances.
 
     xyz: float32[N, 3] metres; semantic: int64[N] classes (one per instance); instance: int32[N],
     1..K (0: none); scores: float32[K], score of instance k + 1 in row k, decreasing.
-    An instance is dropped when it has fewer than ``min_points`` points or its score is below
-    ``min_score``. A point of a dropped instance joins the kept instance of the nearest point of
-    its own class within ``join_radius`` metres (0: never), else it gets instance 0.
+    An instance is dropped when it has fewer than ``min_points`` points, its score is below
+    ``min_score``, or it has fewer than ``small_points`` points and a score below
+    ``small_min_score`` (a small instance must be a confident one). A point of a dropped instance
+    joins the kept instance of the nearest point of its own class within ``join_radius`` metres
+    (0: never), else it gets instance 0.
 
     Returns (instance int32[N], renumbered 1..K'' in the kept instances' order; kept bool[K]).
     """
     k = scores.shape[0]
     counts = np.bincount(instance, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)
+    kept &= (counts >= small_points) | (scores >= np.float32(small_min_score))
     if kept.all():
         return instance, kept
     new_id = np.zeros(k + 1, dtype=np.int32)

@@ -40,7 +40,10 @@ def input_options(f):
         click.option("--max-points", type=click.IntRange(min=1), default=DEFAULT_MAX_POINTS, show_default=True,
                      help="Refuse a scan with more points than this (memory budget)."),
         click.option("--min-instance-points", type=click.IntRange(min=1), default=None,
-                     help="Drop instances with fewer points [default: the model's, 40 for the bundled one]."),
+                     help="Drop instances with fewer points [default: the model's, 10 for the bundled one]."),
+        click.option("--small-instance-points", type=click.IntRange(min=0), default=None,
+                     help="An instance with fewer points needs a centroid score of 0.5 (the model's "
+                          "small_instance_min_score) [default: the model's, 40 for the bundled one; 0: no such rule]."),
         click.option("--instance-min-score", type=click.FloatRange(0, 1), default=None,
                      help="Drop instances whose centroid score is lower [default: the model's, 0.3]."),
         click.option("--track", is_flag=True,
@@ -87,6 +90,7 @@ def predictor_options(input_side: dict[str, object]) -> dict[str, object]:
                 strict_input=input_side["strict_input"], max_voxels=input_side["max_voxels"],
                 max_points=input_side["max_points"], sensor_height=input_side["sensor_height"],
                 min_instance_points=input_side["min_instance_points"],
+                small_instance_points=input_side["small_instance_points"],
                 instance_min_score=input_side["instance_min_score"],
                 pre_processing=input_side["pre_processing"])
 

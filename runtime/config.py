@@ -29,7 +29,7 @@ MAX_NMS_KERNEL = 31
 _POSITIVE_INTS = ("channels", "point_in_features", "ssc_per_block", "attn_heads", "attn_dim_head", "attn_depth",
                   "attn_nb_features", "attn_ff_mult", "attn_redraw_interval", "bev_ssc_layers", "num_classes",
                   "top_k", "nms_kernel", "max_points_per_voxel", "min_instance_points")
-_NONNEGATIVE_INTS = ("mss_ssc_layers",)
+_NONNEGATIVE_INTS = ("mss_ssc_layers", "small_instance_points")
 
 
 def _is_int(v: Any) -> bool:
@@ -66,6 +66,8 @@ def _check_fields(c: "ScanConfig") -> None:
         raise ValueError(f"score_threshold must be a number in [0, 1), got {c.score_threshold!r}")
     if not _is_number(c.instance_min_score) or not 0.0 <= c.instance_min_score <= 1.0:
         raise ValueError(f"instance_min_score must be a number in [0, 1], got {c.instance_min_score!r}")
+    if not _is_number(c.small_instance_min_score) or not 0.0 <= c.small_instance_min_score <= 1.0:
+        raise ValueError(f"small_instance_min_score must be a number in [0, 1], got {c.small_instance_min_score!r}")
     if not _is_number(c.instance_join_radius) or c.instance_join_radius < 0:
         raise ValueError(f"instance_join_radius must be a finite number >= 0 (metres), got {c.instance_join_radius!r}")
     if not _is_number(c.out_of_range_radius) or c.out_of_range_radius < 0:
@@ -146,11 +148,17 @@ class ScanConfig:
     score_threshold: float = 0.1
     nms_kernel: int = 3
     #: Instances with fewer points than this, or a centroid score below ``instance_min_score``, are
-    #: dropped after grouping; their points join the nearest kept instance of their class within
-    #: ``instance_join_radius`` metres, else get instance 0 (``runtime/cleanup.py``).
-    min_instance_points: int = 40
+    #: dropped after grouping (and small ones with a low score, below); their points join the nearest
+    #: kept instance of their class within ``instance_join_radius`` metres, else get instance 0
+    #: (``runtime/cleanup.py``).
+    min_instance_points: int = 10
     instance_min_score: float = 0.3
     instance_join_radius: float = 2.0
+    #: An instance with fewer points than this is kept only with a score of at least
+    #: ``small_instance_min_score`` (a far car of 15 points is found with a high score, a phantom
+    #: of 15 points with a low one: docs/runtime.md has the measurement). 0 points: no such rule.
+    small_instance_points: int = 40
+    small_instance_min_score: float = 0.5
     #: A point outside the voxel range takes the class of its nearest in-range point when that is
     #: at most this many metres away (instance 0); farther ones keep class 0.
     out_of_range_radius: float = 1.0

@@ -68,7 +68,8 @@ def describe_model(path: Path | None) -> str:
         filled = None
     if filled is not None:
         lines.append(f"  instances: min_instance_points {filled.min_instance_points}, instance_min_score "
-                     f"{filled.instance_min_score}, instance_join_radius {filled.instance_join_radius} m; "
+                     f"{filled.instance_min_score}, under {filled.small_instance_points} points score "
+                     f"{filled.small_instance_min_score}, instance_join_radius {filled.instance_join_radius} m; "
                      f"out_of_range_radius {filled.out_of_range_radius} m")
     if "input" not in raw:
         lines.append("input: (no input section) x, y, z in metres, intensity as SemanticKITTI reflectance in [0, 1]"

@@ -220,8 +220,10 @@ class Predictor:
     sensor_height (m above the road) or sensor_pose (4x4 vehicle-from-sensor, the vehicle frame
     on the road): where the sensor is, when not where the model expects it (``sensor_frame``);
     points are moved into the model's frame and the result's coordinates back.
-    min_instance_points / instance_min_score: override the model's post-processing settings
-    (``ScanConfig``): instances with fewer points, or a lower centroid score, are dropped.
+    min_instance_points / instance_min_score / small_instance_points: override the model's
+    post-processing settings (``ScanConfig``): instances with fewer points, or a lower centroid
+    score, are dropped, and so are those under small_instance_points points whose score is below
+    the config's ``small_instance_min_score``.
     pre_processing: "auto" (the compiled path when numba is installed, the ``fast`` extra), "numpy"
     or "compiled"; both give the same feeds bit for bit. ``self.pre_processing`` says which one runs.
 
@@ -233,7 +235,8 @@ class Predictor:
                  intensity: str = "as-is", strict_input: bool = False, max_voxels: int = DEFAULT_MAX_VOXELS,
                  max_points: int = DEFAULT_MAX_POINTS, sensor_height: float | None = None,
                  sensor_pose: np.ndarray | None = None, min_instance_points: int | None = None,
-                 instance_min_score: float | None = None, pre_processing: str = "auto") -> None:
+                 instance_min_score: float | None = None, small_instance_points: int | None = None,
+                 pre_processing: str = "auto") -> None:
         path = resolve_model_path(model_path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
@@ -246,7 +249,8 @@ class Predictor:
         self.session = opened.session
         self.metadata: ModelMetadata = opened.metadata
         overrides = {k: v for k, v in (("min_instance_points", min_instance_points),
-                                       ("instance_min_score", instance_min_score)) if v is not None}
+                                       ("instance_min_score", instance_min_score),
+                                       ("small_instance_points", small_instance_points)) if v is not None}
         self.config: ScanConfig = self.metadata.config.replace(**overrides)
         self.path = path
         self.policy = IntensityPolicy(self.metadata.input, self.config, scale=intensity_scale, mode=intensity,

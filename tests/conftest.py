@@ -50,7 +50,7 @@ MODEL_SEED = 0
 SESSION_EXTRA_METADATA = {"training": {"data": "none: random initialisation", "steps": 0}}
 #: The session model's post-processing: an untrained model's instances are small and weak, so the
 #: instance filter is off and the tests see some.
-SESSION_CONFIG_CHANGES = {"min_instance_points": 1, "instance_min_score": 0.0}
+SESSION_CONFIG_CHANGES = {"min_instance_points": 1, "instance_min_score": 0.0, "small_instance_points": 0}
 
 
 @dataclass(frozen=True)

@@ -41,9 +41,10 @@ def test_nearest_index_empty() -> None:
     np.testing.assert_array_equal(nearest_index(np.full((2, 3), 2.0), np.zeros((0, 3)), lo, hi), [-1, -1])
 
 
-def _brute_filter(xyz, sem, inst, scores, min_points, min_score, radius):
+def _brute_filter(xyz, sem, inst, scores, min_points, min_score, radius, small=0, small_score=0.0):
     k = len(scores)
-    kept = [((inst == i + 1).sum() >= min_points and (inst == i + 1).sum() > 0 and scores[i] >= min_score)
+    kept = [((inst == i + 1).sum() >= min_points and (inst == i + 1).sum() > 0 and scores[i] >= min_score
+             and ((inst == i + 1).sum() >= small or scores[i] >= small_score))
             for i in range(k)]
     new = {0: 0}
     n = 0
@@ -66,9 +67,10 @@ def _brute_filter(xyz, sem, inst, scores, min_points, min_score, radius):
     return out, np.array(kept)
 
 
-@pytest.mark.parametrize("min_points,min_score,radius", [(1, 0.0, 0.0), (5, 0.0, 0.0), (5, 0.5, 0.0),
-                                                         (8, 0.3, 1.5), (30, 0.0, 100.0)])
-def test_filter_instances_is_the_brute_force(min_points, min_score, radius) -> None:
+@pytest.mark.parametrize("min_points,min_score,radius,small,small_score",
+                         [(1, 0.0, 0.0, 0, 0.0), (5, 0.0, 0.0, 0, 0.0), (5, 0.5, 0.0, 0, 0.0), (8, 0.3, 1.5, 0, 0.0),
+                          (30, 0.0, 100.0, 0, 0.0), (5, 0.2, 1.5, 14, 0.6), (1, 0.0, 0.0, 12, 0.5)])
+def test_filter_instances_is_the_brute_force(min_points, min_score, radius, small, small_score) -> None:
     rng = np.random.default_rng(min_points)
     n, k = 300, 25
     xyz = rng.uniform(-10, 10, size=(n, 3)).astype(np.float32)
@@ -77,8 +79,8 @@ def test_filter_instances_is_the_brute_force(min_points, min_score, radius) -> N
     sem = rng.integers(1, 4, k + 1)[inst]  # one class per instance
     scores = np.sort(rng.uniform(0, 1, k).astype(np.float32))[::-1]
     got, kept = filter_instances(xyz, sem, inst, scores, min_points=min_points, min_score=min_score,
-                                 join_radius=radius)
-    want, want_kept = _brute_filter(xyz, sem, inst, scores, min_points, min_score, radius)
+                                 join_radius=radius, small_points=small, small_min_score=small_score)
+    want, want_kept = _brute_filter(xyz, sem, inst, scores, min_points, min_score, radius, small, small_score)
     np.testing.assert_array_equal(kept, want_kept)
     np.testing.assert_array_equal(got, want)
     ids = np.unique(got[got > 0])
@@ -113,7 +115,7 @@ def test_postprocess_drops_small_instances() -> None:
 
 
 def test_predictor_and_scan_infer_override_the_minimum(tmp_path, small_scans) -> None:
-    """The bundled model's defaults (40 points, score 0.3) and their overrides: no object under the
+    """The bundled model's defaults (10 points, score 0.3, 0.5 under 40 points) and their overrides: no object under the
     minimum size in the result, and none at all when the minimum exceeds every instance."""
     from click.testing import CliRunner
 
@@ -121,11 +123,16 @@ def test_predictor_and_scan_infer_override_the_minimum(tmp_path, small_scans) ->
     from scan.runtime.predictor import Predictor
 
     default = Predictor(threads=1)
-    assert (default.config.min_instance_points, default.config.instance_min_score) == (40, 0.3)
+    c = default.config
+    assert (c.min_instance_points, c.instance_min_score, c.small_instance_points, c.small_instance_min_score) == \
+        (10, 0.3, 40, 0.5)
     objs = default(small_scans[0]).objects()
-    assert objs and min(o.num_points for o in objs) >= 40 and min(o.score for o in objs) >= 0.3
-    loose = Predictor(threads=1, min_instance_points=1, instance_min_score=0.0)(small_scans[0]).objects()
-    assert len(loose) > len(objs) and min(o.num_points for o in loose) < 40
+    assert objs and min(o.num_points for o in objs) >= 10 and min(o.score for o in objs) >= 0.3
+    assert all(o.score >= 0.5 for o in objs if o.num_points < 40)
+    loose = Predictor(threads=1, min_instance_points=1, instance_min_score=0.0,
+                      small_instance_points=0)(small_scans[0]).objects()
+    assert len(loose) > len(objs) and min(o.num_points for o in loose) < 10
+    assert any(o.score < 0.5 for o in loose if o.num_points < 40)
     with pytest.raises(ValueError, match="instance_min_score"):
         Predictor(instance_min_score=2.0)
     small_scans[0].tofile(tmp_path / "a.bin")
