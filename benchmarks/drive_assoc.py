@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scan.evaluate import PanopticEvaluator
 from scan.evaluate4d import LSTQEvaluator
 from scan.runtime.dataset import kitti_frames, kitti_sequences_dir
 from scan.runtime.inputs import prepare_points
@@ -195,11 +196,14 @@ def tube_breakdown(ev: LSTQEvaluator, sizes: dict[tuple[str, int, int], float]) 
     return rows
 
 
-def _row(name: str, ev: LSTQEvaluator) -> dict[str, float]:
+def _row(name: str, ev: LSTQEvaluator, pq: PanopticEvaluator | None) -> dict[str, float]:
     r = ev.result()
+    scan_pq = pq.result()["pq"] if pq is not None and pq.num_scans else None
+    shown = f"{100 * scan_pq:>7.2f}" if scan_pq is not None else f"{'-':>7}"
     print(f"{name:<62}{100 * r['lstq']:>7.2f}{100 * r['s_assoc']:>9.2f}{100 * r['s_cls']:>7.2f}"
-          f"{r['num_tubes']:>7}{r['id_switches']:>7}", flush=True)
-    return {"name": name, **{k: r[k] for k in ("lstq", "s_assoc", "s_cls", "num_tubes", "id_switches")}}
+          f"{r['num_tubes']:>7}{r['id_switches']:>7}{shown}", flush=True)
+    return {"name": name, "pq": scan_pq,
+            **{k: r[k] for k in ("lstq", "s_assoc", "s_cls", "num_tubes", "id_switches")}}
 
 
 def _fill(args: argparse.Namespace) -> int:
@@ -267,11 +271,12 @@ def _tube_sizes(seq: str, gs: list[np.ndarray], gi: list[np.ndarray]) -> dict[tu
     return {(seq, c, g): float(np.mean(v)) for (c, g), v in seen.items()}
 
 
-def _report(evs: dict[str, LSTQEvaluator], sizes: dict, title: str) -> dict:
-    """Print the table and the tube breakdowns; returns them for the JSON."""
+def _report(evs: dict[str, LSTQEvaluator], pqs: dict[str, PanopticEvaluator], sizes: dict, title: str) -> dict:
+    """Print the table (per-scan PQ of the model's rows beside) and the tube breakdowns; returns
+    them for the JSON."""
     print(f"{title}: {sum(e.num_scans for e in evs.values()) // max(len(evs), 1)} scans")
-    print(f"{'':<62}{'LSTQ':>7}{'S_assoc':>9}{'S_cls':>7}{'tubes':>7}{'id sw':>7}")
-    table = [_row(name, ev) for name, ev in evs.items()]
+    print(f"{'':<62}{'LSTQ':>7}{'S_assoc':>9}{'S_cls':>7}{'tubes':>7}{'id sw':>7}{'PQ':>7}")
+    table = [_row(name, ev, pqs.get(name)) for name, ev in evs.items()]
     breakdown = {}
     for name, ev in evs.items():
         if "oracle ids" in name:
@@ -295,6 +300,7 @@ def _arguments(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--setting", action="append", default=[], help="post-processing overrides, key=value[,…]")
     ap.add_argument("--tracker", action="append", default=[], help="Tracker keyword arguments, key=value[,…]")
     ap.add_argument("--gt-floor", type=int, default=40, help="points a scan of the 'GT >= N points' rows")
+    ap.add_argument("--no-gt", action="store_true", help="leave out the ground-truth segmentation rows")
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--write", type=Path, default=None, help="write each setting's tracked labels under this root")
     ap.add_argument("--fill-only", action="store_true", help="only fill --cache (graph outputs, labels); no scores")
@@ -310,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     trackers = _parse(args.tracker) or [{}]
     predictor = Predictor(args.model)
     evs: dict[str, LSTQEvaluator] = {}
+    pqs: dict[str, PanopticEvaluator] = {}
     sizes: dict[tuple[str, int, int], float] = {}
     rng = np.random.default_rng(0)
     for seq in args.sequences.split(","):
@@ -319,15 +326,18 @@ def main(argv: list[str] | None = None) -> int:
         gs = [map_raw_to_learning(g & 0xFFFF).astype(np.int64) for g in gt]
         gi = [np.where(np.isin(s, KITTI_THING_IDS), (g >> 16).astype(np.int64), 0) for s, g in zip(gs, gt)]
         sizes.update(_tube_sizes(seq, gs, gi))
-        runs = gt_runs(drive, pts, gt, gi, trackers, args.gt_floor, rng)
+        runs = [] if args.no_gt else gt_runs(drive, pts, gt, gi, trackers, args.gt_floor, rng)
         for setting, labels in zip(settings, predicted_labels(drive, predictor, settings, args.cache)):
             runs += model_runs(drive, pts, labels, _name(setting), trackers, gs, gi, args.write)
         for name, ps, pi in runs:
             ev = evs.setdefault(name, LSTQEvaluator())
+            pq = pqs.setdefault(name, PanopticEvaluator()) if name.startswith("model") else None
             for p, q, s, i in zip(ps, pi, gs, gi):
                 ev.add(seq, p, q, s, i)
+                if pq is not None and "oracle" not in name:
+                    pq.add(p, q, s, i)
         print(f"  drive {seq} scored", file=sys.stderr, flush=True)
-    doc = _report(evs, sizes, args.sequences)
+    doc = _report(evs, pqs, sizes, args.sequences)
     if args.output:
         args.output.write_text(json.dumps(doc, indent=1) + "\n")
     return 0

@@ -1,18 +1,24 @@
 #!/usr/bin/env bash
-# LSTQ, S_assoc, S_cls and id switches of the bundled model on held-out synthetic drives, with and
-# without the tracker, and per-scan PQ of both (tracking must not change it).
-# Needs scan-synth's drive mode (SemanticKITTI layout, poses.txt + calib.txt + times.txt, instance
-# ids that last over each sequence); ten drives of the train split's sequence names (scan-eval scores a
-# split's own sequences) with seed 2, which training never used. SYNTH_DRIVE overrides the command.
+# LSTQ, S_assoc, S_cls, id switches and per-scan PQ of the bundled model on held-out synthetic
+# drives: the scans' own ids, the tracker, oracle association (what holds S_assoc), and the
+# tracker on ground-truth segmentation, for the post-processing before (40 points, score 0.3) and
+# now (the defaults); then scan-eval --4d on the tracked labels written, as a cross-check.
+# Ten drives of the train split's sequence names (scan-eval scores a split's own sequences) with
+# seed 2, which training never used. SYNTH_DRIVE overrides the generator command; the graph
+# outputs are cached under OUT/cache (about 20 MB a scan), so a rerun only re-scores.
 set -euo pipefail
 OUT=${1:-drives_eval}
-SYNTH_DRIVE=${SYNTH_DRIVE:-"scan-synth $OUT/data --drive --sequences 00,01,02,03,04,05,06,07,09,10 --frames 50 --seed 2"}
+SEQS=${SEQS:-00,01,02,03,04,05,06,07,09,10}
+FRAMES=${FRAMES:-50}
+SYNTH_DRIVE=${SYNTH_DRIVE:-"scan-synth $OUT/data --drive --sequences $SEQS --frames $FRAMES --seed 2"}
+HERE=$(cd "$(dirname "$0")" && pwd)
 mkdir -p "$OUT"
-$SYNTH_DRIVE
-SEQS=$(ls "$OUT/data/sequences" | paste -sd, -)
-scan-infer "$OUT/data" --sequences "$SEQS" -o "$OUT/pred_scan"
-scan-infer "$OUT/data" --sequences "$SEQS" --track -o "$OUT/pred_track"
-for p in pred_scan pred_track; do
-  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train --4d -o "$OUT/$p.4d.json" > "$OUT/$p.4d.txt"
-  scan-eval --data "$OUT/data" --predictions "$OUT/$p" --sequences "$SEQS" --split train -o "$OUT/$p.json" > "$OUT/$p.txt"
-done
+[ -f "$OUT/data/synth.json" ] || $SYNTH_DRIVE
+BEFORE=min_instance_points=40,instance_min_score=0.3,small_instance_points=0
+NOW=min_instance_points=10,instance_min_score=0.3,small_instance_points=40,small_instance_min_score=0.5
+python "$HERE/drive_assoc.py" "$OUT/data" --sequences "$SEQS" --cache "$OUT/cache" --write "$OUT/tracked" \
+  --setting "$NOW" --setting "$BEFORE" --tracker gate=group,max_misses_static=10 --tracker "" \
+  -o "$OUT/drive_assoc.json" > "$OUT/drive_assoc.txt"
+scan-eval --data "$OUT/data" --predictions "$OUT/tracked/$NOW" --sequences "$SEQS" --split train --4d \
+  -o "$OUT/tracked.4d.json" > "$OUT/tracked.4d.txt"
+cat "$OUT/drive_assoc.txt" "$OUT/tracked.4d.txt"

@@ -71,7 +71,8 @@ def _settings(texts: list[str]) -> list[dict[str, float]]:
         d = {}
         for part in t.split(","):
             k, v = part.split("=")
-            d[k.strip()] = int(v) if k.strip() in ("min_instance_points", "top_k") else float(v)
+            ints = ("min_instance_points", "small_instance_points", "top_k")
+            d[k.strip()] = int(v) if k.strip() in ints else float(v)
         out.append(d)
     return out
 

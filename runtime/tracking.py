@@ -9,10 +9,12 @@ Each scan's objects (``PanopticResult.objects()``) are matched to the live track
   ``read_kitti_poses``) tracks live in the world frame, so a parked car stays put however fast
   the sensor moves; without poses they live in the sensor frame and the ego motion is part of
   every track's velocity.
-* Association: class-gated (an object only matches a track of its class), on the distance
-  between the object's centroid and the track's prediction, at most ``max_distance`` metres (plus
+* Association: gated by class group (an object only matches a track of its group in
+  ``CLASS_GROUPS``: vehicles, two-wheelers, persons, so that a van seen as a car, then a truck,
+  stays one track; ``gate="class"`` asks for the same class), on the distance between the
+  object's centroid and the track's prediction, at most ``max_distance`` metres (3; plus
   ``max_speed`` x dt for a track seen once, whose velocity is unknown); one-to-one with the least
-  total distance (Hungarian).
+  total distance (Hungarian). The object's newest class is the track's.
 * A matched track takes the object's position and updates its velocity (exponential smoothing);
   an unmatched track survives ``max_misses`` scans (coasting on its velocity); an unmatched
   object starts a track. Ids are 1, 2, 3, … in order of birth, unique over the drive up to
@@ -26,8 +28,8 @@ instance ids (``labels`` too) and objects that carry ``track_id``, ``age`` and `
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -217,9 +219,9 @@ class Tracker:
     "numpy").
     """
 
-    def __init__(self, *, max_distance: float = 2.0, max_speed: float = 20.0, max_misses: int = 3,
+    def __init__(self, *, max_distance: float = 3.0, max_speed: float = 20.0, max_misses: int = 3,
                  max_misses_static: int | None = None, static_speed: float = 1.0, merge_radius: float = 0.0,
-                 gate: str = "class", period: float = 0.1, smoothing: float = 0.5, solver: str = "auto") -> None:
+                 gate: str = "group", period: float = 0.1, smoothing: float = 0.5, solver: str = "auto") -> None:
         if not (max_distance > 0 and max_speed >= 0 and max_misses >= 0 and period > 0 and 0 < smoothing <= 1
                 and merge_radius >= 0 and static_speed >= 0
                 and (max_misses_static is None or max_misses_static >= 0)):
