@@ -13,7 +13,7 @@ from scan.runtime.labels import KITTI_RAW_NAMES
 from scan.runtime.objects import convex_hull, min_area_rect, objects_from_labels
 from scan.runtime.postprocess import class_confidence, postprocess
 
-PAPER = ScanConfig(min_instance_points=1, instance_min_score=0.0)  # the grouping step alone
+PAPER = ScanConfig(min_instance_points=1, instance_min_score=0.0, small_instance_points=0)  # the grouping step alone
 C = PAPER.num_classes
 
 

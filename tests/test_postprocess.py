@@ -12,7 +12,7 @@ from scan.runtime.postprocess import (PanopticOutput, assemble_labels, find_cent
                                       postprocess)
 
 #: The grouping step alone: no instance is dropped afterwards (tests/test_cleanup.py tests that).
-_KEEP_ALL = dict(min_instance_points=1, instance_min_score=0.0)
+_KEEP_ALL = dict(min_instance_points=1, instance_min_score=0.0, small_instance_points=0)
 PAPER = ScanConfig(**_KEEP_ALL)
 #: An 8 m x 8 m range: a 10 x 10 BEV grid of 0.8 m cells, so random cells crowd their windows.
 TINY = ScanConfig(range_min=(-4.0, -4.0, -3.0), range_max=(4.0, 4.0, 1.5), **_KEEP_ALL)

@@ -63,7 +63,7 @@ def _hand_made_scene() -> Sample:
 
 def test_validate_scores_perfect_predictions_one() -> None:
     sample = _hand_made_scene()
-    keep = SMALL.replace(min_instance_points=1)  # the hand-made cars have 18 points: keep them all
+    keep = SMALL.replace(min_instance_points=1, small_instance_points=0)  # the 18-point hand-made cars: keep all
     perfect = validate(PerfectModel(sample, SMALL), MemorySource([sample]), keep, torch.device("cpu"), min_points=1)
     # Averages over all 19 classes (8 things, 11 stuff); the 4 present ones score 1, the others 0.
     assert perfect["scans"] == 1
