@@ -5,17 +5,19 @@ For every drive (a SemanticKITTI sequence with ``poses.txt``, ``calib.txt`` and 
 from ``scan-synth --drive``) it scores, with ``scan.evaluate4d.LSTQEvaluator``:
 
 * ``GT segmentation, tracker``: the ground-truth thing instances of each scan, under new ids drawn
-  per scan, through ``scan.runtime.tracking.Tracker`` (the tracker's own error); ``GT >= M points,
-  tracker``: the same without the instances under the post-processing's minimum size (what the
-  filter costs when the segmentation is perfect).
+  per scan, through ``scan.runtime.tracking.Tracker`` (the tracker's own error); ``GT >= N points
+  a scan, tracker``: the same without the instances under ``--gt-floor`` points (40; what a size
+  floor costs when the segmentation is perfect). ``--no-gt`` leaves these rows out.
 * for each post-processing setting: the model's instances with the scan's own ids, through the
   tracker, and with oracle association (each predicted instance takes the id of the ground-truth
-  tube it overlaps most: the best any tracker can do on that segmentation, fragments merged).
+  tube it overlaps most: the best any tracker can do on that segmentation, fragments merged),
+  with the per-scan PQ of each (``scan.evaluate``: tracking must not change it).
 
 A breakdown of the tubes follows: how many no prediction touches, and the mean association of the
-tubes by their mean points per scan. The graph runs once per scan and setting; ``--cache DIR``
+tubes by their mean points per scan. The graph runs once per scan; ``--cache DIR``
 keeps the predicted labels (``DIR/<setting>/sequences/XX/predictions/NNNNNN.label``, what
-``scan-eval`` reads) so that tracker changes are measured on the same predictions. Usage::
+``scan-eval`` reads) so that tracker changes are measured on the same predictions; ``--write
+ROOT`` writes each setting's labels through the first tracker there. Usage::
 
     python benchmarks/drive_assoc.py ROOT --sequences 00,01,02 [--frames 30] [--cache DIR] \\
         [--setting min_instance_points=1,instance_min_score=0] [--tracker max_distance=3]
