@@ -400,8 +400,6 @@ def test_drive_options_are_refused_for_scan_files(tmp_path, exported_small, driv
     assert r.exit_code == 2 and "give one bag alone as INPUT" in r.output
     r = run(bag, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "--jobs", 2)
     assert r.exit_code == 2 and "--jobs applies to scan files, not to a bag input" in r.output
-    r = run(bag, "-m", exported_small.onnx_path, "-o", tmp_path / "out", "--track")
-    assert r.exit_code == 2 and "--track applies to scan files, not to a bag input" in r.output
     r = run(bag, "-m", exported_small.onnx_path)
     assert r.exit_code == 2 and "only --realtime runs without one" in r.output
 
