@@ -61,6 +61,7 @@ def tracked_sink(sink: Sink, tracker: Any, poses: Any = None) -> Sink:
     ``poses`` (a ``bag_tf.TransformTree``) gives the frame's sensor a pose at that stamp, else in the
     sensor frame. Frames come in bag order; the tracker's time goes into the result's timings
     (``tracking``, ms)."""
+
     def sink_tracked(frame: Frame, points: np.ndarray, result: Any) -> None:
         t0 = time.perf_counter()
         pose = None if poses is None else poses.pose(frame.frame_id, frame.stamp_ns)
