@@ -124,7 +124,7 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
     if from_dir is not None and mount_height is not None:
         raise click.UsageError("--mount-height applies to generated scans, not to those of --from")
     try:
-        from scan.synth_bag import sequence_scans, write_drive
+        from scan.synth_bag import sequence_poses, sequence_scans, write_drive
     except ImportError as e:
         raise click.ClickException(str(e)) from None
     from scan.synth import get_sensor, synthetic_sequence
@@ -134,11 +134,12 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
     try:
         with progressbar(length=frames, label=f"synthesising {plural(frames, 'scan')}",
                          quiet=quiet or from_dir is not None, show_pos=True) as bar:
+            spec = get_sensor(sensor)
+            heights = None if mount_height is None else mount_heights(seed, sequence, frames, mount_height, drive=drive)
+            made, world = (synthetic_sequence(sequence, frames, seed, spec, drive, heights) if from_dir is None
+                           else (None, None))
+
             def generated():
-                spec = get_sensor(sensor)
-                heights = None if mount_height is None else mount_heights(seed, sequence, frames, mount_height,
-                                                                          drive=drive)
-                made, _ = synthetic_sequence(sequence, frames, seed, spec, drive, heights)
                 # The bag layouts carry reflectance x 255, as the drivers report it: back from the
                 # sensor's own unit first.
                 to_reflectance = np.float32(KITTI_INTENSITY_MAX / spec.intensity_max)
@@ -149,7 +150,8 @@ def _write_bag(bag: Path, from_dir: Path | None, sequence: str, frames: int, see
                     bar.update(1)
 
             scans = sequence_scans(from_dir) if from_dir is not None else generated()
-            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate)
+            poses = world.poses if world is not None else sequence_poses(from_dir) if from_dir is not None else None
+            n = write_drive(bag, scans, driver=layout, topic=topic, rate_hz=rate, poses=poses)
     except (ValueError, OSError, ImportError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"wrote {plural(n, 'message')} on {topic} ({layout} layout, {rate:g} Hz) to {bag} "
