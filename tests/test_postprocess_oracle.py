@@ -55,7 +55,11 @@ def test_the_search_path_is_named(backend: str) -> None:
 
 def assert_same_as_oracle(num_points: int, prep, outputs: dict[str, np.ndarray], config: ScanConfig,
                           rows: np.ndarray | None = None, fed: np.ndarray | None = None) -> np.ndarray:
-    """labels_from_outputs equals the oracle: labels, confidences, centroids and scores, bit for bit."""
+    """labels_from_outputs equals the oracle: labels, confidences, centroids and scores, bit for bit.
+
+    The oracle predates the small-instance rule (``small_instance_points``), so it is off here; the
+    rule has its own brute-force tests in test_cleanup.py."""
+    config = config.replace(small_instance_points=0)
     got = labels_from_outputs(num_points, prep, outputs, config, rows, fed)
     want, post = oracle.oracle_labels(num_points, prep, outputs, config, rows, fed)
     assert got.labels.dtype == want.dtype and got.labels.tobytes() == want.tobytes()

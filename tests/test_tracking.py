@@ -222,12 +222,12 @@ def test_class_groups_join_the_classes_an_object_flips_between() -> None:
     from scan.runtime.objects import output_class_names
     from scan.runtime.tracking import class_groups
 
-    kitti = class_groups(output_class_names(19))
+    kitti = class_groups(output_class_names("semantickitti"))
     assert kitti[10] == kitti[18] == kitti[20] == kitti[252] == kitti[13]  # car, truck, other-vehicle, moving-car, bus
     assert kitti[11] == kitti[31] == kitti[15] != kitti[10]                # bicycle, bicyclist, motorcycle
     assert kitti[30] == kitti[254] not in (kitti[10], kitti[11])           # person, moving-person
     assert kitti[40] == 1040 and kitti[50] == 1050                         # stuff: a group of its own
-    nus = class_groups(output_class_names(16))
+    nus = class_groups(output_class_names("nuscenes"))
     assert nus[4] == nus[10] == nus[3] == kitti[10] and nus[7] == kitti[30]  # car, truck, bus; pedestrian
 
 
