@@ -204,19 +204,20 @@ def test_scans_from_several_threads_match_the_oracle(backend: str, small_scans: 
     from scan.runtime.preprocess import preprocess
 
     predictor = Predictor(threads=1)
+    config = predictor.config.replace(small_instance_points=0)  # the oracle predates the rule
     cases = []
     for scan in small_scans:
         fed, rows, _ = prepare_points(scan, predictor.policy, name="synthetic")
         prep = preprocess(fed, predictor.config)
         cases.append((scan.shape[0], prep, predictor.run_graph(prep.feeds), rows, fed))
-    wanted = [oracle.oracle_labels(n, prep, out, predictor.config, rows, fed)[0]
+    wanted = [oracle.oracle_labels(n, prep, out, config, rows, fed)[0]
               for n, prep, out, rows, fed in cases]
     got: dict[int, np.ndarray] = {}
 
     def run(i: int) -> None:
         for _ in range(3):
             n, prep, out, rows, fed = cases[i]
-            got[i] = labels_from_outputs(n, prep, out, predictor.config, rows, fed).labels
+            got[i] = labels_from_outputs(n, prep, out, config, rows, fed).labels
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(len(cases))]
     for t in threads:
