@@ -134,7 +134,7 @@ def track(drive: Drive, points: list[np.ndarray], semantic: list[np.ndarray], in
     """int64[N] track ids of every frame: each frame's instances (int[N], 0: none) through one
     ``Tracker(**options)`` with the drive's poses and stamps."""
     tracker = Tracker(**options)
-    table = class_groups(output_class_names(19))
+    table = class_groups(output_class_names("semantickitti"))
     out = []
     for k, (xyz, sem, inst) in enumerate(zip(points, semantic, instance)):
         present, cent, cls = instance_centroids(xyz[:, :3], sem, inst)

@@ -194,15 +194,24 @@ def objects_from_labels(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndar
 def output_class_names(dataset: str) -> dict[int, str]:
     """Class id → name for the ids a model of ``dataset`` (``ModelMetadata.dataset``) writes: raw
     SemanticKITTI ids ("semantickitti") or nuScenes challenge ids ("nuscenes")."""
+    _check_dataset(dataset)
     if dataset == "semantickitti":
         return dict(KITTI_RAW_NAMES)
     return dict(enumerate(NUSCENES_CLASS_NAMES))
+
+
+def _check_dataset(dataset: object) -> None:
+    """ValueError unless ``dataset`` names a dataset whose class tables the runtime has (a class
+    count or a typo would otherwise silently give another dataset's names)."""
+    if dataset not in ("semantickitti", "nuscenes"):
+        raise ValueError(f"dataset must be 'semantickitti' or 'nuscenes', got {dataset!r}")
 
 
 def output_learning_ids(dataset: str) -> dict[int, int]:
     """Label id → learning id for the ids a model of ``dataset`` (``ModelMetadata.dataset``) writes:
     SemanticKITTI raw ids through the learning map (10 car → 1, 11 bicycle → 2), nuScenes challenge
     ids unchanged."""
+    _check_dataset(dataset)
     if dataset == "semantickitti":
         return dict(KITTI_LEARNING_MAP)
     return {i: i for i in range(len(NUSCENES_CLASS_NAMES))}

@@ -243,3 +243,14 @@ def test_postprocess_refuses_bad_graph_class_outputs(argmax, prob, match):
     with pytest.raises(ValueError, match=match):
         postprocess(xyz, np.zeros((3, C), np.float32), np.zeros((3, 2), np.float32), np.float32([0.9]),
                     np.array([[10, 10]]), PAPER, semantic_argmax=argmax, semantic_probability=prob)
+
+
+def test_output_tables_refuse_an_unknown_dataset() -> None:
+    """A class count or a typo is refused, never answered with another dataset's table."""
+    from scan.runtime.objects import output_class_names
+
+    for bad in (19, "kitti", None):
+        with pytest.raises(ValueError, match="semantickitti"):
+            output_class_names(bad)
+        with pytest.raises(ValueError, match="semantickitti"):
+            output_learning_ids(bad)
