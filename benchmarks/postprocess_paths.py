@@ -39,7 +39,8 @@ def time_paths(points: np.ndarray, model: str | None, repeats: int) -> dict[str,
     fed, rows, _ = prepare_points(predictor.sensor_frame.to_model(points), predictor.policy, name="scan")
     prep = preprocess(fed, predictor.config)
     outputs = predictor.run_graph(prep.feeds)
-    config, n = predictor.config, points.shape[0]
+    # The frozen implementation predates the small-instance rule: compare the paths with it off.
+    config, n = predictor.config.replace(small_instance_points=0), points.shape[0]
     kernels = cleanup.compiled_kernels()
 
     def new(path: str):
