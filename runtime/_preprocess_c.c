@@ -23,20 +23,14 @@ typedef int64_t i64;
 typedef uint64_t u64;
 typedef uint32_t u32;
 
-/* The hot loops of the column lookups count bits; without -march the compiler calls a library
- * routine for that, so on x86-64 with glibc they are built twice and the loader picks the popcnt
- * build where the CPU has it (every AVX2 CPU does). */
+/* The hot loops are built twice on x86-64 with glibc: for AVX2 (8 float lanes, vroundps; popcnt,
+ * which the baseline build calls a library routine for) and for any x86-64; the loader picks one
+ * on the running CPU. */
 #if defined(__x86_64__) && defined(__GLIBC__) && defined(__GNUC__) && !defined(__clang__)
+#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
 #define POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
 #else
 #define POPCNT_CLONES
-#endif
-
-/* The float loops are built twice on x86-64 with glibc: for AVX2 (8 float lanes, vroundps) and
- * for any x86-64; the loader picks one on the running CPU. */
-#if defined(__x86_64__) && defined(__GLIBC__) && defined(__GNUC__) && !defined(__clang__)
-#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
-#else
 #define VECTOR_CLONES
 #endif
 
@@ -217,17 +211,18 @@ static int bits_for(i64 x) {
     return s;
 }
 
-/* An LSD radix sort of (key << shift | index), digits of at most 12 bits, histograms from one
- * read; returns the sorted array (one of a, tmp) or NULL when out of memory. */
-static i64 *radix_sort(const i64 *keys, i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
+/* An LSD radix sort of the n packed items a[i] = key << shift | payload (keys in [0, cells)),
+ * digits of at most 12 bits, histograms from one read; returns the sorted array (one of a, tmp) or
+ * NULL when out of memory. */
+static i64 *radix_sort(i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
     const int bits = cells > 1 ? bits_for(cells) : 1;
     const int passes = (bits + 11) / 12, width = (bits + passes - 1) / passes;
     const i64 mask = ((i64)1 << width) - 1, size = ((i64)1 << width) + 1;
     i64 *count = calloc((size_t)(passes * size), sizeof(i64));
     if (!count) return NULL;
     for (i64 i = 0; i < n; i++) {
-        a[i] = (keys[i] << shift) | i;
-        for (int q = 0; q < passes; q++) count[q * size + ((keys[i] >> (q * width)) & mask) + 1]++;
+        const i64 key = a[i] >> shift;
+        for (int q = 0; q < passes; q++) count[q * size + ((key >> (q * width)) & mask) + 1]++;
     }
     for (int q = 0; q < passes; q++) {
         i64 *cq = count + q * size;
@@ -242,40 +237,46 @@ static i64 *radix_sort(const i64 *keys, i64 n, i64 cells, int shift, i64 *a, i64
     return a;
 }
 
-/* group(keys[S], S, cells, uniq[S], sources[S], runs[S]) -> M: sources grouped by key (keys in
- * [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys: uniq[:M] the sorted
- * unique keys, sources the indices by key and by index within a key, runs[:M] sources per key. */
+/* group(keys[S], S, cells, uniq[S], sources[S], runs[S], scratch[3 * S + 1]) -> M: sources
+ * grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys:
+ * uniq[:M] the sorted unique keys, sources the indices by key and by index within a key, runs[:M]
+ * sources per key. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
+ * their index order): consecutive points of a scan often share a voxel (60 % of the real sample's). */
 static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
+    BEGIN_ARGS(7);
     INT(n, 1);
     INT(cells, 2);
     IN(i64, keys, 0, n);
     OUT(i64, uniq, 3, n);
     OUT(i64, sources, 4, n);
     OUT(i64, runs, 5, n);
+    OUT(i64, scratch, 6, 3 * n + 1);
     i64 m = 0;
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
-    const int shift = bits_for(n);
-    i64 *scratch = malloc((size_t)(2 * (n ? n : 1)) * sizeof(i64));
-    i64 *sorted = scratch ? radix_sort(keys, n, cells, shift, scratch, scratch + n) : NULL;
+    i64 *start = scratch, *a = scratch + n + 1, n_runs = 0;
+    for (i64 i = 0; i < n; i++)
+        if (!i || keys[i] != keys[i - 1]) start[n_runs++] = i;
+    start[n_runs] = n;
+    const int shift = bits_for(n_runs);
+    for (i64 r = 0; r < n_runs; r++) a[r] = (keys[start[r]] << shift) | r;
+    const i64 *sorted = radix_sort(n_runs, cells, shift, a, a + n);
     if (sorted) {
         const i64 index_mask = ((i64)1 << shift) - 1;
-        i64 previous = -1;
-        for (i64 i = 0; i < n; i++) {
-            const i64 k = sorted[i] >> shift;
+        i64 previous = -1, w = 0;
+        for (i64 t = 0; t < n_runs; t++) {
+            const i64 k = sorted[t] >> shift, r = sorted[t] & index_mask;
             if (k != previous) {
                 uniq[m] = k;
                 runs[m++] = 0;
                 previous = k;
             }
-            runs[m - 1]++;
-            sources[i] = sorted[i] & index_mask;
+            runs[m - 1] += start[r + 1] - start[r];
+            for (i64 s = start[r]; s < start[r + 1]; s++) sources[w++] = s;
         }
     } else {
         failed = 1;
     }
-    free(scratch);
     Py_END_ALLOW_THREADS
     release(&b);
     if (failed) return PyErr_NoMemory();
@@ -285,64 +286,25 @@ fail:
     return NULL;
 }
 
-/* columns(keys[M], M, GZ, run_delta[R], R, lut i32[lines], col_start[M + 1], col_mask u64[M + 1],
- *         voxel_col[M], z[M], near[M * R]) -> C
- * The z columns of sorted unique keys (a column is a (batch, x, y) line of GZ <= 64 cells, one bit
- * each in col_mask) and their neighbour columns: near[:C * R] (C for a missing one; column C is
- * empty). lut is -1 over all lines and is left so. */
-static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(11);
-    INT(m, 1);
-    INT(gz, 2);
-    INT(nr, 4);
-    IN(i64, keys, 0, m);
-    IN(i64, run_delta, 3, nr);
-    Py_ssize_t lut_items = 0;
-    OUT(int32_t, lut, 5, 0);
-    lut_items = b.view[b.n - 1].len / (Py_ssize_t)sizeof(int32_t);
-    OUT(i64, col_start, 6, m + 1);
-    OUT(u64, col_mask, 7, m + 1);
-    OUT(i64, voxel_col, 8, m);
-    OUT(i64, z, 9, m);
-    OUT(i64, near, 10, m * nr);
-    if (m && (keys[m - 1] / gz >= lut_items || gz > 64 || gz < 3)) {
-        PyErr_SetString(PyExc_ValueError, "columns: the column table is smaller than the grid, or GZ is not in 3..64");
-        goto fail;
-    }
-    i64 nc = 0;
-    Py_BEGIN_ALLOW_THREADS
-    i64 previous = -1;
-    for (i64 i = 0; i < m; i++) {
-        const i64 ck = keys[i] / gz;
-        if (ck != previous) {
-            lut[ck] = (int32_t)nc;
-            col_start[nc] = i;
-            col_mask[nc++] = 0;
-            previous = ck;
-        }
-        z[i] = keys[i] - ck * gz;
-        col_mask[nc - 1] |= (u64)1 << z[i];
-        voxel_col[i] = nc - 1;
-    }
-    col_start[nc] = 0;
-    col_mask[nc] = 0;
-    for (i64 j = 0; j < nc; j++) {
-        const i64 ck = keys[col_start[j]] / gz;
-        for (i64 r = 0; r < nr; r++) {
-            const int32_t x = lut[ck + run_delta[r]];
-            near[j * nr + r] = x >= 0 ? x : nc;
-        }
-    }
-    for (i64 j = 0; j < nc; j++) lut[keys[col_start[j]] / gz] = -1;
-    Py_END_ALLOW_THREADS
-    RETURN_COUNT_OR_FAIL(nc);
+/* Exact a / b for 0 <= a < 2**52 and b > 0, from inv = 1.0 / b: the product is within one of the
+ * quotient, and one correction step fixes it (no integer division in the loops: a 64-bit idiv
+ * costs tens of cycles). */
+static inline i64 div_exact(i64 a, i64 b, double inv) {
+    i64 q = (i64)((double)a * inv);
+    const i64 r = a - q * b;
+    q -= r < 0;
+    q += r >= b;
+    return q;
 }
 
-/* The count-bits loop of column_counts (see there). */
-POPCNT_CLONES
-static void column_counts_loop(const u64 *col_mask, const i64 *voxel_col, const i64 *z, const i64 *near, i64 m,
-                               i64 nr, const i64 *run_valid, const i64 *run_first, i64 kk, u32 *bits_of,
-                               i64 *counts, i64 *by_count) {
+/* Keys below this divide by div_exact; above, by the integer division. */
+#define DIV_EXACT_LIMIT ((i64)1 << 52)
+
+/* The count-bits loop of columns (see there), a column at a time: the masks of a column's
+ * neighbour columns are read once for all its voxels. */
+VECTOR_CLONES
+static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near, i64 nr, const i64 *run_valid,
+                               const i64 *run_first, i64 kk, u32 *bits_of, i64 *counts, i64 *by_count) {
     /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
     u32 packed[8][8];
     for (int valid = 0; valid < 8; valid++)
@@ -352,54 +314,99 @@ static void column_counts_loop(const u64 *col_mask, const i64 *voxel_col, const 
                 if ((valid >> d) & 1) bits |= (u32)((cells >> d) & 1) << o++;
             packed[valid][cells] = bits;
         }
-    memset(by_count, 0, (size_t)(kk * (kk + 1)) * sizeof(i64));
-    for (i64 i = 0; i < m; i++) {
-        const u64 below = (u64)(z[i] - 1); /* a voxel's z is >= 1 (padding) */
-        const i64 *nb_cols = near + voxel_col[i] * nr;
-        u32 nb = 0;
+    /* acc[c][o]: the pairs of offset o of voxels with c neighbours, one lane per offset (a fixed
+     * 32-lane loop the compiler runs as SIMD, where a loop over the set bits mispredicts). */
+    static const u32 lane_bit[32] = {
+        1u << 0,  1u << 1,  1u << 2,  1u << 3,  1u << 4,  1u << 5,  1u << 6,  1u << 7,
+        1u << 8,  1u << 9,  1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15,
+        1u << 16, 1u << 17, 1u << 18, 1u << 19, 1u << 20, 1u << 21, 1u << 22, 1u << 23,
+        1u << 24, 1u << 25, 1u << 26, 1u << 27, 1u << 28, 1u << 29, 1u << 30, 1u << 31};
+    u32 acc[33][32];
+    memset(acc, 0, sizeof(acc));
+    const u32 *pk[64];
+    u64 nm[64];
+    i64 v = 0;
+    for (i64 j = 0; j < nc; j++) {
         for (i64 r = 0; r < nr; r++) {
-            const u64 cells = (col_mask[nb_cols[r]] >> below) & 7u;
-            nb |= packed[run_valid[r]][cells] << run_first[r];
+            nm[r] = col_mask[near[j * nr + r]];
+            pk[r] = packed[run_valid[r]];
         }
-        const i64 n = __builtin_popcount(nb);
-        bits_of[i] = nb;
-        counts[i] = n;
-        while (nb) {
-            by_count[(i64)__builtin_ctz(nb) * (kk + 1) + n]++;
-            nb &= nb - 1;
+        for (u64 mask = col_mask[j]; mask; mask &= mask - 1, v++) {
+            const int below = __builtin_ctzll(mask) - 1; /* a voxel's z is >= 1 (padding) */
+            u32 nb = 0;
+            for (i64 r = 0; r < nr; r++) nb |= pk[r][(nm[r] >> below) & 7u] << run_first[r];
+            const int n = __builtin_popcount(nb);
+            bits_of[v] = nb;
+            counts[v] = n;
+            u32 *a = acc[n];
+            for (int o = 0; o < 32; o++) a[o] += (nb & lane_bit[o]) ? 1u : 0u;
         }
     }
+    for (i64 o = 0; o < kk; o++)
+        for (i64 n = 0; n <= kk; n++) by_count[o * (kk + 1) + n] = acc[n][o];
 }
 
-/* column_counts(col_mask u64[C + 1], voxel_col[M], z[M], near[C * R], M, C, R, run_valid[R],
- *               run_first[R], K, bits_of u32[M], counts[M], by_count[K * (K + 1)])
- * Which offsets of each voxel have a neighbour (bit o of bits_of for offset o, K <= 32), their
- * count, and by_count[o, c]: the pairs of offset o whose output voxel has c neighbours. A run is
- * the offsets of one neighbour column (run_valid: bit d + 1 for each z step d, run_first: its
- * first offset). */
-static PyObject *column_counts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(13);
-    INT(m, 4);
-    INT(nc, 5);
-    INT(nr, 6);
-    INT(kk, 9);
-    IN(u64, col_mask, 0, nc + 1);
-    IN(i64, voxel_col, 1, m);
-    IN(i64, z, 2, m);
-    IN(i64, near, 3, nc * nr);
-    IN(i64, run_valid, 7, nr);
-    IN(i64, run_first, 8, nr);
-    OUT(u32, bits_of, 10, m);
-    OUT(i64, counts, 11, m);
-    OUT(i64, by_count, 12, kk * (kk + 1));
-    if (kk > 32) {
-        PyErr_SetString(PyExc_ValueError, "column_counts: at most 32 offsets");
+/* columns(keys[M], M, GZ, run_delta[R], R, run_valid[R], run_first[R], K, col_start[M + 1],
+ *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], by_count[K * (K + 1)],
+ *         line[M + 1]) -> C
+ * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
+ * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
+ * for a missing one; column C is empty), found by a merge of the sorted lines against themselves
+ * shifted by each run's delta (ascending; at most 64 runs), and then which offsets of each voxel
+ * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, and by_count[o, c]: the
+ * pairs of offset o whose output voxel has c neighbours. A run is the offsets of one neighbour
+ * column (run_valid: bit d + 1 for each z step d, run_first: its first offset). line: scratch. */
+static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(15);
+    INT(m, 1);
+    INT(gz, 2);
+    INT(nr, 4);
+    INT(kk, 7);
+    IN(i64, keys, 0, m);
+    IN(i64, run_delta, 3, nr);
+    IN(i64, run_valid, 5, nr);
+    IN(i64, run_first, 6, nr);
+    OUT(i64, col_start, 8, m + 1);
+    OUT(u64, col_mask, 9, m + 1);
+    OUT(int32_t, near, 10, m * nr);
+    OUT(u32, bits_of, 11, m);
+    OUT(i64, counts, 12, m);
+    OUT(i64, by_count, 13, kk * (kk + 1));
+    OUT(i64, line, 14, m + 1);
+    if (gz > 64 || gz < 3 || kk > 32 || nr > 64 || m >= INT32_MAX || (m && keys[m - 1] >= DIV_EXACT_LIMIT)) {
+        PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64, with at most 32 offsets, 64 runs and "
+                                          "keys below 2**52");
         goto fail;
     }
+    i64 ptr[64] = {0}, nc = 0;
     Py_BEGIN_ALLOW_THREADS
-    column_counts_loop(col_mask, voxel_col, z, near, m, nr, run_valid, run_first, kk, bits_of, counts, by_count);
+    const double inv = 1.0 / (double)gz;
+    i64 previous = -1;
+    for (i64 i = 0; i < m; i++) {
+        const i64 ck = div_exact(keys[i], gz, inv);
+        if (ck != previous) {
+            line[nc] = ck;
+            col_start[nc] = i;
+            col_mask[nc++] = 0;
+            previous = ck;
+        }
+        col_mask[nc - 1] |= (u64)1 << (keys[i] - ck * gz);
+    }
+    line[nc] = INT64_MAX; /* ends every search of the merge without a bounds test */
+    col_start[nc] = m;
+    col_mask[nc] = 0;
+    for (i64 j = 0; j < nc; j++)
+        for (i64 r = 0; r < nr; r++) {
+            const i64 t = line[j] + run_delta[r];
+            i64 p = ptr[r];
+            p += line[p] < t;
+            while (line[p] < t) p++;
+            ptr[r] = p;
+            near[j * nr + r] = (int32_t)(line[p] == t ? p : nc);
+        }
+    column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, by_count);
     Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
+    RETURN_COUNT_OR_FAIL(nc);
 }
 
 /* count_order(counts[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
@@ -433,63 +440,73 @@ static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t n
 }
 
 POPCNT_CLONES
-static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i64 *voxel_col, const i64 *z,
-                              const i64 *near, i64 m, i64 nr, const u32 *bits_of, const i64 *counts,
-                              const i64 *rank, const i64 *run_of, const i64 *step_of, i64 kk, i64 *cursor,
-                              const i64 *product_start, const i64 *row_start, i64 *pairs, i64 *product) {
-    for (i64 v = 0; v < m; v++) {
-        u32 nb = bits_of[v];
-        const i64 n = counts[v];
-        i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
-        const i64 below = z[v] - 1;
-        const i64 *nb_cols = near + voxel_col[v] * nr;
-        while (nb) {
-            const int o = __builtin_ctz(nb);
-            nb &= nb - 1;
-            const i64 j = nb_cols[run_of[o]];
-            const u64 below_mask = ((u64)1 << (below + step_of[o])) - 1;
-            const i64 row = col_start[j] + __builtin_popcountll(col_mask[j] & below_mask);
-            const i64 pos = cursor[o * (kk + 1) + n]++;
-            pairs[pos] = rank[row];
-            product[w++] = pos;
+static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nc, i64 nr,
+                              const u32 *bits_of, const i64 *rank, const i64 *run_of, const i64 *step_of, i64 kk,
+                              i64 *cursor, const i64 *product_start, const i64 *row_start, i64 *pairs,
+                              i64 *product) {
+    i64 ns[64];
+    u64 nm[64];
+    i64 v = 0;
+    for (i64 j = 0; j < nc; j++) {
+        for (i64 r = 0; r < nr; r++) {
+            const int32_t c = near[j * nr + r];
+            ns[r] = col_start[c];
+            nm[r] = col_mask[c];
+        }
+        for (u64 mask = col_mask[j]; mask; mask &= mask - 1, v++) {
+            const i64 below = __builtin_ctzll(mask) - 1;
+            u32 nb = bits_of[v];
+            const i64 n = __builtin_popcount(nb);
+            i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
+            i64 *cur = cursor + n;
+            while (nb) {
+                const int o = __builtin_ctz(nb);
+                nb &= nb - 1;
+                const i64 r = run_of[o];
+                const i64 row = ns[r] + __builtin_popcountll(nm[r] & (((u64)1 << (below + step_of[o])) - 1));
+                const i64 pos = cur[o * (kk + 1)]++;
+                pairs[pos] = rank[row];
+                product[w++] = pos;
+            }
         }
     }
 }
 
-/* column_pairs(col_start[C + 1], col_mask u64[C + 1], voxel_col[M], z[M], near[C * R], M, C, R,
- *              bits_of u32[M], counts[M], rank[M], run_of[K], step_of[K], K, cursor[K * (K + 1)],
- *              product_start[K + 1], row_start[K + 1], pairs[P'], P', product[P], P)
+/* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], M, C, R, bits_of u32[M],
+ *              rank[M], run_of[K], step_of[K], K, cursor[K * (K + 1)], product_start[K + 1],
+ *              row_start[K + 1], pairs[P'], P', product[P], P)
  * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
- * voxel's pairs by offset), visiting the voxels in key order. run_of / step_of: each offset's run
- * and z step + 1; cursor[o, c] the next flat pair row of offset o for output voxels with c
- * neighbours (advanced); voxel v's product rows start at product_start[c] + (rank[v] -
- * row_start[c]) * c. The offsets' padding is left to pad_chunks. */
+ * voxel's pairs by offset), visiting the voxels in key order, a column at a time (``columns``'
+ * output). run_of / step_of: each offset's run and z step + 1; cursor[o, c] the next flat pair row
+ * of offset o for output voxels with c neighbours (advanced); voxel v's product rows start at
+ * product_start[c] + (rank[v] - row_start[c]) * c. The offsets' padding is left to pad_chunks. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(21);
-    INT(m, 5);
-    INT(nc, 6);
-    INT(nr, 7);
-    INT(kk, 13);
-    INT(n_pairs_rows, 18);
-    INT(n_product, 20);
+    BEGIN_ARGS(18);
+    INT(m, 3);
+    INT(nc, 4);
+    INT(nr, 5);
+    INT(kk, 10);
+    INT(n_pairs_rows, 15);
+    INT(n_product, 17);
     IN(i64, col_start, 0, nc + 1);
     IN(u64, col_mask, 1, nc + 1);
-    IN(i64, voxel_col, 2, m);
-    IN(i64, z, 3, m);
-    IN(i64, near, 4, nc * nr);
-    IN(u32, bits_of, 8, m);
-    IN(i64, counts, 9, m);
-    IN(i64, rank, 10, m);
-    IN(i64, run_of, 11, kk);
-    IN(i64, step_of, 12, kk);
-    OUT(i64, cursor, 14, kk * (kk + 1));
-    IN(i64, product_start, 15, kk + 1);
-    IN(i64, row_start, 16, kk + 1);
-    OUT(i64, pairs, 17, n_pairs_rows);
-    OUT(i64, product, 19, n_product);
+    IN(int32_t, near, 2, nc * nr);
+    IN(u32, bits_of, 6, m);
+    IN(i64, rank, 7, m);
+    IN(i64, run_of, 8, kk);
+    IN(i64, step_of, 9, kk);
+    OUT(i64, cursor, 11, kk * (kk + 1));
+    IN(i64, product_start, 12, kk + 1);
+    IN(i64, row_start, 13, kk + 1);
+    OUT(i64, pairs, 14, n_pairs_rows);
+    OUT(i64, product, 16, n_product);
+    if (nr > 64 || kk > 32) {
+        PyErr_SetString(PyExc_ValueError, "column_pairs: at most 64 runs and 32 offsets");
+        goto fail;
+    }
     Py_BEGIN_ALLOW_THREADS
-    column_pairs_loop(col_start, col_mask, voxel_col, z, near, m, nr, bits_of, counts, rank, run_of, step_of, kk,
-                      cursor, product_start, row_start, pairs, product);
+    column_pairs_loop(col_start, col_mask, near, nc, nr, bits_of, rank, run_of, step_of, kk, cursor, product_start,
+                      row_start, pairs, product);
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
@@ -645,12 +662,12 @@ static PyObject *pool_sizes(PyObject *self, PyObject *const *args, Py_ssize_t na
     RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G])
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G])
  * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
  * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
- * row in the concatenation of the buckets. */
+ * row in the concatenation of the buckets. last_of: scratch. */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(10);
+    BEGIN_ARGS(11);
     INT(s_n, 1);
     INT(g_n, 3);
     INT(buckets, 6);
@@ -661,20 +678,14 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     IN(i64, sizes, 5, buckets);
     OUT(i64, flat, 7, f_n);
     OUT(i64, rows, 9, g_n);
+    OUT(i64, last_of, 10, g_n);
     i64 need = 0;
     for (i64 k = 0; k < buckets; k++) need += sizes[k] << k;
     if (need > f_n || buckets < 1 || buckets > 62) {
         PyErr_SetString(PyExc_ValueError, "pool: the flat table is smaller than the buckets need");
         goto fail;
     }
-    i64 *last_of = malloc((size_t)(g_n ? g_n : 1) * sizeof(i64));
-    i64 *first = malloc((size_t)(2 * buckets) * sizeof(i64));
-    if (!last_of || !first) {
-        free(last_of);
-        free(first);
-        PyErr_NoMemory();
-        goto fail;
-    }
+    i64 first[2 * 62];
     Py_BEGIN_ALLOW_THREADS
     i64 acc = 0;
     for (i64 k = 0; k < g_n; k++) {
@@ -699,8 +710,6 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         first_flat[bk] = w + ((i64)1 << bk);
     }
     Py_END_ALLOW_THREADS
-    free(last_of);
-    free(first);
     RETURN_NONE_OR_FAIL;
 }
 
@@ -724,8 +733,13 @@ static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize
     for (i64 g = 0; g < m; g++)
         for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
+    const double inv_x = 1.0 / (double)gx, inv_y = 1.0 / (double)gy, inv_z = 1.0 / (double)gz;
+    const int exact = !m || keys[m - 1] < DIV_EXACT_LIMIT; /* the keys are sorted */
     for (i64 r = 0; r < m; r++) {
-        const i64 key = keys[order[r]], column = key / gz, line = column / gy, scan = line / gx;
+        const i64 key = keys[order[r]];
+        const i64 column = exact ? div_exact(key, gz, inv_z) : key / gz;
+        const i64 line = exact ? div_exact(column, gy, inv_y) : column / gy;
+        const i64 scan = exact ? div_exact(line, gx, inv_x) : line / gx;
         i64 *c = coords + r * 4;
         c[3] = key - column * gz - 1;
         c[2] = column - line * gy - 1;
@@ -758,10 +772,19 @@ static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t n
     }
     Py_BEGIN_ALLOW_THREADS
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    for (i64 i = 0; i < m; i++) {
-        const i64 *c = coords + i * 4;
-        const i64 zc = flatten ? 0 : floordiv(c[3], factor);
-        keys[i] = ((c[0] * gx + floordiv(c[1], factor) + 1) * gy + floordiv(c[2], factor) + 1) * gz + zc + 1;
+    if ((factor & (factor - 1)) == 0) { /* a power of two: floor division is an arithmetic shift */
+        const int sh = __builtin_ctzll((u64)factor);
+        for (i64 i = 0; i < m; i++) {
+            const i64 *c = coords + i * 4;
+            const i64 zc = flatten ? 0 : c[3] >> sh;
+            keys[i] = ((c[0] * gx + (c[1] >> sh) + 1) * gy + (c[2] >> sh) + 1) * gz + zc + 1;
+        }
+    } else {
+        for (i64 i = 0; i < m; i++) {
+            const i64 *c = coords + i * 4;
+            const i64 zc = flatten ? 0 : floordiv(c[3], factor);
+            keys[i] = ((c[0] * gx + floordiv(c[1], factor) + 1) * gy + floordiv(c[2], factor) + 1) * gz + zc + 1;
+        }
     }
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
@@ -772,19 +795,18 @@ static PyMethodDef methods[] = {
     FAST(crop, "crop(points, N, C, lo, hi, keep) -> kept count"),
     FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
                       "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
-    FAST(group, "group(keys, S, cells, uniq, sources, runs) -> unique keys"),
-    FAST(columns, "columns(keys, M, GZ, run_delta, R, lut, col_start, col_mask, voxel_col, z, near) -> columns"),
-    FAST(column_counts, "column_counts(col_mask, voxel_col, z, near, M, C, R, run_valid, run_first, K, bits_of, "
-                        "counts, by_count)"),
+    FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
+    FAST(columns, "columns(keys, M, GZ, run_delta, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
+                  "counts, by_count, line) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
-    FAST(column_pairs, "column_pairs(col_start, col_mask, voxel_col, z, near, M, C, R, bits_of, counts, rank, "
-                       "run_of, step_of, K, cursor, product_start, row_start, pairs, P', product, P)"),
+    FAST(column_pairs, "column_pairs(col_start, col_mask, near, M, C, R, bits_of, rank, run_of, step_of, K, cursor, "
+                       "product_start, row_start, pairs, P', product, P)"),
     FAST(pad_chunks, "pad_chunks(pairs, base, per_offset, chunk_ends, K)"),
     FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of)"),
     FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},

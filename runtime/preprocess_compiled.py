@@ -38,7 +38,7 @@ import numpy as np
 from . import _preprocess_c as _c
 from .config import ScanConfig
 from .contract import KernelMap, PoolTables
-from .voxel_hash import Grid, _scratch_grid, group_keys, key_deltas, padded_grid
+from .voxel_hash import Grid, group_keys, key_deltas, padded_grid
 
 
 class _Arena:
@@ -80,10 +80,21 @@ _local = threading.local()
 
 
 def _arena() -> _Arena:
+    """This thread's block for the feeds of a scan."""
     arena = getattr(_local, "arena", None)
     if arena is None:
         arena = _local.arena = _Arena()
     return arena
+
+
+def _scratch() -> _Arena:
+    """This thread's block for the temporaries of a grid (``build_grid`` starts it over): as for the
+    feeds, memory that stays is faulted in once, where fresh temporaries were faulted in again by
+    every scan whenever the allocator had handed them back."""
+    scratch = getattr(_local, "scratch", None)
+    if scratch is None:
+        scratch = _local.scratch = _Arena()
+    return scratch
 
 
 def begin_scan() -> None:
@@ -114,11 +125,11 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     vs32 = np.asarray(config.voxel_size, np.float32)
     grid = config.grid_shape(1)
     dims = padded_grid(grid, 1).dims
-    keep = np.empty(n, np.int64)
-    keep = keep[: _c.crop(points, n, c, lo32, hi32, keep)].copy()
+    take = _arena().take
+    keep = take((n,), np.int64)
+    keep = keep[: _c.crop(points, n, c, lo32, hi32, keep)]
     m = keep.shape[0]
-    feats = _arena().take((m, 7), np.float32)
-    xyz, keys, pbatch = np.empty((m, 3), np.float32), np.empty(m, np.int64), np.empty(m, np.int64)
+    feats, xyz, keys, pbatch = take((m, 7), np.float32), take((m, 3), np.float32), take((m,), np.int64), take((m,), np.int64)
     _c.points_pass(points, n, c, keep, m, lo32, np.asarray(config.range_min, np.float64), vs32,
                    np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
                    float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid), _i64(dims),
@@ -136,14 +147,14 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
     coords = _i64(coords)
     m = coords.shape[0]
     padded = padded_grid(grid, int(coords[:, 0].max()) + 1 if m else 1)
-    keys = np.empty(m, np.int64)
+    keys = _arena().take((m,), np.int64)
     _c.coarse_keys(coords, m, int(factor), _i64(padded.dims), int(flatten), keys)
     return keys, padded
 
 
-#: Most z-column lines (padded grid cells / GZ') looked up through the dense column table (an
-#: int32 per line, kept per thread: 0.9 MB for the s-grid of one scan); larger grids use the merge.
-MAX_COLUMN_LINES = 4 * 1024 * 1024
+#: Most cells of a padded grid that the column masks take (their keys divide exactly in float64,
+#: and their voxel rows fit in int32); a larger grid uses the merge.
+MAX_COLUMN_CELLS = 2**52
 
 
 def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -152,8 +163,9 @@ def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.n
     if max(cells - 1, 1).bit_length() + max(n - 1, 0).bit_length() > 62:  # (key, index) overflows int64
         groups = group_keys(keys, cells)
         return groups.keys, groups.sources, groups.runs
-    uniq, sources, runs = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs)
+    tmp = _scratch().take
+    uniq, sources, runs = tmp((n,), np.int64), tmp((n,), np.int64), tmp((n,), np.int64)
+    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, tmp((3 * n + 1,), np.int64))
     return uniq[:m], sources, runs[:m]
 
 
@@ -190,8 +202,8 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
 def _count_order(counts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The contract's order from neighbour counts int64[M] in [0, K]: a stable counting sort.
     Returns (order int64[M], rank int64[M], hist int64[K + 1] voxels per count)."""
-    m = counts.shape[0]
-    order, rank, hist = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(k + 1, np.int64)
+    m, tmp = counts.shape[0], _scratch().take
+    order, rank, hist = tmp((m,), np.int64), tmp((m,), np.int64), np.empty(k + 1, np.int64)
     _c.count_order(counts, m, k, order, rank, hist)
     return order, rank, hist
 
@@ -224,15 +236,12 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
 def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], k: int,
                    pair_chunk_size) -> tuple[np.ndarray, ...]:
     """``_kernel_tables`` through the z-column occupancy masks (columns of at most 64 cells)."""
-    m, gz = uniq.shape[0], padded.dims[2]
-    n_runs = runs["col_delta"].shape[0]
-    lut = _scratch_grid("columns", padded.cells // gz, np.int32, -1)
-    col_start, col_mask = np.empty(m + 1, np.int64), np.empty(m + 1, np.uint64)
-    voxel_col, z, near = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m * n_runs, np.int64)
-    n_col = _c.columns(uniq, m, gz, runs["col_delta"], n_runs, lut, col_start, col_mask, voxel_col, z, near)
-    bits_of, counts, by_count = np.empty(m, np.uint32), np.empty(m, np.int64), np.empty((k, k + 1), np.int64)
-    _c.column_counts(col_mask, voxel_col, z, near, m, n_col, n_runs, runs["col_valid"], runs["col_first"], k,
-                     bits_of, counts, by_count)
+    m, n_runs, tmp = uniq.shape[0], runs["col_delta"].shape[0], _scratch().take
+    col_start, col_mask = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64)
+    near, bits_of = tmp((m * n_runs,), np.int32), tmp((m,), np.uint32)
+    counts, by_count = tmp((m,), np.int64), np.empty((k, k + 1), np.int64)
+    n_col = _c.columns(uniq, m, padded.dims[2], runs["col_delta"], n_runs, runs["col_valid"], runs["col_first"], k,
+                       col_start, col_mask, near, bits_of, counts, by_count, tmp((m + 1,), np.int64))
     order, rank, hist = _count_order(counts, k)
     per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
@@ -243,9 +252,8 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     row_start = np.cumsum(hist) - hist
     product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
     pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
-    _c.column_pairs(col_start, col_mask, voxel_col, z, near, m, n_col, n_runs, bits_of, counts, rank,
-                    runs["run_of"], runs["step_of"], k, cursor, product_start, row_start, pairs, pairs.shape[0],
-                    product, n_pairs)
+    _c.column_pairs(col_start, col_mask, near, m, n_col, n_runs, bits_of, rank, runs["run_of"], runs["step_of"], k,
+                    cursor, product_start, row_start, pairs, pairs.shape[0], product, n_pairs)
     _c.pad_chunks(pairs, base, per_offset, chunk_ends, k)
     return pairs, q, chunks, product, hist, order, rank
 
@@ -257,7 +265,7 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     where the grid allows, else by a merge."""
     runs = _runs(offsets, padded.dims)
     gz = padded.dims[2]
-    if 3 <= gz <= 64 and padded.cells // gz <= MAX_COLUMN_LINES:
+    if 3 <= gz <= 64 and padded.cells <= MAX_COLUMN_CELLS and uniq.shape[0] < 2**31 - 1:
         return _column_tables(uniq, padded, runs, len(offsets), pair_chunk_size)
     return _merge_tables(uniq, runs, len(offsets), pair_chunk_size)
 
@@ -270,7 +278,8 @@ def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool:
     _c.pool_sizes(runs, g, buckets, sizes)
     n_flat = int(np.sum(sizes << np.arange(buckets)))
     flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
-    _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows)
+    _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
+            _scratch().take((g,), np.int64))
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
@@ -287,6 +296,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
 
     pair_chunk_size: ``preprocess.pair_chunk_size`` (passed in: that module imports this one).
     """
+    _scratch().begin()
     uniq, sources, runs = _grouped(keys, padded.cells)
     k = len(kmap.neighbours)
     pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),

@@ -17,7 +17,7 @@ require_compiled(module_level=True)
 
 from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
 
-from scan.runtime import _preprocess_c, preprocess_compiled, voxel_hash  # noqa: E402
+from scan.runtime import _preprocess_c, preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
 from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
 from scan.runtime.voxel_hash import group_keys  # noqa: E402
@@ -34,7 +34,7 @@ def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = Non
 def lookup(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Both neighbour lookups: column masks (the default) and the merge (no column table)."""
     if request.param == "merge":
-        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_LINES", 0)
+        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_CELLS", 0)
     return request.param
 
 
@@ -98,8 +98,6 @@ def test_batches_match_numpy(small_scans: list[np.ndarray], lookup: str) -> None
     # A batch whose last scans keep no point (they are out of range): the padded grid's scan count.
     far = np.array([[500.0, 0.0, 0.0, 0.5]] * 3, np.float32)
     check(np.concatenate([small_scans[0], far]), SMALL, np.repeat([0, 4], [len(small_scans[0]), 3]))
-    columns = getattr(voxel_hash._scratch, "columns", None)  # the column table is left all -1
-    assert columns is None or bool((columns == -1).all())
 
 
 def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
@@ -147,10 +145,10 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
     keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64) for _ in range(3)]
+    out = [np.empty(4, np.int64) for _ in range(3)] + [np.empty(13, np.int64)]
     assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
     with pytest.raises(ValueError, match="uniq: needs 4 items"):
-        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), out[1], out[2])
+        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
     with pytest.raises(ValueError, match="keys: needs 4 items of 8 bytes"):
         _preprocess_c.group(keys.astype(np.int32), 4, 16, *out)
     with pytest.raises(ValueError, match="not C-contiguous"):
@@ -158,6 +156,8 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     frozen = np.empty(4, np.int64)
     frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
-        _preprocess_c.group(keys, 4, 16, frozen, out[1], out[2])
-    with pytest.raises(TypeError, match="takes 6 arguments"):
+        _preprocess_c.group(keys, 4, 16, frozen, *out[1:])
+    with pytest.raises(ValueError, match="scratch: needs 13 items"):
+        _preprocess_c.group(keys, 4, 16, *out[:3], np.empty(12, np.int64))
+    with pytest.raises(TypeError, match="takes 7 arguments"):
         _preprocess_c.group(keys, 4, 16)
