@@ -304,7 +304,8 @@ static inline i64 div_exact(i64 a, i64 b, double inv) {
  * neighbour columns are read once for all its voxels. */
 VECTOR_CLONES
 static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near, i64 nr, const i64 *run_valid,
-                               const i64 *run_first, i64 kk, u32 *bits_of, i64 *counts, i64 *by_count) {
+                               const i64 *run_first, i64 kk, u32 *bits_of, i64 *counts, int32_t *voxel_col,
+                               uint8_t *voxel_z, i64 *per_offset) {
     /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
     u32 packed[8][8];
     for (int valid = 0; valid < 8; valid++)
@@ -314,15 +315,14 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
                 if ((valid >> d) & 1) bits |= (u32)((cells >> d) & 1) << o++;
             packed[valid][cells] = bits;
         }
-    /* acc[c][o]: the pairs of offset o of voxels with c neighbours, one lane per offset (a fixed
-     * 32-lane loop the compiler runs as SIMD, where a loop over the set bits mispredicts). */
+    /* acc[o]: the pairs of offset o, one lane per offset (a fixed 32-lane loop that runs as SIMD,
+     * where a loop over the set bits mispredicts). */
     static const u32 lane_bit[32] = {
         1u << 0,  1u << 1,  1u << 2,  1u << 3,  1u << 4,  1u << 5,  1u << 6,  1u << 7,
         1u << 8,  1u << 9,  1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15,
         1u << 16, 1u << 17, 1u << 18, 1u << 19, 1u << 20, 1u << 21, 1u << 22, 1u << 23,
         1u << 24, 1u << 25, 1u << 26, 1u << 27, 1u << 28, 1u << 29, 1u << 30, 1u << 31};
-    u32 acc[33][32];
-    memset(acc, 0, sizeof(acc));
+    i64 acc[32] = {0};
     const u32 *pk[64];
     u64 nm[64];
     i64 v = 0;
@@ -332,32 +332,31 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
             pk[r] = packed[run_valid[r]];
         }
         for (u64 mask = col_mask[j]; mask; mask &= mask - 1, v++) {
-            const int below = __builtin_ctzll(mask) - 1; /* a voxel's z is >= 1 (padding) */
+            const int z = __builtin_ctzll(mask), below = z - 1; /* a voxel's z is >= 1 (padding) */
             u32 nb = 0;
             for (i64 r = 0; r < nr; r++) nb |= pk[r][(nm[r] >> below) & 7u] << run_first[r];
-            const int n = __builtin_popcount(nb);
             bits_of[v] = nb;
-            counts[v] = n;
-            u32 *a = acc[n];
-            for (int o = 0; o < 32; o++) a[o] += (nb & lane_bit[o]) ? 1u : 0u;
+            counts[v] = __builtin_popcount(nb);
+            voxel_col[v] = (int32_t)j;
+            voxel_z[v] = (uint8_t)z;
+            for (int o = 0; o < 32; o++) acc[o] += (nb & lane_bit[o]) ? 1 : 0;
         }
     }
-    for (i64 o = 0; o < kk; o++)
-        for (i64 n = 0; n <= kk; n++) by_count[o * (kk + 1) + n] = acc[n][o];
+    for (i64 o = 0; o < kk; o++) per_offset[o] = acc[o];
 }
 
 /* columns(keys[M], M, GZ, run_delta[R], R, run_valid[R], run_first[R], K, col_start[M + 1],
- *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], by_count[K * (K + 1)],
- *         line[M + 1]) -> C
+ *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], voxel_col i32[M],
+ *         voxel_z u8[M], per_offset[K], line[M + 1]) -> C
  * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
  * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
  * for a missing one; column C is empty), found by a merge of the sorted lines against themselves
  * shifted by each run's delta (ascending; at most 64 runs), and then which offsets of each voxel
- * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, and by_count[o, c]: the
- * pairs of offset o whose output voxel has c neighbours. A run is the offsets of one neighbour
- * column (run_valid: bit d + 1 for each z step d, run_first: its first offset). line: scratch. */
+ * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, the voxel's column and
+ * z, and the pairs of each offset. A run is the offsets of one neighbour column (run_valid: bit
+ * d + 1 for each z step d, run_first: its first offset). line: scratch. */
 static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(15);
+    BEGIN_ARGS(17);
     INT(m, 1);
     INT(gz, 2);
     INT(nr, 4);
@@ -371,8 +370,10 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(int32_t, near, 10, m * nr);
     OUT(u32, bits_of, 11, m);
     OUT(i64, counts, 12, m);
-    OUT(i64, by_count, 13, kk * (kk + 1));
-    OUT(i64, line, 14, m + 1);
+    OUT(int32_t, voxel_col, 13, m);
+    OUT(uint8_t, voxel_z, 14, m);
+    OUT(i64, per_offset, 15, kk);
+    OUT(i64, line, 16, m + 1);
     if (gz > 64 || gz < 3 || kk > 32 || nr > 64 || m >= INT32_MAX || (m && keys[m - 1] >= DIV_EXACT_LIMIT)) {
         PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64, with at most 32 offsets, 64 runs and "
                                           "keys below 2**52");
@@ -404,7 +405,8 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
             ptr[r] = p;
             near[j * nr + r] = (int32_t)(line[p] == t ? p : nc);
         }
-    column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, by_count);
+    column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, voxel_col, voxel_z,
+                       per_offset);
     Py_END_ALLOW_THREADS
     RETURN_COUNT_OR_FAIL(nc);
 }
@@ -440,73 +442,56 @@ static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t n
 }
 
 POPCNT_CLONES
-static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nc, i64 nr,
-                              const u32 *bits_of, const i64 *rank, const i64 *run_of, const i64 *step_of, i64 kk,
-                              i64 *cursor, const i64 *product_start, const i64 *row_start, i64 *pairs,
+static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nr,
+                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const i64 *order,
+                              const i64 *rank, i64 m, const i64 *run_of, const i64 *step_of, i64 *cursor, i64 *pairs,
                               i64 *product) {
-    i64 ns[64];
-    u64 nm[64];
-    i64 v = 0;
-    for (i64 j = 0; j < nc; j++) {
-        for (i64 r = 0; r < nr; r++) {
-            const int32_t c = near[j * nr + r];
-            ns[r] = col_start[c];
-            nm[r] = col_mask[c];
-        }
-        for (u64 mask = col_mask[j]; mask; mask &= mask - 1, v++) {
-            const i64 below = __builtin_ctzll(mask) - 1;
-            u32 nb = bits_of[v];
-            const i64 n = __builtin_popcount(nb);
-            i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
-            i64 *cur = cursor + n;
-            while (nb) {
-                const int o = __builtin_ctz(nb);
-                nb &= nb - 1;
-                const i64 r = run_of[o];
-                const i64 row = ns[r] + __builtin_popcountll(nm[r] & (((u64)1 << (below + step_of[o])) - 1));
-                const i64 pos = cur[o * (kk + 1)]++;
-                pairs[pos] = rank[row];
-                product[w++] = pos;
-            }
+    i64 w = 0;
+    for (i64 t = 0; t < m; t++) {
+        const i64 v = order[t], below = (i64)voxel_z[v] - 1;
+        const int32_t *nb_cols = near + (i64)voxel_col[v] * nr;
+        for (u32 nb = bits_of[v]; nb; nb &= nb - 1) {
+            const int o = __builtin_ctz(nb);
+            const int32_t c = nb_cols[run_of[o]];
+            const i64 row = col_start[c] + __builtin_popcountll(col_mask[c] & (((u64)1 << (below + step_of[o])) - 1));
+            const i64 pos = cursor[o]++;
+            pairs[pos] = rank[row];
+            product[w++] = pos;
         }
     }
 }
 
-/* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], M, C, R, bits_of u32[M],
- *              rank[M], run_of[K], step_of[K], K, cursor[K * (K + 1)], product_start[K + 1],
- *              row_start[K + 1], pairs[P'], P', product[P], P)
+/* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], C, R, voxel_col i32[M],
+ *              voxel_z u8[M], bits_of u32[M], order[M], rank[M], M, run_of[K], step_of[K], K,
+ *              cursor[K], pairs[P'], P', product[P], P)
  * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
- * voxel's pairs by offset), visiting the voxels in key order, a column at a time (``columns``'
- * output). run_of / step_of: each offset's run and z step + 1; cursor[o, c] the next flat pair row
- * of offset o for output voxels with c neighbours (advanced); voxel v's product rows start at
- * product_start[c] + (rank[v] - row_start[c]) * c. The offsets' padding is left to pad_chunks. */
+ * voxel's pairs by offset) from ``columns``' output, visiting the voxels in the new order.
+ * run_of / step_of: each offset's run and z step + 1; cursor[o]: the next flat pair row of offset
+ * o (advanced). The offsets' padding is left to pad_chunks. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(18);
-    INT(m, 3);
-    INT(nc, 4);
-    INT(nr, 5);
-    INT(kk, 10);
-    INT(n_pairs_rows, 15);
-    INT(n_product, 17);
+    BEGIN_ARGS(19);
+    INT(nc, 3);
+    INT(nr, 4);
+    INT(m, 10);
+    INT(kk, 13);
+    INT(n_pairs_rows, 16);
+    INT(n_product, 18);
     IN(i64, col_start, 0, nc + 1);
     IN(u64, col_mask, 1, nc + 1);
     IN(int32_t, near, 2, nc * nr);
-    IN(u32, bits_of, 6, m);
-    IN(i64, rank, 7, m);
-    IN(i64, run_of, 8, kk);
-    IN(i64, step_of, 9, kk);
-    OUT(i64, cursor, 11, kk * (kk + 1));
-    IN(i64, product_start, 12, kk + 1);
-    IN(i64, row_start, 13, kk + 1);
-    OUT(i64, pairs, 14, n_pairs_rows);
-    OUT(i64, product, 16, n_product);
-    if (nr > 64 || kk > 32) {
-        PyErr_SetString(PyExc_ValueError, "column_pairs: at most 64 runs and 32 offsets");
-        goto fail;
-    }
+    IN(int32_t, voxel_col, 5, m);
+    IN(uint8_t, voxel_z, 6, m);
+    IN(u32, bits_of, 7, m);
+    IN(i64, order, 8, m);
+    IN(i64, rank, 9, m);
+    IN(i64, run_of, 11, kk);
+    IN(i64, step_of, 12, kk);
+    OUT(i64, cursor, 14, kk);
+    OUT(i64, pairs, 15, n_pairs_rows);
+    OUT(i64, product, 17, n_product);
     Py_BEGIN_ALLOW_THREADS
-    column_pairs_loop(col_start, col_mask, near, nc, nr, bits_of, rank, run_of, step_of, kk, cursor, product_start,
-                      row_start, pairs, product);
+    column_pairs_loop(col_start, col_mask, near, nr, voxel_col, voxel_z, bits_of, order, rank, m, run_of, step_of,
+                      cursor, pairs, product);
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
@@ -797,10 +782,10 @@ static PyMethodDef methods[] = {
                       "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
     FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
     FAST(columns, "columns(keys, M, GZ, run_delta, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
-                  "counts, by_count, line) -> columns"),
+                  "counts, voxel_col, voxel_z, per_offset, line) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
-    FAST(column_pairs, "column_pairs(col_start, col_mask, near, M, C, R, bits_of, rank, run_of, step_of, K, cursor, "
-                       "product_start, row_start, pairs, P', product, P)"),
+    FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, order, rank, M, "
+                       "run_of, step_of, K, cursor, pairs, P', product, P)"),
     FAST(pad_chunks, "pad_chunks(pairs, base, per_offset, chunk_ends, K)"),
     FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
                            "per_offset) -> pairs"),

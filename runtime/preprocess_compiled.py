@@ -237,23 +237,19 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
                    pair_chunk_size) -> tuple[np.ndarray, ...]:
     """``_kernel_tables`` through the z-column occupancy masks (columns of at most 64 cells)."""
     m, n_runs, tmp = uniq.shape[0], runs["col_delta"].shape[0], _scratch().take
-    col_start, col_mask = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64)
-    near, bits_of = tmp((m * n_runs,), np.int32), tmp((m,), np.uint32)
-    counts, by_count = tmp((m,), np.int64), np.empty((k, k + 1), np.int64)
+    col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
+    bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.int64)
+    voxel_col, voxel_z, per_offset = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty(k, np.int64)
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_delta"], n_runs, runs["col_valid"], runs["col_first"], k,
-                       col_start, col_mask, near, bits_of, counts, by_count, tmp((m + 1,), np.int64))
+                       col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, per_offset,
+                       tmp((m + 1,), np.int64))
     order, rank, hist = _count_order(counts, k)
-    per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
     base = chunk_ends - chunks * q
-    # Offset o's pairs of voxels with c neighbours follow those of voxels with fewer.
-    cursor = np.ascontiguousarray(np.cumsum(by_count, axis=1) - by_count + base[:, None])
-    row_start = np.cumsum(hist) - hist
-    product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
     pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
-    _c.column_pairs(col_start, col_mask, near, m, n_col, n_runs, bits_of, rank, runs["run_of"], runs["step_of"], k,
-                    cursor, product_start, row_start, pairs, pairs.shape[0], product, n_pairs)
+    _c.column_pairs(col_start, col_mask, near, n_col, n_runs, voxel_col, voxel_z, bits_of, order, rank, m,
+                    runs["run_of"], runs["step_of"], k, base.copy(), pairs, pairs.shape[0], product, n_pairs)
     _c.pad_chunks(pairs, base, per_offset, chunk_ends, k)
     return pairs, q, chunks, product, hist, order, rank
 
