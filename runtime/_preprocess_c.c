@@ -14,6 +14,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -91,6 +92,37 @@ static void *buffer(Buffers *b, PyObject *obj, Py_ssize_t itemsize, i64 count, i
     type *var = (type *)buffer(&b, args[i], sizeof(type), (count), 1, #var); \
     if (!var) goto fail;
 
+/* Points per block of the point loops: their columns stay in L1. */
+#define POINT_BLOCK 256
+
+/* Whether p[0..2] lie in [lo, hi) and p[0..3] are finite (a NaN fails every comparison, an
+ * infinity the bound test |x| <= FLT_MAX). */
+static inline int point_ok(const float *q, const float *lo, const float *hi) {
+    int ok = fabsf(q[3]) <= FLT_MAX;
+    for (int a = 0; a < 3; a++) ok &= (q[a] >= lo[a]) & (q[a] < hi[a]) & (fabsf(q[a]) <= FLT_MAX);
+    return ok;
+}
+
+/* The loop of crop, a block at a time: the tests as SIMD lanes, then the kept rows. */
+VECTOR_CLONES
+static i64 crop_loop(const float *p, i64 n, i64 c, const float *lo, const float *hi, i64 *keep) {
+    uint8_t ok[POINT_BLOCK];
+    i64 m = 0;
+    for (i64 first = 0; first < n; first += POINT_BLOCK) {
+        const int nb = (int)(n - first < POINT_BLOCK ? n - first : POINT_BLOCK);
+        const float *q = p + first * c;
+        if (c == 4) /* the usual layout: a fixed stride the compiler can vectorise */
+            for (int r = 0; r < nb; r++) ok[r] = (uint8_t)point_ok(q + r * 4, lo, hi);
+        else
+            for (int r = 0; r < nb; r++) ok[r] = (uint8_t)point_ok(q + r * c, lo, hi);
+        for (int r = 0; r < nb; r++) {
+            keep[m] = first + r;
+            m += ok[r];
+        }
+    }
+    return m;
+}
+
 /* crop(points f32[N, C], N, C, lo f32[3], hi f32[3], keep[N]) -> N': the rows of the points with
  * finite values inside [lo, hi) written to keep[:N']. */
 static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
@@ -101,66 +133,68 @@ static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     IN(float, lo, 3, 3);
     IN(float, hi, 4, 3);
     OUT(i64, keep, 5, n);
+    if (c < 4) {
+        PyErr_SetString(PyExc_ValueError, "crop: points need at least 4 columns");
+        goto fail;
+    }
     i64 m = 0;
     Py_BEGIN_ALLOW_THREADS
-    for (i64 i = 0; i < n; i++) {
-        const float *q = p + i * c;
-        int ok = isfinite(q[3]) != 0;
-        for (int a = 0; a < 3; a++) ok &= (q[a] >= lo[a]) & (q[a] < hi[a]) & (isfinite(q[a]) != 0);
-        keep[m] = i;
-        m += ok;
-    }
+    m = crop_loop(p, n, c, lo, hi, keep);
     Py_END_ALLOW_THREADS
     RETURN_COUNT_OR_FAIL(m);
 }
 
-/* Points per block of points_loop: its columns stay in L1. */
-#define POINT_BLOCK 256
-
-/* The loop of points_pass, a block of points at a time and axis by axis through contiguous
- * columns, so that the float operations run as SIMD lanes (the AVX2 build rounds with vroundps
- * where the baseline build calls floor). */
+/* The loop of points_pass, a block of points at a time: one gather of the kept rows into
+ * contiguous columns, the float operations axis by axis as SIMD lanes (the AVX2 build rounds with
+ * vroundps where the baseline build calls floor), then each point's row of outputs. */
 VECTOR_CLONES
 static void points_loop(const float *p, i64 c, const i64 *keep, i64 m, const float *lo32, const double *lo64,
                         const float *vs32, const double *vs64, const float *centre, const float *half, float scale,
                         int use_intensity, const i64 *grid, const i64 *dims, const i64 *batch, float *feats,
                         float *xyz, i64 *keys, i64 *pbatch) {
-    float col[POINT_BLOCK], scaled[POINT_BLOCK], offset[POINT_BLOCK];
+    float col[4][POINT_BLOCK], scaled[3][POINT_BLOCK], offset[3][POINT_BLOCK];
     double key[POINT_BLOCK];
     const i64 cells = dims[0] * dims[1] * dims[2];
     for (i64 first = 0; first < m; first += POINT_BLOCK) {
-        const i64 nb = m - first < POINT_BLOCK ? m - first : POINT_BLOCK;
+        const int nb = (int)(m - first < POINT_BLOCK ? m - first : POINT_BLOCK);
         const i64 *kept = keep + first;
+        for (int r = 0; r < nb; r++) {
+            const float *q = p + kept[r] * c;
+            col[0][r] = q[0];
+            col[1][r] = q[1];
+            col[2][r] = q[2];
+            col[3][r] = q[3];
+        }
         for (int a = 0; a < 3; a++) {
-            for (i64 r = 0; r < nb; r++) col[r] = p[kept[r] * c + a];
             const float ce = centre[a], h = half[a], lo = lo32[a], vs = vs32[a];
             const double lo_d = lo64[a], vs_d = vs64[a], top = (double)(grid[a] - 1);
             const double step = a ? (double)dims[a] : 0.0;
-            for (int r = 0; r < (int)nb; r++) {
-                const float v = col[r];
-                scaled[r] = (v - ce) / h;
-                const float rel = (v - lo) / vs;
-                offset[r] = (rel - floorf(rel)) - 0.5f;
+            const float *v = col[a];
+            for (int r = 0; r < nb; r++) {
+                scaled[a][r] = (v[r] - ce) / h;
+                const float rel = (v[r] - lo) / vs;
+                offset[a][r] = (rel - floorf(rel)) - 0.5f;
             }
-            for (int r = 0; r < (int)nb; r++) {
-                double cell = floor(((double)col[r] - lo_d) / vs_d);
+            for (int r = 0; r < nb; r++) {
+                double cell = floor(((double)v[r] - lo_d) / vs_d);
                 cell = cell < 0.0 ? 0.0 : cell;
                 cell = cell > top ? top : cell;
                 key[r] = (a ? key[r] * step : 0.0) + (cell + 1.0);
             }
-            for (i64 r = 0; r < nb; r++) {
-                xyz[(first + r) * 3 + a] = col[r];
-                feats[(first + r) * 7 + a] = scaled[r];
-                feats[(first + r) * 7 + 4 + a] = offset[r];
-            }
         }
-        for (i64 r = 0; r < nb; r++) {
-            float t = p[kept[r] * c + 3] * scale;
+        for (int r = 0; r < nb; r++) {
+            float *f = feats + (first + r) * 7, *x = xyz + (first + r) * 3;
+            float t = col[3][r] * scale;
             t = t < 0 ? 0.0f : t; /* np.clip's order of tests: -0.0 stays -0.0 */
-            feats[(first + r) * 7 + 3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
-            const i64 s = batch ? batch[kept[r]] : 0;
-            pbatch[first + r] = s;
-            keys[first + r] = (i64)key[r] + s * cells;
+            for (int a = 0; a < 3; a++) {
+                x[a] = col[a][r];
+                f[a] = scaled[a][r];
+                f[4 + a] = offset[a][r];
+            }
+            f[3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
+            const i64 sc = batch ? batch[kept[r]] : 0;
+            pbatch[first + r] = sc;
+            keys[first + r] = (i64)key[r] + sc * cells;
         }
     }
 }
@@ -237,20 +271,21 @@ static i64 *radix_sort(i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
     return a;
 }
 
-/* group(keys[S], S, cells, uniq[S], sources[S], runs[S], scratch[3 * S + 1]) -> M: sources
- * grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys:
- * uniq[:M] the sorted unique keys, sources the indices by key and by index within a key, runs[:M]
- * sources per key. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
+/* group(keys[S], S, cells, uniq[S], sources[S], runs[S], voxel_of[S], scratch[3 * S + 1]) -> M:
+ * sources grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as
+ * voxel_hash.group_keys: uniq[:M] the sorted unique keys, sources the indices by key and by index
+ * within a key, runs[:M] sources per key; voxel_of the group of each source. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
  * their index order): consecutive points of a scan often share a voxel (60 % of the real sample's). */
 static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(7);
+    BEGIN_ARGS(8);
     INT(n, 1);
     INT(cells, 2);
     IN(i64, keys, 0, n);
     OUT(i64, uniq, 3, n);
     OUT(i64, sources, 4, n);
     OUT(i64, runs, 5, n);
-    OUT(i64, scratch, 6, 3 * n + 1);
+    OUT(i64, voxel_of, 6, n);
+    OUT(i64, scratch, 7, 3 * n + 1);
     i64 m = 0;
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
@@ -272,7 +307,10 @@ static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) 
                 previous = k;
             }
             runs[m - 1] += start[r + 1] - start[r];
-            for (i64 s = start[r]; s < start[r + 1]; s++) sources[w++] = s;
+            for (i64 s = start[r]; s < start[r + 1]; s++) {
+                sources[w++] = s;
+                voxel_of[s] = m - 1;
+            }
         }
     } else {
         failed = 1;
@@ -647,10 +685,12 @@ static PyObject *pool_sizes(PyObject *self, PyObject *const *args, Py_ssize_t na
     RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G])
- * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
- * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
- * row in the concatenation of the buckets. last_of: scratch. */
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], scratch[3 * G])
+ * preprocess.pool_tables: flat holds the buckets' tables one after another (bucket b: sizes[b]
+ * rows of 2**b sources, padded by repeating the last source), rows each destination's row in the
+ * concatenation of the buckets. Two loops: the destinations in order place their rows, then the
+ * rows are filled bucket by bucket (a fixed width per bucket, where a width per destination
+ * mispredicts). */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(11);
     INT(s_n, 1);
@@ -663,60 +703,66 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     IN(i64, sizes, 5, buckets);
     OUT(i64, flat, 7, f_n);
     OUT(i64, rows, 9, g_n);
-    OUT(i64, last_of, 10, g_n);
-    i64 need = 0;
-    for (i64 k = 0; k < buckets; k++) need += sizes[k] << k;
-    if (need > f_n || buckets < 1 || buckets > 62) {
-        PyErr_SetString(PyExc_ValueError, "pool: the flat table is smaller than the buckets need");
+    OUT(i64, scratch, 10, 3 * g_n);
+    i64 need = 0, total = 0;
+    for (i64 k = 0; k < buckets && k < 62; k++) {
+        need += sizes[k] << k;
+        total += sizes[k];
+    }
+    if (buckets < 1 || buckets > 62 || need > f_n || total != g_n) {
+        PyErr_SetString(PyExc_ValueError, "pool: the bucket sizes do not fit the destinations or the flat table");
         goto fail;
     }
-    i64 first[2 * 62];
+    i64 first_row[62];
     Py_BEGIN_ALLOW_THREADS
-    i64 acc = 0;
+    /* last_of[g]: the last source of group g; a row's sources are row_before[row] + 1 .. row_last[row]. */
+    i64 *last_of = scratch, *row_before = scratch + g_n, *row_last = scratch + 2 * g_n, acc = 0;
     for (i64 k = 0; k < g_n; k++) {
         acc += runs[k];
         last_of[k] = acc - 1;
     }
-    i64 *first_row = first, *first_flat = first + buckets;
-    first_row[0] = first_flat[0] = 0;
-    for (i64 k = 1; k < buckets; k++) {
-        first_row[k] = first_row[k - 1] + sizes[k - 1];
-        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
-    }
+    first_row[0] = 0;
+    for (i64 k = 1; k < buckets; k++) first_row[k] = first_row[k - 1] + sizes[k - 1];
     for (i64 d = 0; d < g_n; d++) {
-        const i64 gr = order[d], bk = bucket_of(runs[gr], buckets), last = last_of[gr], w = first_flat[bk];
-        rows[d] = first_row[bk]++;
-        if (bk == 0) {
-            flat[w] = sources[last];
-        } else {
-            const i64 before = last - runs[gr], width = (i64)1 << bk;
-            for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
+        const i64 gr = order[d], row = first_row[bucket_of(runs[gr], buckets)]++;
+        rows[d] = row;
+        row_last[row] = last_of[gr];
+        row_before[row] = last_of[gr] - runs[gr];
+    }
+    i64 row = 0, w = 0;
+    for (i64 r = 0; r < sizes[0]; r++, row++) flat[w++] = sources[row_last[row]];
+    for (i64 k = 1; k < buckets; k++) {
+        const i64 width = (i64)1 << k;
+        for (i64 r = 0; r < sizes[k]; r++, row++) {
+            const i64 before = row_before[row], last = row_last[row];
+            for (i64 t = 1; t <= width; t++) flat[w++] = sources[before + t < last ? before + t : last];
         }
-        first_flat[bk] = w + ((i64)1 << bk);
     }
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
 
-/* rows_and_coords(keys[G], sources[S], S, runs[G], order[M], rank[G], M, dims[3], source_rows[S],
- *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
- * the voxels in the new order from their keys on the padded grid dims. */
+/* rows_and_coords(keys[M], voxel_of[S], S, order[M], rank[M], M, dims[3], source_rows[S], coords[M, 4]):
+ * each source's voxel row in the new order (its group voxel_of[s] in key order, ranked), and
+ * (batch, x, y, z) of the voxels in the new order from their sorted keys on the padded grid dims. */
 static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(10);
+    BEGIN_ARGS(9);
     INT(s_n, 2);
-    INT(m, 6);
+    INT(m, 5);
     IN(i64, keys, 0, m);
-    IN(i64, sources, 1, s_n);
-    IN(i64, runs, 3, m);
-    IN(i64, order, 4, m);
-    IN(i64, rank, 5, m);
-    IN(i64, dims, 7, 3);
-    OUT(i64, source_rows, 8, s_n);
-    OUT(i64, coords, 9, m * 4);
+    IN(i64, voxel_of, 1, s_n);
+    IN(i64, order, 3, m);
+    IN(i64, rank, 4, m);
+    IN(i64, dims, 6, 3);
+    OUT(i64, source_rows, 7, s_n);
+    OUT(i64, coords, 8, m * 4);
+    for (i64 i = 0; i < s_n; i++)
+        if ((u64)voxel_of[i] >= (u64)m) {
+            PyErr_SetString(PyExc_ValueError, "rows_and_coords: a source's group is out of range");
+            goto fail;
+        }
     Py_BEGIN_ALLOW_THREADS
-    i64 j = 0;
-    for (i64 g = 0; g < m; g++)
-        for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
+    for (i64 i = 0; i < s_n; i++) source_rows[i] = rank[voxel_of[i]];
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
     const double inv_x = 1.0 / (double)gx, inv_y = 1.0 / (double)gy, inv_z = 1.0 / (double)gz;
     const int exact = !m || keys[m - 1] < DIV_EXACT_LIMIT; /* the keys are sorted */
@@ -780,7 +826,7 @@ static PyMethodDef methods[] = {
     FAST(crop, "crop(points, N, C, lo, hi, keep) -> kept count"),
     FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
                       "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
-    FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
+    FAST(group, "group(keys, S, cells, uniq, sources, runs, voxel_of, scratch) -> unique keys"),
     FAST(columns, "columns(keys, M, GZ, run_delta, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
                   "counts, voxel_col, voxel_z, per_offset, line) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
@@ -791,8 +837,8 @@ static PyMethodDef methods[] = {
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of)"),
-    FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, scratch)"),
+    FAST(rows_and_coords, "rows_and_coords(keys, voxel_of, S, order, rank, M, dims, source_rows, coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},
 };

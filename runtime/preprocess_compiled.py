@@ -157,16 +157,19 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
 MAX_COLUMN_CELLS = 2**52
 
 
-def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(sorted unique keys, sources, runs) of int64[S] keys in [0, cells), as ``group_keys``."""
+def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(sorted unique keys, sources, runs, voxel_of: the group of each source) of int64[S] keys in
+    [0, cells), as ``group_keys``."""
     n = keys.shape[0]
     if max(cells - 1, 1).bit_length() + max(n - 1, 0).bit_length() > 62:  # (key, index) overflows int64
         groups = group_keys(keys, cells)
-        return groups.keys, groups.sources, groups.runs
+        voxel_of = np.empty(n, np.int64)
+        voxel_of[groups.sources] = np.repeat(np.arange(groups.keys.shape[0], dtype=np.int64), groups.runs)
+        return groups.keys, groups.sources, groups.runs, voxel_of
     tmp = _scratch().take
-    uniq, sources, runs = tmp((n,), np.int64), tmp((n,), np.int64), tmp((n,), np.int64)
-    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, tmp((3 * n + 1,), np.int64))
-    return uniq[:m], sources, runs[:m]
+    uniq, sources, runs, voxel_of = (tmp((n,), np.int64) for _ in range(4))
+    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, voxel_of, tmp((3 * n + 1,), np.int64))
+    return uniq[:m], sources, runs[:m], voxel_of
 
 
 @functools.lru_cache(maxsize=32)
@@ -275,7 +278,7 @@ def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool:
     n_flat = int(np.sum(sizes << np.arange(buckets)))
     flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
     _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
-            _scratch().take((g,), np.int64))
+            _scratch().take((3 * g,), np.int64))
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
@@ -293,7 +296,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     pair_chunk_size: ``preprocess.pair_chunk_size`` (passed in: that module imports this one).
     """
     _scratch().begin()
-    uniq, sources, runs = _grouped(keys, padded.cells)
+    uniq, sources, runs, voxel_of = _grouped(keys, padded.cells)
     k = len(kmap.neighbours)
     pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
                                                                   pair_chunk_size)
@@ -309,5 +312,5 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     feeds.update(_pool_tables(sources, runs, order, pool))
     m = order.shape[0]
     source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
-    _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
+    _c.rows_and_coords(uniq, voxel_of, sources.shape[0], order, rank, m, _i64(padded.dims), source_rows, coords)
     return coords, source_rows, feeds

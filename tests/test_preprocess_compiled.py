@@ -111,6 +111,8 @@ def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
         got = preprocess_compiled._grouped(keys, cells)
         for g, w in zip(got, (want.keys, want.sources, want.runs)):
             assert g.dtype == w.dtype and np.array_equal(g, w)
+        # The group of each source: the unique key it has.
+        assert np.array_equal(want.keys[got[3]], keys)
 
 
 def test_backend_names() -> None:
@@ -145,7 +147,7 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
     keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64) for _ in range(3)] + [np.empty(13, np.int64)]
+    out = [np.empty(4, np.int64) for _ in range(4)] + [np.empty(13, np.int64)]
     assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
     with pytest.raises(ValueError, match="uniq: needs 4 items"):
         _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
@@ -158,6 +160,6 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     with pytest.raises(ValueError, match="read-only"):
         _preprocess_c.group(keys, 4, 16, frozen, *out[1:])
     with pytest.raises(ValueError, match="scratch: needs 13 items"):
-        _preprocess_c.group(keys, 4, 16, *out[:3], np.empty(12, np.int64))
-    with pytest.raises(TypeError, match="takes 7 arguments"):
+        _preprocess_c.group(keys, 4, 16, *out[:4], np.empty(12, np.int64))
+    with pytest.raises(TypeError, match="takes 8 arguments"):
         _preprocess_c.group(keys, 4, 16)
