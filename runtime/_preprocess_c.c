@@ -271,7 +271,7 @@ static i64 *radix_sort(i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
     return a;
 }
 
-/* group(keys[S], S, cells, uniq[S], sources[S], runs[S], voxel_of[S], scratch[3 * S + 1]) -> M:
+/* group(keys[S], S, cells, uniq[S], sources[S + 3], runs[S], voxel_of[S], scratch[3 * S + 1]) -> M:
  * sources grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as
  * voxel_hash.group_keys: uniq[:M] the sorted unique keys, sources the indices by key and by index
  * within a key, runs[:M] sources per key; voxel_of the group of each source. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
@@ -282,36 +282,47 @@ static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) 
     INT(cells, 2);
     IN(i64, keys, 0, n);
     OUT(i64, uniq, 3, n);
-    OUT(i64, sources, 4, n);
+    OUT(i64, sources, 4, n + 3);
     OUT(i64, runs, 5, n);
     OUT(i64, voxel_of, 6, n);
     OUT(i64, scratch, 7, 3 * n + 1);
     i64 m = 0;
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
+    /* The runs: run r is sources start[r] .. start[r + 1] - 1; voxel_of first holds each source's run.
+     * The loops write before they test (no branch on the data: it would mispredict). */
     i64 *start = scratch, *a = scratch + n + 1, n_runs = 0;
-    for (i64 i = 0; i < n; i++)
-        if (!i || keys[i] != keys[i - 1]) start[n_runs++] = i;
+    for (i64 i = 0; i < n; i++) {
+        start[n_runs] = i;
+        n_runs += !i || keys[i] != keys[i - 1];
+        voxel_of[i] = n_runs - 1;
+    }
     start[n_runs] = n;
     const int shift = bits_for(n_runs);
     for (i64 r = 0; r < n_runs; r++) a[r] = (keys[start[r]] << shift) | r;
-    const i64 *sorted = radix_sort(n_runs, cells, shift, a, a + n);
+    i64 *sorted = radix_sort(n_runs, cells, shift, a, a + n);
     if (sorted) {
+        /* The group of each run, in the other half of the scratch (the sort is done with it). */
+        i64 *group_of = sorted == a ? a + n : a;
         const i64 index_mask = ((i64)1 << shift) - 1;
-        i64 previous = -1, w = 0;
+        i64 previous = -1, w = 0, run = 0;
         for (i64 t = 0; t < n_runs; t++) {
-            const i64 k = sorted[t] >> shift, r = sorted[t] & index_mask;
-            if (k != previous) {
-                uniq[m] = k;
-                runs[m++] = 0;
-                previous = k;
-            }
-            runs[m - 1] += start[r + 1] - start[r];
-            for (i64 s = start[r]; s < start[r + 1]; s++) {
-                sources[w++] = s;
-                voxel_of[s] = m - 1;
-            }
+            const i64 k = sorted[t] >> shift, r = sorted[t] & index_mask, first = start[r];
+            const i64 len = start[r + 1] - first, fresh = k != previous;
+            if (fresh && m) runs[m - 1] = run;
+            run = fresh ? len : run + len;
+            m += fresh;
+            previous = k;
+            uniq[m - 1] = k;
+            group_of[r] = m - 1;
+            /* Four sources at once (a run's sources are consecutive); a longer run writes on.
+             * Writes past the run are overwritten by the next runs (sources has 3 more items). */
+            for (int j = 0; j < 4; j++) sources[w + j] = first + j;
+            for (i64 j = 4; j < len; j++) sources[w + j] = first + j;
+            w += len;
         }
+        if (m) runs[m - 1] = run;
+        for (i64 i = 0; i < n; i++) voxel_of[i] = group_of[voxel_of[i]];
     } else {
         failed = 1;
     }

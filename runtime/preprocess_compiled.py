@@ -167,9 +167,9 @@ def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.n
         voxel_of[groups.sources] = np.repeat(np.arange(groups.keys.shape[0], dtype=np.int64), groups.runs)
         return groups.keys, groups.sources, groups.runs, voxel_of
     tmp = _scratch().take
-    uniq, sources, runs, voxel_of = (tmp((n,), np.int64) for _ in range(4))
+    uniq, sources, runs, voxel_of = tmp((n,), np.int64), tmp((n + 3,), np.int64), tmp((n,), np.int64), tmp((n,), np.int64)
     m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, voxel_of, tmp((3 * n + 1,), np.int64))
-    return uniq[:m], sources, runs[:m], voxel_of
+    return uniq[:m], sources[:n], runs[:m], voxel_of
 
 
 @functools.lru_cache(maxsize=32)

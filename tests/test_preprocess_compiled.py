@@ -147,7 +147,8 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
     keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64) for _ in range(4)] + [np.empty(13, np.int64)]
+    out = [np.empty(4, np.int64), np.empty(7, np.int64), np.empty(4, np.int64), np.empty(4, np.int64),
+           np.empty(13, np.int64)]
     assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
     with pytest.raises(ValueError, match="uniq: needs 4 items"):
         _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
