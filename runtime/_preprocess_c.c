@@ -371,7 +371,7 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
         1u << 8,  1u << 9,  1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15,
         1u << 16, 1u << 17, 1u << 18, 1u << 19, 1u << 20, 1u << 21, 1u << 22, 1u << 23,
         1u << 24, 1u << 25, 1u << 26, 1u << 27, 1u << 28, 1u << 29, 1u << 30, 1u << 31};
-    i64 acc[32] = {0};
+    u32 acc[32] = {0}; /* M < 2**31 */
     const u32 *pk[64];
     u64 nm[64];
     i64 v = 0;
@@ -394,26 +394,66 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
     for (i64 o = 0; o < kk; o++) per_offset[o] = acc[o];
 }
 
-/* columns(keys[M], M, GZ, run_delta[R], R, run_valid[R], run_first[R], K, col_start[M + 1],
+/* The neighbour columns of the sorted lines line[:C] of a grid with GY lines per x step: for run r
+ * the line run_dx[r] x steps and run_dy[r] lines away (each in -1..1), as near[j * R + r] (C for
+ * none). The lines are swept an x step (a "row") at a time through a window of three rows, each
+ * line's column or C (win: 3 * (GY + 2) items of scratch, a row's lines at 1 .. GY): every lookup
+ * is in the window (in L1), where a merge of the sorted lines mispredicts its pointer steps. */
+static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx, const i64 *run_dy, i64 nr,
+                              int32_t *win, int32_t *near) {
+    const double inv = 1.0 / (double)gy;
+    const i64 w = gy + 2;
+    /* slot_row[s]: the row whose lines the window's slot s ((row + 3) % 3) holds, from its columns
+     * slot_first[s] .. slot_end[s] - 1. */
+    i64 slot_row[3] = {-2, -2, -2}, slot_first[3] = {0, 0, 0}, slot_end[3] = {0, 0, 0}, base[64];
+    for (i64 i = 0; i < 3 * w; i++) win[i] = (int32_t)nc;
+    i64 first = 0, row = nc ? div_exact(line[0], gy, inv) : 0;
+    while (first < nc) {
+        /* This row's columns first .. end - 1; the next row's (if it is row + 1) end .. after - 1. */
+        i64 end = first, after;
+        while (end < nc && div_exact(line[end], gy, inv) == row) end++;
+        const i64 next = end < nc ? div_exact(line[end], gy, inv) : -1;
+        for (after = end; next == row + 1 && after < nc && div_exact(line[after], gy, inv) == next;) after++;
+        for (i64 x = row - 1; x <= row + 1; x++) {
+            const i64 sl = (x + 3) % 3;
+            if (slot_row[sl] == x) continue;
+            for (i64 c = slot_first[sl]; c < slot_end[sl]; c++) win[sl * w + 1 + line[c] - slot_row[sl] * gy] = (int32_t)nc;
+            /* Row - 1 not held yet has no columns (it would have been this row or the next before). */
+            slot_row[sl] = x;
+            slot_first[sl] = x == row ? first : end;
+            slot_end[sl] = x == row ? end : x == row + 1 ? after : end;
+            for (i64 c = slot_first[sl]; c < slot_end[sl]; c++) win[sl * w + 1 + line[c] - x * gy] = (int32_t)c;
+        }
+        for (i64 r = 0; r < nr; r++) base[r] = ((row + run_dx[r] + 3) % 3) * w + 1 + run_dy[r] - row * gy;
+        for (i64 j = first; j < end; j++)
+            for (i64 r = 0; r < nr; r++) near[j * nr + r] = win[base[r] + line[j]];
+        first = end;
+        row = next;
+    }
+}
+
+/* columns(keys[M], M, GZ, run_dxy[2 * R], R, run_valid[R], run_first[R], K, col_start[M + 1],
  *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], voxel_col i32[M],
- *         voxel_z u8[M], per_offset[K], line[M + 1]) -> C
+ *         voxel_z u8[M], per_offset[K], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
  * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
  * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
- * for a missing one; column C is empty), found by a merge of the sorted lines against themselves
- * shifted by each run's delta (ascending; at most 64 runs), and then which offsets of each voxel
+ * for a missing one; column C is empty; run r's column is run_dxy[r] x steps and run_dxy[R + r]
+ * lines away, at most 64 runs, GY lines per x step), and then which offsets of each voxel
  * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, the voxel's column and
  * z, and the pairs of each offset. A run is the offsets of one neighbour column (run_valid: bit
- * d + 1 for each z step d, run_first: its first offset). line: scratch. */
+ * d + 1 for each z step d, run_first: its first offset). line, win: scratch. */
 static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(17);
+    BEGIN_ARGS(19);
     INT(m, 1);
     INT(gz, 2);
     INT(nr, 4);
     INT(kk, 7);
+    INT(gy, 17);
     IN(i64, keys, 0, m);
-    IN(i64, run_delta, 3, nr);
+    IN(i64, run_dxy, 3, 2 * nr);
     IN(i64, run_valid, 5, nr);
     IN(i64, run_first, 6, nr);
+    const i64 *run_dx = run_dxy, *run_dy = run_dxy + nr;
     OUT(i64, col_start, 8, m + 1);
     OUT(u64, col_mask, 9, m + 1);
     OUT(int32_t, near, 10, m * nr);
@@ -423,37 +463,37 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(uint8_t, voxel_z, 14, m);
     OUT(i64, per_offset, 15, kk);
     OUT(i64, line, 16, m + 1);
-    if (gz > 64 || gz < 3 || kk > 32 || nr > 64 || m >= INT32_MAX || (m && keys[m - 1] >= DIV_EXACT_LIMIT)) {
-        PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64, with at most 32 offsets, 64 runs and "
-                                          "keys below 2**52");
+    OUT(int32_t, win, 18, 3 * (gy + 2));
+    if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX ||
+        (m && keys[m - 1] >= DIV_EXACT_LIMIT)) {
+        PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64 and GY at least 3, with at most 32 offsets, "
+                                          "64 runs and keys below 2**52");
         goto fail;
     }
-    i64 ptr[64] = {0}, nc = 0;
+    for (i64 r = 0; r < nr; r++)
+        if (run_dx[r] < -1 || run_dx[r] > 1 || run_dy[r] < -1 || run_dy[r] > 1) {
+            PyErr_SetString(PyExc_ValueError, "columns: neighbour columns must be within one step");
+            goto fail;
+        }
+    i64 nc = 0;
     Py_BEGIN_ALLOW_THREADS
     const double inv = 1.0 / (double)gz;
-    i64 previous = -1;
+    /* Without a branch on the data (a column holds 1 to 3 voxels, a branch would mispredict):
+     * the current column's start and mask are rewritten with every voxel. */
+    i64 previous = -1, start = 0;
+    u64 mask = 0;
     for (i64 i = 0; i < m; i++) {
-        const i64 ck = div_exact(keys[i], gz, inv);
-        if (ck != previous) {
-            line[nc] = ck;
-            col_start[nc] = i;
-            col_mask[nc++] = 0;
-            previous = ck;
-        }
-        col_mask[nc - 1] |= (u64)1 << (keys[i] - ck * gz);
+        const i64 ck = div_exact(keys[i], gz, inv), fresh = ck != previous;
+        nc += fresh;
+        start = fresh ? i : start;
+        mask = (fresh ? 0 : mask) | (u64)1 << (keys[i] - ck * gz);
+        line[nc - 1] = previous = ck;
+        col_start[nc - 1] = start;
+        col_mask[nc - 1] = mask;
     }
-    line[nc] = INT64_MAX; /* ends every search of the merge without a bounds test */
     col_start[nc] = m;
     col_mask[nc] = 0;
-    for (i64 j = 0; j < nc; j++)
-        for (i64 r = 0; r < nr; r++) {
-            const i64 t = line[j] + run_delta[r];
-            i64 p = ptr[r];
-            p += line[p] < t;
-            while (line[p] < t) p++;
-            ptr[r] = p;
-            near[j * nr + r] = (int32_t)(line[p] == t ? p : nc);
-        }
+    neighbour_columns(line, nc, gy, run_dx, run_dy, nr, win, near);
     column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, voxel_col, voxel_z,
                        per_offset);
     Py_END_ALLOW_THREADS
@@ -838,8 +878,8 @@ static PyMethodDef methods[] = {
     FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
                       "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
     FAST(group, "group(keys, S, cells, uniq, sources, runs, voxel_of, scratch) -> unique keys"),
-    FAST(columns, "columns(keys, M, GZ, run_delta, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
-                  "counts, voxel_col, voxel_z, per_offset, line) -> columns"),
+    FAST(columns, "columns(keys, M, GZ, run_dxy, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
+                  "counts, voxel_col, voxel_z, per_offset, line, GY, win) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
     FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, order, rank, M, "
                        "run_of, step_of, K, cursor, pairs, P', product, P)"),

@@ -14,6 +14,7 @@ the pair chunks of a convolution grid, ``T…`` bucket sizes.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -129,6 +130,7 @@ def scale_pools(config: ScanConfig, k: int) -> list[PoolTables]:
     return [points_pool(config)] + [chain_pool(config, i) for i in range(1, k + 1)]
 
 
+@functools.lru_cache(maxsize=64)
 def kernel_map(grid: int | str) -> KernelMap:
     """The kernel map of the grid at scale index ``grid`` (3x3x3 kernel), or of ``BEV`` (3x3)."""
     if grid == BEV:
@@ -229,7 +231,13 @@ def output_specs(config: ScanConfig, version: int = CONTRACT_VERSION) -> list[Te
 
 def input_names(config: ScanConfig) -> list[str]:
     """Names of ``input_specs(config)``."""
-    return [s.name for s in input_specs(config)]
+    return list(_input_names(config))
+
+
+@functools.lru_cache(maxsize=16)
+def _input_names(config: ScanConfig) -> tuple[str, ...]:
+    """``input_names`` once per configuration (pre-processing asks for them with every scan)."""
+    return tuple(s.name for s in input_specs(config))
 
 
 def output_names(config: ScanConfig, version: int = CONTRACT_VERSION) -> list[str]:

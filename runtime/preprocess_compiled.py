@@ -195,6 +195,7 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
     out = {"delta": delta, "run_first": run_first, "run_len": np.diff(run_first, append=k),
            "run_of": np.cumsum(np.diff(col_delta, prepend=col_delta[0] - 1) != 0) - 1, "step_of": steps[:, 2] + 1,
            "col_delta": col_delta[col_first], "col_first": col_first,
+           "col_dxy": np.concatenate([steps[col_first, 0], steps[col_first, 1]]),
            "col_valid": np.add.reduceat(np.left_shift(1, steps[:, 2] + 1), col_first).astype(np.int64)}
     for v in out.values():
         v.flags.writeable = False
@@ -243,9 +244,10 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.int64)
     voxel_col, voxel_z, per_offset = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty(k, np.int64)
-    n_col = _c.columns(uniq, m, padded.dims[2], runs["col_delta"], n_runs, runs["col_valid"], runs["col_first"], k,
+    gy = padded.dims[1]
+    n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
                        col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, per_offset,
-                       tmp((m + 1,), np.int64))
+                       tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32))
     order, rank, hist = _count_order(counts, k)
     n_pairs = int(per_offset.sum())
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
