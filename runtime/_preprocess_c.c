@@ -730,9 +730,38 @@ static PyObject *pool_sizes(PyObject *self, PyObject *const *args, Py_ssize_t na
         goto fail;
     }
     Py_BEGIN_ALLOW_THREADS
-    memset(sizes, 0, (size_t)buckets * sizeof(i64));
-    for (i64 g = 0; g < g_n; g++) sizes[bucket_of(runs[g], buckets)]++;
+    /* Four histograms, for four groups at a time: most groups share a bucket, and one histogram
+     * would make every count wait for the last. */
+    i64 part[4][62] = {{0}};
+    i64 g = 0;
+    for (; g + 4 <= g_n; g += 4)
+        for (int q = 0; q < 4; q++) part[q][bucket_of(runs[g + q], buckets)]++;
+    for (; g < g_n; g++) part[0][bucket_of(runs[g], buckets)]++;
+    for (i64 k = 0; k < buckets; k++) sizes[k] = part[0][k] + part[1][k] + part[2][k] + part[3][k];
     Py_END_ALLOW_THREADS
+    RETURN_NONE_OR_FAIL;
+}
+
+/* gather(table[T], T, rows[N], N, out[N]): out[i] = table[rows[i]] (np.take), every row checked. */
+static PyObject *gather(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(5);
+    INT(t_n, 1);
+    INT(n, 3);
+    IN(i64, table, 0, t_n);
+    IN(i64, rows, 2, n);
+    OUT(i64, out, 4, n);
+    i64 bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (i64 i = 0; i < n; i++) {
+        const u64 r = (u64)rows[i];
+        bad |= r >= (u64)t_n;
+        out[i] = table[r < (u64)t_n ? r : 0];
+    }
+    Py_END_ALLOW_THREADS
+    if (bad) {
+        PyErr_SetString(PyExc_IndexError, "gather: a row is out of the table's range");
+        goto fail;
+    }
     RETURN_NONE_OR_FAIL;
 }
 
@@ -888,6 +917,7 @@ static PyMethodDef methods[] = {
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
+    FAST(gather, "gather(table, T, rows, N, out)"),
     FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, scratch)"),
     FAST(rows_and_coords, "rows_and_coords(keys, voxel_of, S, order, rank, M, dims, source_rows, coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),

@@ -9,18 +9,20 @@ this module against it on the whole oracle corpus.
 Per grid the numpy path makes about forty passes over memory; here each grid is a few loops
 (``docs/preprocessing.md`` has the design and the figures):
 
-1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``);
+1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``),
+   each run of equal consecutive keys sorted as one item (``group``);
 2. a uint64 occupancy mask per z column of the grid, so that a neighbour's row is its column's
-   first row plus a popcount (``columns``), and one pass that gives each voxel a bit per offset
-   with a neighbour and its count (``column_counts``); a counting sort of the counts is the
-   contract's order;
-3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
-   read off cursors per (offset, count) (``column_pairs``);
+   first row plus a popcount, the neighbour columns through a window of three x steps swept in key
+   order, and a bit per offset with a neighbour for each voxel and its count (``columns``); a
+   counting sort of the counts is the contract's order;
+3. one pass in the new order that writes the pair chunks (a cursor per offset) and the bucket
+   tables (``column_pairs``);
 4. one loop each for the pooling tables, the source rows and the coordinates.
 
-A grid whose columns are too tall or too many for the masks uses a merge of the sorted keys
-instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are views into a per-thread
-block that later scans reuse once nothing refers to them (``_Arena``).
+A grid whose columns are taller than 64 cells, or too large for the masks' exact division, uses
+a merge of the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
+views into a per-thread block that later scans reuse once nothing refers to them, and the
+temporaries of a grid views into another (``_Arena``).
 
 Every kernel is single-threaded (the cores belong to the graph) and releases the GIL, so a
 ``Predictor`` called from several threads pre-processes scans in parallel.
@@ -103,8 +105,11 @@ def begin_scan() -> None:
 
 
 def gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """``np.take(table, rows)`` of int64 arrays into the scan's arena."""
-    return np.take(table, rows, out=_arena().take(rows.shape, table.dtype), mode="clip")
+    """``np.take(table, rows)`` of int64[T] and int64[N] arrays into the scan's arena (an IndexError
+    for a row out of range)."""
+    out = _arena().take(rows.shape, np.int64)
+    _c.gather(_i64(table), table.shape[0], _i64(rows), rows.shape[0], out)
+    return out
 
 
 def _i64(values) -> np.ndarray:
@@ -129,7 +134,8 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     keep = take((n,), np.int64)
     keep = keep[: _c.crop(points, n, c, lo32, hi32, keep)]
     m = keep.shape[0]
-    feats, xyz, keys, pbatch = take((m, 7), np.float32), take((m, 3), np.float32), take((m,), np.int64), take((m,), np.int64)
+    feats, xyz = take((m, 7), np.float32), take((m, 3), np.float32)
+    keys, pbatch = take((m,), np.int64), take((m,), np.int64)
     _c.points_pass(points, n, c, keep, m, lo32, np.asarray(config.range_min, np.float64), vs32,
                    np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
                    float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid), _i64(dims),
@@ -167,7 +173,9 @@ def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.n
         voxel_of[groups.sources] = np.repeat(np.arange(groups.keys.shape[0], dtype=np.int64), groups.runs)
         return groups.keys, groups.sources, groups.runs, voxel_of
     tmp = _scratch().take
-    uniq, sources, runs, voxel_of = tmp((n,), np.int64), tmp((n + 3,), np.int64), tmp((n,), np.int64), tmp((n,), np.int64)
+    # ``group`` writes up to three items past the last source.
+    uniq, sources = tmp((n,), np.int64), tmp((n + 3,), np.int64)
+    runs, voxel_of = tmp((n,), np.int64), tmp((n,), np.int64)
     m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, voxel_of, tmp((3 * n + 1,), np.int64))
     return uniq[:m], sources[:n], runs[:m], voxel_of
 
@@ -177,8 +185,9 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
     """The kernel offsets (kernel order, components in {-1, 0, 1}) grouped for the two lookups.
 
     For the merge: runs of consecutive key deltas (``delta``, ``run_first``, ``run_len``). For the
-    column masks: one run per neighbour column (``col_delta``, ``col_valid``: bit d + 1 for each z
-    step d, ``col_first``).
+    column masks: one run per neighbour column (``col_dxy``: its x steps then its y steps,
+    ``col_valid``: bit d + 1 for each z step d, ``col_first``: its first offset), and each offset's
+    run and z step + 1 (``run_of``, ``step_of``).
     """
     k = len(offsets)
     delta = key_deltas(list(offsets), dims)
@@ -194,8 +203,7 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
         raise ValueError(f"compiled pre-processing: at most 32 kernel offsets, got {k}")
     out = {"delta": delta, "run_first": run_first, "run_len": np.diff(run_first, append=k),
            "run_of": np.cumsum(np.diff(col_delta, prepend=col_delta[0] - 1) != 0) - 1, "step_of": steps[:, 2] + 1,
-           "col_delta": col_delta[col_first], "col_first": col_first,
-           "col_dxy": np.concatenate([steps[col_first, 0], steps[col_first, 1]]),
+           "col_first": col_first, "col_dxy": np.concatenate([steps[col_first, 0], steps[col_first, 1]]),
            "col_valid": np.add.reduceat(np.left_shift(1, steps[:, 2] + 1), col_first).astype(np.int64)}
     for v in out.values():
         v.flags.writeable = False
@@ -239,8 +247,8 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
 
 def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], k: int,
                    pair_chunk_size) -> tuple[np.ndarray, ...]:
-    """``_kernel_tables`` through the z-column occupancy masks (columns of at most 64 cells)."""
-    m, n_runs, tmp = uniq.shape[0], runs["col_delta"].shape[0], _scratch().take
+    """``_kernel_tables`` through the z-column occupancy masks (columns of 3 to 64 cells)."""
+    m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], _scratch().take
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.int64)
     voxel_col, voxel_z, per_offset = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty(k, np.int64)

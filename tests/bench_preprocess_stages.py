@@ -60,8 +60,8 @@ STAGES: dict[str, dict[str, list[str]]] = {
     # The compiled path's kernels: functions of its C extension, wrapped where the module calls them.
     "compiled": {
         "crop + point features": ["crop", "points_pass"],
-        "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords"],
-        "neighbour counts, lookups, reorder": ["columns", "column_counts", "count_order", "neighbours_merge"],
+        "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords", "gather"],
+        "neighbour counts, lookups, reorder": ["columns", "count_order", "neighbours_merge"],
         "kernel maps": ["column_pairs", "pad_chunks", "pair_tables"],
         "pool tables": ["pool_sizes", "pool"],
     },

@@ -19,7 +19,7 @@ from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_point
 
 from scan.runtime import _preprocess_c, preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
-from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
+from scan.runtime.preprocess import Prepared, preprocess, resolve_backend, sparse_align  # noqa: E402
 from scan.runtime.voxel_hash import group_keys  # noqa: E402
 
 
@@ -115,6 +115,55 @@ def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
         assert np.array_equal(want.keys[got[3]], keys)
 
 
+def test_column_window_edges_match_numpy(lookup: str) -> None:
+    """The neighbour columns' window of three x steps: occupied x rows with gaps of one and two
+    rows, single rows, the grid's first and last x, y and z cells, and scans of a batch whose rows
+    meet (scan b's last x beside scan b + 1's first)."""
+    box = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(3.2, 3.2, 1.6))  # a 16 x 16 x 16 s-grid
+    grid = np.array(box.grid_shape(1))
+    rng = np.random.default_rng(13)
+    cells = []
+    for x in (0, 1, 2, 4, 7, 8, 11, 15):  # gaps of 1, 2 and 0 rows
+        ys = np.unique(np.concatenate([[0, grid[1] - 1], rng.integers(0, grid[1], 6)]))
+        for y in ys:
+            zs = np.unique(np.concatenate([[0, grid[2] - 1], rng.integers(0, grid[2], 3)]))
+            cells += [(x, y, z) for z in zs]
+    cells = np.array(cells)
+    pts = np.concatenate([(cells + 0.5) * 0.2, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
+    check(pts, box)
+    last_row = pts[cells[:, 0] == grid[0] - 1]
+    first_row = pts[cells[:, 0] == 0]
+    batch = np.concatenate([pts, last_row, first_row, pts[::3]])
+    ids = np.repeat([0, 1, 2, 4], [len(pts), len(last_row), len(first_row), len(pts[::3])])
+    check(batch, box, ids)
+
+
+def test_grouping_of_runs_of_equal_keys() -> None:
+    """Consecutive equal keys (runs of 1 to 9, as consecutive points of a scan in one voxel), the
+    same key in separate runs, and a single run: the grouping and each source's group."""
+    rng = np.random.default_rng(4)
+    for n in (1, 7, 3000):
+        keys = np.repeat(rng.integers(0, 50, n), rng.integers(1, 10, n))
+        for k in (keys, np.full(17, 5, np.int64)):
+            want = group_keys(k, 64)
+            got = preprocess_compiled._grouped(k, 64)
+            for g, w in zip(got, (want.keys, want.sources, want.runs)):
+                assert np.array_equal(g, w)
+            assert np.array_equal(want.keys[got[3]], k)
+
+
+def test_coarse_keys_match_numpy() -> None:
+    """Coarse keys by a shift (factors that are powers of two) and by division (others)."""
+    rng = np.random.default_rng(8)
+    coords = np.concatenate([rng.integers(0, 3, (500, 1)), rng.integers(0, 40, (500, 3))], axis=1)
+    coords[:3, 1:] = 0
+    for factor in (1, 2, 3, 4, 5):
+        grid = tuple(int(g) for g in -(-np.array([40, 40, 40]) // factor))
+        want, want_grid = sparse_align(coords, factor, grid)
+        got, got_grid = preprocess_compiled.coarse_keys(coords, factor, grid)
+        assert np.array_equal(got, want) and got_grid == want_grid
+
+
 def test_backend_names() -> None:
     assert resolve_backend("auto") == "compiled"
     assert resolve_backend(None) == "compiled"
@@ -164,3 +213,14 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
         _preprocess_c.group(keys, 4, 16, *out[:4], np.empty(12, np.int64))
     with pytest.raises(TypeError, match="takes 8 arguments"):
         _preprocess_c.group(keys, 4, 16)
+    table = np.arange(5, dtype=np.int64)
+    with pytest.raises(IndexError, match="out of the table's range"):
+        preprocess_compiled.gather(table, np.array([0, 4, 5], np.int64))
+    with pytest.raises(IndexError, match="out of the table's range"):
+        preprocess_compiled.gather(table, np.array([-1], np.int64))
+    assert preprocess_compiled.gather(table, np.array([4, 0], np.int64)).tolist() == [4, 0]
+    order = np.arange(2, dtype=np.int64)
+    dims = np.array([3, 3, 3], np.int64)
+    with pytest.raises(ValueError, match="group is out of range"):
+        _preprocess_c.rows_and_coords(keys[:2], np.array([0, 2], np.int64), 2, order, order, 2, dims,
+                                      np.empty(2, np.int64), np.empty(8, np.int64))
