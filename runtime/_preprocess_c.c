@@ -271,39 +271,35 @@ static i64 *radix_sort(i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
     return a;
 }
 
-/* group(keys[S], S, cells, uniq[S], sources[S + 3], runs[S], voxel_of[S], scratch[3 * S + 1]) -> M:
- * sources grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as
- * voxel_hash.group_keys: uniq[:M] the sorted unique keys, sources the indices by key and by index
- * within a key, runs[:M] sources per key; voxel_of the group of each source. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
+/* group(keys[S], S, cells, uniq[S], sources[S + 3], runs[S], scratch[3 * S + 1]) -> M: sources
+ * grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys:
+ * uniq[:M] the sorted unique keys, sources the indices by key and by index within a key, runs[:M]
+ * sources per key. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
  * their index order): consecutive points of a scan often share a voxel (60 % of the real sample's). */
 static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(8);
+    BEGIN_ARGS(7);
     INT(n, 1);
     INT(cells, 2);
     IN(i64, keys, 0, n);
     OUT(i64, uniq, 3, n);
     OUT(i64, sources, 4, n + 3);
     OUT(i64, runs, 5, n);
-    OUT(i64, voxel_of, 6, n);
-    OUT(i64, scratch, 7, 3 * n + 1);
+    OUT(i64, scratch, 6, 3 * n + 1);
     i64 m = 0;
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
-    /* The runs: run r is sources start[r] .. start[r + 1] - 1; voxel_of first holds each source's run.
-     * The loops write before they test (no branch on the data: it would mispredict). */
+    /* The runs: run r is sources start[r] .. start[r + 1] - 1. The loops write before they test
+     * (no branch on the data: it would mispredict). */
     i64 *start = scratch, *a = scratch + n + 1, n_runs = 0;
     for (i64 i = 0; i < n; i++) {
         start[n_runs] = i;
         n_runs += !i || keys[i] != keys[i - 1];
-        voxel_of[i] = n_runs - 1;
     }
     start[n_runs] = n;
     const int shift = bits_for(n_runs);
     for (i64 r = 0; r < n_runs; r++) a[r] = (keys[start[r]] << shift) | r;
     i64 *sorted = radix_sort(n_runs, cells, shift, a, a + n);
     if (sorted) {
-        /* The group of each run, in the other half of the scratch (the sort is done with it). */
-        i64 *group_of = sorted == a ? a + n : a;
         const i64 index_mask = ((i64)1 << shift) - 1;
         i64 previous = -1, w = 0, run = 0;
         for (i64 t = 0; t < n_runs; t++) {
@@ -314,7 +310,6 @@ static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) 
             m += fresh;
             previous = k;
             uniq[m - 1] = k;
-            group_of[r] = m - 1;
             /* Four sources at once (a run's sources are consecutive); a longer run writes on.
              * Writes past the run are overwritten by the next runs (sources has 3 more items). */
             for (int j = 0; j < 4; j++) sources[w + j] = first + j;
@@ -322,7 +317,6 @@ static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) 
             w += len;
         }
         if (m) runs[m - 1] = run;
-        for (i64 i = 0; i < n; i++) voxel_of[i] = group_of[voxel_of[i]];
     } else {
         failed = 1;
     }
@@ -354,7 +348,7 @@ static inline i64 div_exact(i64 a, i64 b, double inv) {
 VECTOR_CLONES
 static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near, i64 nr, const i64 *run_valid,
                                const i64 *run_first, i64 kk, u32 *bits_of, i64 *counts, int32_t *voxel_col,
-                               uint8_t *voxel_z, i64 *per_offset) {
+                               uint8_t *voxel_z, i64 *by_count) {
     /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
     u32 packed[8][8];
     for (int valid = 0; valid < 8; valid++)
@@ -364,14 +358,15 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
                 if ((valid >> d) & 1) bits |= (u32)((cells >> d) & 1) << o++;
             packed[valid][cells] = bits;
         }
-    /* acc[o]: the pairs of offset o, one lane per offset (a fixed 32-lane loop that runs as SIMD,
-     * where a loop over the set bits mispredicts). */
+    /* acc[c][o]: the pairs of offset o of voxels with c neighbours, one lane per offset (a fixed
+     * 32-lane loop that runs as SIMD, where a loop over the set bits mispredicts). */
     static const u32 lane_bit[32] = {
         1u << 0,  1u << 1,  1u << 2,  1u << 3,  1u << 4,  1u << 5,  1u << 6,  1u << 7,
         1u << 8,  1u << 9,  1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15,
         1u << 16, 1u << 17, 1u << 18, 1u << 19, 1u << 20, 1u << 21, 1u << 22, 1u << 23,
         1u << 24, 1u << 25, 1u << 26, 1u << 27, 1u << 28, 1u << 29, 1u << 30, 1u << 31};
-    u32 acc[32] = {0}; /* M < 2**31 */
+    u32 acc[33][32]; /* M < 2**31 */
+    memset(acc, 0, sizeof(acc));
     const u32 *pk[64];
     u64 nm[64];
     i64 v = 0;
@@ -384,14 +379,17 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
             const int z = __builtin_ctzll(mask), below = z - 1; /* a voxel's z is >= 1 (padding) */
             u32 nb = 0;
             for (i64 r = 0; r < nr; r++) nb |= pk[r][(nm[r] >> below) & 7u] << run_first[r];
+            const int n = __builtin_popcount(nb);
             bits_of[v] = nb;
-            counts[v] = __builtin_popcount(nb);
+            counts[v] = n;
             voxel_col[v] = (int32_t)j;
             voxel_z[v] = (uint8_t)z;
-            for (int o = 0; o < 32; o++) acc[o] += (nb & lane_bit[o]) ? 1 : 0;
+            u32 *a = acc[n];
+            for (int o = 0; o < 32; o++) a[o] += (nb & lane_bit[o]) ? 1u : 0u;
         }
     }
-    for (i64 o = 0; o < kk; o++) per_offset[o] = acc[o];
+    for (i64 o = 0; o < kk; o++)
+        for (i64 n = 0; n <= kk; n++) by_count[o * (kk + 1) + n] = acc[n][o];
 }
 
 /* The neighbour columns of the sorted lines line[:C] of a grid with GY lines per x step: for run r
@@ -434,13 +432,13 @@ static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx
 
 /* columns(keys[M], M, GZ, run_dxy[2 * R], R, run_valid[R], run_first[R], K, col_start[M + 1],
  *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], voxel_col i32[M],
- *         voxel_z u8[M], per_offset[K], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
+ *         voxel_z u8[M], by_count[K * (K + 1)], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
  * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
  * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
  * for a missing one; column C is empty; run r's column is run_dxy[r] x steps and run_dxy[R + r]
  * lines away, at most 64 runs, GY lines per x step), and then which offsets of each voxel
  * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, the voxel's column and
- * z, and the pairs of each offset. A run is the offsets of one neighbour column (run_valid: bit
+ * z, and by_count[o, c]: the pairs of offset o whose output voxel has c neighbours. A run is the offsets of one neighbour column (run_valid: bit
  * d + 1 for each z step d, run_first: its first offset). line, win: scratch. */
 static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(19);
@@ -461,7 +459,7 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(i64, counts, 12, m);
     OUT(int32_t, voxel_col, 13, m);
     OUT(uint8_t, voxel_z, 14, m);
-    OUT(i64, per_offset, 15, kk);
+    OUT(i64, by_count, 15, kk * (kk + 1));
     OUT(i64, line, 16, m + 1);
     OUT(int32_t, win, 18, 3 * (gy + 2));
     if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX ||
@@ -495,7 +493,7 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     col_mask[nc] = 0;
     neighbour_columns(line, nc, gy, run_dx, run_dy, nr, win, near);
     column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, voxel_col, voxel_z,
-                       per_offset);
+                       by_count);
     Py_END_ALLOW_THREADS
     RETURN_COUNT_OR_FAIL(nc);
 }
@@ -532,18 +530,18 @@ static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t n
 
 POPCNT_CLONES
 static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nr,
-                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const i64 *order,
-                              const i64 *rank, i64 m, const i64 *run_of, const i64 *step_of, i64 *cursor, i64 *pairs,
-                              i64 *product) {
-    i64 w = 0;
-    for (i64 t = 0; t < m; t++) {
-        const i64 v = order[t], below = (i64)voxel_z[v] - 1;
+                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const i64 *counts,
+                              const i64 *rank, i64 m, const i64 *run_of, const i64 *step_of, i64 kk, i64 *cursor,
+                              const i64 *product_start, const i64 *row_start, i64 *pairs, i64 *product) {
+    for (i64 v = 0; v < m; v++) {
+        const i64 n = counts[v], below = (i64)voxel_z[v] - 1;
+        i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
         const int32_t *nb_cols = near + (i64)voxel_col[v] * nr;
         for (u32 nb = bits_of[v]; nb; nb &= nb - 1) {
             const int o = __builtin_ctz(nb);
             const int32_t c = nb_cols[run_of[o]];
             const i64 row = col_start[c] + __builtin_popcountll(col_mask[c] & (((u64)1 << (below + step_of[o])) - 1));
-            const i64 pos = cursor[o]++;
+            const i64 pos = cursor[o * (kk + 1) + n]++;
             pairs[pos] = rank[row];
             product[w++] = pos;
         }
@@ -551,36 +549,40 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
 }
 
 /* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], C, R, voxel_col i32[M],
- *              voxel_z u8[M], bits_of u32[M], order[M], rank[M], M, run_of[K], step_of[K], K,
- *              cursor[K], pairs[P'], P', product[P], P)
+ *              voxel_z u8[M], bits_of u32[M], counts[M], rank[M], M, run_of[K], step_of[K], K,
+ *              cursor[K * (K + 1)], product_start[K + 1], row_start[K + 1], pairs[P'], P', product[P], P)
  * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
- * voxel's pairs by offset) from ``columns``' output, visiting the voxels in the new order.
- * run_of / step_of: each offset's run and z step + 1; cursor[o]: the next flat pair row of offset
- * o (advanced). The offsets' padding is left to pad_chunks. */
+ * voxel's pairs by offset) from ``columns``' output, visiting the voxels in key order (their data
+ * is read in sequence: in the new order, with the caches cold after the graph, it costs more).
+ * run_of / step_of: each offset's run and z step + 1; cursor[o, c]: the next flat pair row of
+ * offset o for output voxels with c neighbours (advanced); voxel v's product rows start at
+ * product_start[c] + (rank[v] - row_start[c]) * c. The offsets' padding is left to pad_chunks. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(19);
+    BEGIN_ARGS(21);
     INT(nc, 3);
     INT(nr, 4);
     INT(m, 10);
     INT(kk, 13);
-    INT(n_pairs_rows, 16);
-    INT(n_product, 18);
+    INT(n_pairs_rows, 18);
+    INT(n_product, 20);
     IN(i64, col_start, 0, nc + 1);
     IN(u64, col_mask, 1, nc + 1);
     IN(int32_t, near, 2, nc * nr);
     IN(int32_t, voxel_col, 5, m);
     IN(uint8_t, voxel_z, 6, m);
     IN(u32, bits_of, 7, m);
-    IN(i64, order, 8, m);
+    IN(i64, counts, 8, m);
     IN(i64, rank, 9, m);
     IN(i64, run_of, 11, kk);
     IN(i64, step_of, 12, kk);
-    OUT(i64, cursor, 14, kk);
-    OUT(i64, pairs, 15, n_pairs_rows);
-    OUT(i64, product, 17, n_product);
+    OUT(i64, cursor, 14, kk * (kk + 1));
+    IN(i64, product_start, 15, kk + 1);
+    IN(i64, row_start, 16, kk + 1);
+    OUT(i64, pairs, 17, n_pairs_rows);
+    OUT(i64, product, 19, n_product);
     Py_BEGIN_ALLOW_THREADS
-    column_pairs_loop(col_start, col_mask, near, nr, voxel_col, voxel_z, bits_of, order, rank, m, run_of, step_of,
-                      cursor, pairs, product);
+    column_pairs_loop(col_start, col_mask, near, nr, voxel_col, voxel_z, bits_of, counts, rank, m, run_of, step_of, kk,
+                      cursor, product_start, row_start, pairs, product);
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
@@ -765,12 +767,10 @@ static PyObject *gather(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], scratch[3 * G])
- * preprocess.pool_tables: flat holds the buckets' tables one after another (bucket b: sizes[b]
- * rows of 2**b sources, padded by repeating the last source), rows each destination's row in the
- * concatenation of the buckets. Two loops: the destinations in order place their rows, then the
- * rows are filled bucket by bucket (a fixed width per bucket, where a width per destination
- * mispredicts). */
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G])
+ * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
+ * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
+ * row in the concatenation of the buckets. last_of: scratch. */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(11);
     INT(s_n, 1);
@@ -783,66 +783,59 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     IN(i64, sizes, 5, buckets);
     OUT(i64, flat, 7, f_n);
     OUT(i64, rows, 9, g_n);
-    OUT(i64, scratch, 10, 3 * g_n);
-    i64 need = 0, total = 0;
-    for (i64 k = 0; k < buckets && k < 62; k++) {
-        need += sizes[k] << k;
-        total += sizes[k];
-    }
-    if (buckets < 1 || buckets > 62 || need > f_n || total != g_n) {
-        PyErr_SetString(PyExc_ValueError, "pool: the bucket sizes do not fit the destinations or the flat table");
+    OUT(i64, last_of, 10, g_n);
+    i64 need = 0;
+    for (i64 k = 0; k < buckets && k < 62; k++) need += sizes[k] << k;
+    if (buckets < 1 || buckets > 62 || need > f_n) {
+        PyErr_SetString(PyExc_ValueError, "pool: the flat table is smaller than the buckets need");
         goto fail;
     }
-    i64 first_row[62];
+    i64 first_row[62], first_flat[62];
     Py_BEGIN_ALLOW_THREADS
-    /* last_of[g]: the last source of group g; a row's sources are row_before[row] + 1 .. row_last[row]. */
-    i64 *last_of = scratch, *row_before = scratch + g_n, *row_last = scratch + 2 * g_n, acc = 0;
+    i64 acc = 0;
     for (i64 k = 0; k < g_n; k++) {
         acc += runs[k];
         last_of[k] = acc - 1;
     }
-    first_row[0] = 0;
-    for (i64 k = 1; k < buckets; k++) first_row[k] = first_row[k - 1] + sizes[k - 1];
-    for (i64 d = 0; d < g_n; d++) {
-        const i64 gr = order[d], row = first_row[bucket_of(runs[gr], buckets)]++;
-        rows[d] = row;
-        row_last[row] = last_of[gr];
-        row_before[row] = last_of[gr] - runs[gr];
-    }
-    i64 row = 0, w = 0;
-    for (i64 r = 0; r < sizes[0]; r++, row++) flat[w++] = sources[row_last[row]];
+    first_row[0] = first_flat[0] = 0;
     for (i64 k = 1; k < buckets; k++) {
-        const i64 width = (i64)1 << k;
-        for (i64 r = 0; r < sizes[k]; r++, row++) {
-            const i64 before = row_before[row], last = row_last[row];
-            for (i64 t = 1; t <= width; t++) flat[w++] = sources[before + t < last ? before + t : last];
+        first_row[k] = first_row[k - 1] + sizes[k - 1];
+        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
+    }
+    for (i64 d = 0; d < g_n; d++) {
+        const i64 gr = order[d], bk = bucket_of(runs[gr], buckets), last = last_of[gr], w = first_flat[bk];
+        rows[d] = first_row[bk]++;
+        if (bk == 0) {
+            flat[w] = sources[last];
+        } else {
+            const i64 before = last - runs[gr], width = (i64)1 << bk;
+            for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
         }
+        first_flat[bk] = w + ((i64)1 << bk);
     }
     Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
 
-/* rows_and_coords(keys[M], voxel_of[S], S, order[M], rank[M], M, dims[3], source_rows[S], coords[M, 4]):
- * each source's voxel row in the new order (its group voxel_of[s] in key order, ranked), and
- * (batch, x, y, z) of the voxels in the new order from their sorted keys on the padded grid dims. */
+/* rows_and_coords(keys[M], sources[S], S, runs[M], order[M], rank[M], M, dims[3], source_rows[S],
+ *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
+ * the voxels in the new order from their sorted keys on the padded grid dims. */
 static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(9);
+    BEGIN_ARGS(10);
     INT(s_n, 2);
-    INT(m, 5);
+    INT(m, 6);
     IN(i64, keys, 0, m);
-    IN(i64, voxel_of, 1, s_n);
-    IN(i64, order, 3, m);
-    IN(i64, rank, 4, m);
-    IN(i64, dims, 6, 3);
-    OUT(i64, source_rows, 7, s_n);
-    OUT(i64, coords, 8, m * 4);
-    for (i64 i = 0; i < s_n; i++)
-        if ((u64)voxel_of[i] >= (u64)m) {
-            PyErr_SetString(PyExc_ValueError, "rows_and_coords: a source's group is out of range");
-            goto fail;
-        }
+    IN(i64, sources, 1, s_n);
+    IN(i64, runs, 3, m);
+    IN(i64, order, 4, m);
+    IN(i64, rank, 5, m);
+    IN(i64, dims, 7, 3);
+    OUT(i64, source_rows, 8, s_n);
+    OUT(i64, coords, 9, m * 4);
     Py_BEGIN_ALLOW_THREADS
-    for (i64 i = 0; i < s_n; i++) source_rows[i] = rank[voxel_of[i]];
+    i64 j = 0;
+    for (i64 g = 0; g < m; g++)
+        for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
     const double inv_x = 1.0 / (double)gx, inv_y = 1.0 / (double)gy, inv_z = 1.0 / (double)gz;
     const int exact = !m || keys[m - 1] < DIV_EXACT_LIMIT; /* the keys are sorted */
@@ -906,20 +899,20 @@ static PyMethodDef methods[] = {
     FAST(crop, "crop(points, N, C, lo, hi, keep) -> kept count"),
     FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
                       "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
-    FAST(group, "group(keys, S, cells, uniq, sources, runs, voxel_of, scratch) -> unique keys"),
+    FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
     FAST(columns, "columns(keys, M, GZ, run_dxy, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
-                  "counts, voxel_col, voxel_z, per_offset, line, GY, win) -> columns"),
+                  "counts, voxel_col, voxel_z, by_count, line, GY, win) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
-    FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, order, rank, M, "
-                       "run_of, step_of, K, cursor, pairs, P', product, P)"),
+    FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, counts, rank, M, "
+                       "run_of, step_of, K, cursor, product_start, row_start, pairs, P', product, P)"),
     FAST(pad_chunks, "pad_chunks(pairs, base, per_offset, chunk_ends, K)"),
     FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
     FAST(gather, "gather(table, T, rows, N, out)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, scratch)"),
-    FAST(rows_and_coords, "rows_and_coords(keys, voxel_of, S, order, rank, M, dims, source_rows, coords)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of)"),
+    FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},
 };

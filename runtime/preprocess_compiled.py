@@ -15,8 +15,8 @@ Per grid the numpy path makes about forty passes over memory; here each grid is 
    first row plus a popcount, the neighbour columns through a window of three x steps swept in key
    order, and a bit per offset with a neighbour for each voxel and its count (``columns``); a
    counting sort of the counts is the contract's order;
-3. one pass in the new order that writes the pair chunks (a cursor per offset) and the bucket
-   tables (``column_pairs``);
+3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
+   read off cursors per (offset, count) (``column_pairs``);
 4. one loop each for the pooling tables, the source rows and the coordinates.
 
 A grid whose columns are taller than 64 cells, or too large for the masks' exact division, uses
@@ -163,21 +163,17 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
 MAX_COLUMN_CELLS = 2**52
 
 
-def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(sorted unique keys, sources, runs, voxel_of: the group of each source) of int64[S] keys in
-    [0, cells), as ``group_keys``."""
+def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sorted unique keys, sources, runs) of int64[S] keys in [0, cells), as ``group_keys``."""
     n = keys.shape[0]
     if max(cells - 1, 1).bit_length() + max(n - 1, 0).bit_length() > 62:  # (key, index) overflows int64
         groups = group_keys(keys, cells)
-        voxel_of = np.empty(n, np.int64)
-        voxel_of[groups.sources] = np.repeat(np.arange(groups.keys.shape[0], dtype=np.int64), groups.runs)
-        return groups.keys, groups.sources, groups.runs, voxel_of
+        return groups.keys, groups.sources, groups.runs
     tmp = _scratch().take
     # ``group`` writes up to three items past the last source.
-    uniq, sources = tmp((n,), np.int64), tmp((n + 3,), np.int64)
-    runs, voxel_of = tmp((n,), np.int64), tmp((n,), np.int64)
-    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, voxel_of, tmp((3 * n + 1,), np.int64))
-    return uniq[:m], sources[:n], runs[:m], voxel_of
+    uniq, sources, runs = tmp((n,), np.int64), tmp((n + 3,), np.int64), tmp((n,), np.int64)
+    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, tmp((3 * n + 1,), np.int64))
+    return uniq[:m], sources[:n], runs[:m]
 
 
 @functools.lru_cache(maxsize=32)
@@ -251,18 +247,24 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], _scratch().take
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.int64)
-    voxel_col, voxel_z, per_offset = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty(k, np.int64)
+    voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
     gy = padded.dims[1]
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
-                       col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, per_offset,
+                       col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, by_count,
                        tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32))
     order, rank, hist = _count_order(counts, k)
+    per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
     base = chunk_ends - chunks * q
+    # Offset o's pairs of voxels with c neighbours follow those of voxels with fewer.
+    cursor = np.ascontiguousarray(np.cumsum(by_count, axis=1) - by_count + base[:, None])
+    row_start = np.cumsum(hist) - hist
+    product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
     pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
-    _c.column_pairs(col_start, col_mask, near, n_col, n_runs, voxel_col, voxel_z, bits_of, order, rank, m,
-                    runs["run_of"], runs["step_of"], k, base.copy(), pairs, pairs.shape[0], product, n_pairs)
+    _c.column_pairs(col_start, col_mask, near, n_col, n_runs, voxel_col, voxel_z, bits_of, counts, rank, m,
+                    runs["run_of"], runs["step_of"], k, cursor, product_start, row_start, pairs, pairs.shape[0],
+                    product, n_pairs)
     _c.pad_chunks(pairs, base, per_offset, chunk_ends, k)
     return pairs, q, chunks, product, hist, order, rank
 
@@ -288,7 +290,7 @@ def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool:
     n_flat = int(np.sum(sizes << np.arange(buckets)))
     flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
     _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
-            _scratch().take((3 * g,), np.int64))
+            _scratch().take((g,), np.int64))
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
@@ -306,7 +308,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     pair_chunk_size: ``preprocess.pair_chunk_size`` (passed in: that module imports this one).
     """
     _scratch().begin()
-    uniq, sources, runs, voxel_of = _grouped(keys, padded.cells)
+    uniq, sources, runs = _grouped(keys, padded.cells)
     k = len(kmap.neighbours)
     pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
                                                                   pair_chunk_size)
@@ -322,5 +324,5 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     feeds.update(_pool_tables(sources, runs, order, pool))
     m = order.shape[0]
     source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
-    _c.rows_and_coords(uniq, voxel_of, sources.shape[0], order, rank, m, _i64(padded.dims), source_rows, coords)
+    _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
     return coords, source_rows, feeds

@@ -111,8 +111,6 @@ def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
         got = preprocess_compiled._grouped(keys, cells)
         for g, w in zip(got, (want.keys, want.sources, want.runs)):
             assert g.dtype == w.dtype and np.array_equal(g, w)
-        # The group of each source: the unique key it has.
-        assert np.array_equal(want.keys[got[3]], keys)
 
 
 def test_column_window_edges_match_numpy(lookup: str) -> None:
@@ -140,7 +138,7 @@ def test_column_window_edges_match_numpy(lookup: str) -> None:
 
 def test_grouping_of_runs_of_equal_keys() -> None:
     """Consecutive equal keys (runs of 1 to 9, as consecutive points of a scan in one voxel), the
-    same key in separate runs, and a single run: the grouping and each source's group."""
+    same key in separate runs, and a single run."""
     rng = np.random.default_rng(4)
     for n in (1, 7, 3000):
         keys = np.repeat(rng.integers(0, 50, n), rng.integers(1, 10, n))
@@ -149,7 +147,6 @@ def test_grouping_of_runs_of_equal_keys() -> None:
             got = preprocess_compiled._grouped(k, 64)
             for g, w in zip(got, (want.keys, want.sources, want.runs)):
                 assert np.array_equal(g, w)
-            assert np.array_equal(want.keys[got[3]], k)
 
 
 def test_coarse_keys_match_numpy() -> None:
@@ -196,8 +193,7 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
     keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64), np.empty(7, np.int64), np.empty(4, np.int64), np.empty(4, np.int64),
-           np.empty(13, np.int64)]
+    out = [np.empty(4, np.int64), np.empty(7, np.int64), np.empty(4, np.int64), np.empty(13, np.int64)]
     assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
     with pytest.raises(ValueError, match="uniq: needs 4 items"):
         _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
@@ -210,8 +206,8 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     with pytest.raises(ValueError, match="read-only"):
         _preprocess_c.group(keys, 4, 16, frozen, *out[1:])
     with pytest.raises(ValueError, match="scratch: needs 13 items"):
-        _preprocess_c.group(keys, 4, 16, *out[:4], np.empty(12, np.int64))
-    with pytest.raises(TypeError, match="takes 8 arguments"):
+        _preprocess_c.group(keys, 4, 16, *out[:3], np.empty(12, np.int64))
+    with pytest.raises(TypeError, match="takes 7 arguments"):
         _preprocess_c.group(keys, 4, 16)
     table = np.arange(5, dtype=np.int64)
     with pytest.raises(IndexError, match="out of the table's range"):
@@ -219,8 +215,4 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     with pytest.raises(IndexError, match="out of the table's range"):
         preprocess_compiled.gather(table, np.array([-1], np.int64))
     assert preprocess_compiled.gather(table, np.array([4, 0], np.int64)).tolist() == [4, 0]
-    order = np.arange(2, dtype=np.int64)
-    dims = np.array([3, 3, 3], np.int64)
-    with pytest.raises(ValueError, match="group is out of range"):
-        _preprocess_c.rows_and_coords(keys[:2], np.array([0, 2], np.int64), 2, order, order, 2, dims,
-                                      np.empty(2, np.int64), np.empty(8, np.int64))
+
