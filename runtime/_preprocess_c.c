@@ -347,7 +347,7 @@ static inline i64 div_exact(i64 a, i64 b, double inv) {
  * neighbour columns are read once for all its voxels. */
 VECTOR_CLONES
 static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near, i64 nr, const i64 *run_valid,
-                               const i64 *run_first, i64 kk, u32 *bits_of, i64 *counts, int32_t *voxel_col,
+                               const i64 *run_first, i64 kk, u32 *bits_of, uint8_t *counts, int32_t *voxel_col,
                                uint8_t *voxel_z, i64 *by_count) {
     /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
     u32 packed[8][8];
@@ -381,7 +381,7 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
             for (i64 r = 0; r < nr; r++) nb |= pk[r][(nm[r] >> below) & 7u] << run_first[r];
             const int n = __builtin_popcount(nb);
             bits_of[v] = nb;
-            counts[v] = n;
+            counts[v] = (uint8_t)n;
             voxel_col[v] = (int32_t)j;
             voxel_z[v] = (uint8_t)z;
             u32 *a = acc[n];
@@ -431,7 +431,7 @@ static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx
 }
 
 /* columns(keys[M], M, GZ, run_dxy[2 * R], R, run_valid[R], run_first[R], K, col_start[M + 1],
- *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts[M], voxel_col i32[M],
+ *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts u8[M], voxel_col i32[M],
  *         voxel_z u8[M], by_count[K * (K + 1)], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
  * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
  * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
@@ -456,7 +456,7 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(u64, col_mask, 9, m + 1);
     OUT(int32_t, near, 10, m * nr);
     OUT(u32, bits_of, 11, m);
-    OUT(i64, counts, 12, m);
+    OUT(uint8_t, counts, 12, m);
     OUT(int32_t, voxel_col, 13, m);
     OUT(uint8_t, voxel_z, 14, m);
     OUT(i64, by_count, 15, kk * (kk + 1));
@@ -498,21 +498,21 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     RETURN_COUNT_OR_FAIL(nc);
 }
 
-/* count_order(counts[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
- * neighbour counts in [0, K], a stable counting sort; rank is its inverse. */
+/* count_order(counts u8[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
+ * neighbour counts in [0, K] (K < 256), a stable counting sort; rank is its inverse. */
 static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(6);
     INT(m, 1);
     INT(kk, 2);
-    IN(i64, counts, 0, m);
+    IN(uint8_t, counts, 0, m);
     OUT(i64, order, 3, m);
     OUT(i64, rank, 4, m);
     OUT(i64, hist, 5, kk + 1);
-    i64 *start = malloc((size_t)(kk + 2) * sizeof(i64));
-    if (!start) {
-        PyErr_NoMemory();
+    if (kk < 0 || kk > 255) {
+        PyErr_SetString(PyExc_ValueError, "count_order: K must be in 0..255");
         goto fail;
     }
+    i64 start[257];
     Py_BEGIN_ALLOW_THREADS
     memset(hist, 0, (size_t)(kk + 1) * sizeof(i64));
     for (i64 i = 0; i < m; i++) hist[counts[i]]++;
@@ -524,13 +524,12 @@ static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t n
         rank[i] = r;
     }
     Py_END_ALLOW_THREADS
-    free(start);
     RETURN_NONE_OR_FAIL;
 }
 
 POPCNT_CLONES
 static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nr,
-                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const i64 *counts,
+                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const uint8_t *counts,
                               const i64 *rank, i64 m, const i64 *run_of, const i64 *step_of, i64 kk, i64 *cursor,
                               const i64 *product_start, const i64 *row_start, i64 *pairs, i64 *product) {
     for (i64 v = 0; v < m; v++) {
@@ -549,7 +548,7 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
 }
 
 /* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], C, R, voxel_col i32[M],
- *              voxel_z u8[M], bits_of u32[M], counts[M], rank[M], M, run_of[K], step_of[K], K,
+ *              voxel_z u8[M], bits_of u32[M], counts u8[M], rank[M], M, run_of[K], step_of[K], K,
  *              cursor[K * (K + 1)], product_start[K + 1], row_start[K + 1], pairs[P'], P', product[P], P)
  * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
  * voxel's pairs by offset) from ``columns``' output, visiting the voxels in key order (their data
@@ -571,7 +570,7 @@ static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t 
     IN(int32_t, voxel_col, 5, m);
     IN(uint8_t, voxel_z, 6, m);
     IN(u32, bits_of, 7, m);
-    IN(i64, counts, 8, m);
+    IN(uint8_t, counts, 8, m);
     IN(i64, rank, 9, m);
     IN(i64, run_of, 11, kk);
     IN(i64, step_of, 12, kk);

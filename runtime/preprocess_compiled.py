@@ -208,7 +208,7 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
 
 
 def _count_order(counts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The contract's order from neighbour counts int64[M] in [0, K]: a stable counting sort.
+    """The contract's order from neighbour counts uint8[M] in [0, K]: a stable counting sort.
     Returns (order int64[M], rank int64[M], hist int64[K + 1] voxels per count)."""
     m, tmp = counts.shape[0], _scratch().take
     order, rank, hist = tmp((m,), np.int64), tmp((m,), np.int64), np.empty(k + 1, np.int64)
@@ -232,7 +232,7 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
     counts, per_offset = np.empty(m, np.int64), np.empty(k, np.int64)
     n_pairs = _c.neighbours_merge(uniq, m, runs["delta"], k, runs["run_first"], runs["run_len"],
                                   runs["run_first"].shape[0], rows, offs, counts, per_offset)
-    order, rank, hist = _count_order(counts, k)
+    order, rank, hist = _count_order(counts.astype(np.uint8), k)  # K < 256 (``_runs``)
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
     pairs = _arena().take((int(chunk_ends[-1]),), np.int64)
     product = _arena().take((n_pairs,), np.int64)
@@ -246,7 +246,7 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     """``_kernel_tables`` through the z-column occupancy masks (columns of 3 to 64 cells)."""
     m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], _scratch().take
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
-    bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.int64)
+    bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.uint8)
     voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
     gy = padded.dims[1]
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
