@@ -103,60 +103,33 @@ static inline int point_ok(const float *q, const float *lo, const float *hi) {
     return ok;
 }
 
-/* The loop of crop, a block at a time: the tests as SIMD lanes, then the kept rows. */
+/* The loop of points_pass, a block of points at a time: the crop's tests as SIMD lanes and the
+ * kept rows listed, one gather of those rows into contiguous columns, the float operations axis
+ * by axis as SIMD lanes (the AVX2 build rounds with vroundps where the baseline build calls
+ * floor), then each kept point's row of outputs. Returns the points kept. */
 VECTOR_CLONES
-static i64 crop_loop(const float *p, i64 n, i64 c, const float *lo, const float *hi, i64 *keep) {
-    uint8_t ok[POINT_BLOCK];
-    i64 m = 0;
-    for (i64 first = 0; first < n; first += POINT_BLOCK) {
-        const int nb = (int)(n - first < POINT_BLOCK ? n - first : POINT_BLOCK);
-        const float *q = p + first * c;
-        if (c == 4) /* the usual layout: a fixed stride the compiler can vectorise */
-            for (int r = 0; r < nb; r++) ok[r] = (uint8_t)point_ok(q + r * 4, lo, hi);
-        else
-            for (int r = 0; r < nb; r++) ok[r] = (uint8_t)point_ok(q + r * c, lo, hi);
-        for (int r = 0; r < nb; r++) {
-            keep[m] = first + r;
-            m += ok[r];
-        }
-    }
-    return m;
-}
-
-/* crop(points f32[N, C], N, C, lo f32[3], hi f32[3], keep[N]) -> N': the rows of the points with
- * finite values inside [lo, hi) written to keep[:N']. */
-static PyObject *crop(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
-    INT(n, 1);
-    INT(c, 2);
-    IN(float, p, 0, n * c);
-    IN(float, lo, 3, 3);
-    IN(float, hi, 4, 3);
-    OUT(i64, keep, 5, n);
-    if (c < 4) {
-        PyErr_SetString(PyExc_ValueError, "crop: points need at least 4 columns");
-        goto fail;
-    }
-    i64 m = 0;
-    Py_BEGIN_ALLOW_THREADS
-    m = crop_loop(p, n, c, lo, hi, keep);
-    Py_END_ALLOW_THREADS
-    RETURN_COUNT_OR_FAIL(m);
-}
-
-/* The loop of points_pass, a block of points at a time: one gather of the kept rows into
- * contiguous columns, the float operations axis by axis as SIMD lanes (the AVX2 build rounds with
- * vroundps where the baseline build calls floor), then each point's row of outputs. */
-VECTOR_CLONES
-static void points_loop(const float *p, i64 c, const i64 *keep, i64 m, const float *lo32, const double *lo64,
-                        const float *vs32, const double *vs64, const float *centre, const float *half, float scale,
-                        int use_intensity, const i64 *grid, const i64 *dims, const i64 *batch, float *feats,
-                        float *xyz, i64 *keys, i64 *pbatch) {
+static i64 points_loop(const float *p, i64 n, i64 c, const float *lo32, const float *hi32, const double *lo64,
+                       const float *vs32, const double *vs64, const float *centre, const float *half, float scale,
+                       int use_intensity, const i64 *grid, const i64 *dims, const i64 *batch, i64 *keep,
+                       float *feats, float *xyz, i64 *keys, i64 *pbatch) {
     float col[4][POINT_BLOCK], scaled[3][POINT_BLOCK], offset[3][POINT_BLOCK];
     double key[POINT_BLOCK];
+    uint8_t ok[POINT_BLOCK];
     const i64 cells = dims[0] * dims[1] * dims[2];
-    for (i64 first = 0; first < m; first += POINT_BLOCK) {
-        const int nb = (int)(m - first < POINT_BLOCK ? m - first : POINT_BLOCK);
+    i64 m = 0;
+    for (i64 block = 0; block < n; block += POINT_BLOCK) {
+        const int np_ = (int)(n - block < POINT_BLOCK ? n - block : POINT_BLOCK);
+        const float *q = p + block * c;
+        if (c == 4) /* the usual layout: a fixed stride the compiler can vectorise */
+            for (int r = 0; r < np_; r++) ok[r] = (uint8_t)point_ok(q + r * 4, lo32, hi32);
+        else
+            for (int r = 0; r < np_; r++) ok[r] = (uint8_t)point_ok(q + r * c, lo32, hi32);
+        const i64 first = m;
+        for (int r = 0; r < np_; r++) {
+            keep[m] = block + r;
+            m += ok[r];
+        }
+        const int nb = (int)(m - first);
         const i64 *kept = keep + first;
         for (int r = 0; r < nb; r++) {
             const float *q = p + kept[r] * c;
@@ -197,45 +170,52 @@ static void points_loop(const float *p, i64 c, const i64 *keep, i64 m, const flo
             keys[first + r] = (i64)key[r] + sc * cells;
         }
     }
+    return m;
 }
 
-/* points_pass(points f32[N, C], N, C, keep[M], M, lo f32[3], lo f64[3], voxel f32[3], voxel f64[3],
+/* points_pass(points f32[N, C], N, C, lo f32[3], hi f32[3], lo f64[3], voxel f32[3], voxel f64[3],
  *             centre f32[3], half f32[3], intensity_unit, use_intensity, grid[3], dims[3],
- *             batch[N] or None, feats f32[M, 7], xyz f32[M, 3], keys[M], point_batch[M])
- * The features (preprocess.point_features), s-voxel keys (voxel_hash.point_keys) and batch of
- * the kept points, with the same float operations one by one. */
+ *             batch[N] or None, keep[N], feats f32[N, 7], xyz f32[N, 3], keys[N], point_batch[N]) -> M
+ * The rows of the points with finite values inside [lo, hi) (preprocess.crop) in keep[:M], and
+ * the features (preprocess.point_features), s-voxel keys (voxel_hash.point_keys) and batch of
+ * those points in the first M rows of the outputs, with the same float operations one by one. */
 static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(20);
     INT(n, 1);
     INT(c, 2);
-    INT(m, 4);
-    INT(use_intensity, 12);
-    double scale_d = PyFloat_AsDouble(args[11]);
+    INT(use_intensity, 11);
+    double scale_d = PyFloat_AsDouble(args[10]);
     if (scale_d == -1.0 && PyErr_Occurred()) goto fail;
     IN(float, p, 0, n * c);
-    IN(i64, keep, 3, m);
-    IN(float, lo32, 5, 3);
-    IN(double, lo64, 6, 3);
-    IN(float, vs32, 7, 3);
-    IN(double, vs64, 8, 3);
-    IN(float, centre, 9, 3);
-    IN(float, half, 10, 3);
-    IN(i64, grid, 13, 3);
-    IN(i64, dims, 14, 3);
+    IN(float, lo32, 3, 3);
+    IN(float, hi32, 4, 3);
+    IN(double, lo64, 5, 3);
+    IN(float, vs32, 6, 3);
+    IN(double, vs64, 7, 3);
+    IN(float, centre, 8, 3);
+    IN(float, half, 9, 3);
+    IN(i64, grid, 12, 3);
+    IN(i64, dims, 13, 3);
     const i64 *batch = NULL;
-    if (args[15] != Py_None) {
-        batch = (const i64 *)buffer(&b, args[15], sizeof(i64), n, 0, "batch");
+    if (args[14] != Py_None) {
+        batch = (const i64 *)buffer(&b, args[14], sizeof(i64), n, 0, "batch");
         if (!batch) goto fail;
     }
-    OUT(float, feats, 16, m * 7);
-    OUT(float, xyz, 17, m * 3);
-    OUT(i64, keys, 18, m);
-    OUT(i64, pbatch, 19, m);
+    OUT(i64, keep, 15, n);
+    OUT(float, feats, 16, n * 7);
+    OUT(float, xyz, 17, n * 3);
+    OUT(i64, keys, 18, n);
+    OUT(i64, pbatch, 19, n);
+    if (c < 4) {
+        PyErr_SetString(PyExc_ValueError, "points_pass: points need at least 4 columns");
+        goto fail;
+    }
+    i64 m = 0;
     Py_BEGIN_ALLOW_THREADS
-    points_loop(p, c, keep, m, lo32, lo64, vs32, vs64, centre, half, (float)scale_d, (int)use_intensity, grid, dims,
-                batch, feats, xyz, keys, pbatch);
+    m = points_loop(p, n, c, lo32, hi32, lo64, vs32, vs64, centre, half, (float)scale_d, (int)use_intensity, grid,
+                    dims, batch, keep, feats, xyz, keys, pbatch);
     Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
+    RETURN_COUNT_OR_FAIL(m);
 }
 
 /* The bits needed for values below x (x >= 1): the smallest s with 2**s >= x. */
@@ -895,9 +875,8 @@ static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t n
 
 #define FAST(name, doc) {#name, (PyCFunction)(void (*)(void))name, METH_FASTCALL, doc}
 static PyMethodDef methods[] = {
-    FAST(crop, "crop(points, N, C, lo, hi, keep) -> kept count"),
-    FAST(points_pass, "points_pass(points, N, C, keep, M, lo32, lo64, vs32, vs64, centre, half, scale, "
-                      "use_intensity, grid, dims, batch, feats, xyz, keys, point_batch)"),
+    FAST(points_pass, "points_pass(points, N, C, lo32, hi32, lo64, vs32, vs64, centre, half, scale, use_intensity, "
+                      "grid, dims, batch, keep, feats, xyz, keys, point_batch) -> kept count"),
     FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
     FAST(columns, "columns(keys, M, GZ, run_dxy, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
                   "counts, voxel_col, voxel_z, by_count, line, GY, win) -> columns"),

@@ -130,16 +130,16 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     vs32 = np.asarray(config.voxel_size, np.float32)
     grid = config.grid_shape(1)
     dims = padded_grid(grid, 1).dims
+    # Outputs for every point, the kept ones first (views of their first rows: the arena's waste
+    # is the dropped points' rows).
     take = _arena().take
-    keep = take((n,), np.int64)
-    keep = keep[: _c.crop(points, n, c, lo32, hi32, keep)]
-    m = keep.shape[0]
-    feats, xyz = take((m, 7), np.float32), take((m, 3), np.float32)
-    keys, pbatch = take((m,), np.int64), take((m,), np.int64)
-    _c.points_pass(points, n, c, keep, m, lo32, np.asarray(config.range_min, np.float64), vs32,
-                   np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
-                   float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid), _i64(dims),
-                   None if batch is None else _i64(batch), feats, xyz, keys, pbatch)
+    keep, feats, xyz = take((n,), np.int64), take((n, 7), np.float32), take((n, 3), np.float32)
+    keys, pbatch = take((n,), np.int64), take((n,), np.int64)
+    m = _c.points_pass(points, n, c, lo32, hi32, np.asarray(config.range_min, np.float64), vs32,
+                       np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
+                       float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
+                       _i64(dims), None if batch is None else _i64(batch), keep, feats, xyz, keys, pbatch)
+    keep, feats, xyz, keys, pbatch = keep[:m], feats[:m], xyz[:m], keys[:m], pbatch[:m]
     # The padded grid counts the scans up to the last one that kept a point, as the numpy path's.
     scans = int(pbatch.max()) + 1 if batch is not None and m else 1
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
