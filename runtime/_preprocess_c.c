@@ -309,20 +309,6 @@ fail:
     return NULL;
 }
 
-/* Exact a / b for 0 <= a < 2**52 and b > 0, from inv = 1.0 / b: the product is within one of the
- * quotient, and one correction step fixes it (no integer division in the loops: a 64-bit idiv
- * costs tens of cycles). */
-static inline i64 div_exact(i64 a, i64 b, double inv) {
-    i64 q = (i64)((double)a * inv);
-    const i64 r = a - q * b;
-    q -= r < 0;
-    q += r >= b;
-    return q;
-}
-
-/* Keys below this divide by div_exact; above, by the integer division. */
-#define DIV_EXACT_LIMIT ((i64)1 << 52)
-
 /* The count-bits loop of columns (see there), a column at a time: the masks of a column's
  * neighbour columns are read once for all its voxels. */
 VECTOR_CLONES
@@ -379,19 +365,18 @@ static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near,
  * is in the window (in L1), where a merge of the sorted lines mispredicts its pointer steps. */
 static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx, const i64 *run_dy, i64 nr,
                               int32_t *win, int32_t *near) {
-    const double inv = 1.0 / (double)gy;
     const i64 w = gy + 2;
     /* slot_row[s]: the row whose lines the window's slot s ((row + 3) % 3) holds, from its columns
      * slot_first[s] .. slot_end[s] - 1. */
     i64 slot_row[3] = {-2, -2, -2}, slot_first[3] = {0, 0, 0}, slot_end[3] = {0, 0, 0}, base[64];
     for (i64 i = 0; i < 3 * w; i++) win[i] = (int32_t)nc;
-    i64 first = 0, row = nc ? div_exact(line[0], gy, inv) : 0;
+    i64 first = 0, row = nc ? line[0] / gy : 0;
     while (first < nc) {
         /* This row's columns first .. end - 1; the next row's (if it is row + 1) end .. after - 1. */
         i64 end = first, after;
-        while (end < nc && div_exact(line[end], gy, inv) == row) end++;
-        const i64 next = end < nc ? div_exact(line[end], gy, inv) : -1;
-        for (after = end; next == row + 1 && after < nc && div_exact(line[after], gy, inv) == next;) after++;
+        while (end < nc && line[end] / gy == row) end++;
+        const i64 next = end < nc ? line[end] / gy : -1;
+        for (after = end; next == row + 1 && after < nc && line[after] / gy == next;) after++;
         for (i64 x = row - 1; x <= row + 1; x++) {
             const i64 sl = (x + 3) % 3;
             if (slot_row[sl] == x) continue;
@@ -442,10 +427,9 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(i64, by_count, 15, kk * (kk + 1));
     OUT(i64, line, 16, m + 1);
     OUT(int32_t, win, 18, 3 * (gy + 2));
-    if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX ||
-        (m && keys[m - 1] >= DIV_EXACT_LIMIT)) {
+    if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX) {
         PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64 and GY at least 3, with at most 32 offsets, "
-                                          "64 runs and keys below 2**52");
+                                          "64 runs and fewer than 2**31 - 1 voxels");
         goto fail;
     }
     for (i64 r = 0; r < nr; r++)
@@ -455,13 +439,12 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         }
     i64 nc = 0;
     Py_BEGIN_ALLOW_THREADS
-    const double inv = 1.0 / (double)gz;
     /* Without a branch on the data (a column holds 1 to 3 voxels, a branch would mispredict):
      * the current column's start and mask are rewritten with every voxel. */
     i64 previous = -1, start = 0;
     u64 mask = 0;
     for (i64 i = 0; i < m; i++) {
-        const i64 ck = div_exact(keys[i], gz, inv), fresh = ck != previous;
+        const i64 ck = keys[i] / gz, fresh = ck != previous;
         nc += fresh;
         start = fresh ? i : start;
         mask = (fresh ? 0 : mask) | (u64)1 << (keys[i] - ck * gz);
@@ -816,13 +799,8 @@ static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize
     for (i64 g = 0; g < m; g++)
         for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    const double inv_x = 1.0 / (double)gx, inv_y = 1.0 / (double)gy, inv_z = 1.0 / (double)gz;
-    const int exact = !m || keys[m - 1] < DIV_EXACT_LIMIT; /* the keys are sorted */
     for (i64 r = 0; r < m; r++) {
-        const i64 key = keys[order[r]];
-        const i64 column = exact ? div_exact(key, gz, inv_z) : key / gz;
-        const i64 line = exact ? div_exact(column, gy, inv_y) : column / gy;
-        const i64 scan = exact ? div_exact(line, gx, inv_x) : line / gx;
+        const i64 key = keys[order[r]], column = key / gz, line = column / gy, scan = line / gx;
         i64 *c = coords + r * 4;
         c[3] = key - column * gz - 1;
         c[2] = column - line * gy - 1;

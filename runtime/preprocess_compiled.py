@@ -19,8 +19,8 @@ Per grid the numpy path makes about forty passes over memory; here each grid is 
    read off cursors per (offset, count) (``column_pairs``);
 4. one loop each for the pooling tables, the source rows and the coordinates.
 
-A grid whose columns are taller than 64 cells, or too large for the masks' exact division, uses
-a merge of the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
+A grid whose columns are taller than 64 cells, or with 2**31 - 1 voxels or more, uses a merge of
+the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
 views into a per-thread block that later scans reuse once nothing refers to them, and the
 temporaries of a grid views into another (``_Arena``).
 
@@ -158,9 +158,8 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
     return keys, padded
 
 
-#: Most cells of a padded grid that the column masks take (their keys divide exactly in float64,
-#: and their voxel rows fit in int32); a larger grid uses the merge.
-MAX_COLUMN_CELLS = 2**52
+#: Voxels of a grid the column masks take (their voxel and column rows are int32); more use the merge.
+MAX_COLUMN_VOXELS = 2**31 - 1
 
 
 def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -276,7 +275,7 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     where the grid allows, else by a merge."""
     runs = _runs(offsets, padded.dims)
     gz = padded.dims[2]
-    if 3 <= gz <= 64 and padded.cells <= MAX_COLUMN_CELLS and uniq.shape[0] < 2**31 - 1:
+    if 3 <= gz <= 64 and uniq.shape[0] < MAX_COLUMN_VOXELS:
         return _column_tables(uniq, padded, runs, len(offsets), pair_chunk_size)
     return _merge_tables(uniq, runs, len(offsets), pair_chunk_size)
 

@@ -34,7 +34,7 @@ def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = Non
 def lookup(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Both neighbour lookups: column masks (the default) and the merge (no column table)."""
     if request.param == "merge":
-        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_CELLS", 0)
+        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_VOXELS", 0)
     return request.param
 
 
