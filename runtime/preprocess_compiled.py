@@ -21,8 +21,8 @@ Per grid the numpy path makes about forty passes over memory; here each grid is 
 
 A grid whose columns are taller than 64 cells, or with 2**31 - 1 voxels or more, uses a merge of
 the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
-views into a per-thread block that later scans reuse once nothing refers to them, and the
-temporaries of a grid views into another (``_Arena``).
+views into a per-thread block that later scans reuse once nothing refers to them; the
+temporaries of a grid come from its other end (``_Arena``).
 
 Every kernel is single-threaded (the cores belong to the graph) and releases the GIL, so a
 ``Predictor`` called from several threads pre-processes scans in parallel.
@@ -46,57 +46,66 @@ from .voxel_hash import Grid, group_keys, key_deltas, padded_grid
 class _Arena:
     """This thread's memory for one scan's feeds, reused by a later scan once nothing refers to it.
 
-    Each scan's feeds are views into one block (``take``); ``begin`` starts a scan in the same
-    block when no view of it is alive any more (the caller dropped the last scan's feeds), else in
-    a new one. Fresh memory costs a page fault per 4 KiB page on first touch (on the VMs measured,
-    about as much as the pre-processing itself), and the allocator hands large blocks back to the
-    system after every scan; a block a scan fits in and that stays is faulted in once.
+    Each scan's feeds are views into one block (``take``, from its start); ``begin`` starts a scan
+    in the same block when no view of it is alive any more (the caller dropped the last scan's
+    feeds), else in a new one. The temporaries of a grid come from the block's other end
+    (``temp``) and go back with ``release``, so the block is as large as the feeds plus the largest
+    grid's temporaries. Fresh memory costs a page fault per 4 KiB page on first touch (on the VMs
+    measured, about as much as the pre-processing itself), and the allocator hands large blocks
+    back to the system after every scan; a block a scan fits in and that stays is faulted in once.
     """
 
     def __init__(self) -> None:
         self.block = np.empty(0, np.uint8)
-        self.used = 0
+        self.used = 0  # bytes taken from the start
+        self.top = 0  # bytes taken from the end
         self.wanted = 0
 
     def begin(self) -> None:
         """Start a scan: reuse the block if nothing else refers to it and the last scan fitted."""
         # References: this attribute and getrefcount's own argument. Any view of the block is a third.
         if sys.getrefcount(self.block) > 2 or self.block.shape[0] < self.wanted:
-            self.block = np.empty(max(self.wanted, self.block.shape[0]), np.uint8)
-        self.used = 0
-        self.wanted = 0
+            self.block = np.empty(-(-max(self.wanted, self.block.shape[0]) // 64) * 64, np.uint8)
+        self.used = self.top = self.wanted = 0
 
     def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
         a plain array when the block is full, and the next scan gets a block that fits)."""
         nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         start = -(-self.used // 64) * 64
-        # ``used`` counts what the scan asked for, also past the block's end, so ``wanted`` is its need.
-        self.used = self.wanted = start + nbytes
-        if start + nbytes > self.block.shape[0]:
+        # ``used`` and ``top`` count what the scan asked for, also past the block's end, so
+        # ``wanted`` is its need.
+        self.used = start + nbytes
+        self.wanted = max(self.wanted, self.used + self.top)
+        if self.used + self.top > self.block.shape[0]:
+            return np.empty(shape, dtype)
+        return self.block[start: self.used].view(dtype).reshape(shape)
+
+    def temp(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """As ``take``, for a temporary: from the block's end, until ``release``."""
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        self.top += -(-nbytes // 64) * 64
+        self.wanted = max(self.wanted, -(-self.used // 64) * 64 + self.top)
+        start = self.block.shape[0] - self.top
+        if start < self.used:
             return np.empty(shape, dtype)
         return self.block[start: start + nbytes].view(dtype).reshape(shape)
+
+    def release(self, mark: int) -> None:
+        """Hand back the temporaries taken since ``top`` was ``mark``: the caller holds none of them
+        any more (later ones overwrite them)."""
+        self.top = mark
 
 
 _local = threading.local()
 
 
 def _arena() -> _Arena:
-    """This thread's block for the feeds of a scan."""
+    """This thread's block for a scan."""
     arena = getattr(_local, "arena", None)
     if arena is None:
         arena = _local.arena = _Arena()
     return arena
-
-
-def _scratch() -> _Arena:
-    """This thread's block for the temporaries of a grid (``build_grid`` starts it over): as for the
-    feeds, memory that stays is faulted in once, where fresh temporaries were faulted in again by
-    every scan whenever the allocator had handed them back."""
-    scratch = getattr(_local, "scratch", None)
-    if scratch is None:
-        scratch = _local.scratch = _Arena()
-    return scratch
 
 
 def begin_scan() -> None:
@@ -134,7 +143,7 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     # is the dropped points' rows).
     take = _arena().take
     keep, feats, xyz = take((n,), np.int64), take((n, 7), np.float32), take((n, 3), np.float32)
-    keys, pbatch = take((n,), np.int64), take((n,), np.int64)
+    keys, pbatch = np.empty(n, np.int64), take((n,), np.int64)  # the keys are the s-grid's only
     m = _c.points_pass(points, n, c, lo32, hi32, np.asarray(config.range_min, np.float64), vs32,
                        np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
                        float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
@@ -153,7 +162,7 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
     coords = _i64(coords)
     m = coords.shape[0]
     padded = padded_grid(grid, int(coords[:, 0].max()) + 1 if m else 1)
-    keys = _arena().take((m,), np.int64)
+    keys = np.empty(m, np.int64)
     _c.coarse_keys(coords, m, int(factor), _i64(padded.dims), int(flatten), keys)
     return keys, padded
 
@@ -168,10 +177,12 @@ def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.n
     if max(cells - 1, 1).bit_length() + max(n - 1, 0).bit_length() > 62:  # (key, index) overflows int64
         groups = group_keys(keys, cells)
         return groups.keys, groups.sources, groups.runs
-    tmp = _scratch().take
+    arena = _arena()
     # ``group`` writes up to three items past the last source.
-    uniq, sources, runs = tmp((n,), np.int64), tmp((n + 3,), np.int64), tmp((n,), np.int64)
-    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, tmp((3 * n + 1,), np.int64))
+    uniq, sources, runs = arena.temp((n,), np.int64), arena.temp((n + 3,), np.int64), arena.temp((n,), np.int64)
+    mark = arena.top
+    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, arena.temp((3 * n + 1,), np.int64))
+    arena.release(mark)
     return uniq[:m], sources[:n], runs[:m]
 
 
@@ -209,7 +220,7 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
 def _count_order(counts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The contract's order from neighbour counts uint8[M] in [0, K]: a stable counting sort.
     Returns (order int64[M], rank int64[M], hist int64[K + 1] voxels per count)."""
-    m, tmp = counts.shape[0], _scratch().take
+    m, tmp = counts.shape[0], _arena().temp
     order, rank, hist = tmp((m,), np.int64), tmp((m,), np.int64), np.empty(k + 1, np.int64)
     _c.count_order(counts, m, k, order, rank, hist)
     return order, rank, hist
@@ -243,14 +254,16 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
 def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], k: int,
                    pair_chunk_size) -> tuple[np.ndarray, ...]:
     """``_kernel_tables`` through the z-column occupancy masks (columns of 3 to 64 cells)."""
-    m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], _scratch().take
+    arena = _arena()
+    m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], arena.temp
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.uint8)
     voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
-    gy = padded.dims[1]
+    gy, mark = padded.dims[1], arena.top
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
                        col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, by_count,
                        tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32))
+    arena.release(mark)  # the lines and the window
     order, rank, hist = _count_order(counts, k)
     per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
@@ -289,7 +302,7 @@ def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool:
     n_flat = int(np.sum(sizes << np.arange(buckets)))
     flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
     _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
-            _scratch().take((g,), np.int64))
+            _arena().temp((g,), np.int64))
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
@@ -306,7 +319,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
 
     pair_chunk_size: ``preprocess.pair_chunk_size`` (passed in: that module imports this one).
     """
-    _scratch().begin()
+    mark = _arena().top
     uniq, sources, runs = _grouped(keys, padded.cells)
     k = len(kmap.neighbours)
     pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
@@ -324,4 +337,5 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     m = order.shape[0]
     source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
     _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
+    _arena().release(mark)  # the grid's temporaries
     return coords, source_rows, feeds
