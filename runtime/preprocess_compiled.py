@@ -139,11 +139,12 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     vs32 = np.asarray(config.voxel_size, np.float32)
     grid = config.grid_shape(1)
     dims = padded_grid(grid, 1).dims
-    # Outputs for every point, the kept ones first (views of their first rows: the arena's waste
-    # is the dropped points' rows).
-    take = _arena().take
-    keep, feats, xyz = take((n,), np.int64), take((n, 7), np.float32), take((n, 3), np.float32)
-    keys, pbatch = np.empty(n, np.int64), take((n,), np.int64)  # the keys are the s-grid's only
+    # Outputs for every point, the kept ones first (their first rows are returned). Only the
+    # features are a feed: the kept rows, coordinates and batch go into results that callers may
+    # keep (``PanopticResult``), which must not hold on to the scan's block.
+    feats = _arena().take((n, 7), np.float32)
+    keep, xyz = np.empty(n, np.int64), np.empty((n, 3), np.float32)
+    keys, pbatch = np.empty(n, np.int64), np.empty(n, np.int64)
     m = _c.points_pass(points, n, c, lo32, hi32, np.asarray(config.range_min, np.float64), vs32,
                        np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
                        float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),

@@ -189,6 +189,16 @@ def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None
     assert_same(newer, preprocess(a, SMALL, backend="numpy"))
 
 
+def test_fields_kept_in_results_are_not_in_the_scans_block(small_scans: list[np.ndarray]) -> None:
+    """The kept rows, coordinates and batch end up in results that callers keep (``PanopticResult``):
+    they must not pin the block that the next scan's feeds reuse."""
+    prep = preprocess(small_scans[0], SMALL, backend="compiled")
+    block = preprocess_compiled._arena().block
+    assert np.may_share_memory(prep.feeds["point_features"], block)
+    for field in (prep.in_range, prep.points_xyz, prep.batch):
+        assert not np.may_share_memory(field, block)
+
+
 def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
