@@ -9,18 +9,20 @@ this module against it on the whole oracle corpus.
 Per grid the numpy path makes about forty passes over memory; here each grid is a few loops
 (``docs/preprocessing.md`` has the design and the figures):
 
-1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``);
+1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``),
+   each run of equal consecutive keys sorted as one item (``group``);
 2. a uint64 occupancy mask per z column of the grid, so that a neighbour's row is its column's
-   first row plus a popcount (``columns``), and one pass that gives each voxel a bit per offset
-   with a neighbour and its count (``column_counts``); a counting sort of the counts is the
-   contract's order;
+   first row plus a popcount, the neighbour columns through a window of three x steps swept in key
+   order, and a bit per offset with a neighbour for each voxel and its count (``columns``); a
+   counting sort of the counts is the contract's order;
 3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
    read off cursors per (offset, count) (``column_pairs``);
 4. one loop each for the pooling tables, the source rows and the coordinates.
 
-A grid whose columns are too tall or too many for the masks uses a merge of the sorted keys
-instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are views into a per-thread
-block that later scans reuse once nothing refers to them (``_Arena``).
+A grid whose columns are taller than 64 cells, or with 2**31 - 1 voxels or more, uses a merge of
+the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
+views into a per-thread block that later scans reuse once nothing refers to them; the
+temporaries of a grid come from its other end (``_Arena``).
 
 Every kernel is single-threaded (the cores belong to the graph) and releases the GIL, so a
 ``Predictor`` called from several threads pre-processes scans in parallel.
@@ -38,48 +40,68 @@ import numpy as np
 from . import _preprocess_c as _c
 from .config import ScanConfig
 from .contract import KernelMap, PoolTables
-from .voxel_hash import Grid, _scratch_grid, group_keys, key_deltas, padded_grid
+from .voxel_hash import Grid, group_keys, key_deltas, padded_grid
 
 
 class _Arena:
     """This thread's memory for one scan's feeds, reused by a later scan once nothing refers to it.
 
-    Each scan's feeds are views into one block (``take``); ``begin`` starts a scan in the same
-    block when no view of it is alive any more (the caller dropped the last scan's feeds), else in
-    a new one. Fresh memory costs a page fault per 4 KiB page on first touch (on the VMs measured,
-    about as much as the pre-processing itself), and the allocator hands large blocks back to the
-    system after every scan; a block a scan fits in and that stays is faulted in once.
+    Each scan's feeds are views into one block (``take``, from its start); ``begin`` starts a scan
+    in the same block when no view of it is alive any more (the caller dropped the last scan's
+    feeds), else in a new one. The temporaries of a grid come from the block's other end
+    (``temp``) and go back with ``release``, so the block is as large as the feeds plus the largest
+    grid's temporaries. Fresh memory costs a page fault per 4 KiB page on first touch (on the VMs
+    measured, about as much as the pre-processing itself), and the allocator hands large blocks
+    back to the system after every scan; a block a scan fits in and that stays is faulted in once.
     """
 
     def __init__(self) -> None:
         self.block = np.empty(0, np.uint8)
-        self.used = 0
+        self.used = 0  # bytes taken from the start
+        self.top = 0  # bytes taken from the end
         self.wanted = 0
 
     def begin(self) -> None:
         """Start a scan: reuse the block if nothing else refers to it and the last scan fitted."""
         # References: this attribute and getrefcount's own argument. Any view of the block is a third.
         if sys.getrefcount(self.block) > 2 or self.block.shape[0] < self.wanted:
-            self.block = np.empty(max(self.wanted, self.block.shape[0]), np.uint8)
-        self.used = 0
-        self.wanted = 0
+            self.block = np.empty(-(-max(self.wanted, self.block.shape[0]) // 64) * 64, np.uint8)
+        self.used = self.top = self.wanted = 0
 
     def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
         a plain array when the block is full, and the next scan gets a block that fits)."""
         nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         start = -(-self.used // 64) * 64
-        # ``used`` counts what the scan asked for, also past the block's end, so ``wanted`` is its need.
-        self.used = self.wanted = start + nbytes
-        if start + nbytes > self.block.shape[0]:
+        # ``used`` and ``top`` count what the scan asked for, also past the block's end, so
+        # ``wanted`` is its need.
+        self.used = start + nbytes
+        self.wanted = max(self.wanted, self.used + self.top)
+        if self.used + self.top > self.block.shape[0]:
+            return np.empty(shape, dtype)
+        return self.block[start: self.used].view(dtype).reshape(shape)
+
+    def temp(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """As ``take``, for a temporary: from the block's end, until ``release``."""
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        self.top += -(-nbytes // 64) * 64
+        self.wanted = max(self.wanted, -(-self.used // 64) * 64 + self.top)
+        start = self.block.shape[0] - self.top
+        if start < self.used:
             return np.empty(shape, dtype)
         return self.block[start: start + nbytes].view(dtype).reshape(shape)
+
+    def release(self, mark: int) -> None:
+        """Hand back the temporaries taken since ``top`` was ``mark``: the caller holds none of them
+        any more (later ones overwrite them)."""
+        self.top = mark
 
 
 _local = threading.local()
 
 
 def _arena() -> _Arena:
+    """This thread's block for a scan."""
     arena = getattr(_local, "arena", None)
     if arena is None:
         arena = _local.arena = _Arena()
@@ -92,8 +114,11 @@ def begin_scan() -> None:
 
 
 def gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """``np.take(table, rows)`` of int64 arrays into the scan's arena."""
-    return np.take(table, rows, out=_arena().take(rows.shape, table.dtype), mode="clip")
+    """``np.take(table, rows)`` of int64[T] and int64[N] arrays into the scan's arena (an IndexError
+    for a row out of range)."""
+    out = _arena().take(rows.shape, np.int64)
+    _c.gather(_i64(table), table.shape[0], _i64(rows), rows.shape[0], out)
+    return out
 
 
 def _i64(values) -> np.ndarray:
@@ -114,15 +139,17 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     vs32 = np.asarray(config.voxel_size, np.float32)
     grid = config.grid_shape(1)
     dims = padded_grid(grid, 1).dims
-    keep = np.empty(n, np.int64)
-    keep = keep[: _c.crop(points, n, c, lo32, hi32, keep)].copy()
-    m = keep.shape[0]
-    feats = _arena().take((m, 7), np.float32)
-    xyz, keys, pbatch = np.empty((m, 3), np.float32), np.empty(m, np.int64), np.empty(m, np.int64)
-    _c.points_pass(points, n, c, keep, m, lo32, np.asarray(config.range_min, np.float64), vs32,
-                   np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
-                   float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid), _i64(dims),
-                   None if batch is None else _i64(batch), feats, xyz, keys, pbatch)
+    # Outputs for every point, the kept ones first (their first rows are returned). Only the
+    # features are a feed: the kept rows, coordinates and batch go into results that callers may
+    # keep (``PanopticResult``), which must not hold on to the scan's block.
+    feats = _arena().take((n, 7), np.float32)
+    keep, xyz = np.empty(n, np.int64), np.empty((n, 3), np.float32)
+    keys, pbatch = np.empty(n, np.int64), np.empty(n, np.int64)
+    m = _c.points_pass(points, n, c, lo32, hi32, np.asarray(config.range_min, np.float64), vs32,
+                       np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
+                       float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
+                       _i64(dims), None if batch is None else _i64(batch), keep, feats, xyz, keys, pbatch)
+    keep, feats, xyz, keys, pbatch = keep[:m], feats[:m], xyz[:m], keys[:m], pbatch[:m]
     # The padded grid counts the scans up to the last one that kept a point, as the numpy path's.
     scans = int(pbatch.max()) + 1 if batch is not None and m else 1
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
@@ -141,9 +168,8 @@ def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
     return keys, padded
 
 
-#: Most z-column lines (padded grid cells / GZ') looked up through the dense column table (an
-#: int32 per line, kept per thread: 0.9 MB for the s-grid of one scan); larger grids use the merge.
-MAX_COLUMN_LINES = 4 * 1024 * 1024
+#: Voxels of a grid the column masks take (their voxel and column rows are int32); more use the merge.
+MAX_COLUMN_VOXELS = 2**31 - 1
 
 
 def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -152,9 +178,13 @@ def _grouped(keys: np.ndarray, cells: int) -> tuple[np.ndarray, np.ndarray, np.n
     if max(cells - 1, 1).bit_length() + max(n - 1, 0).bit_length() > 62:  # (key, index) overflows int64
         groups = group_keys(keys, cells)
         return groups.keys, groups.sources, groups.runs
-    uniq, sources, runs = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs)
-    return uniq[:m], sources, runs[:m]
+    arena = _arena()
+    # ``group`` writes up to three items past the last source.
+    uniq, sources, runs = arena.temp((n,), np.int64), arena.temp((n + 3,), np.int64), arena.temp((n,), np.int64)
+    mark = arena.top
+    m = _c.group(_i64(keys), n, max(cells, 1), uniq, sources, runs, arena.temp((3 * n + 1,), np.int64))
+    arena.release(mark)
+    return uniq[:m], sources[:n], runs[:m]
 
 
 @functools.lru_cache(maxsize=32)
@@ -162,8 +192,9 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
     """The kernel offsets (kernel order, components in {-1, 0, 1}) grouped for the two lookups.
 
     For the merge: runs of consecutive key deltas (``delta``, ``run_first``, ``run_len``). For the
-    column masks: one run per neighbour column (``col_delta``, ``col_valid``: bit d + 1 for each z
-    step d, ``col_first``).
+    column masks: one run per neighbour column (``col_dxy``: its x steps then its y steps,
+    ``col_valid``: bit d + 1 for each z step d, ``col_first``: its first offset), and each offset's
+    run and z step + 1 (``run_of``, ``step_of``).
     """
     k = len(offsets)
     delta = key_deltas(list(offsets), dims)
@@ -179,7 +210,7 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
         raise ValueError(f"compiled pre-processing: at most 32 kernel offsets, got {k}")
     out = {"delta": delta, "run_first": run_first, "run_len": np.diff(run_first, append=k),
            "run_of": np.cumsum(np.diff(col_delta, prepend=col_delta[0] - 1) != 0) - 1, "step_of": steps[:, 2] + 1,
-           "col_delta": col_delta[col_first], "col_first": col_first,
+           "col_first": col_first, "col_dxy": np.concatenate([steps[col_first, 0], steps[col_first, 1]]),
            "col_valid": np.add.reduceat(np.left_shift(1, steps[:, 2] + 1), col_first).astype(np.int64)}
     for v in out.values():
         v.flags.writeable = False
@@ -188,10 +219,10 @@ def _runs(offsets: tuple[tuple[int, ...], ...], dims: tuple[int, int, int]) -> d
 
 
 def _count_order(counts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The contract's order from neighbour counts int64[M] in [0, K]: a stable counting sort.
+    """The contract's order from neighbour counts uint8[M] in [0, K]: a stable counting sort.
     Returns (order int64[M], rank int64[M], hist int64[K + 1] voxels per count)."""
-    m = counts.shape[0]
-    order, rank, hist = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(k + 1, np.int64)
+    m, tmp = counts.shape[0], _arena().temp
+    order, rank, hist = tmp((m,), np.int64), tmp((m,), np.int64), np.empty(k + 1, np.int64)
     _c.count_order(counts, m, k, order, rank, hist)
     return order, rank, hist
 
@@ -212,7 +243,7 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
     counts, per_offset = np.empty(m, np.int64), np.empty(k, np.int64)
     n_pairs = _c.neighbours_merge(uniq, m, runs["delta"], k, runs["run_first"], runs["run_len"],
                                   runs["run_first"].shape[0], rows, offs, counts, per_offset)
-    order, rank, hist = _count_order(counts, k)
+    order, rank, hist = _count_order(counts.astype(np.uint8), k)  # K < 256 (``_runs``)
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
     pairs = _arena().take((int(chunk_ends[-1]),), np.int64)
     product = _arena().take((n_pairs,), np.int64)
@@ -223,16 +254,17 @@ def _merge_tables(uniq: np.ndarray, runs: dict[str, np.ndarray], k: int,
 
 def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], k: int,
                    pair_chunk_size) -> tuple[np.ndarray, ...]:
-    """``_kernel_tables`` through the z-column occupancy masks (columns of at most 64 cells)."""
-    m, gz = uniq.shape[0], padded.dims[2]
-    n_runs = runs["col_delta"].shape[0]
-    lut = _scratch_grid("columns", padded.cells // gz, np.int32, -1)
-    col_start, col_mask = np.empty(m + 1, np.int64), np.empty(m + 1, np.uint64)
-    voxel_col, z, near = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m * n_runs, np.int64)
-    n_col = _c.columns(uniq, m, gz, runs["col_delta"], n_runs, lut, col_start, col_mask, voxel_col, z, near)
-    bits_of, counts, by_count = np.empty(m, np.uint32), np.empty(m, np.int64), np.empty((k, k + 1), np.int64)
-    _c.column_counts(col_mask, voxel_col, z, near, m, n_col, n_runs, runs["col_valid"], runs["col_first"], k,
-                     bits_of, counts, by_count)
+    """``_kernel_tables`` through the z-column occupancy masks (columns of 3 to 64 cells)."""
+    arena = _arena()
+    m, n_runs, tmp = uniq.shape[0], runs["col_first"].shape[0], arena.temp
+    col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
+    bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.uint8)
+    voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
+    gy, mark = padded.dims[1], arena.top
+    n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
+                       col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, by_count,
+                       tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32))
+    arena.release(mark)  # the lines and the window
     order, rank, hist = _count_order(counts, k)
     per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
@@ -243,7 +275,7 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     row_start = np.cumsum(hist) - hist
     product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
     pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
-    _c.column_pairs(col_start, col_mask, voxel_col, z, near, m, n_col, n_runs, bits_of, counts, rank,
+    _c.column_pairs(col_start, col_mask, near, n_col, n_runs, voxel_col, voxel_z, bits_of, counts, rank, m,
                     runs["run_of"], runs["step_of"], k, cursor, product_start, row_start, pairs, pairs.shape[0],
                     product, n_pairs)
     _c.pad_chunks(pairs, base, per_offset, chunk_ends, k)
@@ -257,7 +289,7 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     where the grid allows, else by a merge."""
     runs = _runs(offsets, padded.dims)
     gz = padded.dims[2]
-    if 3 <= gz <= 64 and padded.cells // gz <= MAX_COLUMN_LINES:
+    if 3 <= gz <= 64 and uniq.shape[0] < MAX_COLUMN_VOXELS:
         return _column_tables(uniq, padded, runs, len(offsets), pair_chunk_size)
     return _merge_tables(uniq, runs, len(offsets), pair_chunk_size)
 
@@ -270,7 +302,8 @@ def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool:
     _c.pool_sizes(runs, g, buckets, sizes)
     n_flat = int(np.sum(sizes << np.arange(buckets)))
     flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
-    _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows)
+    _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
+            _arena().temp((g,), np.int64))
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
@@ -287,6 +320,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
 
     pair_chunk_size: ``preprocess.pair_chunk_size`` (passed in: that module imports this one).
     """
+    mark = _arena().top
     uniq, sources, runs = _grouped(keys, padded.cells)
     k = len(kmap.neighbours)
     pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
@@ -304,4 +338,5 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     m = order.shape[0]
     source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
     _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
+    _arena().release(mark)  # the grid's temporaries
     return coords, source_rows, feeds

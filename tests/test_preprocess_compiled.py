@@ -17,9 +17,9 @@ require_compiled(module_level=True)
 
 from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_points  # noqa: E402
 
-from scan.runtime import _preprocess_c, preprocess_compiled, voxel_hash  # noqa: E402
+from scan.runtime import _preprocess_c, preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
-from scan.runtime.preprocess import Prepared, preprocess, resolve_backend  # noqa: E402
+from scan.runtime.preprocess import Prepared, preprocess, resolve_backend, sparse_align  # noqa: E402
 from scan.runtime.voxel_hash import group_keys  # noqa: E402
 
 
@@ -34,7 +34,7 @@ def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = Non
 def lookup(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Both neighbour lookups: column masks (the default) and the merge (no column table)."""
     if request.param == "merge":
-        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_LINES", 0)
+        monkeypatch.setattr(preprocess_compiled, "MAX_COLUMN_VOXELS", 0)
     return request.param
 
 
@@ -98,8 +98,6 @@ def test_batches_match_numpy(small_scans: list[np.ndarray], lookup: str) -> None
     # A batch whose last scans keep no point (they are out of range): the padded grid's scan count.
     far = np.array([[500.0, 0.0, 0.0, 0.5]] * 3, np.float32)
     check(np.concatenate([small_scans[0], far]), SMALL, np.repeat([0, 4], [len(small_scans[0]), 3]))
-    columns = getattr(voxel_hash._scratch, "columns", None)  # the column table is left all -1
-    assert columns is None or bool((columns == -1).all())
 
 
 def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
@@ -113,6 +111,54 @@ def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
         got = preprocess_compiled._grouped(keys, cells)
         for g, w in zip(got, (want.keys, want.sources, want.runs)):
             assert g.dtype == w.dtype and np.array_equal(g, w)
+
+
+def test_column_window_edges_match_numpy(lookup: str) -> None:
+    """The neighbour columns' window of three x steps: occupied x rows with gaps of one and two
+    rows, single rows, the grid's first and last x, y and z cells, and scans of a batch whose rows
+    meet (scan b's last x beside scan b + 1's first)."""
+    box = ScanConfig(range_min=(0.0, 0.0, 0.0), range_max=(3.2, 3.2, 1.6))  # a 16 x 16 x 16 s-grid
+    grid = np.array(box.grid_shape(1))
+    rng = np.random.default_rng(13)
+    cells = []
+    for x in (0, 1, 2, 4, 7, 8, 11, 15):  # gaps of 1, 2 and 0 rows
+        ys = np.unique(np.concatenate([[0, grid[1] - 1], rng.integers(0, grid[1], 6)]))
+        for y in ys:
+            zs = np.unique(np.concatenate([[0, grid[2] - 1], rng.integers(0, grid[2], 3)]))
+            cells += [(x, y, z) for z in zs]
+    cells = np.array(cells)
+    pts = np.concatenate([(cells + 0.5) * 0.2, rng.uniform(0, 1, (len(cells), 1))], axis=1).astype(np.float32)
+    check(pts, box)
+    last_row = pts[cells[:, 0] == grid[0] - 1]
+    first_row = pts[cells[:, 0] == 0]
+    batch = np.concatenate([pts, last_row, first_row, pts[::3]])
+    ids = np.repeat([0, 1, 2, 4], [len(pts), len(last_row), len(first_row), len(pts[::3])])
+    check(batch, box, ids)
+
+
+def test_grouping_of_runs_of_equal_keys() -> None:
+    """Consecutive equal keys (runs of 1 to 9, as consecutive points of a scan in one voxel), the
+    same key in separate runs, and a single run."""
+    rng = np.random.default_rng(4)
+    for n in (1, 7, 3000):
+        keys = np.repeat(rng.integers(0, 50, n), rng.integers(1, 10, n))
+        for k in (keys, np.full(17, 5, np.int64)):
+            want = group_keys(k, 64)
+            got = preprocess_compiled._grouped(k, 64)
+            for g, w in zip(got, (want.keys, want.sources, want.runs)):
+                assert np.array_equal(g, w)
+
+
+def test_coarse_keys_match_numpy() -> None:
+    """Coarse keys by a shift (factors that are powers of two) and by division (others)."""
+    rng = np.random.default_rng(8)
+    coords = np.concatenate([rng.integers(0, 3, (500, 1)), rng.integers(0, 40, (500, 3))], axis=1)
+    coords[:3, 1:] = 0
+    for factor in (1, 2, 3, 4, 5):
+        grid = tuple(int(g) for g in -(-np.array([40, 40, 40]) // factor))
+        want, want_grid = sparse_align(coords, factor, grid)
+        got, got_grid = preprocess_compiled.coarse_keys(coords, factor, grid)
+        assert np.array_equal(got, want) and got_grid == want_grid
 
 
 def test_backend_names() -> None:
@@ -143,14 +189,24 @@ def test_kept_feeds_are_never_overwritten(small_scans: list[np.ndarray]) -> None
     assert_same(newer, preprocess(a, SMALL, backend="numpy"))
 
 
+def test_fields_kept_in_results_are_not_in_the_scans_block(small_scans: list[np.ndarray]) -> None:
+    """The kept rows, coordinates and batch end up in results that callers keep (``PanopticResult``):
+    they must not pin the block that the next scan's feeds reuse."""
+    prep = preprocess(small_scans[0], SMALL, backend="compiled")
+    block = preprocess_compiled._arena().block
+    assert np.may_share_memory(prep.feeds["point_features"], block)
+    for field in (prep.in_range, prep.points_xyz, prep.batch):
+        assert not np.may_share_memory(field, block)
+
+
 def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
     contiguous: a clear error naming it, never a write out of bounds."""
     keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64) for _ in range(3)]
+    out = [np.empty(4, np.int64), np.empty(7, np.int64), np.empty(4, np.int64), np.empty(13, np.int64)]
     assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
     with pytest.raises(ValueError, match="uniq: needs 4 items"):
-        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), out[1], out[2])
+        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
     with pytest.raises(ValueError, match="keys: needs 4 items of 8 bytes"):
         _preprocess_c.group(keys.astype(np.int32), 4, 16, *out)
     with pytest.raises(ValueError, match="not C-contiguous"):
@@ -158,6 +214,15 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
     frozen = np.empty(4, np.int64)
     frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
-        _preprocess_c.group(keys, 4, 16, frozen, out[1], out[2])
-    with pytest.raises(TypeError, match="takes 6 arguments"):
+        _preprocess_c.group(keys, 4, 16, frozen, *out[1:])
+    with pytest.raises(ValueError, match="scratch: needs 13 items"):
+        _preprocess_c.group(keys, 4, 16, *out[:3], np.empty(12, np.int64))
+    with pytest.raises(TypeError, match="takes 7 arguments"):
         _preprocess_c.group(keys, 4, 16)
+    table = np.arange(5, dtype=np.int64)
+    with pytest.raises(IndexError, match="out of the table's range"):
+        preprocess_compiled.gather(table, np.array([0, 4, 5], np.int64))
+    with pytest.raises(IndexError, match="out of the table's range"):
+        preprocess_compiled.gather(table, np.array([-1], np.int64))
+    assert preprocess_compiled.gather(table, np.array([4, 0], np.int64)).tolist() == [4, 0]
+
