@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cleanup import compiled_kernels
+
 #: Mounting height (m) of a model whose metadata gives none: SemanticKITTI's HDL-64E.
 DEFAULT_MODEL_HEIGHT_M = 1.73
 #: How far (m) a scan's ground may lie from the model's height before it gets a warning: the
@@ -50,6 +52,18 @@ GROUND_CELL_MIN_POINTS = 20
 GROUND_MIN_CELLS = 4
 #: Bands (m) around the plane within which a cell counts, narrowing as the plane settles.
 GROUND_CELL_BANDS_M = (0.5, 0.3, 0.2)
+#: Heights (m) around the cells' plane the ring's lowest dense level is looked for in (+-).
+GROUND_LEVEL_WINDOW_M = 0.5
+#: The final plane is refitted this many times on the returns within GROUND_NEAR_M (m) of it.
+GROUND_REFITS = 2
+GROUND_NEAR_M = 0.15
+#: Most points the check reads (a stride over the scan): a plane needs no more.
+GROUND_MAX_POINTS = 30_000
+#: The constants above in the layout the compiled check takes (``_postprocess_c.ground_height``).
+_GROUND_PARAMS = np.array([*GROUND_RING_M, *GROUND_Z_RANGE_M, GROUND_MAX_POINTS, GROUND_SECTORS, GROUND_BIN_M,
+                           GROUND_DENSE_FRACTION, GROUND_LEVEL_BIN_M, GROUND_LEVEL_WINDOW_M, GROUND_NEAR_M,
+                           GROUND_REFITS, GROUND_CELL_MIN_POINTS, GROUND_MIN_CELLS, len(GROUND_CELL_RADII_M),
+                           *GROUND_CELL_RADII_M, len(GROUND_CELL_BANDS_M), *GROUND_CELL_BANDS_M], dtype=np.float64)
 
 
 def model_height(frame: dict | None) -> float:
@@ -115,16 +129,16 @@ def _robust_plane(cells: np.ndarray) -> np.ndarray:
 
 def _lowest_dense_level(q: np.ndarray, coef: np.ndarray) -> np.ndarray:
     """The plane (a, b, c) moved along z to the lowest dense level of the ring points q float64[M, 3]
-    around it (within +-0.5 m): the road, where raised sidewalks and lawns outnumber it in the ring
+    around it (within +-``GROUND_LEVEL_WINDOW_M``): the road, where raised sidewalks and lawns outnumber it in the ring
     and pulled the cells' plane up to them. Dense: a ``GROUND_LEVEL_BIN_M`` bin holding at least
     ``GROUND_DENSE_FRACTION`` of the fullest."""
     d = q[:, 2] - (q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2])
-    d = d[np.abs(d) < 0.5]
+    d = d[np.abs(d) < GROUND_LEVEL_WINDOW_M]
     if d.size == 0:
         return coef
-    counts = np.bincount(((d + 0.5) / GROUND_LEVEL_BIN_M).astype(np.int64))
+    counts = np.bincount(((d + GROUND_LEVEL_WINDOW_M) / GROUND_LEVEL_BIN_M).astype(np.int64))
     lowest = int(np.argmax(counts >= GROUND_DENSE_FRACTION * counts.max()))
-    return coef + np.array([0.0, 0.0, GROUND_LEVEL_BIN_M * (lowest + 0.5) - 0.5])
+    return coef + np.array([0.0, 0.0, GROUND_LEVEL_BIN_M * (lowest + 0.5) - GROUND_LEVEL_WINDOW_M])
 
 
 def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
@@ -137,10 +151,24 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     of it (twice); the result is -c of z = a x + b y + c. A sloped street or a tilted sensor moves
     the plane, not its height under the sensor; sparse returns below the road, walls, cars, curbs
     and raised sidewalks do not. At most ~30,000 points are read (a stride over the scan): a
-    plane needs no more, and the check stays at a few milliseconds.
+    plane needs no more.
+
+    float32 points (any strides) go to the compiled kernel (``_postprocess_c``, a fraction of a
+    millisecond) when it is built: it selects the points, sectors and bins numpy does and gives its
+    height to rounding (1e-12 m); otherwise, and for other dtypes, ``ground_height_numpy`` runs.
     """
+    arr = np.asarray(xyz)
+    kernels = compiled_kernels()
+    if (kernels is not None and arr.dtype == np.float32 and arr.ndim == 2 and arr.shape[1] >= 3
+            and min_points >= 1):
+        return kernels.ground_height(arr, int(min_points), _GROUND_PARAMS)
+    return ground_height_numpy(arr, min_points)
+
+
+def ground_height_numpy(xyz: np.ndarray, min_points: int = 200) -> float | None:
+    """``ground_height`` in numpy: the reference of the compiled kernel and its fallback (a few ms)."""
     p = np.asarray(xyz)[:, :3]
-    p = p[:: max(1, p.shape[0] // 30_000)].astype(np.float64)  # float32 squares of far points overflow
+    p = p[:: max(1, p.shape[0] // GROUND_MAX_POINTS)].astype(np.float64)  # float32 squares of far points overflow
     r2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
     lo, hi = GROUND_RING_M
     q = p[(r2 >= lo * lo) & (r2 <= hi * hi) & (p[:, 2] > GROUND_Z_RANGE_M[0]) & (p[:, 2] < GROUND_Z_RANGE_M[1])]
@@ -150,8 +178,8 @@ def ground_height(xyz: np.ndarray, min_points: int = 200) -> float | None:
     if cells.shape[0] < GROUND_MIN_CELLS:
         return None
     coef = _lowest_dense_level(q, _robust_plane(cells))
-    for _ in range(2):
-        near = _residual(q, coef) < 0.15
+    for _ in range(GROUND_REFITS):
+        near = _residual(q, coef) < GROUND_NEAR_M
         if near.sum() < min_points // 2:
             break
         coef = _plane(q[near])
