@@ -89,10 +89,10 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
         hi[k] = -INFINITY;
     }
     for (int64_t j = 0; j < m; j++) {
-        for (int k = 0; k < 3; k++) {
+        for (int k = 0; k < 3; k++) { /* selects, not branches */
             double v = coord(c, wide, rows[j], k);
-            if (v < lo[k]) lo[k] = v;
-            if (v > hi[k]) hi[k] = v;
+            lo[k] = v < lo[k] ? v : lo[k];
+            hi[k] = v > hi[k] ? v : hi[k];
         }
     }
     return m;
@@ -242,41 +242,61 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
  * out) within the radius: their rows, ascending, into idx and the row of the nearest such point
  * (radius_nearest_impl) into near; *found says how many. Only what is written is touched. Returns
  * 0, -1 on memory failure, -2 when an in-range index lies outside 0..F-1. */
+/* Appends fed row i to the queries (q, qrow at *nq) when it is finite and its squared float64 gap
+ * to the box ((gx*gx + gy*gy) + gz*gz) is at most r2. */
+static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, const double *box, double r2, double *q,
+                             int64_t *qrow, Py_ssize_t *nq) {
+    const float *w = fed + ncol * i;
+    double x[3] = {w[0], w[1], w[2]}, d2 = 0.0;
+    if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]))) return;
+    for (int k = 0; k < 3; k++) {
+        double a = box[k] - x[k], b = x[k] - box[3 + k], g = a > b ? a : b;
+        g = g > 0.0 ? g : 0.0;
+        d2 = k == 0 ? g * g : d2 + g * g;
+    }
+    if (!(d2 <= r2)) return;
+    memcpy(q + 3 * *nq, x, sizeof x);
+    qrow[(*nq)++] = i;
+}
+
+/* The fed points (float32[F, ncol], x y z first) that are not one of the in-range rows, are
+ * finite and lie within the radius of the box lo..hi (add_query) and have an in-range point
+ * (float32[M, 3], those strictly inside `skip` left out) within the radius: their rows, ascending,
+ * into idx and the row of the nearest such point (radius_nearest_impl) into near; *found says
+ * how many. Ascending in-range rows (the predictor's) are walked gap by gap; others are marked in
+ * a table of the fed rows. Only what is written is touched. Returns 0, -1 on memory failure, -2
+ * when an in-range index lies outside 0..F-1. */
 static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol, const int64_t *in_range,
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
                                 double radius, int64_t *idx, int64_t *near, Py_ssize_t *found) {
     *found = 0;
-    unsigned char *inside = calloc((size_t)nf + 1, 1);
-    if (!inside) return -1;
+    int ascending = 1;
     for (Py_ssize_t j = 0; j < m; j++) {
-        if (in_range[j] < 0 || in_range[j] >= nf) {
-            free(inside);
-            return -2;
-        }
-        inside[in_range[j]] = 1;
+        if (in_range[j] < 0 || in_range[j] >= nf) return -2;
+        ascending &= j == 0 || in_range[j] > in_range[j - 1];
     }
-    Py_ssize_t nq = 0;
-    for (Py_ssize_t i = 0; i < nf; i++) nq += !inside[i];
-    int64_t *qrow = malloc(sizeof(int64_t) * (nq + 1)), *best = malloc(sizeof(int64_t) * (nq + 1));
-    double *q = malloc(sizeof(double) * 3 * (nq + 1));
-    if (!qrow || !best || !q) {
-        free(inside); free(qrow); free(best); free(q);
+    Py_ssize_t cap = nf - (ascending ? m : 0);
+    int64_t *qrow = malloc(sizeof(int64_t) * (cap + 1)), *best = malloc(sizeof(int64_t) * (cap + 1));
+    double *q = malloc(sizeof(double) * 3 * (cap + 1));
+    unsigned char *inside = ascending ? NULL : calloc((size_t)nf + 1, 1);
+    if (!qrow || !best || !q || (!ascending && !inside)) {
+        free(qrow); free(best); free(q); free(inside);
         return -1;
     }
     double r2 = radius * radius;
-    nq = 0;
-    for (Py_ssize_t i = 0; i < nf; i++) {
-        if (inside[i]) continue;
-        const float *w = fed + ncol * i;
-        double x[3] = {w[0], w[1], w[2]}, d2 = 0.0;
-        if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]))) continue;
-        for (int k = 0; k < 3; k++) {
-            double g = fmax(fmax(box[k] - x[k], x[k] - box[3 + k]), 0.0);
-            d2 = k == 0 ? g * g : d2 + g * g;
+    Py_ssize_t nq = 0;
+    if (ascending) {
+        Py_ssize_t next = 0; /* the first fed row past the last in-range row seen */
+        for (Py_ssize_t j = 0; j <= m; j++) {
+            Py_ssize_t stop = j < m ? (Py_ssize_t)in_range[j] : nf;
+            for (Py_ssize_t i = next; i < stop; i++) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
+            next = stop + 1;
         }
-        if (!(d2 <= r2)) continue;
-        memcpy(q + 3 * nq, x, sizeof x);
-        qrow[nq++] = i;
+    } else {
+        for (Py_ssize_t j = 0; j < m; j++) inside[in_range[j]] = 1;
+        for (Py_ssize_t i = 0; i < nf; i++) {
+            if (!inside[i]) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
+        }
     }
     int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best);
     if (rc == 0) {
@@ -377,22 +397,28 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
 }
 
 /* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
- * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | semantic[j] and
- * confidence[j], point fill[k] the class fill_cls[k] (instance 0, confidence 0), every other point
- * 0. Returns 0, or -1 when an index lies outside 0..n-1. */
+ * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j])
+ * and confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every
+ * other point 0; id(s) is lut[s] (nl entries) or, without a table (nl == 0), s itself. Returns 0,
+ * -1 when an index lies outside 0..n-1, -2 when a class lies outside the table. */
 static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
                          const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
-                         uint32_t *labels, int64_t *sem_out, int64_t *inst_out, float *conf_out) {
+                         const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out, int64_t *inst_out,
+                         float *conf_out) {
     memset(labels, 0, sizeof(uint32_t) * n);
     memset(conf_out, 0, sizeof(float) * n);
     for (Py_ssize_t j = 0; j < m; j++) {
+        int64_t s = semantic[j];
         if (kept[j] < 0 || kept[j] >= n) return -1;
-        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)semantic[j];
+        if (nl && (s < 0 || s >= nl)) return -2;
+        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)(nl ? lut[s] : s);
         conf_out[kept[j]] = conf[j];
     }
     for (Py_ssize_t j = 0; j < k; j++) {
+        int64_t s = fill_cls[j];
         if (fill[j] < 0 || fill[j] >= n) return -1;
-        labels[fill[j]] = (uint32_t)fill_cls[j];
+        if (nl && (s < 0 || s >= nl)) return -2;
+        labels[fill[j]] = (uint32_t)(nl ? lut[s] : s);
     }
     for (Py_ssize_t i = 0; i < n; i++) {
         sem_out[i] = labels[i] & 0xFFFF;
@@ -402,28 +428,71 @@ static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *seman
 }
 
 static PyObject *assemble(PyObject *self, PyObject *args) {
-    Py_buffer b[10];
+    Py_buffer b[11];
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
-                          &b[8], &b[9])) {
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
+                          &b[8], &b[9], &b[10])) {
         return NULL;
     }
     PyObject *result = NULL;
-    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, n = b[6].len / 4;
+    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, nl = b[6].len / 8, n = b[7].len / 4;
     if (b[0].len != m * 8 || b[1].len != m * 8 || b[2].len != m * 4 || b[3].len != m * 4 || b[4].len != k * 8 ||
-        b[5].len != k * 8 || b[6].len != n * 4 || b[7].len != n * 8 || b[8].len != n * 8 || b[9].len != n * 4) {
+        b[5].len != k * 8 || b[6].len != nl * 8 || b[7].len != n * 4 || b[8].len != n * 8 || b[9].len != n * 8 ||
+        b[10].len != n * 4) {
         PyErr_SetString(PyExc_ValueError, "assemble: expected int64[M], int64[M], int32[M], float32[M], int64[K] "
-                        "twice, then uint32[N], int64[N] twice, float32[N]");
+                        "twice, int64[L], then uint32[N], int64[N] twice, float32[N]");
     } else {
         int rc;
         Py_BEGIN_ALLOW_THREADS
-        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, b[7].buf,
-                           b[8].buf, b[9].buf);
+        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, nl, b[7].buf,
+                           b[8].buf, b[9].buf, b[10].buf);
         Py_END_ALLOW_THREADS
-        if (rc != 0) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
+        if (rc == -1) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "assemble: a class lies outside the id table");
         else result = Py_NewRef(Py_None);
     }
-    for (int i = 0; i < 10; i++) PyBuffer_Release(&b[i]);
+    for (int i = 0; i < 11; i++) PyBuffer_Release(&b[i]);
+    return result;
+}
+
+/* Whether none of the n floats (float32, or float64 when wide) at p is NaN or infinite: no
+ * exponent field is all ones. One more unit in the exponent field carries an all-ones field, and
+ * only that, into the sign bit, so the test is an and, an add and an or per value (SIMD lanes),
+ * checked after each block of 4096 values. */
+static int all_finite_impl(const void *p, Py_ssize_t n, int wide) {
+    for (Py_ssize_t s = 0; s < n; s += 4096) {
+        Py_ssize_t e = n - s < 4096 ? n : s + 4096;
+        if (wide) {
+            const uint64_t *u = (const uint64_t *)p;
+            uint64_t acc = 0;
+            for (Py_ssize_t i = s; i < e; i++) acc |= (u[i] & 0x7ff0000000000000ULL) + 0x0010000000000000ULL;
+            if (acc >> 63) return 0;
+        } else {
+            const uint32_t *u = (const uint32_t *)p;
+            uint32_t acc = 0;
+            for (Py_ssize_t i = s; i < e; i++) acc |= (u[i] & 0x7f800000U) + 0x00800000U;
+            if (acc >> 31) return 0;
+        }
+    }
+    return 1;
+}
+
+static PyObject *all_finite(PyObject *self, PyObject *args) {
+    Py_buffer b;
+    int itemsize;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*i", &b, &itemsize)) return NULL;
+    PyObject *result = NULL;
+    if ((itemsize != 4 && itemsize != 8) || b.len % itemsize != 0) {
+        PyErr_SetString(PyExc_ValueError, "all_finite: expected a contiguous float32 or float64 buffer");
+    } else {
+        int ok;
+        Py_BEGIN_ALLOW_THREADS
+        ok = all_finite_impl(b.buf, b.len / itemsize, itemsize == 8);
+        Py_END_ALLOW_THREADS
+        result = PyBool_FromLong(ok);
+    }
+    PyBuffer_Release(&b);
     return result;
 }
 
@@ -781,14 +850,18 @@ static PyMethodDef methods[] = {
      "(float64[6]: lo, hi) and of an in-range point (float32[M, 3], those strictly inside `skip` left\n"
      "out): their rows into idx[:K] (int64[F]), ascending, and the nearest in-range rows into near[:K]."},
     {"assemble", assemble, METH_VARARGS,
-     "assemble(kept, semantic, instance, confidence, fill, fill_cls, labels, sem_out, inst_out, conf_out):\n"
+     "assemble(kept, semantic, instance, confidence, fill, fill_cls, lut, labels, sem_out, inst_out, conf_out):\n"
      "the per-point outputs of a scan (uint32, int64, int64, float32 [N], written) from its in-range\n"
      "points (int64 rows, int64 classes, int32 instances, float32 confidences [M]) and the filled\n"
-     "out-of-range points (int64 rows and classes [K]); every other point gets 0."},
+     "out-of-range points (int64 rows and classes [K]), the classes written as lut[class] (int64[L];\n"
+     "L = 0: as they are); every other point gets 0."},
     {"nearest_centroid", nearest_centroid, METH_VARARGS,
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
+    {"all_finite", all_finite, METH_VARARGS,
+     "all_finite(buffer, itemsize) -> bool: whether no value of the contiguous float32 (itemsize 4) or\n"
+     "float64 (8) buffer is NaN or infinite."},
     {"ground_height", ground_height, METH_VARARGS,
      "ground_height(xyz, min_points, params) -> float | None: sensor_frame.ground_height_numpy on\n"
      "float32[N, >=3] points (any strides), params the float64 array of its constants\n"

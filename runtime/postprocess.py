@@ -554,23 +554,29 @@ def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndar
     return pack_labels(num_points, idx, sem, inst)
 
 
-def scan_outputs(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray, instance: np.ndarray,
-                 confidence: np.ndarray, fill: np.ndarray, fill_class: np.ndarray) -> tuple[np.ndarray, ...]:
+def scan_outputs(num_points: int, in_range: np.ndarray, semantic: np.ndarray, instance: np.ndarray,
+                 confidence: np.ndarray, fill: np.ndarray, fill_class: np.ndarray,
+                 lut: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """The per-point outputs of a whole scan: (labels uint32, semantic int64, instance int64,
-    confidence float32), each [num_points]. in_range int64[N] (distinct), semantic_raw int64[N],
+    confidence float32), each [num_points]. in_range int64[N] (distinct), semantic int64[N],
     instance int32[N] and confidence float32[N] of the in-range points; fill int64[K] (distinct
     from in_range) and fill_class int64[K]: points outside the range that take a class (instance 0,
-    confidence 0); every other point gets 0. Valid by construction (``assemble_labels`` checks).
-    One compiled pass per output when the extension is built."""
+    confidence 0); every other point gets 0. lut: int64 table of the ids written for each class
+    (``labels.KITTI_LEARNING_INV_LUT``: learning ids to raw ids), None to write the classes as they
+    are. Valid by construction (``assemble_labels`` checks). One compiled pass per output when the
+    extension is built."""
     kernels = compiled_kernels()
-    args = [np.ascontiguousarray(a, dt) for a, dt in ((in_range, np.int64), (semantic_raw, np.int64),
+    args = [np.ascontiguousarray(a, dt) for a, dt in ((in_range, np.int64), (semantic, np.int64),
                                                      (instance, np.int32), (confidence, np.float32),
                                                      (fill, np.int64), (fill_class, np.int64))]
+    table = np.zeros(0, np.int64) if lut is None else np.ascontiguousarray(lut, np.int64)
     if kernels is not None:
         outs = (np.empty(num_points, np.uint32), np.empty(num_points, np.int64), np.empty(num_points, np.int64),
                 np.empty(num_points, np.float32))
-        kernels.assemble(*args, *outs)
+        kernels.assemble(*args, table, *outs)
         return outs
+    if lut is not None:
+        args[1], args[5] = np.take(table, args[1]), np.take(table, args[5])
     labels = pack_labels(num_points, args[0], args[1], args[2])
     labels[args[4]] = args[5].astype(np.uint32)
     conf = np.zeros(num_points, dtype=np.float32)

@@ -25,7 +25,7 @@ import numpy as np
 
 from .config import ScanConfig
 from .contract import output_names
-from .labels import dataset_of, map_learning_to_raw
+from .labels import KITTI_LEARNING_INV_LUT, dataset_of
 from .inputs import (
     DEFAULT_MAX_POINTS,
     DEFAULT_MAX_VOXELS,
@@ -182,14 +182,14 @@ def labels_from_outputs(num_points: int, prep: Prepared, outputs: dict[str, np.n
                        semantic_probability=outputs.get("semantic_probability"))
     # SemanticKITTI models write raw ids (inverse learning map); nuScenes models their challenge ids.
     dataset = dataset_of(config.num_classes) if dataset is None else dataset
-    kitti = dataset == "semantickitti"
-    semantic = map_learning_to_raw(post.semantic) if kitti else post.semantic
+    lut = KITTI_LEARNING_INV_LUT if dataset == "semantickitti" else None
     kept = prep.in_range if rows is None else rows[prep.in_range]
     idx = cls = np.zeros(0, dtype=np.int64)
     if fed_xyz is not None:
-        idx, cls = _fill_out_of_range(semantic.astype(np.int64, copy=False), fed_xyz, prep, config)
+        idx, cls = _fill_out_of_range(post.semantic, fed_xyz, prep, config)
         idx = idx if rows is None else rows[idx]
-    labels, sem, inst, confidence = scan_outputs(num_points, kept, semantic, post.instance, post.confidence, idx, cls)
+    labels, sem, inst, confidence = scan_outputs(num_points, kept, post.semantic, post.instance, post.confidence, idx,
+                                                 cls, lut)
     return PanopticResult(semantic=sem, instance=inst, labels=labels, centroids=post.centroids,
                           centroid_scores=post.scores, confidence=confidence, in_range=kept,
                           in_range_xyz=prep.points_xyz, class_names=output_class_names(dataset),

@@ -11,8 +11,12 @@ from typing import Sequence
 
 import numpy as np
 
+from .cleanup import compiled_kernels
+
 __all__ = ["check_array", "check_points"]
 
+#: The float dtypes the compiled finiteness test reads (native byte order).
+_NATIVE_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 #: dtype kinds by the word used in messages.
 _KINDS = {"float": "f", "integer": "iu", "numeric": "fiu", "unsigned": "u", "bool": "b"}
 
@@ -57,9 +61,14 @@ def check_array(a: object, name: str, *, ndim: int | None = None, shape: Sequenc
 
 
 def _all_finite(arr: np.ndarray) -> bool:
-    """Whether every value of the float array is finite. A NaN or an infinity makes the sum NaN or
-    infinite, so a finite sum settles it in one pass with no temporary; a sum that overflowed on
-    finite values falls back to the element-wise test."""
+    """Whether every value of the float array is finite. A contiguous float32 or float64 array goes
+    to the compiled test of the exponent bits (``_postprocess_c.all_finite``, several times faster
+    than a sum) when it is built. Otherwise: a NaN or an infinity makes the sum NaN or infinite, so
+    a finite sum settles it in one pass with no temporary; a sum that overflowed on finite values
+    falls back to the element-wise test."""
+    kernels = compiled_kernels()
+    if kernels is not None and arr.dtype in _NATIVE_FLOATS and arr.flags.c_contiguous:
+        return kernels.all_finite(arr.reshape(-1), arr.dtype.itemsize)
     with np.errstate(over="ignore", invalid="ignore"):
         if np.isfinite(arr.sum()):
             return True
