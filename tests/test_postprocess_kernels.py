@@ -1,0 +1,93 @@
+"""The compiled post-processing kernels against numpy, on hand-built inputs.
+
+Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
+take through the id table, then the packing) for the assemble kernel; the numpy fallback of
+``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
+order and shuffled (the kernel's two ways of finding the rows outside them).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from compiled_path import require_compiled_searches
+
+from scan.runtime import cleanup
+from scan.runtime.labels import KITTI_LEARNING_INV_LUT
+from scan.runtime.postprocess import scan_outputs
+from scan.runtime.validate import _all_finite, check_array
+
+
+@pytest.fixture(autouse=True)
+def _compiled() -> None:
+    require_compiled_searches()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_finiteness_test_finds_every_bad_value(dtype):
+    info = np.finfo(dtype)
+    for n in (0, 1, 4095, 4096, 4097, 10000):
+        a = np.linspace(-1.0, 1.0, n, dtype=dtype) * info.max
+        assert _all_finite(a)
+        for bad in (np.nan, np.inf, -np.inf, -np.nan):
+            for pos in {0, n // 2, n - 1} if n else ():
+                b = a.copy()
+                b[pos] = bad
+                assert not _all_finite(b) and not _all_finite(b.reshape(1, -1)), (n, bad, pos)
+    edge = np.array([info.max, -info.max, info.tiny, info.tiny / 4, -0.0, 0.0], dtype=dtype)  # largest, subnormal
+    assert _all_finite(edge)
+    with pytest.raises(ValueError, match="1 of 6 values are NaN or infinite"):
+        check_array(np.r_[edge[:5], np.inf].astype(dtype), "x", finite=True)
+    assert _all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
+
+
+def _both_paths(monkeypatch, fn):
+    """fn() with the compiled kernels, then with the numpy fallback."""
+    got = fn()
+    monkeypatch.setattr(cleanup, "_compiled", None)
+    want = fn()
+    monkeypatch.undo()
+    return got, want
+
+
+def test_assemble_with_and_without_the_id_table(monkeypatch):
+    rng = np.random.default_rng(3)
+    n = 5000
+    rows = rng.permutation(n)
+    kept, fill = np.sort(rows[:3000]), rows[3000:3400]
+    sem = rng.integers(0, 20, kept.size)
+    inst = rng.integers(0, 32768, kept.size).astype(np.int32)
+    conf = rng.random(kept.size).astype(np.float32)
+    fill_cls = rng.integers(0, 20, fill.size)
+    for lut in (None, KITTI_LEARNING_INV_LUT):
+        got, want = _both_paths(monkeypatch, lambda: scan_outputs(n, kept, sem, inst, conf, fill, fill_cls, lut))
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+    labels = got[0]
+    assert np.array_equal(labels[kept] & 0xFFFF, KITTI_LEARNING_INV_LUT[sem])
+    assert np.array_equal(labels[fill], KITTI_LEARNING_INV_LUT[fill_cls])
+    assert not labels[rows[3400:]].any()
+    with pytest.raises(ValueError, match="outside the id table"):
+        scan_outputs(n, kept, np.full(kept.size, 20), inst, conf, fill, fill_cls, KITTI_LEARNING_INV_LUT)
+    with pytest.raises(ValueError, match="out of bounds"):
+        scan_outputs(n, np.r_[kept[:-1], n], sem, inst, conf, fill, fill_cls)
+
+
+def test_out_of_range_fill_with_ascending_and_shuffled_rows(monkeypatch):
+    rng = np.random.default_rng(4)
+    lo, hi = np.array([-10.0, -10.0, -2.0]), np.array([10.0, 10.0, 1.0])
+    fed = np.c_[rng.uniform(-13, 13, (20000, 2)), rng.uniform(-3.5, 2.5, 20000), rng.random(20000)]
+    fed[::97, :3] = np.round(fed[::97, :3])  # lattice points: ties in the distances
+    fed[5::501, 1] = np.nan
+    fed = fed.astype(np.float32)
+    inside = np.flatnonzero(((fed[:, :3] >= lo) & (fed[:, :3] <= hi)).all(axis=1))
+    filled = 0
+    for rows in (inside, rng.permutation(inside), inside[:0]):
+        points = fed[rows, :3]
+        for radius in (0.0, 0.4, 1.0, 3.0):
+            got, want = _both_paths(monkeypatch, lambda: cleanup.outside_nearest(fed, rows, points, lo, hi, radius))
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), (rows.size, radius)
+            filled = max(filled, got[0].size)
+    assert filled > 1000  # the wider radii reach many outside points
+    with pytest.raises(ValueError, match="out of bounds"):
+        cleanup.outside_nearest(fed, np.r_[inside, fed.shape[0]], fed[np.r_[inside, 0], :3], lo, hi, 1.0)
