@@ -58,8 +58,9 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
 }
 
 /* The rows of the candidates not strictly inside the box skip[0:3] .. skip[3:6], ascending, into
- * rows (room for nc); their bounding box into lo, hi. Returns how many. Branch-free: whether a
- * candidate is kept is unpredictable. */
+ * rows (room for nc); their bounding box into lo, hi. Returns how many, or -1 on memory failure.
+ * Branch-free: whether a candidate is kept is unpredictable; float32 candidates are tested in one
+ * pass (no stores to depend on) and gathered in a second. */
 static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
                          double *hi) {
     int64_t m = 0;
@@ -76,13 +77,17 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
         const float *f = c;
         float s[6];
         for (int k = 0; k < 6; k++) s[k] = (float)skip[k]; /* exact: the caller gives float32 values */
+        unsigned char *keep = malloc((size_t)nc + 1);
+        if (!keep) return -1;
         for (int64_t i = 0; i < nc; i++) {
             const float *w = f + 3 * i;
-            int inside = (w[0] > s[0]) & (w[0] < s[3]) & (w[1] > s[1]) & (w[1] < s[4]) & (w[2] > s[2]) &
-                         (w[2] < s[5]);
-            rows[m] = (int32_t)i;
-            m += !inside;
+            keep[i] = !((w[0] > s[0]) & (w[0] < s[3]) & (w[1] > s[1]) & (w[1] < s[4]) & (w[2] > s[2]) & (w[2] < s[5]));
         }
+        for (int64_t i = 0; i < nc; i++) {
+            rows[m] = (int32_t)i;
+            m += keep[i];
+        }
+        free(keep);
     }
     for (int k = 0; k < 3; k++) {
         lo[k] = INFINITY;
@@ -199,7 +204,7 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
     if (!rows) return -1;
     double lo[3], hi[3];
     int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
-    int rc = search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out);
+    int rc = m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out);
     free(rows);
     return rc;
 }
@@ -271,9 +276,12 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
                                 double radius, int64_t *idx, int64_t *near, Py_ssize_t *found) {
     *found = 0;
     int ascending = 1;
-    for (Py_ssize_t j = 0; j < m; j++) {
-        if (in_range[j] < 0 || in_range[j] >= nf) return -2;
-        ascending &= j == 0 || in_range[j] > in_range[j - 1];
+    for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
+    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the table's bounds check says which */
+    if (!ascending) {
+        for (Py_ssize_t j = 0; j < m; j++) {
+            if (in_range[j] < 0 || in_range[j] >= nf) return -2;
+        }
     }
     Py_ssize_t cap = nf - (ascending ? m : 0);
     int64_t *qrow = malloc(sizeof(int64_t) * (cap + 1)), *best = malloc(sizeof(int64_t) * (cap + 1));
@@ -288,6 +296,11 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
     if (ascending) {
         Py_ssize_t next = 0; /* the first fed row past the last in-range row seen */
         for (Py_ssize_t j = 0; j <= m; j++) {
+            /* A block of 64 ascending rows that spans 63 holds no gap: skip it whole. */
+            while (j + 64 < m && in_range[j + 63] - in_range[j] == 63 && in_range[j] == next) {
+                j += 64;
+                next = in_range[j - 1] + 1;
+            }
             Py_ssize_t stop = j < m ? (Py_ssize_t)in_range[j] : nf;
             for (Py_ssize_t i = next; i < stop; i++) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
             next = stop + 1;
