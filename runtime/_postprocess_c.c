@@ -409,6 +409,45 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* semantic[i] = argmax[i] + 1 and the rows i whose class is a thing (is_thing[argmax[i] + 1], a
+ * table of nl bytes) into things, ascending; returns how many, or -1 when a class lies outside
+ * the table. One pass, branch-free. */
+static Py_ssize_t classes_impl(const int64_t *argmax, Py_ssize_t n, const unsigned char *is_thing, Py_ssize_t nl,
+                               int64_t *semantic, int64_t *things) {
+    Py_ssize_t p = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int64_t s = argmax[i] + 1;
+        if (s < 0 || s >= nl) return -1;
+        semantic[i] = s;
+        things[p] = i;
+        p += is_thing[s] != 0;
+    }
+    return p;
+}
+
+static PyObject *classes(PyObject *self, PyObject *args) {
+    Py_buffer am, lut, sem, th;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*w*w*", &am, &lut, &sem, &th)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = am.len / 8;
+    if (am.len != n * 8 || sem.len != am.len || th.len != am.len) {
+        PyErr_SetString(PyExc_ValueError, "classes: expected int64[N], uint8[L], int64[N] twice");
+    } else {
+        Py_ssize_t p;
+        Py_BEGIN_ALLOW_THREADS
+        p = classes_impl(am.buf, n, lut.buf, lut.len, sem.buf, th.buf);
+        Py_END_ALLOW_THREADS
+        if (p < 0) PyErr_SetString(PyExc_ValueError, "classes: a class lies outside the thing table");
+        else result = PyLong_FromSsize_t(p);
+    }
+    PyBuffer_Release(&am);
+    PyBuffer_Release(&lut);
+    PyBuffer_Release(&sem);
+    PyBuffer_Release(&th);
+    return result;
+}
+
 /* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
  * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j])
  * and confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every
@@ -872,6 +911,9 @@ static PyMethodDef methods[] = {
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
+    {"classes", classes, METH_VARARGS,
+     "classes(argmax, is_thing, semantic, things) -> P: semantic = argmax + 1 (int64[N], written) and\n"
+     "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N])."},
     {"all_finite", all_finite, METH_VARARGS,
      "all_finite(buffer, itemsize) -> bool: whether no value of the contiguous float32 (itemsize 4) or\n"
      "float64 (8) buffer is NaN or infinite."},

@@ -393,6 +393,21 @@ def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | No
     return am, prob
 
 
+def _classes(argmax: np.ndarray, things: np.ndarray, num_classes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic int64[N] = argmax + 1, int64[P] the rows whose class is in ``things``, ascending)
+    from argmax int64[N] in 0..C-1. One compiled pass when the extension is built."""
+    is_thing = np.zeros(num_classes + 1, dtype=np.uint8)
+    is_thing[things] = 1
+    kernels = compiled_kernels()
+    if kernels is not None:
+        argmax = np.ascontiguousarray(argmax, np.int64)
+        semantic, rows = np.empty_like(argmax), np.empty_like(argmax)  # rows: pages past P stay untouched
+        p = kernels.classes(argmax, is_thing, semantic, rows)
+        return semantic, rows[:p].copy()
+    semantic = argmax + 1
+    return semantic, np.flatnonzero(is_thing.view(bool)[semantic])
+
+
 def class_confidence(semantic_logits: np.ndarray, semantic: np.ndarray) -> np.ndarray:
     """float32[N]: the softmax probability of class ``semantic`` (learning ids 1..C) of each point.
 
@@ -478,13 +493,8 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
 
     c = config.num_classes
     given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c)
-    if given is None:
-        semantic = np.argmax(logits, axis=1).astype(np.int64, copy=False) + 1
-    else:
-        semantic = given[0] + 1
-    thing_lut = np.zeros(c + 1, dtype=bool)
-    thing_lut[things] = True
-    thing_idx = np.flatnonzero(thing_lut[semantic])
+    argmax = np.argmax(logits, axis=1).astype(np.int64, copy=False) if given is None else given[0]
+    semantic, thing_idx = _classes(argmax, things, c)
 
     sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
     if sel.size == 0 or thing_idx.size == 0:

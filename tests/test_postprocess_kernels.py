@@ -1,7 +1,8 @@
 """The compiled post-processing kernels against numpy, on hand-built inputs.
 
 Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
-take through the id table, then the packing) for the assemble kernel; the numpy fallback of
+take through the id table, then the packing) for the assemble kernel; ``argmax + 1`` and
+``flatnonzero`` for the classes kernel; the numpy fallback of
 ``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
 order and shuffled (the kernel's two ways of finding the rows outside them).
 """
@@ -14,7 +15,7 @@ from compiled_path import require_compiled_searches
 
 from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
-from scan.runtime.postprocess import scan_outputs
+from scan.runtime.postprocess import _classes, scan_outputs
 from scan.runtime.validate import _all_finite, check_array
 
 
@@ -41,11 +42,11 @@ def test_finiteness_test_finds_every_bad_value(dtype):
     assert _all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
 
 
-def _both_paths(monkeypatch, fn):
-    """fn() with the compiled kernels, then with the numpy fallback."""
-    got = fn()
+def _both_paths(monkeypatch, fn, *args):
+    """fn(*args) with the compiled kernels, then with the numpy fallback."""
+    got = fn(*args)
     monkeypatch.setattr(cleanup, "_compiled", None)
-    want = fn()
+    want = fn(*args)
     monkeypatch.undo()
     return got, want
 
@@ -60,7 +61,7 @@ def test_assemble_with_and_without_the_id_table(monkeypatch):
     conf = rng.random(kept.size).astype(np.float32)
     fill_cls = rng.integers(0, 20, fill.size)
     for lut in (None, KITTI_LEARNING_INV_LUT):
-        got, want = _both_paths(monkeypatch, lambda: scan_outputs(n, kept, sem, inst, conf, fill, fill_cls, lut))
+        got, want = _both_paths(monkeypatch, scan_outputs, n, kept, sem, inst, conf, fill, fill_cls, lut)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
     labels = got[0]
@@ -85,9 +86,20 @@ def test_out_of_range_fill_with_ascending_and_shuffled_rows(monkeypatch):
     for rows in (inside, rng.permutation(inside), inside[:0]):
         points = fed[rows, :3]
         for radius in (0.0, 0.4, 1.0, 3.0):
-            got, want = _both_paths(monkeypatch, lambda: cleanup.outside_nearest(fed, rows, points, lo, hi, radius))
+            got, want = _both_paths(monkeypatch, cleanup.outside_nearest, fed, rows, points, lo, hi, radius)
             assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), (rows.size, radius)
             filled = max(filled, got[0].size)
     assert filled > 1000  # the wider radii reach many outside points
     with pytest.raises(ValueError, match="out of bounds"):
         cleanup.outside_nearest(fed, np.r_[inside, fed.shape[0]], fed[np.r_[inside, 0], :3], lo, hi, 1.0)
+
+
+def test_classes_and_thing_rows(monkeypatch):
+    rng = np.random.default_rng(6)
+    argmax = rng.integers(0, 19, 10000)
+    for things in (np.arange(1, 9), np.array([], np.int64), np.arange(1, 20)):
+        got, want = _both_paths(monkeypatch, _classes, argmax, things, 19)
+        assert all(g.dtype == w.dtype == np.int64 and np.array_equal(g, w) for g, w in zip(got, want))
+        assert np.array_equal(got[1], np.flatnonzero(np.isin(argmax + 1, things)))
+    with pytest.raises(ValueError, match="outside the thing table"):
+        _classes(np.r_[argmax, 19], np.arange(1, 9), 19)
