@@ -26,6 +26,67 @@
 #define M_PI_2 1.57079632679489661923
 #endif
 
+/* Scratch memory of one kernel call. Fresh pages cost a fault each (microseconds on a virtual
+ * machine), more than the searches on these sizes, and the allocator hands freshly mapped pages to
+ * every large request once it has returned its last ones: so a call carves its scratch from one
+ * arena the module keeps (grown to the most a call needed, never more), and a call that finds it
+ * taken (another thread) or too small takes fresh memory for what does not fit. The arena is
+ * claimed and given back with the GIL held, so no two calls share it. */
+#define SCRATCH_EXTRA 16
+typedef struct {
+    char *base;
+    size_t cap, used, need;
+    void *extra[SCRATCH_EXTRA];
+    int n_extra, owned;
+} Scratch;
+
+static char *arena;
+static size_t arena_cap;
+static int arena_taken;
+
+static void scratch_begin(Scratch *s) { /* with the GIL */
+    memset(s, 0, sizeof *s);
+    if (!arena_taken) {
+        arena_taken = s->owned = 1;
+        s->base = arena;
+        s->cap = arena_cap;
+    }
+}
+
+/* n bytes (zeroed when `zero`), 64-byte aligned; NULL on memory failure. */
+static void *scratch_get(Scratch *s, size_t n, int zero) {
+    n = (n + 63) & ~(size_t)63;
+    s->need += n;
+    void *p;
+    if (s->used + n <= s->cap) {
+        p = s->base + s->used;
+        s->used += n;
+        if (zero) memset(p, 0, n);
+        return p;
+    }
+    if (s->n_extra == SCRATCH_EXTRA) return NULL;
+    p = zero ? calloc(n, 1) : malloc(n);
+    if (p) s->extra[s->n_extra++] = p;
+    return p;
+}
+
+/* The most the arena keeps (bytes): a call on a larger scan takes fresh memory for the rest. */
+#define ARENA_MAX ((size_t)16 << 20)
+
+static void scratch_end(Scratch *s) { /* with the GIL */
+    for (int i = 0; i < s->n_extra; i++) free(s->extra[i]);
+    if (!s->owned) return;
+    if (s->need > arena_cap && s->need <= ARENA_MAX) { /* the next call fits */
+        char *grown = malloc(s->need);
+        if (grown) {
+            free(arena);
+            arena = grown;
+            arena_cap = s->need;
+        }
+    }
+    arena_taken = 0;
+}
+
 /* Most cells of the dense grid of the radius search, per candidate (and a floor for few): a
  * wide or sparse cloud gets cells larger than the radius rather than a table much larger than
  * itself. */
@@ -62,7 +123,7 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
  * Branch-free: whether a candidate is kept is unpredictable; float32 candidates are tested in one
  * pass (no stores to depend on) and gathered in a second. */
 static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
-                         double *hi) {
+                         double *hi, Scratch *s) {
     int64_t m = 0;
     if (wide) {
         const double *d = c;
@@ -75,19 +136,18 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
         }
     } else {
         const float *f = c;
-        float s[6];
-        for (int k = 0; k < 6; k++) s[k] = (float)skip[k]; /* exact: the caller gives float32 values */
-        unsigned char *keep = malloc((size_t)nc + 1);
+        float b[6];
+        for (int k = 0; k < 6; k++) b[k] = (float)skip[k]; /* exact: the caller gives float32 values */
+        unsigned char *keep = scratch_get(s, (size_t)nc + 1, 0);
         if (!keep) return -1;
         for (int64_t i = 0; i < nc; i++) {
             const float *w = f + 3 * i;
-            keep[i] = !((w[0] > s[0]) & (w[0] < s[3]) & (w[1] > s[1]) & (w[1] < s[4]) & (w[2] > s[2]) & (w[2] < s[5]));
+            keep[i] = !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
         }
         for (int64_t i = 0; i < nc; i++) {
             rows[m] = (int32_t)i;
             m += keep[i];
         }
-        free(keep);
     }
     for (int k = 0; k < 3; k++) {
         lo[k] = INFINITY;
@@ -135,20 +195,17 @@ static Grid make_grid(const double *lo, const double *hi, double radius, int64_t
  * radius box overlaps. The scratch memory is int32 and only what is used is touched: on these
  * sizes fresh pages cost more than the search. Returns 0, or -1 on memory failure. */
 static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, const int32_t *rows, int64_t m,
-                       const double *lo, const double *hi, double radius, int64_t *out) {
+                       const double *lo, const double *hi, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || m == 0) return 0;
     int64_t limit = CELLS_PER_CANDIDATE * m + MIN_CELLS;
     if (limit > INT32_MAX - 1) limit = INT32_MAX - 1; /* cell indices are int32 */
     Grid g = make_grid(lo, hi, radius, limit);
     int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
-    int32_t *start = calloc((size_t)ncells + 1, sizeof(int32_t));
-    int32_t *cell = malloc(sizeof(int32_t) * m);
-    int32_t *order = malloc(sizeof(int32_t) * m);
-    if (!start || !cell || !order) {
-        free(start); free(cell); free(order);
-        return -1;
-    }
+    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 1), 1);
+    int32_t *cell = scratch_get(s, sizeof(int32_t) * m, 0);
+    int32_t *order = scratch_get(s, sizeof(int32_t) * m, 0);
+    if (!start || !cell || !order) return -1;
     for (int64_t j = 0; j < m; j++) {
         cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
         start[cell[j] + 1]++;
@@ -191,22 +248,19 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
         }
         if (arg >= 0 && best <= r2) out[i] = arg;
     }
-    free(start); free(cell); free(order);
     return 0;
 }
 
 /* search_rows over the candidates (C of them) not strictly inside the box `skip`. */
 static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, int wide, Py_ssize_t nc,
-                               const double *skip, double radius, int64_t *out) {
+                               const double *skip, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || nc == 0) return 0;
-    int32_t *rows = malloc(sizeof(int32_t) * nc);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * nc, 0);
     if (!rows) return -1;
     double lo[3], hi[3];
-    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
-    int rc = m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out);
-    free(rows);
-    return rc;
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
+    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -227,10 +281,13 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "radius_nearest: the radius must be finite and >= 0");
     } else {
         int rc;
+        Scratch s;
+        scratch_begin(&s);
         Py_BEGIN_ALLOW_THREADS
         rc = radius_nearest_impl((const double *)q.buf, nq, c.buf, itemsize == 8, nc, (const double *)skip.buf,
-                                 radius, (int64_t *)out.buf);
+                                 radius, (int64_t *)out.buf, &s);
         Py_END_ALLOW_THREADS
+        scratch_end(&s);
         if (rc != 0) PyErr_NoMemory();
         else result = Py_NewRef(Py_None);
     }
@@ -273,7 +330,7 @@ static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, co
  * when an in-range index lies outside 0..F-1. */
 static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol, const int64_t *in_range,
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
-                                double radius, int64_t *idx, int64_t *near, Py_ssize_t *found) {
+                                double radius, int64_t *idx, int64_t *near, Py_ssize_t *found, Scratch *s) {
     *found = 0;
     int ascending = 1;
     for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
@@ -284,13 +341,10 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
         }
     }
     Py_ssize_t cap = nf - (ascending ? m : 0);
-    int64_t *qrow = malloc(sizeof(int64_t) * (cap + 1)), *best = malloc(sizeof(int64_t) * (cap + 1));
-    double *q = malloc(sizeof(double) * 3 * (cap + 1));
-    unsigned char *inside = ascending ? NULL : calloc((size_t)nf + 1, 1);
-    if (!qrow || !best || !q || (!ascending && !inside)) {
-        free(qrow); free(best); free(q); free(inside);
-        return -1;
-    }
+    int64_t *qrow = scratch_get(s, sizeof(int64_t) * (cap + 1), 0), *best = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
+    double *q = scratch_get(s, sizeof(double) * 3 * (cap + 1), 0);
+    unsigned char *inside = ascending ? NULL : scratch_get(s, (size_t)nf + 1, 1);
+    if (!qrow || !best || !q || (!ascending && !inside)) return -1;
     double r2 = radius * radius;
     Py_ssize_t nq = 0;
     if (ascending) {
@@ -311,7 +365,7 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
             if (!inside[i]) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
         }
     }
-    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best);
+    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best, s);
     if (rc == 0) {
         Py_ssize_t k = 0;
         for (Py_ssize_t j = 0; j < nq; j++) {
@@ -321,7 +375,6 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
         }
         *found = k;
     }
-    free(inside); free(qrow); free(best); free(q);
     return rc;
 }
 
@@ -347,10 +400,13 @@ static PyObject *outside_nearest(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "outside_nearest: the radius must be finite and >= 0");
     } else {
         int rc;
+        Scratch s;
+        scratch_begin(&s);
         Py_BEGIN_ALLOW_THREADS
         rc = outside_nearest_impl(fed.buf, nf, ncol, in_range.buf, m, points.buf, box.buf, skip.buf, radius,
-                                  idx.buf, near.buf, &found);
+                                  idx.buf, near.buf, &found, &s);
         Py_END_ALLOW_THREADS
+        scratch_end(&s);
         if (rc == -1) PyErr_NoMemory();
         else if (rc == -2) PyErr_SetString(PyExc_ValueError, "outside_nearest: an in-range index is out of bounds");
         else result = PyLong_FromSsize_t(found);
@@ -695,13 +751,13 @@ static void plane_of(const Moments *s, double *coef) {
 
 /* The mean point of each cell's lowest dense height mode (_cell_grounds) into cells[K][3], in
  * cell order; returns K, or -1 on memory failure. */
-static int64_t cell_grounds(Ring *r, const GroundParams *g, double (*cells)[3]) {
+static int64_t cell_grounds(Ring *r, const GroundParams *g, double (*cells)[3], Scratch *s) {
     int64_t n_cells = g->sectors * (g->n_radii - 1);
     /* Rows as long as the highest bin the height range allows, not the highest one used: the bins
      * past it are empty, and an empty bin is never dense. */
     double z0 = r->z0;
     int64_t n_bins = (int64_t)((g->z_hi - z0) / g->bin) + 2;
-    int64_t *counts = calloc((size_t)(n_cells * n_bins), sizeof(int64_t));
+    int64_t *counts = scratch_get(s, sizeof(int64_t) * (size_t)(n_cells * n_bins), 1);
     if (!counts) return -1;
     for (int64_t i = 0; i < r->m; i++) {
         int64_t b = (int64_t)(((double)r->z[i] - z0) / g->bin);
@@ -719,7 +775,6 @@ static int64_t cell_grounds(Ring *r, const GroundParams *g, double (*cells)[3]) 
         for (int64_t b = 0; b < n_bins; b++) if ((double)row[b] >= dense) { low[c] = b; break; }
         full[c] = (double)total >= (double)g->cell_min;
     }
-    free(counts);
     double sums[G_MAX_SECTORS * (G_MAX_RADII - 1)][3] = {{0}};
     int64_t n[G_MAX_SECTORS * (G_MAX_RADII - 1)] = {0}, picked = 0;
     for (int64_t i = 0; i < r->m; i++) { /* branch-free: which points are taken is unpredictable */
@@ -770,9 +825,9 @@ static void robust_plane(double (*cells)[3], int64_t k, const GroundParams *g, d
 }
 
 /* _lowest_dense_level: coef moved along z to the lowest dense level of the ring points around it. */
-static int lowest_dense_level(const Ring *r, const GroundParams *g, double *coef) {
+static int lowest_dense_level(const Ring *r, const GroundParams *g, double *coef, Scratch *s) {
     int64_t n_bins = (int64_t)ceil(2.0 * g->window / g->level_bin) + 2, top = 0, last = -1;
-    int64_t *counts = calloc((size_t)n_bins, sizeof(int64_t));
+    int64_t *counts = scratch_get(s, sizeof(int64_t) * (size_t)n_bins, 1);
     if (!counts) return -1;
     for (int64_t i = 0; i < r->m; i++) {
         double d = (double)r->z[i] - ((double)r->x[i] * coef[0] + (double)r->y[i] * coef[1] + coef[2]);
@@ -789,21 +844,20 @@ static int lowest_dense_level(const Ring *r, const GroundParams *g, double *coef
         for (int64_t b = 0; b <= last; b++) if ((double)counts[b] >= g->dense * (double)top) { lowest = b; break; }
         coef[2] = coef[2] + (g->level_bin * ((double)lowest + 0.5) - g->window);
     }
-    free(counts);
     return 0;
 }
 
 /* ground_height_numpy after its ring selection: the height into *height (NAN when too few points
  * or cells say). Returns 0, or -1 on memory failure. */
-static int ground_from_ring(Ring *r, const GroundParams *g, int64_t min_points, double *height) {
+static int ground_from_ring(Ring *r, const GroundParams *g, int64_t min_points, double *height, Scratch *s) {
     *height = NAN;
     if (r->m < min_points) return 0;
     double cells[G_MAX_SECTORS * (G_MAX_RADII - 1)][3], coef[3];
-    int64_t k = cell_grounds(r, g, cells);
+    int64_t k = cell_grounds(r, g, cells, s);
     if (k < 0) return -1;
     if (k < g->min_cells) return 0;
     robust_plane(cells, k, g, coef);
-    if (lowest_dense_level(r, g, coef) != 0) return -1;
+    if (lowest_dense_level(r, g, coef, s) != 0) return -1;
     for (int64_t it = 0; it < g->refits; it++) {
         Moments s;
         if (near_moments(r, g, coef, &s) < min_points / 2) break;
@@ -866,10 +920,12 @@ static PyObject *ground_height(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "ground_height: malformed parameter array");
     } else {
         Py_ssize_t n = v.shape[0], step = n / g.max_points > 1 ? n / g.max_points : 1, rows = (n + step - 1) / step;
-        /* One block, touched only as far as the ring's points reach. */
-        char *block = malloc((size_t)(rows + 1) * (4 * sizeof(float) + 2 * sizeof(uint16_t)));
         double height = NAN;
         int rc = -1;
+        Scratch s;
+        scratch_begin(&s);
+        /* One block, touched only as far as the ring's points reach. */
+        char *block = scratch_get(&s, (size_t)(rows + 1) * (4 * sizeof(float) + 2 * sizeof(uint16_t)), 0);
         if (block) {
             float *f = (float *)block;
             uint16_t *tags = (uint16_t *)(f + 4 * (rows + 1));
@@ -877,10 +933,10 @@ static PyObject *ground_height(PyObject *self, PyObject *args) {
                       0, 0.0f};
             Py_BEGIN_ALLOW_THREADS
             ring_points(v.buf, n, v.strides[0], v.strides[1], &g, &r);
-            rc = ground_from_ring(&r, &g, (int64_t)min_points, &height);
+            rc = ground_from_ring(&r, &g, (int64_t)min_points, &height, &s);
             Py_END_ALLOW_THREADS
-            free(block);
         }
+        scratch_end(&s);
         if (rc != 0) PyErr_NoMemory();
         else result = isnan(height) ? Py_NewRef(Py_None) : PyFloat_FromDouble(height);
     }
