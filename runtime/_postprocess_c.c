@@ -466,14 +466,14 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
 }
 
 /* semantic[i] = argmax[i] + 1 and the rows i whose class is a thing (is_thing[argmax[i] + 1], a
- * table of nl bytes) into things, ascending; returns how many, or -1 when a class lies outside
- * the table. One pass, branch-free. */
+ * table of nl bytes: argmax in 0..nl-2) into things, ascending; returns how many, or -1 when an
+ * argmax lies outside 0..nl-2. One pass, branch-free. */
 static Py_ssize_t classes_impl(const int64_t *argmax, Py_ssize_t n, const unsigned char *is_thing, Py_ssize_t nl,
                                int64_t *semantic, int64_t *things) {
     Py_ssize_t p = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         int64_t s = argmax[i] + 1;
-        if (s < 0 || s >= nl) return -1;
+        if (s < 1 || s >= nl) return -1;
         semantic[i] = s;
         things[p] = i;
         p += is_thing[s] != 0;
@@ -494,8 +494,7 @@ static PyObject *classes(PyObject *self, PyObject *args) {
         Py_BEGIN_ALLOW_THREADS
         p = classes_impl(am.buf, n, lut.buf, lut.len, sem.buf, th.buf);
         Py_END_ALLOW_THREADS
-        if (p < 0) PyErr_SetString(PyExc_ValueError, "classes: a class lies outside the thing table");
-        else result = PyLong_FromSsize_t(p);
+        result = PyLong_FromSsize_t(p);
     }
     PyBuffer_Release(&am);
     PyBuffer_Release(&lut);
@@ -969,7 +968,8 @@ static PyMethodDef methods[] = {
      "written to out (int64[P])."},
     {"classes", classes, METH_VARARGS,
      "classes(argmax, is_thing, semantic, things) -> P: semantic = argmax + 1 (int64[N], written) and\n"
-     "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N])."},
+     "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N]);\n"
+     "-1 when an argmax lies outside 0..L-2."},
     {"all_finite", all_finite, METH_VARARGS,
      "all_finite(buffer, itemsize) -> bool: whether no value of the contiguous float32 (itemsize 4) or\n"
      "float64 (8) buffer is NaN or infinite."},

@@ -376,33 +376,38 @@ def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, of
     return xyz, logits, offs, things
 
 
-def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int,
-                         c: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """The graph's int64[N] argmax (0..C-1) and float32[N] probability, validated; None when neither
-    is given. ValueError when only one is, or on a bad shape, index or probability."""
+def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int, c: int,
+                         things: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The graph's argmax (0..C-1) and float32[N] probability, validated, as (semantic int64[N] =
+    argmax + 1, int64[P] thing rows (``_classes``), probability); None when neither is given.
+    ValueError when only one is, or on a bad shape, index or probability."""
     if argmax is None and probability is None:
         return None
     if argmax is None or probability is None:
         raise ValueError("semantic_argmax and semantic_probability go together: give both or neither")
     am = check_array(argmax, "semantic_argmax", shape=(n,), kind="integer",
                      doc="N from points_xyz").astype(np.int64, copy=False)
-    if am.size and (int(am.min()) < 0 or int(am.max()) >= c):
-        raise ValueError(f"semantic_argmax must lie in 0..{c - 1} (C = config.num_classes), "
-                         f"got [{int(am.min())}, {int(am.max())}]")
+    semantic, thing_idx = _classes(am, things, c)
     prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=True)
-    return am, prob
+    return semantic, thing_idx, prob
 
 
 def _classes(argmax: np.ndarray, things: np.ndarray, num_classes: int) -> tuple[np.ndarray, np.ndarray]:
     """(semantic int64[N] = argmax + 1, int64[P] the rows whose class is in ``things``, ascending)
-    from argmax int64[N] in 0..C-1. One compiled pass when the extension is built."""
+    from argmax integer[N]; ValueError when it leaves 0..C-1. One compiled pass (the range check
+    included) when the extension is built."""
     is_thing = np.zeros(num_classes + 1, dtype=np.uint8)
     is_thing[things] = 1
+    argmax = np.ascontiguousarray(argmax, np.int64)
     kernels = compiled_kernels()
+    p = -1
     if kernels is not None:
-        argmax = np.ascontiguousarray(argmax, np.int64)
         semantic, rows = np.empty_like(argmax), np.empty_like(argmax)  # rows: pages past P stay untouched
         p = kernels.classes(argmax, is_thing, semantic, rows)
+    if p < 0 and argmax.size and (int(argmax.min()) < 0 or int(argmax.max()) >= num_classes):
+        raise ValueError(f"semantic_argmax must lie in 0..{num_classes - 1} (C = config.num_classes), "
+                         f"got [{int(argmax.min())}, {int(argmax.max())}]")
+    if kernels is not None:
         return semantic, rows[:p].copy()
     semantic = argmax + 1
     return semantic, np.flatnonzero(is_thing.view(bool)[semantic])
@@ -492,13 +497,15 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
-    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c)
-    argmax = np.argmax(logits, axis=1).astype(np.int64, copy=False) if given is None else given[0]
-    semantic, thing_idx = _classes(argmax, things, c)
+    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things)
+    if given is None:
+        semantic, thing_idx = _classes(np.argmax(logits, axis=1), things, c)
+    else:
+        semantic, thing_idx, _ = given
 
     sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
     if sel.size == 0 or thing_idx.size == 0:
-        confidence = class_confidence(logits, semantic) if given is None else given[1]
+        confidence = class_confidence(logits, semantic) if given is None else given[2]
         return PanopticOutput(semantic=semantic, instance=np.zeros(xyz.shape[0], dtype=np.int32),
                               centroids=np.zeros((0, 2), dtype=np.float32),
                               scores=np.zeros(0, dtype=np.float32), confidence=confidence)
@@ -517,7 +524,7 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     else:
         # Only a thing point whose class the vote changed needs another class's probability.
         changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
-        confidence = given[1].copy()
+        confidence = given[2].copy()
         confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[big],
                           scores=scores[big], confidence=confidence)

@@ -101,5 +101,6 @@ def test_classes_and_thing_rows(monkeypatch):
         got, want = _both_paths(monkeypatch, _classes, argmax, things, 19)
         assert all(g.dtype == w.dtype == np.int64 and np.array_equal(g, w) for g, w in zip(got, want))
         assert np.array_equal(got[1], np.flatnonzero(np.isin(argmax + 1, things)))
-    with pytest.raises(ValueError, match="outside the thing table"):
-        _classes(np.r_[argmax, 19], np.arange(1, 9), 19)
+    for bad in (19, -1):
+        with pytest.raises(ValueError, match=r"semantic_argmax must lie in 0..18 .* got \[-?\d+, \d+\]"):
+            _classes(np.r_[argmax, bad], np.arange(1, 9), 19)
