@@ -891,6 +891,8 @@ static int ground_params(const double *p, Py_ssize_t len, GroundParams *g) {
     g->min_cells = (int64_t)p[GP_MIN_CELLS];
     g->scale = (double)g->sectors / (2.0 * M_PI);
     for (int64_t j = 0; j + 1 < g->sectors / 4; j++) g->tans[j] = tan((double)(j + 1) * 2.0 * M_PI / (double)g->sectors);
+    /* Height bins are uint16 (the height range over the bin), cells too (sectors by bands). */
+    if (!((g->z_hi - g->z_lo) / (g->bin > 0.0 ? g->bin : 1.0) < 65000.0)) return -1;
     if (g->max_points < 1 || g->sectors < 4 || g->sectors % 4 != 0 || g->sectors > G_MAX_SECTORS || !(g->bin > 0.0) ||
         !(g->level_bin > 0.0) || !(g->window > 0.0) || g->min_cells < 1) {
         return -1;

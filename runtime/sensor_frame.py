@@ -39,7 +39,8 @@ GROUND_RING_M = (3.0, 15.0)
 #: Heights (m, sensor frame) a ring point is read at: the road of a sensor up to 10 m high, and
 #: no far outlier that would stretch the height bins.
 GROUND_Z_RANGE_M = (-10.0, 5.0)
-#: The ring's cells: azimuth sectors by range bands (m); each gives one ground sample.
+#: The ring's cells: azimuth sectors (a multiple of 4, at most 64: the compiled check splits each
+#: quadrant) by range bands (m, at most 8 radii); each gives one ground sample.
 GROUND_SECTORS = 12
 GROUND_CELL_RADII_M = (3.0, 6.0, 10.0, 15.0)
 #: Height bins (m) of a cell, and the share of its fullest bin that makes a bin dense.

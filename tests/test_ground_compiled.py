@@ -158,3 +158,22 @@ def test_real_scans():
         cols = 5 if path.name.endswith(".pcd.bin") else 4
         xyz = np.fromfile(path, dtype=np.float32).reshape(-1, cols)[:, :3]
         assert _agree(xyz) is not None, path.name
+
+
+def test_the_kernel_refuses_constants_it_cannot_follow():
+    """Sectors that do not split each quadrant, more radii than it holds, height bins past uint16:
+    a clear error, not a wrong height."""
+    from scan.runtime.sensor_frame import _GROUND_PARAMS
+
+    kernel = cleanup.compiled_kernels().ground_height
+    xyz = generate_scan(frame_seed(24, "00", 0), "VLP-16").points[:, :3]
+    assert kernel(xyz, 200, _GROUND_PARAMS) == pytest.approx(ground_height_numpy(xyz), abs=1e-6)
+    sectors = _GROUND_PARAMS.copy()
+    sectors[5] = 10  # GROUND_SECTORS
+    fine_bins = _GROUND_PARAMS.copy()
+    fine_bins[6] = 1e-5  # GROUND_BIN_M
+    for bad in (sectors, fine_bins, _GROUND_PARAMS[:-1], np.r_[_GROUND_PARAMS[:14], 9, np.arange(9.0), 0]):
+        with pytest.raises(ValueError, match="malformed parameter array"):
+            kernel(xyz, 200, bad)
+    with pytest.raises(ValueError, match="float32"):
+        kernel(xyz.astype(np.float64), 200, _GROUND_PARAMS)
