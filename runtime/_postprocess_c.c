@@ -55,7 +55,7 @@ static void scratch_begin(Scratch *s) { /* with the GIL */
 
 /* n bytes (zeroed when `zero`), 64-byte aligned; NULL on memory failure. */
 static void *scratch_get(Scratch *s, size_t n, int zero) {
-    n = (n + 63) & ~(size_t)63;
+    n = n ? (n + 63) & ~(size_t)63 : 64; /* never NULL for an empty request */
     s->need += n;
     void *p;
     if (s->used + n <= s->cap) {
@@ -334,14 +334,15 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
     *found = 0;
     int ascending = 1;
     for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
-    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the table's bounds check says which */
+    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the check below names it */
     if (!ascending) {
         for (Py_ssize_t j = 0; j < m; j++) {
             if (in_range[j] < 0 || in_range[j] >= nf) return -2;
         }
     }
     Py_ssize_t cap = nf - (ascending ? m : 0);
-    int64_t *qrow = scratch_get(s, sizeof(int64_t) * (cap + 1), 0), *best = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
+    int64_t *qrow = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
+    int64_t *best = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
     double *q = scratch_get(s, sizeof(double) * 3 * (cap + 1), 0);
     unsigned char *inside = ascending ? NULL : scratch_get(s, (size_t)nf + 1, 1);
     if (!qrow || !best || !q || (!ascending && !inside)) return -1;
@@ -890,7 +891,9 @@ static int ground_params(const double *p, Py_ssize_t len, GroundParams *g) {
     g->cell_min = (int64_t)p[GP_CELL_MIN];
     g->min_cells = (int64_t)p[GP_MIN_CELLS];
     g->scale = (double)g->sectors / (2.0 * M_PI);
-    for (int64_t j = 0; j + 1 < g->sectors / 4; j++) g->tans[j] = tan((double)(j + 1) * 2.0 * M_PI / (double)g->sectors);
+    for (int64_t j = 0; j + 1 < g->sectors / 4; j++) {
+        g->tans[j] = tan((double)(j + 1) * 2.0 * M_PI / (double)g->sectors); /* the edges inside a quadrant */
+    }
     /* Height bins are uint16 (the height range over the bin), cells too (sectors by bands). */
     if (!((g->z_hi - g->z_lo) / (g->bin > 0.0 ? g->bin : 1.0) < 65000.0)) return -1;
     if (g->max_points < 1 || g->sectors < 4 || g->sectors % 4 != 0 || g->sectors > G_MAX_SECTORS || !(g->bin > 0.0) ||

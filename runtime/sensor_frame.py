@@ -130,9 +130,9 @@ def _robust_plane(cells: np.ndarray) -> np.ndarray:
 
 def _lowest_dense_level(q: np.ndarray, coef: np.ndarray) -> np.ndarray:
     """The plane (a, b, c) moved along z to the lowest dense level of the ring points q float64[M, 3]
-    around it (within +-``GROUND_LEVEL_WINDOW_M``): the road, where raised sidewalks and lawns outnumber it in the ring
-    and pulled the cells' plane up to them. Dense: a ``GROUND_LEVEL_BIN_M`` bin holding at least
-    ``GROUND_DENSE_FRACTION`` of the fullest."""
+    around it (within +-``GROUND_LEVEL_WINDOW_M``): the road, where raised sidewalks and lawns
+    outnumber it in the ring and pulled the cells' plane up to them. Dense: a ``GROUND_LEVEL_BIN_M``
+    bin holding at least ``GROUND_DENSE_FRACTION`` of the fullest."""
     d = q[:, 2] - (q[:, 0] * coef[0] + q[:, 1] * coef[1] + coef[2])
     d = d[np.abs(d) < GROUND_LEVEL_WINDOW_M]
     if d.size == 0:

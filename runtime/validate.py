@@ -62,8 +62,8 @@ def check_array(a: object, name: str, *, ndim: int | None = None, shape: Sequenc
 
 def _all_finite(arr: np.ndarray) -> bool:
     """Whether every value of the float array is finite. A contiguous float32 or float64 array goes
-    to the compiled test of the exponent bits (``_postprocess_c.all_finite``, several times faster
-    than a sum) when it is built. Otherwise: a NaN or an infinity makes the sum NaN or infinite, so
+    to the compiled test of the exponent bits (``_postprocess_c.all_finite``, about twice as fast
+    as a sum) when it is built. Otherwise: a NaN or an infinity makes the sum NaN or infinite, so
     a finite sum settles it in one pass with no temporary; a sum that overflowed on finite values
     falls back to the element-wise test."""
     kernels = compiled_kernels()
