@@ -1,6 +1,6 @@
-"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search
-and the per-point outputs run in the optional compiled kernels (``_postprocess_c``) when they are
-built, with the same results bit for bit.
+"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search,
+the classes from the graph's argmax and the per-point outputs run in the optional compiled kernels
+(``_postprocess_c``) when they are built, with the same results bit for bit.
 
 The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
 centroid score per occupied BEV cell. This module turns them into panoptic labels:
