@@ -1,12 +1,15 @@
-/* Compiled kernels of the post-processing searches (scan.runtime._postprocess_c).
+/* Compiled kernels of the post-processing searches and the ground check (scan.runtime._postprocess_c).
  *
- * Built by setuptools as an optional extension; the numpy code in runtime/cleanup.py and
- * runtime/postprocess.py is the reference and the fallback. Arrays arrive through the buffer
- * protocol (no numpy headers); the Python wrappers check dtypes, shapes and contiguity.
+ * Built by setuptools as an optional extension; the numpy code in runtime/cleanup.py,
+ * runtime/postprocess.py and runtime/sensor_frame.py is the reference and the fallback. Arrays
+ * arrive through the buffer protocol (no numpy headers); the Python wrappers check dtypes, shapes
+ * and contiguity.
  *
  * Floating point: every distance is computed with the operations, in the order, of the numpy
  * reference, and the build passes -ffp-contract=off so that no multiply-add is fused: results
- * are equal bit for bit.
+ * are equal bit for bit. The ground check's plane fits solve their normal equations by hand
+ * rather than through LAPACK: its height agrees with numpy's to rounding (1e-12 m), and every
+ * point it selects on the way (ring, sector, height bin, band) is numpy's.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -15,6 +18,74 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+#ifndef M_PI_2
+#define M_PI_2 1.57079632679489661923
+#endif
+
+/* Scratch memory of one kernel call. Fresh pages cost a fault each (microseconds on a virtual
+ * machine), more than the searches on these sizes, and the allocator hands freshly mapped pages to
+ * every large request once it has returned its last ones: so a call carves its scratch from one
+ * arena the module keeps (grown to the most a call needed, never more), and a call that finds it
+ * taken (another thread) or too small takes fresh memory for what does not fit. The arena is
+ * claimed and given back with the GIL held, so no two calls share it. */
+#define SCRATCH_EXTRA 16
+typedef struct {
+    char *base;
+    size_t cap, used, need;
+    void *extra[SCRATCH_EXTRA];
+    int n_extra, owned;
+} Scratch;
+
+static char *arena;
+static size_t arena_cap;
+static int arena_taken;
+
+static void scratch_begin(Scratch *s) { /* with the GIL */
+    memset(s, 0, sizeof *s);
+    if (!arena_taken) {
+        arena_taken = s->owned = 1;
+        s->base = arena;
+        s->cap = arena_cap;
+    }
+}
+
+/* n bytes (zeroed when `zero`), 64-byte aligned; NULL on memory failure. */
+static void *scratch_get(Scratch *s, size_t n, int zero) {
+    n = n ? (n + 63) & ~(size_t)63 : 64; /* never NULL for an empty request */
+    s->need += n;
+    void *p;
+    if (s->used + n <= s->cap) {
+        p = s->base + s->used;
+        s->used += n;
+        if (zero) memset(p, 0, n);
+        return p;
+    }
+    if (s->n_extra == SCRATCH_EXTRA) return NULL;
+    p = zero ? calloc(n, 1) : malloc(n);
+    if (p) s->extra[s->n_extra++] = p;
+    return p;
+}
+
+/* The most the arena keeps (bytes): a call on a larger scan takes fresh memory for the rest. */
+#define ARENA_MAX ((size_t)16 << 20)
+
+static void scratch_end(Scratch *s) { /* with the GIL */
+    for (int i = 0; i < s->n_extra; i++) free(s->extra[i]);
+    if (!s->owned) return;
+    if (s->need > arena_cap && s->need <= ARENA_MAX) { /* the next call fits */
+        char *grown = malloc(s->need);
+        if (grown) {
+            free(arena);
+            arena = grown;
+            arena_cap = s->need;
+        }
+    }
+    arena_taken = 0;
+}
 
 /* Most cells of the dense grid of the radius search, per candidate (and a floor for few): a
  * wide or sparse cloud gets cells larger than the radius rather than a table much larger than
@@ -48,10 +119,11 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
 }
 
 /* The rows of the candidates not strictly inside the box skip[0:3] .. skip[3:6], ascending, into
- * rows (room for nc); their bounding box into lo, hi. Returns how many. Branch-free: whether a
- * candidate is kept is unpredictable. */
+ * rows (room for nc); their bounding box into lo, hi. Returns how many, or -1 on memory failure.
+ * Branch-free: whether a candidate is kept is unpredictable; float32 candidates are tested in one
+ * pass (no stores to depend on) and gathered in a second. */
 static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
-                         double *hi) {
+                         double *hi, Scratch *s) {
     int64_t m = 0;
     if (wide) {
         const double *d = c;
@@ -64,14 +136,17 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
         }
     } else {
         const float *f = c;
-        float s[6];
-        for (int k = 0; k < 6; k++) s[k] = (float)skip[k]; /* exact: the caller gives float32 values */
+        float b[6];
+        for (int k = 0; k < 6; k++) b[k] = (float)skip[k]; /* exact: the caller gives float32 values */
+        unsigned char *keep = scratch_get(s, (size_t)nc + 1, 0);
+        if (!keep) return -1;
         for (int64_t i = 0; i < nc; i++) {
             const float *w = f + 3 * i;
-            int inside = (w[0] > s[0]) & (w[0] < s[3]) & (w[1] > s[1]) & (w[1] < s[4]) & (w[2] > s[2]) &
-                         (w[2] < s[5]);
+            keep[i] = !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
+        }
+        for (int64_t i = 0; i < nc; i++) {
             rows[m] = (int32_t)i;
-            m += !inside;
+            m += keep[i];
         }
     }
     for (int k = 0; k < 3; k++) {
@@ -79,10 +154,10 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
         hi[k] = -INFINITY;
     }
     for (int64_t j = 0; j < m; j++) {
-        for (int k = 0; k < 3; k++) {
+        for (int k = 0; k < 3; k++) { /* selects, not branches */
             double v = coord(c, wide, rows[j], k);
-            if (v < lo[k]) lo[k] = v;
-            if (v > hi[k]) hi[k] = v;
+            lo[k] = v < lo[k] ? v : lo[k];
+            hi[k] = v > hi[k] ? v : hi[k];
         }
     }
     return m;
@@ -120,20 +195,17 @@ static Grid make_grid(const double *lo, const double *hi, double radius, int64_t
  * radius box overlaps. The scratch memory is int32 and only what is used is touched: on these
  * sizes fresh pages cost more than the search. Returns 0, or -1 on memory failure. */
 static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, const int32_t *rows, int64_t m,
-                       const double *lo, const double *hi, double radius, int64_t *out) {
+                       const double *lo, const double *hi, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || m == 0) return 0;
     int64_t limit = CELLS_PER_CANDIDATE * m + MIN_CELLS;
     if (limit > INT32_MAX - 1) limit = INT32_MAX - 1; /* cell indices are int32 */
     Grid g = make_grid(lo, hi, radius, limit);
     int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
-    int32_t *start = calloc((size_t)ncells + 1, sizeof(int32_t));
-    int32_t *cell = malloc(sizeof(int32_t) * m);
-    int32_t *order = malloc(sizeof(int32_t) * m);
-    if (!start || !cell || !order) {
-        free(start); free(cell); free(order);
-        return -1;
-    }
+    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 1), 1);
+    int32_t *cell = scratch_get(s, sizeof(int32_t) * m, 0);
+    int32_t *order = scratch_get(s, sizeof(int32_t) * m, 0);
+    if (!start || !cell || !order) return -1;
     for (int64_t j = 0; j < m; j++) {
         cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
         start[cell[j] + 1]++;
@@ -176,22 +248,19 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
         }
         if (arg >= 0 && best <= r2) out[i] = arg;
     }
-    free(start); free(cell); free(order);
     return 0;
 }
 
 /* search_rows over the candidates (C of them) not strictly inside the box `skip`. */
 static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, int wide, Py_ssize_t nc,
-                               const double *skip, double radius, int64_t *out) {
+                               const double *skip, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || nc == 0) return 0;
-    int32_t *rows = malloc(sizeof(int32_t) * nc);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * nc, 0);
     if (!rows) return -1;
     double lo[3], hi[3];
-    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
-    int rc = search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out);
-    free(rows);
-    return rc;
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
+    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -212,10 +281,13 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "radius_nearest: the radius must be finite and >= 0");
     } else {
         int rc;
+        Scratch s;
+        scratch_begin(&s);
         Py_BEGIN_ALLOW_THREADS
         rc = radius_nearest_impl((const double *)q.buf, nq, c.buf, itemsize == 8, nc, (const double *)skip.buf,
-                                 radius, (int64_t *)out.buf);
+                                 radius, (int64_t *)out.buf, &s);
         Py_END_ALLOW_THREADS
+        scratch_end(&s);
         if (rc != 0) PyErr_NoMemory();
         else result = Py_NewRef(Py_None);
     }
@@ -232,43 +304,69 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
  * out) within the radius: their rows, ascending, into idx and the row of the nearest such point
  * (radius_nearest_impl) into near; *found says how many. Only what is written is touched. Returns
  * 0, -1 on memory failure, -2 when an in-range index lies outside 0..F-1. */
+/* Appends fed row i to the queries (q, qrow at *nq) when it is finite and its squared float64 gap
+ * to the box ((gx*gx + gy*gy) + gz*gz) is at most r2. */
+static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, const double *box, double r2, double *q,
+                             int64_t *qrow, Py_ssize_t *nq) {
+    const float *w = fed + ncol * i;
+    double x[3] = {w[0], w[1], w[2]}, d2 = 0.0;
+    if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]))) return;
+    for (int k = 0; k < 3; k++) {
+        double a = box[k] - x[k], b = x[k] - box[3 + k], g = a > b ? a : b;
+        g = g > 0.0 ? g : 0.0;
+        d2 = k == 0 ? g * g : d2 + g * g;
+    }
+    if (!(d2 <= r2)) return;
+    memcpy(q + 3 * *nq, x, sizeof x);
+    qrow[(*nq)++] = i;
+}
+
+/* The fed points (float32[F, ncol], x y z first) that are not one of the in-range rows, are
+ * finite and lie within the radius of the box lo..hi (add_query) and have an in-range point
+ * (float32[M, 3], those strictly inside `skip` left out) within the radius: their rows, ascending,
+ * into idx and the row of the nearest such point (radius_nearest_impl) into near; *found says
+ * how many. Ascending in-range rows (the predictor's) are walked gap by gap; others are marked in
+ * a table of the fed rows. Only what is written is touched. Returns 0, -1 on memory failure, -2
+ * when an in-range index lies outside 0..F-1. */
 static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol, const int64_t *in_range,
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
-                                double radius, int64_t *idx, int64_t *near, Py_ssize_t *found) {
+                                double radius, int64_t *idx, int64_t *near, Py_ssize_t *found, Scratch *s) {
     *found = 0;
-    unsigned char *inside = calloc((size_t)nf + 1, 1);
-    if (!inside) return -1;
-    for (Py_ssize_t j = 0; j < m; j++) {
-        if (in_range[j] < 0 || in_range[j] >= nf) {
-            free(inside);
-            return -2;
+    int ascending = 1;
+    for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
+    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the check below names it */
+    if (!ascending) {
+        for (Py_ssize_t j = 0; j < m; j++) {
+            if (in_range[j] < 0 || in_range[j] >= nf) return -2;
         }
-        inside[in_range[j]] = 1;
     }
-    Py_ssize_t nq = 0;
-    for (Py_ssize_t i = 0; i < nf; i++) nq += !inside[i];
-    int64_t *qrow = malloc(sizeof(int64_t) * (nq + 1)), *best = malloc(sizeof(int64_t) * (nq + 1));
-    double *q = malloc(sizeof(double) * 3 * (nq + 1));
-    if (!qrow || !best || !q) {
-        free(inside); free(qrow); free(best); free(q);
-        return -1;
-    }
+    Py_ssize_t cap = nf - (ascending ? m : 0);
+    int64_t *qrow = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
+    int64_t *best = scratch_get(s, sizeof(int64_t) * (cap + 1), 0);
+    double *q = scratch_get(s, sizeof(double) * 3 * (cap + 1), 0);
+    unsigned char *inside = ascending ? NULL : scratch_get(s, (size_t)nf + 1, 1);
+    if (!qrow || !best || !q || (!ascending && !inside)) return -1;
     double r2 = radius * radius;
-    nq = 0;
-    for (Py_ssize_t i = 0; i < nf; i++) {
-        if (inside[i]) continue;
-        const float *w = fed + ncol * i;
-        double x[3] = {w[0], w[1], w[2]}, d2 = 0.0;
-        if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]))) continue;
-        for (int k = 0; k < 3; k++) {
-            double g = fmax(fmax(box[k] - x[k], x[k] - box[3 + k]), 0.0);
-            d2 = k == 0 ? g * g : d2 + g * g;
+    Py_ssize_t nq = 0;
+    if (ascending) {
+        Py_ssize_t next = 0; /* the first fed row past the last in-range row seen */
+        for (Py_ssize_t j = 0; j <= m; j++) {
+            /* A block of 64 ascending rows that spans 63 holds no gap: skip it whole. */
+            while (j + 64 < m && in_range[j + 63] - in_range[j] == 63 && in_range[j] == next) {
+                j += 64;
+                next = in_range[j - 1] + 1;
+            }
+            Py_ssize_t stop = j < m ? (Py_ssize_t)in_range[j] : nf;
+            for (Py_ssize_t i = next; i < stop; i++) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
+            next = stop + 1;
         }
-        if (!(d2 <= r2)) continue;
-        memcpy(q + 3 * nq, x, sizeof x);
-        qrow[nq++] = i;
+    } else {
+        for (Py_ssize_t j = 0; j < m; j++) inside[in_range[j]] = 1;
+        for (Py_ssize_t i = 0; i < nf; i++) {
+            if (!inside[i]) add_query(fed, ncol, i, box, r2, q, qrow, &nq);
+        }
     }
-    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best);
+    int rc = radius_nearest_impl(q, nq, points, 0, m, skip, radius, best, s);
     if (rc == 0) {
         Py_ssize_t k = 0;
         for (Py_ssize_t j = 0; j < nq; j++) {
@@ -278,7 +376,6 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
         }
         *found = k;
     }
-    free(inside); free(qrow); free(best); free(q);
     return rc;
 }
 
@@ -304,10 +401,13 @@ static PyObject *outside_nearest(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "outside_nearest: the radius must be finite and >= 0");
     } else {
         int rc;
+        Scratch s;
+        scratch_begin(&s);
         Py_BEGIN_ALLOW_THREADS
         rc = outside_nearest_impl(fed.buf, nf, ncol, in_range.buf, m, points.buf, box.buf, skip.buf, radius,
-                                  idx.buf, near.buf, &found);
+                                  idx.buf, near.buf, &found, &s);
         Py_END_ALLOW_THREADS
+        scratch_end(&s);
         if (rc == -1) PyErr_NoMemory();
         else if (rc == -2) PyErr_SetString(PyExc_ValueError, "outside_nearest: an in-range index is out of bounds");
         else result = PyLong_FromSsize_t(found);
@@ -366,23 +466,67 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* semantic[i] = argmax[i] + 1 and the rows i whose class is a thing (is_thing[argmax[i] + 1], a
+ * table of nl bytes: argmax in 0..nl-2) into things, ascending; returns how many, or -1 when an
+ * argmax lies outside 0..nl-2. One pass, branch-free. */
+static Py_ssize_t classes_impl(const int64_t *argmax, Py_ssize_t n, const unsigned char *is_thing, Py_ssize_t nl,
+                               int64_t *semantic, int64_t *things) {
+    Py_ssize_t p = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int64_t s = argmax[i] + 1;
+        if (s < 1 || s >= nl) return -1;
+        semantic[i] = s;
+        things[p] = i;
+        p += is_thing[s] != 0;
+    }
+    return p;
+}
+
+static PyObject *classes(PyObject *self, PyObject *args) {
+    Py_buffer am, lut, sem, th;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*w*w*", &am, &lut, &sem, &th)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = am.len / 8;
+    if (am.len != n * 8 || sem.len != am.len || th.len != am.len) {
+        PyErr_SetString(PyExc_ValueError, "classes: expected int64[N], uint8[L], int64[N] twice");
+    } else {
+        Py_ssize_t p;
+        Py_BEGIN_ALLOW_THREADS
+        p = classes_impl(am.buf, n, lut.buf, lut.len, sem.buf, th.buf);
+        Py_END_ALLOW_THREADS
+        result = PyLong_FromSsize_t(p);
+    }
+    PyBuffer_Release(&am);
+    PyBuffer_Release(&lut);
+    PyBuffer_Release(&sem);
+    PyBuffer_Release(&th);
+    return result;
+}
+
 /* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
- * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | semantic[j] and
- * confidence[j], point fill[k] the class fill_cls[k] (instance 0, confidence 0), every other point
- * 0. Returns 0, or -1 when an index lies outside 0..n-1. */
+ * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j])
+ * and confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every
+ * other point 0; id(s) is lut[s] (nl entries) or, without a table (nl == 0), s itself. Returns 0,
+ * -1 when an index lies outside 0..n-1, -2 when a class lies outside the table. */
 static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
                          const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
-                         uint32_t *labels, int64_t *sem_out, int64_t *inst_out, float *conf_out) {
+                         const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out, int64_t *inst_out,
+                         float *conf_out) {
     memset(labels, 0, sizeof(uint32_t) * n);
     memset(conf_out, 0, sizeof(float) * n);
     for (Py_ssize_t j = 0; j < m; j++) {
+        int64_t s = semantic[j];
         if (kept[j] < 0 || kept[j] >= n) return -1;
-        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)semantic[j];
+        if (nl && (s < 0 || s >= nl)) return -2;
+        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)(nl ? lut[s] : s);
         conf_out[kept[j]] = conf[j];
     }
     for (Py_ssize_t j = 0; j < k; j++) {
+        int64_t s = fill_cls[j];
         if (fill[j] < 0 || fill[j] >= n) return -1;
-        labels[fill[j]] = (uint32_t)fill_cls[j];
+        if (nl && (s < 0 || s >= nl)) return -2;
+        labels[fill[j]] = (uint32_t)(nl ? lut[s] : s);
     }
     for (Py_ssize_t i = 0; i < n; i++) {
         sem_out[i] = labels[i] & 0xFFFF;
@@ -392,28 +536,416 @@ static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *seman
 }
 
 static PyObject *assemble(PyObject *self, PyObject *args) {
-    Py_buffer b[10];
+    Py_buffer b[11];
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
-                          &b[8], &b[9])) {
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
+                          &b[8], &b[9], &b[10])) {
         return NULL;
     }
     PyObject *result = NULL;
-    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, n = b[6].len / 4;
+    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, nl = b[6].len / 8, n = b[7].len / 4;
     if (b[0].len != m * 8 || b[1].len != m * 8 || b[2].len != m * 4 || b[3].len != m * 4 || b[4].len != k * 8 ||
-        b[5].len != k * 8 || b[6].len != n * 4 || b[7].len != n * 8 || b[8].len != n * 8 || b[9].len != n * 4) {
+        b[5].len != k * 8 || b[6].len != nl * 8 || b[7].len != n * 4 || b[8].len != n * 8 || b[9].len != n * 8 ||
+        b[10].len != n * 4) {
         PyErr_SetString(PyExc_ValueError, "assemble: expected int64[M], int64[M], int32[M], float32[M], int64[K] "
-                        "twice, then uint32[N], int64[N] twice, float32[N]");
+                        "twice, int64[L], then uint32[N], int64[N] twice, float32[N]");
     } else {
         int rc;
         Py_BEGIN_ALLOW_THREADS
-        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, b[7].buf,
-                           b[8].buf, b[9].buf);
+        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, nl, b[7].buf,
+                           b[8].buf, b[9].buf, b[10].buf);
         Py_END_ALLOW_THREADS
-        if (rc != 0) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
+        if (rc == -1) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "assemble: a class lies outside the id table");
         else result = Py_NewRef(Py_None);
     }
-    for (int i = 0; i < 10; i++) PyBuffer_Release(&b[i]);
+    for (int i = 0; i < 11; i++) PyBuffer_Release(&b[i]);
+    return result;
+}
+
+/* Whether none of the n floats (float32, or float64 when wide) at p is NaN or infinite: no
+ * exponent field is all ones. One more unit in the exponent field carries an all-ones field, and
+ * only that, into the sign bit, so the test is an and, an add and an or per value (SIMD lanes),
+ * checked after each block of 4096 values. */
+static int all_finite_impl(const void *p, Py_ssize_t n, int wide) {
+    for (Py_ssize_t s = 0; s < n; s += 4096) {
+        Py_ssize_t e = n - s < 4096 ? n : s + 4096;
+        if (wide) {
+            const uint64_t *u = (const uint64_t *)p;
+            uint64_t acc = 0;
+            for (Py_ssize_t i = s; i < e; i++) acc |= (u[i] & 0x7ff0000000000000ULL) + 0x0010000000000000ULL;
+            if (acc >> 63) return 0;
+        } else {
+            const uint32_t *u = (const uint32_t *)p;
+            uint32_t acc = 0;
+            for (Py_ssize_t i = s; i < e; i++) acc |= (u[i] & 0x7f800000U) + 0x00800000U;
+            if (acc >> 31) return 0;
+        }
+    }
+    return 1;
+}
+
+static PyObject *all_finite(PyObject *self, PyObject *args) {
+    Py_buffer b;
+    int itemsize;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*i", &b, &itemsize)) return NULL;
+    PyObject *result = NULL;
+    if ((itemsize != 4 && itemsize != 8) || b.len % itemsize != 0) {
+        PyErr_SetString(PyExc_ValueError, "all_finite: expected a contiguous float32 or float64 buffer");
+    } else {
+        int ok;
+        Py_BEGIN_ALLOW_THREADS
+        ok = all_finite_impl(b.buf, b.len / itemsize, itemsize == 8);
+        Py_END_ALLOW_THREADS
+        result = PyBool_FromLong(ok);
+    }
+    PyBuffer_Release(&b);
+    return result;
+}
+
+/* ----- the ground check: sensor_frame.ground_height_numpy, operation for operation ----------- */
+
+/* The layout of the float64 parameter array sensor_frame passes (its GROUND_* constants). */
+enum { GP_RING_LO, GP_RING_HI, GP_Z_LO, GP_Z_HI, GP_MAX_POINTS, GP_SECTORS, GP_BIN, GP_DENSE, GP_LEVEL_BIN,
+       GP_LEVEL_WINDOW, GP_NEAR, GP_REFITS, GP_CELL_MIN, GP_MIN_CELLS, GP_N_RADII, GP_RADII };
+#define G_MAX_RADII 8
+#define G_MAX_BANDS 8
+#define G_MAX_SECTORS 64
+
+typedef struct {
+    double ring_lo2, ring_hi2, z_lo, z_hi, bin, dense, level_bin, window, near, scale;
+    double radii[G_MAX_RADII], bands[G_MAX_BANDS], tans[G_MAX_SECTORS / 4];
+    int64_t max_points, sectors, refits, cell_min, min_cells, n_radii, n_bands;
+} GroundParams;
+
+/* The ring points in stride order, float32 as the scan holds them (exact in float64), with their
+ * cell and height bin. */
+typedef struct {
+    float *x, *y, *z;
+    uint16_t *cell, *zbin;
+    int32_t *pick; /* scratch: the rows a pass selects */
+    int64_t m;
+    float z0; /* their lowest height */
+} Ring;
+
+/* The sector numpy computes: trunc((atan2(y, x) + pi) * scale), at most sectors - 1, for a point
+ * off the origin. The sectors split each quadrant at the angles whose tangents g->tans holds, so
+ * the quadrant (the signs) and how many of those ay / ax exceeds give it without a libm call;
+ * where the point lies within 1e-6 (relative) of an edge or an axis, libm's atan2 decides, as
+ * numpy's arctan2 (which calls it on x86-64 without AVX-512) does. Branch-free but for that. */
+static inline int64_t sector_of(double x, double y, const GroundParams *g) {
+    double ax = fabs(x), ay = fabs(y), tol = 1e-6 * (ax + ay), gap = ax < ay ? ax : ay;
+    int64_t sub = 0, q = g->sectors / 4;
+    for (int64_t j = 0; j + 1 < q; j++) {
+        double e = ay - ax * g->tans[j];
+        sub += e > 0.0;
+        gap = fabs(e) < gap ? fabs(e) : gap;
+    }
+    if (gap < tol) {
+        int64_t s = (int64_t)((atan2(y, x) + M_PI) * g->scale);
+        return s < g->sectors - 1 ? s : g->sectors - 1;
+    }
+    /* Quadrants from -pi: (-x, -y), (+x, -y), (+x, +y), (-x, +y); the angle from the x axis grows
+     * with sub in the first and third, falls in the others. */
+    int64_t neg_x = x < 0.0, neg_y = y < 0.0;
+    int64_t quadrant = neg_y ? (neg_x ? 0 : 1) : (neg_x ? 3 : 2);
+    int64_t rising = quadrant == 0 || quadrant == 2;
+    return quadrant * q + (rising ? sub : q - 1 - sub);
+}
+
+/* numpy's searchsorted(radii[1:-1], hypot(x, y)) (left side: how many inner radii lie below the
+ * distance); r2 = x*x + y*y decides unless it lies within 1e-9 (relative) of a radius squared. */
+static inline int64_t band_of(double x, double y, double r2, const GroundParams *g) {
+    int64_t b = 0;
+    for (int64_t k = 1; k + 1 < g->n_radii; k++) {
+        double e = g->radii[k] * g->radii[k];
+        b += fabs(r2 - e) > 1e-9 * e ? r2 > e : hypot(x, y) > g->radii[k];
+    }
+    return b;
+}
+
+/* The rows of the scan read (every step-th), those in the ring and the height range into r.
+ * Branch-free: whether a row is in the ring is unpredictable; a row outside it is processed as
+ * a point inside a sector (no atan2 call) and not kept. */
+static void ring_points(const char *base, Py_ssize_t n, Py_ssize_t s0, Py_ssize_t s1, const GroundParams *g,
+                        Ring *r) {
+    Py_ssize_t step = n / g->max_points > 1 ? n / g->max_points : 1;
+    double far = sqrt(g->ring_lo2);
+    float z0 = INFINITY;
+    r->m = 0;
+    for (Py_ssize_t i = 0; i < n; i += step) {
+        float c[3];
+        for (int k = 0; k < 3; k++) memcpy(&c[k], base + i * s0 + k * s1, sizeof(float));
+        double x = c[0], y = c[1], z = c[2], r2 = x * x + y * y;
+        int in = (r2 >= g->ring_lo2) & (r2 <= g->ring_hi2) & (z > g->z_lo) & (z < g->z_hi);
+        double sx = in ? x : far, sy = in ? y : 0.25 * far, sr2 = in ? r2 : 1.0625 * g->ring_lo2;
+        r->x[r->m] = c[0];
+        r->y[r->m] = c[1];
+        r->z[r->m] = c[2];
+        r->cell[r->m] = (uint16_t)(sector_of(sx, sy, g) * (g->n_radii - 1) + band_of(sx, sy, sr2, g));
+        z0 = in && c[2] < z0 ? c[2] : z0;
+        r->m += in;
+    }
+    r->z0 = z0;
+}
+
+/* Least-squares plane z = a x + b y + c (coef) through the ring points with mask[i] (all when
+ * mask is NULL), or through the cell grounds: the normal equations plus 1e-9 on the diagonal, as
+ * _plane, solved by Gaussian elimination with partial pivoting. */
+static void solve3(double m[3][4], double *coef) {
+    for (int c = 0; c < 3; c++) {
+        int p = c;
+        for (int r = c + 1; r < 3; r++) if (fabs(m[r][c]) > fabs(m[p][c])) p = r;
+        for (int k = 0; k < 4; k++) { double t = m[c][k]; m[c][k] = m[p][k]; m[p][k] = t; }
+        for (int r = c + 1; r < 3; r++) {
+            double f = m[r][c] / m[c][c];
+            for (int k = c; k < 4; k++) m[r][k] -= f * m[c][k];
+        }
+    }
+    for (int c = 2; c >= 0; c--) {
+        double s = m[c][3];
+        for (int k = c + 1; k < 3; k++) s -= m[c][k] * coef[k];
+        coef[c] = s / m[c][c];
+    }
+}
+
+typedef struct { double sxx, sxy, sx, syy, sy, n, sxz, syz, sz; } Moments;
+
+/* |z - plane(x, y)| as _residual: ((x a + y b) + c) - z. */
+static inline double residual(double x, double y, double z, const double *c) {
+    return fabs(x * c[0] + y * c[1] + c[2] - z);
+}
+
+/* Adds the point with weight w (1 or 0: a point left out adds zeros, which change no sum). */
+static inline void add_point(Moments *s, double x, double y, double z, double w) {
+    x *= w; y *= w; z *= w;
+    s->sxx += x * x; s->sxy += x * y; s->sx += x; s->syy += y * y; s->sy += y; s->n += w;
+    s->sxz += x * z; s->syz += y * z; s->sz += z;
+}
+
+/* Moments of the ring points within g->near of the plane coef; returns how many. */
+static int64_t near_moments(const Ring *r, const GroundParams *g, const double *coef, Moments *s) {
+    int64_t near = 0;
+    for (int64_t i = 0; i < r->m; i++) { /* branch-free selection, then a plain sum */
+        r->pick[near] = (int32_t)i;
+        near += residual(r->x[i], r->y[i], r->z[i], coef) < g->near;
+    }
+    double sxx = 0, sxy = 0, sx = 0, syy = 0, sy = 0, sxz = 0, syz = 0, sz = 0;
+    for (int64_t j = 0; j < near; j++) {
+        int64_t i = r->pick[j];
+        double x = r->x[i], y = r->y[i], z = r->z[i];
+        sxx += x * x; sxy += x * y; sx += x; syy += y * y; sy += y;
+        sxz += x * z; syz += y * z; sz += z;
+    }
+    *s = (Moments){sxx, sxy, sx, syy, sy, (double)near, sxz, syz, sz};
+    return near;
+}
+
+static void plane_of(const Moments *s, double *coef) {
+    double m[3][4] = {{s->sxx + 1e-9, s->sxy, s->sx, s->sxz}, {s->sxy, s->syy + 1e-9, s->sy, s->syz},
+                      {s->sx, s->sy, s->n + 1e-9, s->sz}};
+    solve3(m, coef);
+}
+
+
+/* The mean point of each cell's lowest dense height mode (_cell_grounds) into cells[K][3], in
+ * cell order; returns K, or -1 on memory failure. */
+static int64_t cell_grounds(Ring *r, const GroundParams *g, double (*cells)[3], Scratch *s) {
+    int64_t n_cells = g->sectors * (g->n_radii - 1);
+    /* Rows as long as the highest bin the height range allows, not the highest one used: the bins
+     * past it are empty, and an empty bin is never dense. */
+    double z0 = r->z0;
+    int64_t n_bins = (int64_t)((g->z_hi - z0) / g->bin) + 2;
+    int64_t *counts = scratch_get(s, sizeof(int64_t) * (size_t)(n_cells * n_bins), 1);
+    if (!counts) return -1;
+    for (int64_t i = 0; i < r->m; i++) {
+        int64_t b = (int64_t)(((double)r->z[i] - z0) / g->bin);
+        r->zbin[i] = (uint16_t)b;
+        counts[r->cell[i] * n_bins + b]++;
+    }
+    int64_t low[G_MAX_SECTORS * (G_MAX_RADII - 1)];
+    unsigned char full[G_MAX_SECTORS * (G_MAX_RADII - 1)];
+    for (int64_t c = 0; c < n_cells; c++) {
+        const int64_t *row = counts + c * n_bins;
+        int64_t top = 0, total = 0;
+        for (int64_t b = 0; b < n_bins; b++) { top = row[b] > top ? row[b] : top; total += row[b]; }
+        double dense = fmax(g->dense * (double)top, 1.0);
+        low[c] = 0;
+        for (int64_t b = 0; b < n_bins; b++) if ((double)row[b] >= dense) { low[c] = b; break; }
+        full[c] = (double)total >= (double)g->cell_min;
+    }
+    double sums[G_MAX_SECTORS * (G_MAX_RADII - 1)][3] = {{0}};
+    int64_t n[G_MAX_SECTORS * (G_MAX_RADII - 1)] = {0}, picked = 0;
+    for (int64_t i = 0; i < r->m; i++) { /* branch-free: which points are taken is unpredictable */
+        int64_t c = r->cell[i], b = r->zbin[i];
+        r->pick[picked] = (int32_t)i;
+        picked += full[c] & ((b == low[c]) | (b == low[c] + 1));
+    }
+    for (int64_t j = 0; j < picked; j++) { /* in point order, as numpy's bincount adds them */
+        int64_t i = r->pick[j], c = r->cell[i];
+        n[c]++;
+        sums[c][0] += r->x[i];
+        sums[c][1] += r->y[i];
+        sums[c][2] += r->z[i];
+    }
+    int64_t k = 0;
+    for (int64_t c = 0; c < n_cells; c++) {
+        if (n[c] == 0) continue;
+        for (int j = 0; j < 3; j++) cells[k][j] = sums[c][j] / (double)n[c];
+        k++;
+    }
+    return k;
+}
+
+static int cmp_double(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+/* _robust_plane: from the level plane at the cells' median height, refitted on the cells within
+ * each band in turn while enough are. */
+static void robust_plane(double (*cells)[3], int64_t k, const GroundParams *g, double *coef) {
+    double zs[G_MAX_SECTORS * (G_MAX_RADII - 1)];
+    for (int64_t i = 0; i < k; i++) zs[i] = cells[i][2];
+    qsort(zs, (size_t)k, sizeof(double), cmp_double);
+    coef[0] = coef[1] = 0.0;
+    coef[2] = k % 2 ? zs[k / 2] : (zs[k / 2 - 1] + zs[k / 2]) / 2.0;
+    for (int64_t j = 0; j < g->n_bands; j++) {
+        Moments s = {0};
+        int64_t inl = 0;
+        for (int64_t i = 0; i < k; i++) {
+            int in = residual(cells[i][0], cells[i][1], cells[i][2], coef) < g->bands[j];
+            add_point(&s, cells[i][0], cells[i][1], cells[i][2], in);
+            inl += in;
+        }
+        if (inl < g->min_cells) break;
+        plane_of(&s, coef);
+    }
+}
+
+/* _lowest_dense_level: coef moved along z to the lowest dense level of the ring points around it. */
+static int lowest_dense_level(const Ring *r, const GroundParams *g, double *coef, Scratch *s) {
+    int64_t n_bins = (int64_t)ceil(2.0 * g->window / g->level_bin) + 2, top = 0, last = -1;
+    int64_t *counts = scratch_get(s, sizeof(int64_t) * (size_t)n_bins, 1);
+    if (!counts) return -1;
+    for (int64_t i = 0; i < r->m; i++) {
+        double d = (double)r->z[i] - ((double)r->x[i] * coef[0] + (double)r->y[i] * coef[1] + coef[2]);
+        int in = fabs(d) < g->window; /* branch-free: a point outside adds 0 to bin 0 */
+        double u = in ? (d + g->window) / g->level_bin : 0.0;
+        int64_t b = (int64_t)u;
+        b = b < n_bins - 1 ? b : n_bins - 1;
+        counts[b] += in;
+        last = in && b > last ? b : last;
+    }
+    if (last >= 0) {
+        for (int64_t b = 0; b <= last; b++) top = counts[b] > top ? counts[b] : top;
+        int64_t lowest = 0;
+        for (int64_t b = 0; b <= last; b++) if ((double)counts[b] >= g->dense * (double)top) { lowest = b; break; }
+        coef[2] = coef[2] + (g->level_bin * ((double)lowest + 0.5) - g->window);
+    }
+    return 0;
+}
+
+/* ground_height_numpy after its ring selection: the height into *height (NAN when too few points
+ * or cells say). Returns 0, or -1 on memory failure. */
+static int ground_from_ring(Ring *r, const GroundParams *g, int64_t min_points, double *height, Scratch *s) {
+    *height = NAN;
+    if (r->m < min_points) return 0;
+    double cells[G_MAX_SECTORS * (G_MAX_RADII - 1)][3], coef[3];
+    int64_t k = cell_grounds(r, g, cells, s);
+    if (k < 0) return -1;
+    if (k < g->min_cells) return 0;
+    robust_plane(cells, k, g, coef);
+    if (lowest_dense_level(r, g, coef, s) != 0) return -1;
+    for (int64_t it = 0; it < g->refits; it++) {
+        Moments s;
+        if (near_moments(r, g, coef, &s) < min_points / 2) break;
+        plane_of(&s, coef);
+    }
+    *height = -coef[2];
+    return 0;
+}
+
+/* The parameter array (float64, the layout of the GP_ enum) into g; 0, or -1 when it is malformed. */
+static int ground_params(const double *p, Py_ssize_t len, GroundParams *g) {
+    if (len < GP_RADII + 1) return -1;
+    g->n_radii = (int64_t)p[GP_N_RADII];
+    if (g->n_radii < 2 || g->n_radii > G_MAX_RADII || len < GP_RADII + g->n_radii + 1) return -1;
+    g->n_bands = (int64_t)p[GP_RADII + g->n_radii];
+    if (g->n_bands < 0 || g->n_bands > G_MAX_BANDS || len != GP_RADII + g->n_radii + 1 + g->n_bands) return -1;
+    for (int64_t k = 0; k < g->n_radii; k++) g->radii[k] = p[GP_RADII + k];
+    for (int64_t k = 0; k < g->n_bands; k++) g->bands[k] = p[GP_RADII + g->n_radii + 1 + k];
+    g->ring_lo2 = p[GP_RING_LO] * p[GP_RING_LO];
+    g->ring_hi2 = p[GP_RING_HI] * p[GP_RING_HI];
+    g->z_lo = p[GP_Z_LO];
+    g->z_hi = p[GP_Z_HI];
+    g->max_points = (int64_t)p[GP_MAX_POINTS];
+    g->sectors = (int64_t)p[GP_SECTORS];
+    g->bin = p[GP_BIN];
+    g->dense = p[GP_DENSE];
+    g->level_bin = p[GP_LEVEL_BIN];
+    g->window = p[GP_LEVEL_WINDOW];
+    g->near = p[GP_NEAR];
+    g->refits = (int64_t)p[GP_REFITS];
+    g->cell_min = (int64_t)p[GP_CELL_MIN];
+    g->min_cells = (int64_t)p[GP_MIN_CELLS];
+    g->scale = (double)g->sectors / (2.0 * M_PI);
+    for (int64_t j = 0; j + 1 < g->sectors / 4; j++) {
+        g->tans[j] = tan((double)(j + 1) * 2.0 * M_PI / (double)g->sectors); /* the edges inside a quadrant */
+    }
+    /* Height bins are uint16 (the height range over the bin), cells too (sectors by bands). */
+    if (!((g->z_hi - g->z_lo) / (g->bin > 0.0 ? g->bin : 1.0) < 65000.0)) return -1;
+    if (g->max_points < 1 || g->sectors < 4 || g->sectors % 4 != 0 || g->sectors > G_MAX_SECTORS || !(g->bin > 0.0) ||
+        !(g->level_bin > 0.0) || !(g->window > 0.0) || g->min_cells < 1) {
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *ground_height(PyObject *self, PyObject *args) {
+    PyObject *obj;
+    Py_buffer params, v;
+    Py_ssize_t min_points;
+    GroundParams g;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "Ony*", &obj, &min_points, &params)) return NULL;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_RECORDS_RO) != 0) {
+        PyBuffer_Release(&params);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const char *fmt = v.format ? v.format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    if (v.ndim != 2 || v.shape[1] < 3 || v.itemsize != 4 || strcmp(fmt, "f") != 0 || min_points < 1) {
+        PyErr_SetString(PyExc_ValueError, "ground_height: expected float32[N, >=3] and min_points >= 1");
+    } else if (params.len % (Py_ssize_t)sizeof(double) != 0 ||
+               ground_params(params.buf, params.len / (Py_ssize_t)sizeof(double), &g) != 0) {
+        PyErr_SetString(PyExc_ValueError, "ground_height: malformed parameter array");
+    } else {
+        Py_ssize_t n = v.shape[0], step = n / g.max_points > 1 ? n / g.max_points : 1, rows = (n + step - 1) / step;
+        double height = NAN;
+        int rc = -1;
+        Scratch s;
+        scratch_begin(&s);
+        /* One block, touched only as far as the ring's points reach. */
+        char *block = scratch_get(&s, (size_t)(rows + 1) * (4 * sizeof(float) + 2 * sizeof(uint16_t)), 0);
+        if (block) {
+            float *f = (float *)block;
+            uint16_t *tags = (uint16_t *)(f + 4 * (rows + 1));
+            Ring r = {f, f + (rows + 1), f + 2 * (rows + 1), tags, tags + (rows + 1), (int32_t *)(f + 3 * (rows + 1)),
+                      0, 0.0f};
+            Py_BEGIN_ALLOW_THREADS
+            ring_points(v.buf, n, v.strides[0], v.strides[1], &g, &r);
+            rc = ground_from_ring(&r, &g, (int64_t)min_points, &height, &s);
+            Py_END_ALLOW_THREADS
+        }
+        scratch_end(&s);
+        if (rc != 0) PyErr_NoMemory();
+        else result = isnan(height) ? Py_NewRef(Py_None) : PyFloat_FromDouble(height);
+    }
+    PyBuffer_Release(&v);
+    PyBuffer_Release(&params);
     return result;
 }
 
@@ -430,14 +962,26 @@ static PyMethodDef methods[] = {
      "(float64[6]: lo, hi) and of an in-range point (float32[M, 3], those strictly inside `skip` left\n"
      "out): their rows into idx[:K] (int64[F]), ascending, and the nearest in-range rows into near[:K]."},
     {"assemble", assemble, METH_VARARGS,
-     "assemble(kept, semantic, instance, confidence, fill, fill_cls, labels, sem_out, inst_out, conf_out):\n"
+     "assemble(kept, semantic, instance, confidence, fill, fill_cls, lut, labels, sem_out, inst_out, conf_out):\n"
      "the per-point outputs of a scan (uint32, int64, int64, float32 [N], written) from its in-range\n"
      "points (int64 rows, int64 classes, int32 instances, float32 confidences [M]) and the filled\n"
-     "out-of-range points (int64 rows and classes [K]); every other point gets 0."},
+     "out-of-range points (int64 rows and classes [K]), the classes written as lut[class] (int64[L];\n"
+     "L = 0: as they are); every other point gets 0."},
     {"nearest_centroid", nearest_centroid, METH_VARARGS,
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
+    {"classes", classes, METH_VARARGS,
+     "classes(argmax, is_thing, semantic, things) -> P: semantic = argmax + 1 (int64[N], written) and\n"
+     "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N]);\n"
+     "-1 when an argmax lies outside 0..L-2."},
+    {"all_finite", all_finite, METH_VARARGS,
+     "all_finite(buffer, itemsize) -> bool: whether no value of the contiguous float32 (itemsize 4) or\n"
+     "float64 (8) buffer is NaN or infinite."},
+    {"ground_height", ground_height, METH_VARARGS,
+     "ground_height(xyz, min_points, params) -> float | None: sensor_frame.ground_height_numpy on\n"
+     "float32[N, >=3] points (any strides), params the float64 array of its constants\n"
+     "(sensor_frame._GROUND_PARAMS); None where it gives None."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -1,6 +1,6 @@
-"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search
-and the per-point outputs run in the optional compiled kernels (``_postprocess_c``) when they are
-built, with the same results bit for bit.
+"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search,
+the classes from the graph's argmax and the per-point outputs run in the optional compiled kernels
+(``_postprocess_c``) when they are built, with the same results bit for bit.
 
 The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
 centroid score per occupied BEV cell. This module turns them into panoptic labels:
@@ -376,21 +376,41 @@ def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, of
     return xyz, logits, offs, things
 
 
-def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int,
-                         c: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """The graph's int64[N] argmax (0..C-1) and float32[N] probability, validated; None when neither
-    is given. ValueError when only one is, or on a bad shape, index or probability."""
+def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int, c: int,
+                         things: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The graph's argmax (0..C-1) and float32[N] probability, validated, as (semantic int64[N] =
+    argmax + 1, int64[P] thing rows (``_classes``), probability); None when neither is given.
+    ValueError when only one is, or on a bad shape, index or probability."""
     if argmax is None and probability is None:
         return None
     if argmax is None or probability is None:
         raise ValueError("semantic_argmax and semantic_probability go together: give both or neither")
     am = check_array(argmax, "semantic_argmax", shape=(n,), kind="integer",
                      doc="N from points_xyz").astype(np.int64, copy=False)
-    if am.size and (int(am.min()) < 0 or int(am.max()) >= c):
-        raise ValueError(f"semantic_argmax must lie in 0..{c - 1} (C = config.num_classes), "
-                         f"got [{int(am.min())}, {int(am.max())}]")
+    semantic, thing_idx = _classes(am, things, c)
     prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=True)
-    return am, prob
+    return semantic, thing_idx, prob
+
+
+def _classes(argmax: np.ndarray, things: np.ndarray, num_classes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic int64[N] = argmax + 1, int64[P] the rows whose class is in ``things``, ascending)
+    from argmax integer[N]; ValueError when it leaves 0..C-1. One compiled pass (the range check
+    included) when the extension is built."""
+    is_thing = np.zeros(num_classes + 1, dtype=np.uint8)
+    is_thing[things] = 1
+    argmax = np.ascontiguousarray(argmax, np.int64)
+    kernels = compiled_kernels()
+    p = -1
+    if kernels is not None:
+        semantic, rows = np.empty_like(argmax), np.empty_like(argmax)  # rows: pages past P stay untouched
+        p = kernels.classes(argmax, is_thing, semantic, rows)
+    if p < 0 and argmax.size and (int(argmax.min()) < 0 or int(argmax.max()) >= num_classes):
+        raise ValueError(f"semantic_argmax must lie in 0..{num_classes - 1} (C = config.num_classes), "
+                         f"got [{int(argmax.min())}, {int(argmax.max())}]")
+    if kernels is not None:
+        return semantic, rows[:p].copy()
+    semantic = argmax + 1
+    return semantic, np.flatnonzero(is_thing.view(bool)[semantic])
 
 
 def class_confidence(semantic_logits: np.ndarray, semantic: np.ndarray) -> np.ndarray:
@@ -477,18 +497,15 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
-    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c)
+    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things)
     if given is None:
-        semantic = np.argmax(logits, axis=1).astype(np.int64, copy=False) + 1
+        semantic, thing_idx = _classes(np.argmax(logits, axis=1), things, c)
     else:
-        semantic = given[0] + 1
-    thing_lut = np.zeros(c + 1, dtype=bool)
-    thing_lut[things] = True
-    thing_idx = np.flatnonzero(thing_lut[semantic])
+        semantic, thing_idx, _ = given
 
     sel = _find_centroid_cells(heat, lin, config, top_k, threshold, kernel)
     if sel.size == 0 or thing_idx.size == 0:
-        confidence = class_confidence(logits, semantic) if given is None else given[1]
+        confidence = class_confidence(logits, semantic) if given is None else given[2]
         return PanopticOutput(semantic=semantic, instance=np.zeros(xyz.shape[0], dtype=np.int32),
                               centroids=np.zeros((0, 2), dtype=np.float32),
                               scores=np.zeros(0, dtype=np.float32), confidence=confidence)
@@ -507,7 +524,7 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     else:
         # Only a thing point whose class the vote changed needs another class's probability.
         changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
-        confidence = given[1].copy()
+        confidence = given[2].copy()
         confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[big],
                           scores=scores[big], confidence=confidence)
@@ -554,23 +571,29 @@ def assemble_labels(num_points: int, in_range: np.ndarray, semantic_raw: np.ndar
     return pack_labels(num_points, idx, sem, inst)
 
 
-def scan_outputs(num_points: int, in_range: np.ndarray, semantic_raw: np.ndarray, instance: np.ndarray,
-                 confidence: np.ndarray, fill: np.ndarray, fill_class: np.ndarray) -> tuple[np.ndarray, ...]:
+def scan_outputs(num_points: int, in_range: np.ndarray, semantic: np.ndarray, instance: np.ndarray,
+                 confidence: np.ndarray, fill: np.ndarray, fill_class: np.ndarray,
+                 lut: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """The per-point outputs of a whole scan: (labels uint32, semantic int64, instance int64,
-    confidence float32), each [num_points]. in_range int64[N] (distinct), semantic_raw int64[N],
+    confidence float32), each [num_points]. in_range int64[N] (distinct), semantic int64[N],
     instance int32[N] and confidence float32[N] of the in-range points; fill int64[K] (distinct
     from in_range) and fill_class int64[K]: points outside the range that take a class (instance 0,
-    confidence 0); every other point gets 0. Valid by construction (``assemble_labels`` checks).
-    One compiled pass per output when the extension is built."""
+    confidence 0); every other point gets 0. lut: int64 table of the ids written for each class
+    (``labels.KITTI_LEARNING_INV_LUT``: learning ids to raw ids), None to write the classes as they
+    are. Valid by construction (``assemble_labels`` checks). One compiled pass per output when the
+    extension is built."""
     kernels = compiled_kernels()
-    args = [np.ascontiguousarray(a, dt) for a, dt in ((in_range, np.int64), (semantic_raw, np.int64),
+    args = [np.ascontiguousarray(a, dt) for a, dt in ((in_range, np.int64), (semantic, np.int64),
                                                      (instance, np.int32), (confidence, np.float32),
                                                      (fill, np.int64), (fill_class, np.int64))]
+    table = np.zeros(0, np.int64) if lut is None else np.ascontiguousarray(lut, np.int64)
     if kernels is not None:
         outs = (np.empty(num_points, np.uint32), np.empty(num_points, np.int64), np.empty(num_points, np.int64),
                 np.empty(num_points, np.float32))
-        kernels.assemble(*args, *outs)
+        kernels.assemble(*args, table, *outs)
         return outs
+    if lut is not None:
+        args[1], args[5] = np.take(table, args[1]), np.take(table, args[5])
     labels = pack_labels(num_points, args[0], args[1], args[2])
     labels[args[4]] = args[5].astype(np.uint32)
     conf = np.zeros(num_points, dtype=np.float32)
