@@ -764,12 +764,17 @@ static PyObject *gather(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G])
- * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
- * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
- * row in the concatenation of the buckets. last_of: scratch. */
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G], keys[G],
+ *      dims[3], source_rows[S], coords[G, 4])
+ * preprocess.pool_tables, each source's voxel row and the voxels' coordinates in one loop over the
+ * destinations (the groups in the new order: order), so each group's sources are read once for
+ * both tables. flat holds the buckets' tables one after another (bucket b: sizes[b] rows of 2**b
+ * sources, padded by repeating the last source), rows each destination's row in the
+ * concatenation of the buckets, source_rows[s] the destination of source s, coords the
+ * (batch, x, y, z) of each destination from its sorted key keys[order[d]] on the padded grid dims.
+ * last_of: scratch. */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(11);
+    BEGIN_ARGS(15);
     INT(s_n, 1);
     INT(g_n, 3);
     INT(buckets, 6);
@@ -781,6 +786,10 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     OUT(i64, flat, 7, f_n);
     OUT(i64, rows, 9, g_n);
     OUT(i64, last_of, 10, g_n);
+    IN(i64, keys, 11, g_n);
+    IN(i64, dims, 12, 3);
+    OUT(i64, source_rows, 13, s_n);
+    OUT(i64, coords, 14, g_n * 4);
     i64 need = 0;
     for (i64 k = 0; k < buckets && k < 62; k++) need += sizes[k] << k;
     if (buckets < 1 || buckets > 62 || need > f_n) {
@@ -799,44 +808,20 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         first_row[k] = first_row[k - 1] + sizes[k - 1];
         first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
     }
+    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
     for (i64 d = 0; d < g_n; d++) {
-        const i64 gr = order[d], bk = bucket_of(runs[gr], buckets), last = last_of[gr], w = first_flat[bk];
+        const i64 gr = order[d], n = runs[gr], bk = bucket_of(n, buckets), last = last_of[gr], w = first_flat[bk];
         rows[d] = first_row[bk]++;
         if (bk == 0) {
             flat[w] = sources[last];
         } else {
-            const i64 before = last - runs[gr], width = (i64)1 << bk;
+            const i64 before = last - n, width = (i64)1 << bk;
             for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
         }
         first_flat[bk] = w + ((i64)1 << bk);
-    }
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* rows_and_coords(keys[M], sources[S], S, runs[M], order[M], rank[M], M, dims[3], source_rows[S],
- *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
- * the voxels in the new order from their sorted keys on the padded grid dims. */
-static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(10);
-    INT(s_n, 2);
-    INT(m, 6);
-    IN(i64, keys, 0, m);
-    IN(i64, sources, 1, s_n);
-    IN(i64, runs, 3, m);
-    IN(i64, order, 4, m);
-    IN(i64, rank, 5, m);
-    IN(i64, dims, 7, 3);
-    OUT(i64, source_rows, 8, s_n);
-    OUT(i64, coords, 9, m * 4);
-    Py_BEGIN_ALLOW_THREADS
-    i64 j = 0;
-    for (i64 g = 0; g < m; g++)
-        for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
-    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    for (i64 r = 0; r < m; r++) {
-        const i64 key = keys[order[r]], column = key / gz, line = column / gy, scan = line / gx;
-        i64 *c = coords + r * 4;
+        for (i64 t = last - n + 1; t <= last; t++) source_rows[sources[t]] = d;
+        const i64 key = keys[gr], column = key / gz, line = column / gy, scan = line / gx;
+        i64 *c = coords + d * 4;
         c[3] = key - column * gz - 1;
         c[2] = column - line * gy - 1;
         c[1] = line - scan * gx - 1;
@@ -901,8 +886,8 @@ static PyMethodDef methods[] = {
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
     FAST(gather, "gather(table, T, rows, N, out)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of)"),
-    FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of, keys, dims, source_rows, "
+               "coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},
 };

@@ -260,7 +260,8 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.uint8)
     voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
-    order, rank, hist, per_offset = tmp((m,), np.int64), tmp((m,), np.int64), np.empty(k + 1, np.int64), np.empty(k, np.int64)
+    order, rank = tmp((m,), np.int64), tmp((m,), np.int64)
+    hist, per_offset = np.empty(k + 1, np.int64), np.empty(k, np.int64)
     gy, mark = padded.dims[1], arena.top
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
                        col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, by_count,
@@ -287,23 +288,42 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     return _merge_tables(uniq, runs, len(offsets), pair_chunk_size)
 
 
-def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool: PoolTables) -> dict[str, np.ndarray]:
-    """``preprocess.pool_tables`` of the grouped sources (int64[S], runs int64[G]) into the
-    destinations ``order`` int64[G] (the groups in the new order), in the scan's arena."""
-    buckets, g = len(pool.buckets), runs.shape[0]
+def _pool_sizes(runs: np.ndarray, buckets: int) -> np.ndarray:
+    """Destinations int64[buckets] per pooling bucket of the groups with runs int64[G] sources (called
+    right after the grouping, while ``runs`` is in cache)."""
     sizes = np.empty(buckets, np.int64)
-    _c.pool_sizes(runs, g, buckets, sizes)
+    _c.pool_sizes(runs, runs.shape[0], buckets, sizes)
+    return sizes
+
+
+def _pool_tables(uniq: np.ndarray, sources: np.ndarray, runs: np.ndarray, sizes: np.ndarray, order: np.ndarray,
+                 padded: Grid, pool: PoolTables) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """``preprocess.pool_tables`` of the grouped sources (sorted keys int64[G], sources int64[S], runs
+    int64[G], ``_pool_sizes``) into the destinations ``order`` int64[G] (the groups in the new order),
+    with each source's destination and the destinations' coordinates, in the scan's arena:
+    (coords int64[G, 4], source_rows int64[S], pooling feeds)."""
+    buckets, g, arena = len(pool.buckets), runs.shape[0], _arena()
     n_flat = int(np.sum(sizes << np.arange(buckets)))
-    flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
+    flat, pool_rows = arena.take((n_flat,), np.int64), arena.take((g,), np.int64)
+    source_rows, coords = arena.take((sources.shape[0],), np.int64), arena.take((g, 4), np.int64)
     _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
-            _arena().temp((g,), np.int64))
+            arena.temp((g,), np.int64), uniq, _i64(padded.dims), source_rows, coords)
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
         feeds[name] = flat[start: start + n].reshape(-1, 1 << b)
         start += n
     feeds[pool.order] = pool_rows
-    return feeds
+    return coords, source_rows, feeds
+
+
+@functools.lru_cache(maxsize=64)
+def _chunk_kernels(kmap: KernelMap) -> np.ndarray:
+    """The kernel index int64[K] (the centre left out) of each neighbour offset of ``kmap``."""
+    kernel_index = np.arange(len(kmap.offsets) - 1, dtype=np.int64)
+    kernel_index[kernel_index >= kmap.centre] += 1
+    kernel_index.flags.writeable = False
+    return kernel_index
 
 
 def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables,
@@ -315,21 +335,18 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     """
     mark = _arena().top
     uniq, sources, runs = _grouped(keys, padded.cells)
-    k = len(kmap.neighbours)
-    pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
-                                                                  pair_chunk_size)
-    kernel_index = np.arange(k, dtype=np.int64)
-    kernel_index[kernel_index >= kmap.centre] += 1
+    sizes = _pool_sizes(runs, len(pool.buckets))
+    neighbours = tuple(kmap.neighbours)
+    k = len(neighbours)
+    pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, neighbours, pair_chunk_size)
     feeds: dict[str, np.ndarray] = {kmap.pairs: pairs.reshape(-1, q),
-                                    kmap.chunk_offset: np.repeat(kernel_index, chunks)}
+                                    kmap.chunk_offset: np.repeat(_chunk_kernels(kmap), chunks)}
     start = 0
     for j in range(1, k + 1):
         n = int(hist[j]) * j
         feeds[kmap.buckets[j - 1]] = product[start: start + n].reshape(-1, j)
         start += n
-    feeds.update(_pool_tables(sources, runs, order, pool))
-    m = order.shape[0]
-    source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
-    _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
+    coords, source_rows, pool_feeds = _pool_tables(uniq, sources, runs, sizes, order, padded, pool)
+    feeds.update(pool_feeds)
     _arena().release(mark)  # the grid's temporaries
     return coords, source_rows, feeds

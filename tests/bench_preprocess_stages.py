@@ -60,9 +60,9 @@ STAGES: dict[str, dict[str, list[str]]] = {
     # The compiled path's kernels: functions of its C extension, wrapped where the module calls them.
     "compiled": {
         "crop + point features": ["points_pass"],
-        "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords", "gather"],
+        "voxel keys, sort, unique": ["group", "coarse_keys", "gather"],
         "neighbour counts, lookups, reorder": ["columns", "count_order", "neighbours_merge"],
-        "kernel maps": ["column_pairs", "pad_chunks", "pair_tables"],
+        "kernel maps": ["column_pairs", "pair_tables"],
         "pool tables": ["pool_sizes", "pool"],
     },
 }
