@@ -395,56 +395,18 @@ static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx
     }
 }
 
-/* The contract's order of neighbour counts u8[M] in [0, K] (K < 256): a stable counting sort into
- * order[M], its inverse rank[M] and the voxels per count hist[K + 1]. */
-static void counting_order(const uint8_t *counts, i64 m, i64 kk, i64 *order, i64 *rank, i64 *hist) {
-    i64 start[257];
-    memset(hist, 0, (size_t)(kk + 1) * sizeof(i64));
-    for (i64 i = 0; i < m; i++) hist[counts[i]]++;
-    start[0] = 0;
-    for (i64 j = 0; j <= kk; j++) start[j + 1] = start[j] + hist[j];
-    for (i64 i = 0; i < m; i++) {
-        const i64 r = start[counts[i]]++;
-        order[r] = i;
-        rank[i] = r;
-    }
-}
-
-/* count_order(counts u8[M], M, K, order[M], rank[M], hist[K + 1]): ``counting_order`` (the merge's
- * grids; ``columns`` runs it itself). */
-static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
-    INT(m, 1);
-    INT(kk, 2);
-    IN(uint8_t, counts, 0, m);
-    OUT(i64, order, 3, m);
-    OUT(i64, rank, 4, m);
-    OUT(i64, hist, 5, kk + 1);
-    if (kk < 0 || kk > 255) {
-        PyErr_SetString(PyExc_ValueError, "count_order: K must be in 0..255");
-        goto fail;
-    }
-    Py_BEGIN_ALLOW_THREADS
-    counting_order(counts, m, kk, order, rank, hist);
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
 /* columns(keys[M], M, GZ, run_dxy[2 * R], R, run_valid[R], run_first[R], K, col_start[M + 1],
  *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts u8[M], voxel_col i32[M],
- *         voxel_z u8[M], by_count[K * (K + 1)], line[M + 1], GY, win i32[3 * (GY + 2)], order[M],
- *         rank[M], hist[K + 1], per_offset[K]) -> C
+ *         voxel_z u8[M], by_count[K * (K + 1)], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
  * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
  * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
  * for a missing one; column C is empty; run r's column is run_dxy[r] x steps and run_dxy[R + r]
  * lines away, at most 64 runs, GY lines per x step), and then which offsets of each voxel
  * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, the voxel's column and
  * z, and by_count[o, c]: the pairs of offset o whose output voxel has c neighbours. A run is the offsets of one neighbour column (run_valid: bit
- * d + 1 for each z step d, run_first: its first offset). Last, the contract's order of the
- * counts (``counting_order``: order, rank, hist) and the pairs per offset (per_offset). line,
- * win: scratch. One call per grid: the counts are still in cache for the order. */
+ * d + 1 for each z step d, run_first: its first offset). line, win: scratch. */
 static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(23);
+    BEGIN_ARGS(19);
     INT(m, 1);
     INT(gz, 2);
     INT(nr, 4);
@@ -465,10 +427,6 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     OUT(i64, by_count, 15, kk * (kk + 1));
     OUT(i64, line, 16, m + 1);
     OUT(int32_t, win, 18, 3 * (gy + 2));
-    OUT(i64, order, 19, m);
-    OUT(i64, rank, 20, m);
-    OUT(i64, hist, 21, kk + 1);
-    OUT(i64, per_offset, 22, kk);
     if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX) {
         PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64 and GY at least 3, with at most 32 offsets, "
                                           "64 runs and fewer than 2**31 - 1 voxels");
@@ -499,14 +457,37 @@ static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     neighbour_columns(line, nc, gy, run_dx, run_dy, nr, win, near);
     column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, voxel_col, voxel_z,
                        by_count);
-    counting_order(counts, m, kk, order, rank, hist);
-    for (i64 o = 0; o < kk; o++) {
-        i64 total = 0;
-        for (i64 n = 0; n <= kk; n++) total += by_count[o * (kk + 1) + n];
-        per_offset[o] = total;
-    }
     Py_END_ALLOW_THREADS
     RETURN_COUNT_OR_FAIL(nc);
+}
+
+/* count_order(counts u8[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
+ * neighbour counts in [0, K] (K < 256), a stable counting sort; rank is its inverse. */
+static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(6);
+    INT(m, 1);
+    INT(kk, 2);
+    IN(uint8_t, counts, 0, m);
+    OUT(i64, order, 3, m);
+    OUT(i64, rank, 4, m);
+    OUT(i64, hist, 5, kk + 1);
+    if (kk < 0 || kk > 255) {
+        PyErr_SetString(PyExc_ValueError, "count_order: K must be in 0..255");
+        goto fail;
+    }
+    i64 start[257];
+    Py_BEGIN_ALLOW_THREADS
+    memset(hist, 0, (size_t)(kk + 1) * sizeof(i64));
+    for (i64 i = 0; i < m; i++) hist[counts[i]]++;
+    start[0] = 0;
+    for (i64 j = 0; j <= kk; j++) start[j + 1] = start[j] + hist[j];
+    for (i64 i = 0; i < m; i++) {
+        const i64 r = start[counts[i]]++;
+        order[r] = i;
+        rank[i] = r;
+    }
+    Py_END_ALLOW_THREADS
+    RETURN_NONE_OR_FAIL;
 }
 
 POPCNT_CLONES
@@ -537,8 +518,8 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
  * voxel's pairs by offset) from ``columns``' output, visiting the voxels in key order (their data
  * is read in sequence: in the new order, with the caches cold after the graph, it costs more).
  * run_of / step_of: each offset's run and z step + 1. Offset o's pairs fill pairs[base[o] ..
- * base[o] + per_offset[o]), those of output voxels with fewer neighbours first (by_count, hist:
- * ``columns``'), and its last chunk, up to chunk_ends[o], is padded with its last pair. K <= 32. */
+ * base[o] + per_offset[o]), those of output voxels with fewer neighbours first (by_count:
+ * ``columns``', hist: ``count_order``'), and its last chunk, up to chunk_ends[o], is padded with its last pair. K <= 32. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(23);
     INT(nc, 3);
@@ -877,7 +858,7 @@ static PyMethodDef methods[] = {
                       "grid, dims, batch, keep, feats, xyz, keys, point_batch) -> kept count"),
     FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
     FAST(columns, "columns(keys, M, GZ, run_dxy, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
-                  "counts, voxel_col, voxel_z, by_count, line, GY, win, order, rank, hist, per_offset) -> columns"),
+                  "counts, voxel_col, voxel_z, by_count, line, GY, win) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
     FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, counts, rank, M, "
                        "run_of, step_of, K, by_count, hist, base, per_offset, chunk_ends, pairs, P', product, P)"),

@@ -260,13 +260,13 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     col_start, col_mask, near = tmp((m + 1,), np.int64), tmp((m + 1,), np.uint64), tmp((m * n_runs,), np.int32)
     bits_of, counts = tmp((m,), np.uint32), tmp((m,), np.uint8)
     voxel_col, voxel_z, by_count = tmp((m,), np.int32), tmp((m,), np.uint8), np.empty((k, k + 1), np.int64)
-    order, rank = tmp((m,), np.int64), tmp((m,), np.int64)
-    hist, per_offset = np.empty(k + 1, np.int64), np.empty(k, np.int64)
     gy, mark = padded.dims[1], arena.top
     n_col = _c.columns(uniq, m, padded.dims[2], runs["col_dxy"], n_runs, runs["col_valid"], runs["col_first"], k,
                        col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, by_count,
-                       tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32), order, rank, hist, per_offset)
+                       tmp((m + 1,), np.int64), gy, tmp((3 * (gy + 2),), np.int32))
     arena.release(mark)  # the lines and the window
+    order, rank, hist = _count_order(counts, k)
+    per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
     pairs, product = arena.take((int(chunk_ends[-1]),), np.int64), arena.take((n_pairs,), np.int64)
