@@ -103,6 +103,7 @@ class KernelMap:
         return [o for i, o in enumerate(self.offsets) if i != self.centre]
 
 
+@functools.lru_cache(maxsize=64)
 def _pool_tables(prefix: str, max_children: int) -> PoolTables:
     buckets = tuple(f"{prefix}_{b}" for b in range(pool_bucket_count(max_children)))
     return PoolTables(prefix, buckets, f"{prefix}_order")

@@ -395,11 +395,13 @@ def _grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables, fas
     return VoxelGrid(*fast.build_grid(keys, padded, kmap, pool, pair_chunk_size))
 
 
-def _coarse(coords: np.ndarray, factor: int, grid: tuple[int, int, int], fast: ModuleType | None,
+def _coarse(coords: np.ndarray, factor: int, grid: tuple[int, int, int], finer: Grid, fast: ModuleType | None,
             *, flatten: bool = False) -> tuple[np.ndarray, Grid]:
-    """Keys and padded grid of the coarse cells of int64[M, 4] voxels (the BEV cells with ``flatten``)."""
+    """Keys and padded grid of the coarse cells of int64[M, 4] voxels on the padded grid ``finer``
+    (the BEV cells with ``flatten``)."""
     if fast is not None:
-        return fast.coarse_keys(coords, factor, grid, flatten=flatten)
+        scans = finer.cells // (finer.dims[0] * finer.dims[1] * finer.dims[2])
+        return fast.coarse_keys(coords, factor, grid, scans, flatten=flatten)
     if not flatten:
         return sparse_align(coords, factor, grid)
     flattened = coords.copy()
@@ -435,7 +437,7 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
         if k == 0:
             pool = points_pool(config)
         else:
-            keys, padded = _coarse(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc), fast)
+            keys, padded = _coarse(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc), padded, fast)
             pool = chain_pool(config, k)
         grids.append(_grid(keys, padded, kernel_map(k), pool, fast))
         feeds.update(grids[-1].feeds)
@@ -447,7 +449,7 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
 
     last = grids[-1].coords
     last_grid = config.grid_shape(scales[-1])
-    keys, padded = _coarse(last, 1, (last_grid[0], last_grid[1], 1), fast, flatten=True)
+    keys, padded = _coarse(last, 1, (last_grid[0], last_grid[1], 1), padded, fast, flatten=True)
     bev = _grid(keys, padded, kernel_map(BEV), bev_pool(config), fast)
     feeds.update(bev.feeds)
     feeds["attn_coords"] = last[:, 1:].astype(np.float32)

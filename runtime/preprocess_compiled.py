@@ -71,7 +71,7 @@ class _Arena:
     def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
         a plain array when the block is full, and the next scan gets a block that fits)."""
-        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * _itemsize(dtype)
         start = -(-self.used // 64) * 64
         # ``used`` and ``top`` count what the scan asked for, also past the block's end, so
         # ``wanted`` is its need.
@@ -79,17 +79,17 @@ class _Arena:
         self.wanted = max(self.wanted, self.used + self.top)
         if self.used + self.top > self.block.shape[0]:
             return np.empty(shape, dtype)
-        return self.block[start: self.used].view(dtype).reshape(shape)
+        return np.ndarray(shape, dtype, self.block, start)  # a view: its base is the block
 
     def temp(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """As ``take``, for a temporary: from the block's end, until ``release``."""
-        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * _itemsize(dtype)
         self.top += -(-nbytes // 64) * 64
         self.wanted = max(self.wanted, -(-self.used // 64) * 64 + self.top)
         start = self.block.shape[0] - self.top
         if start < self.used:
             return np.empty(shape, dtype)
-        return self.block[start: start + nbytes].view(dtype).reshape(shape)
+        return np.ndarray(shape, dtype, self.block, start)
 
     def release(self, mark: int) -> None:
         """Hand back the temporaries taken since ``top`` was ``mark``: the caller holds none of them
@@ -98,6 +98,12 @@ class _Arena:
 
 
 _local = threading.local()
+
+
+@functools.lru_cache(maxsize=16)
+def _itemsize(dtype: type) -> int:
+    """Bytes per item of ``dtype`` (``np.dtype`` costs about as much as taking the view)."""
+    return np.dtype(dtype).itemsize
 
 
 def _arena() -> _Arena:
@@ -155,14 +161,16 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
 
 
-def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
+def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], scans: int, *,
                 flatten: bool = False) -> tuple[np.ndarray, Grid]:
     """Keys int64[M] of the cells of ``grid`` (GX, GY, GZ) holding (batch, x, y, z) int64[M, 4]
     voxels floored by ``factor`` (z dropped with ``flatten``), and the padded grid, as
-    ``preprocess.sparse_align`` and ``voxel_hash.coord_keys`` give them."""
+    ``preprocess.sparse_align`` and ``voxel_hash.coord_keys`` give them. scans: the finer grid's
+    scans (its padded grid's), which are the voxels' largest batch + 1 (every grid holds a voxel
+    of every scan that kept a point), so no pass over the batch column is needed."""
     coords = _i64(coords)
     m = coords.shape[0]
-    padded = padded_grid(grid, int(coords[:, 0].max()) + 1 if m else 1)
+    padded = padded_grid(grid, scans if m else 1)
     keys = np.empty(m, np.int64)
     _c.coarse_keys(coords, m, int(factor), _i64(padded.dims), int(flatten), keys)
     return keys, padded

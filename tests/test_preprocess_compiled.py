@@ -157,7 +157,7 @@ def test_coarse_keys_match_numpy() -> None:
     for factor in (1, 2, 3, 4, 5):
         grid = tuple(int(g) for g in -(-np.array([40, 40, 40]) // factor))
         want, want_grid = sparse_align(coords, factor, grid)
-        got, got_grid = preprocess_compiled.coarse_keys(coords, factor, grid)
+        got, got_grid = preprocess_compiled.coarse_keys(coords, factor, grid, int(coords[:, 0].max()) + 1)
         assert np.array_equal(got, want) and got_grid == want_grid
 
 
