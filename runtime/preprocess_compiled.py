@@ -16,8 +16,9 @@ Per grid the numpy path makes about forty passes over memory; here each grid is 
    order, and a bit per offset with a neighbour for each voxel and its count (``columns``); a
    counting sort of the counts is the contract's order;
 3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
-   read off cursors per (offset, count) (``column_pairs``);
-4. one loop each for the pooling tables, the source rows and the coordinates.
+   read off cursors per (offset, count), and pads the chunks (``column_pairs``);
+4. one loop over the destinations for the pooling tables, the source rows and the coordinates
+   (``pool``).
 
 A grid whose columns are taller than 64 cells, or with 2**31 - 1 voxels or more, uses a merge of
 the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
