@@ -519,7 +519,8 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
  * is read in sequence: in the new order, with the caches cold after the graph, it costs more).
  * run_of / step_of: each offset's run and z step + 1. Offset o's pairs fill pairs[base[o] ..
  * base[o] + per_offset[o]), those of output voxels with fewer neighbours first (by_count:
- * ``columns``', hist: ``count_order``'), and its last chunk, up to chunk_ends[o], is padded with its last pair. K <= 32. */
+ * ``columns``', hist: ``count_order``'), and its last chunk, up to chunk_ends[o], is padded with its last pair
+ * (the offsets' runs must not overlap: checked). K <= 32. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(23);
     INT(nc, 3);
@@ -564,7 +565,8 @@ static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t 
             cursor[o * (kk + 1) + n] = at;
             at += by_count[o * (kk + 1) + n];
         }
-        bad |= at != base[o] + per_offset[o] || base[o] < 0 || at > chunk_ends[o] || chunk_ends[o] > n_pairs_rows;
+        bad |= at != base[o] + per_offset[o] || base[o] < (o ? chunk_ends[o - 1] : 0) || at > chunk_ends[o] ||
+               chunk_ends[o] > n_pairs_rows;
     }
     if (bad) {
         PyErr_SetString(PyExc_ValueError, "column_pairs: the chunks or the product table do not fit the counts");

@@ -347,7 +347,7 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     sizes = _pool_sizes(runs, len(pool.buckets))
     neighbours = tuple(kmap.neighbours)
     k = len(neighbours)
-    pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, neighbours, pair_chunk_size)
+    pairs, q, chunks, product, hist, order, _ = _kernel_tables(uniq, padded, neighbours, pair_chunk_size)
     feeds: dict[str, np.ndarray] = {kmap.pairs: pairs.reshape(-1, q),
                                     kmap.chunk_offset: np.repeat(_chunk_kernels(kmap), chunks)}
     start = 0

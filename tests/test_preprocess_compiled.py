@@ -226,3 +226,21 @@ def test_kernels_refuse_short_or_mistyped_buffers() -> None:
         preprocess_compiled.gather(table, np.array([-1], np.int64))
     assert preprocess_compiled.gather(table, np.array([4, 0], np.int64)).tolist() == [4, 0]
 
+
+
+def test_pair_kernel_refuses_chunks_that_do_not_fit_the_counts(small_scans: list[np.ndarray],
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """``column_pairs`` checks the chunk layout it is given against the counts before it writes a pair:
+    the last offset's chunks moved one row back (onto the previous offset's) are an error, never a
+    silent overlap or a write out of bounds."""
+    chunks = preprocess_compiled._chunks
+
+    def shifted(per_offset, n_pairs, k, pair_chunk_size):
+        q, per, ends = chunks(per_offset, n_pairs, k, pair_chunk_size)
+        ends = ends.copy()
+        ends[-1] -= 1
+        return q, per, ends
+
+    monkeypatch.setattr(preprocess_compiled, "_chunks", shifted)
+    with pytest.raises(ValueError, match="column_pairs: the chunks or the product table do not fit the counts"):
+        preprocess(small_scans[0], SMALL, backend="compiled")
