@@ -15,7 +15,8 @@ ordering the feeds).
     python tests/bench_preprocess_stages.py [--config small|paper] [--repeats 20] [--compare oracle|compiled] [SCAN.bin]
 
 The compiled path's stages: its point pass computes the s-voxel keys with the features (counted
-under "crop + point features"); the column masks of a grid count as its lookup.
+under "crop + point features"); the column masks of a grid count as its lookup; its pooling kernel
+also writes the source → voxel rows and the coordinates (counted under "pool tables").
 """
 
 from __future__ import annotations
