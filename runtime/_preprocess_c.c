@@ -512,21 +512,23 @@ static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const i
 
 /* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], C, R, voxel_col i32[M],
  *              voxel_z u8[M], bits_of u32[M], counts u8[M], rank[M], M, run_of[K], step_of[K], K,
- *              cursor[K * (K + 1)], product_start[K + 1], row_start[K + 1], pairs[P'], P', product[P], P)
+ *              by_count[K * (K + 1)], hist[K + 1], base[K], per_offset[K], chunk_ends[K], pairs[P'],
+ *              P', product[P], P)
  * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
  * voxel's pairs by offset) from ``columns``' output, visiting the voxels in key order (their data
  * is read in sequence: in the new order, with the caches cold after the graph, it costs more).
- * run_of / step_of: each offset's run and z step + 1; cursor[o, c]: the next flat pair row of
- * offset o for output voxels with c neighbours (advanced); voxel v's product rows start at
- * product_start[c] + (rank[v] - row_start[c]) * c. The offsets' padding is left to pad_chunks. */
+ * run_of / step_of: each offset's run and z step + 1. Offset o's pairs fill pairs[base[o] ..
+ * base[o] + per_offset[o]), those of output voxels with fewer neighbours first (by_count:
+ * ``columns``', hist: ``count_order``'), and its last chunk, up to chunk_ends[o], is padded with its last pair
+ * (the offsets' runs must not overlap: checked). K <= 32. */
 static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(21);
+    BEGIN_ARGS(23);
     INT(nc, 3);
     INT(nr, 4);
     INT(m, 10);
     INT(kk, 13);
-    INT(n_pairs_rows, 18);
-    INT(n_product, 20);
+    INT(n_pairs_rows, 20);
+    INT(n_product, 22);
     IN(i64, col_start, 0, nc + 1);
     IN(u64, col_mask, 1, nc + 1);
     IN(int32_t, near, 2, nc * nr);
@@ -537,32 +539,48 @@ static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t 
     IN(i64, rank, 9, m);
     IN(i64, run_of, 11, kk);
     IN(i64, step_of, 12, kk);
-    OUT(i64, cursor, 14, kk * (kk + 1));
-    IN(i64, product_start, 15, kk + 1);
-    IN(i64, row_start, 16, kk + 1);
-    OUT(i64, pairs, 17, n_pairs_rows);
-    OUT(i64, product, 19, n_product);
+    IN(i64, by_count, 14, kk * (kk + 1));
+    IN(i64, hist, 15, kk + 1);
+    IN(i64, base, 16, kk);
+    IN(i64, per_offset, 17, kk);
+    IN(i64, chunk_ends, 18, kk);
+    OUT(i64, pairs, 19, n_pairs_rows);
+    OUT(i64, product, 21, n_product);
+    if (kk < 0 || kk > 32) {
+        PyErr_SetString(PyExc_ValueError, "column_pairs: at most 32 offsets");
+        goto fail;
+    }
+    /* cursor[o, c]: offset o's next flat pair row for output voxels with c neighbours; voxel v's
+     * product rows start at product_start[c] + (rank[v] - row_start[c]) * c. */
+    i64 cursor[32 * 33], product_start[34], row_start[34];
+    row_start[0] = product_start[0] = 0;
+    for (i64 n = 0; n <= kk; n++) {
+        row_start[n + 1] = row_start[n] + hist[n];
+        product_start[n + 1] = product_start[n] + hist[n] * n;
+    }
+    int bad = row_start[kk + 1] != m || product_start[kk + 1] > n_product;
+    for (i64 o = 0; o < kk; o++) {
+        i64 at = base[o];
+        for (i64 n = 0; n <= kk; n++) {
+            cursor[o * (kk + 1) + n] = at;
+            at += by_count[o * (kk + 1) + n];
+        }
+        bad |= at != base[o] + per_offset[o] || base[o] < (o ? chunk_ends[o - 1] : 0) || at > chunk_ends[o] ||
+               chunk_ends[o] > n_pairs_rows;
+    }
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "column_pairs: the chunks or the product table do not fit the counts");
+        goto fail;
+    }
     Py_BEGIN_ALLOW_THREADS
     column_pairs_loop(col_start, col_mask, near, nr, voxel_col, voxel_z, bits_of, counts, rank, m, run_of, step_of, kk,
                       cursor, product_start, row_start, pairs, product);
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* pad_chunks(pairs[P'], base[K], per_offset[K], chunk_ends[K], K): pad each offset's last chunk
- * with its last pair (offset o's pairs fill base[o] .. base[o] + per_offset[o]). */
-static PyObject *pad_chunks(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(5);
-    INT(kk, 4);
-    IN(i64, base, 1, kk);
-    IN(i64, per_offset, 2, kk);
-    IN(i64, chunk_ends, 3, kk);
-    OUT(i64, pairs, 0, kk ? chunk_ends[kk - 1] : 0);
     for (i64 o = 0; o < kk; o++) {
         const i64 end = base[o] + per_offset[o];
         if (per_offset[o])
             for (i64 j = end; j < chunk_ends[o]; j++) pairs[j] = pairs[end - 1];
     }
+    Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
 
@@ -729,12 +747,17 @@ static PyObject *gather(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     RETURN_NONE_OR_FAIL;
 }
 
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G])
- * preprocess.pool_tables in one loop: flat holds the buckets' tables one after another (bucket b:
- * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
- * row in the concatenation of the buckets. last_of: scratch. */
+/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G], keys[G],
+ *      dims[3], source_rows[S], coords[G, 4])
+ * preprocess.pool_tables, each source's voxel row and the voxels' coordinates in one loop over the
+ * destinations (the groups in the new order: order), so each group's sources are read once for
+ * both tables. flat holds the buckets' tables one after another (bucket b: sizes[b] rows of 2**b
+ * sources, padded by repeating the last source), rows each destination's row in the
+ * concatenation of the buckets, source_rows[s] the destination of source s, coords the
+ * (batch, x, y, z) of each destination from its sorted key keys[order[d]] on the padded grid dims.
+ * last_of: scratch. */
 static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(11);
+    BEGIN_ARGS(15);
     INT(s_n, 1);
     INT(g_n, 3);
     INT(buckets, 6);
@@ -746,6 +769,10 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     OUT(i64, flat, 7, f_n);
     OUT(i64, rows, 9, g_n);
     OUT(i64, last_of, 10, g_n);
+    IN(i64, keys, 11, g_n);
+    IN(i64, dims, 12, 3);
+    OUT(i64, source_rows, 13, s_n);
+    OUT(i64, coords, 14, g_n * 4);
     i64 need = 0;
     for (i64 k = 0; k < buckets && k < 62; k++) need += sizes[k] << k;
     if (buckets < 1 || buckets > 62 || need > f_n) {
@@ -764,44 +791,20 @@ static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         first_row[k] = first_row[k - 1] + sizes[k - 1];
         first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
     }
+    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
     for (i64 d = 0; d < g_n; d++) {
-        const i64 gr = order[d], bk = bucket_of(runs[gr], buckets), last = last_of[gr], w = first_flat[bk];
+        const i64 gr = order[d], n = runs[gr], bk = bucket_of(n, buckets), last = last_of[gr], w = first_flat[bk];
         rows[d] = first_row[bk]++;
         if (bk == 0) {
             flat[w] = sources[last];
         } else {
-            const i64 before = last - runs[gr], width = (i64)1 << bk;
+            const i64 before = last - n, width = (i64)1 << bk;
             for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
         }
         first_flat[bk] = w + ((i64)1 << bk);
-    }
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* rows_and_coords(keys[M], sources[S], S, runs[M], order[M], rank[M], M, dims[3], source_rows[S],
- *                 coords[M, 4]): each source's voxel row in the new order, and (batch, x, y, z) of
- * the voxels in the new order from their sorted keys on the padded grid dims. */
-static PyObject *rows_and_coords(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(10);
-    INT(s_n, 2);
-    INT(m, 6);
-    IN(i64, keys, 0, m);
-    IN(i64, sources, 1, s_n);
-    IN(i64, runs, 3, m);
-    IN(i64, order, 4, m);
-    IN(i64, rank, 5, m);
-    IN(i64, dims, 7, 3);
-    OUT(i64, source_rows, 8, s_n);
-    OUT(i64, coords, 9, m * 4);
-    Py_BEGIN_ALLOW_THREADS
-    i64 j = 0;
-    for (i64 g = 0; g < m; g++)
-        for (i64 t = 0; t < runs[g]; t++) source_rows[sources[j++]] = rank[g];
-    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    for (i64 r = 0; r < m; r++) {
-        const i64 key = keys[order[r]], column = key / gz, line = column / gy, scan = line / gx;
-        i64 *c = coords + r * 4;
+        for (i64 t = last - n + 1; t <= last; t++) source_rows[sources[t]] = d;
+        const i64 key = keys[gr], column = key / gz, line = column / gy, scan = line / gx;
+        i64 *c = coords + d * 4;
         c[3] = key - column * gz - 1;
         c[2] = column - line * gy - 1;
         c[1] = line - scan * gx - 1;
@@ -860,15 +863,14 @@ static PyMethodDef methods[] = {
                   "counts, voxel_col, voxel_z, by_count, line, GY, win) -> columns"),
     FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
     FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, counts, rank, M, "
-                       "run_of, step_of, K, cursor, product_start, row_start, pairs, P', product, P)"),
-    FAST(pad_chunks, "pad_chunks(pairs, base, per_offset, chunk_ends, K)"),
+                       "run_of, step_of, K, by_count, hist, base, per_offset, chunk_ends, pairs, P', product, P)"),
     FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
                            "per_offset) -> pairs"),
     FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
     FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
     FAST(gather, "gather(table, T, rows, N, out)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of)"),
-    FAST(rows_and_coords, "rows_and_coords(keys, sources, S, runs, order, rank, M, dims, source_rows, coords)"),
+    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of, keys, dims, source_rows, "
+               "coords)"),
     FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
     {NULL, NULL, 0, NULL},
 };

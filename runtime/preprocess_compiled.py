@@ -16,8 +16,9 @@ Per grid the numpy path makes about forty passes over memory; here each grid is 
    order, and a bit per offset with a neighbour for each voxel and its count (``columns``); a
    counting sort of the counts is the contract's order;
 3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
-   read off cursors per (offset, count) (``column_pairs``);
-4. one loop each for the pooling tables, the source rows and the coordinates.
+   read off cursors per (offset, count), and pads the chunks (``column_pairs``);
+4. one loop over the destinations for the pooling tables, the source rows and the coordinates
+   (``pool``).
 
 A grid whose columns are taller than 64 cells, or with 2**31 - 1 voxels or more, uses a merge of
 the sorted keys instead (``neighbours_merge``, ``pair_tables``). A scan's feeds are
@@ -71,7 +72,7 @@ class _Arena:
     def take(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """An uninitialised array of ``shape`` and ``dtype`` for this scan (a view into the block;
         a plain array when the block is full, and the next scan gets a block that fits)."""
-        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * _itemsize(dtype)
         start = -(-self.used // 64) * 64
         # ``used`` and ``top`` count what the scan asked for, also past the block's end, so
         # ``wanted`` is its need.
@@ -79,17 +80,17 @@ class _Arena:
         self.wanted = max(self.wanted, self.used + self.top)
         if self.used + self.top > self.block.shape[0]:
             return np.empty(shape, dtype)
-        return self.block[start: self.used].view(dtype).reshape(shape)
+        return np.ndarray(shape, dtype, self.block, start)  # a view: its base is the block
 
     def temp(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         """As ``take``, for a temporary: from the block's end, until ``release``."""
-        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * _itemsize(dtype)
         self.top += -(-nbytes // 64) * 64
         self.wanted = max(self.wanted, -(-self.used // 64) * 64 + self.top)
         start = self.block.shape[0] - self.top
         if start < self.used:
             return np.empty(shape, dtype)
-        return self.block[start: start + nbytes].view(dtype).reshape(shape)
+        return np.ndarray(shape, dtype, self.block, start)
 
     def release(self, mark: int) -> None:
         """Hand back the temporaries taken since ``top`` was ``mark``: the caller holds none of them
@@ -98,6 +99,12 @@ class _Arena:
 
 
 _local = threading.local()
+
+
+@functools.lru_cache(maxsize=16)
+def _itemsize(dtype: type) -> int:
+    """Bytes per item of ``dtype`` (``np.dtype`` costs about as much as taking the view)."""
+    return np.dtype(dtype).itemsize
 
 
 def _arena() -> _Arena:
@@ -155,14 +162,16 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     return keep, xyz, feats, keys, pbatch, padded_grid(grid, scans)
 
 
-def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *,
+def coarse_keys(coords: np.ndarray, factor: int, grid: tuple[int, int, int], scans: int, *,
                 flatten: bool = False) -> tuple[np.ndarray, Grid]:
     """Keys int64[M] of the cells of ``grid`` (GX, GY, GZ) holding (batch, x, y, z) int64[M, 4]
     voxels floored by ``factor`` (z dropped with ``flatten``), and the padded grid, as
-    ``preprocess.sparse_align`` and ``voxel_hash.coord_keys`` give them."""
+    ``preprocess.sparse_align`` and ``voxel_hash.coord_keys`` give them. scans: the finer grid's
+    scans (its padded grid's), which are the voxels' largest batch + 1 (every grid holds a voxel
+    of every scan that kept a point), so no pass over the batch column is needed."""
     coords = _i64(coords)
     m = coords.shape[0]
-    padded = padded_grid(grid, int(coords[:, 0].max()) + 1 if m else 1)
+    padded = padded_grid(grid, scans if m else 1)
     keys = np.empty(m, np.int64)
     _c.coarse_keys(coords, m, int(factor), _i64(padded.dims), int(flatten), keys)
     return keys, padded
@@ -269,16 +278,10 @@ def _column_tables(uniq: np.ndarray, padded: Grid, runs: dict[str, np.ndarray], 
     per_offset = by_count.sum(axis=1)
     n_pairs = int(per_offset.sum())
     q, chunks, chunk_ends = _chunks(per_offset, n_pairs, k, pair_chunk_size)
-    base = chunk_ends - chunks * q
-    # Offset o's pairs of voxels with c neighbours follow those of voxels with fewer.
-    cursor = np.ascontiguousarray(np.cumsum(by_count, axis=1) - by_count + base[:, None])
-    row_start = np.cumsum(hist) - hist
-    product_start = np.cumsum(hist * np.arange(k + 1)) - hist * np.arange(k + 1)
-    pairs, product = _arena().take((int(chunk_ends[-1]),), np.int64), _arena().take((n_pairs,), np.int64)
+    pairs, product = arena.take((int(chunk_ends[-1]),), np.int64), arena.take((n_pairs,), np.int64)
     _c.column_pairs(col_start, col_mask, near, n_col, n_runs, voxel_col, voxel_z, bits_of, counts, rank, m,
-                    runs["run_of"], runs["step_of"], k, cursor, product_start, row_start, pairs, pairs.shape[0],
-                    product, n_pairs)
-    _c.pad_chunks(pairs, base, per_offset, chunk_ends, k)
+                    runs["run_of"], runs["step_of"], k, by_count, hist, chunk_ends - chunks * q, per_offset, chunk_ends,
+                    pairs, pairs.shape[0], product, n_pairs)
     return pairs, q, chunks, product, hist, order, rank
 
 
@@ -294,23 +297,42 @@ def _kernel_tables(uniq: np.ndarray, padded: Grid, offsets: tuple[tuple[int, ...
     return _merge_tables(uniq, runs, len(offsets), pair_chunk_size)
 
 
-def _pool_tables(sources: np.ndarray, runs: np.ndarray, order: np.ndarray, pool: PoolTables) -> dict[str, np.ndarray]:
-    """``preprocess.pool_tables`` of the grouped sources (int64[S], runs int64[G]) into the
-    destinations ``order`` int64[G] (the groups in the new order), in the scan's arena."""
-    buckets, g = len(pool.buckets), runs.shape[0]
+def _pool_sizes(runs: np.ndarray, buckets: int) -> np.ndarray:
+    """Destinations int64[buckets] per pooling bucket of the groups with runs int64[G] sources (called
+    right after the grouping, while ``runs`` is in cache)."""
     sizes = np.empty(buckets, np.int64)
-    _c.pool_sizes(runs, g, buckets, sizes)
+    _c.pool_sizes(runs, runs.shape[0], buckets, sizes)
+    return sizes
+
+
+def _pool_tables(uniq: np.ndarray, sources: np.ndarray, runs: np.ndarray, sizes: np.ndarray, order: np.ndarray,
+                 padded: Grid, pool: PoolTables) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """``preprocess.pool_tables`` of the grouped sources (sorted keys int64[G], sources int64[S], runs
+    int64[G], ``_pool_sizes``) into the destinations ``order`` int64[G] (the groups in the new order),
+    with each source's destination and the destinations' coordinates, in the scan's arena:
+    (coords int64[G, 4], source_rows int64[S], pooling feeds)."""
+    buckets, g, arena = len(pool.buckets), runs.shape[0], _arena()
     n_flat = int(np.sum(sizes << np.arange(buckets)))
-    flat, pool_rows = _arena().take((n_flat,), np.int64), _arena().take((g,), np.int64)
+    flat, pool_rows = arena.take((n_flat,), np.int64), arena.take((g,), np.int64)
+    source_rows, coords = arena.take((sources.shape[0],), np.int64), arena.take((g, 4), np.int64)
     _c.pool(sources, sources.shape[0], runs, g, order, sizes, buckets, flat, n_flat, pool_rows,
-            _arena().temp((g,), np.int64))
+            arena.temp((g,), np.int64), uniq, _i64(padded.dims), source_rows, coords)
     feeds, start = {}, 0
     for b, name in enumerate(pool.buckets):
         n = int(sizes[b]) << b
         feeds[name] = flat[start: start + n].reshape(-1, 1 << b)
         start += n
     feeds[pool.order] = pool_rows
-    return feeds
+    return coords, source_rows, feeds
+
+
+@functools.lru_cache(maxsize=64)
+def _chunk_kernels(kmap: KernelMap) -> np.ndarray:
+    """The kernel index int64[K] (the centre left out) of each neighbour offset of ``kmap``."""
+    kernel_index = np.arange(len(kmap.offsets) - 1, dtype=np.int64)
+    kernel_index[kernel_index >= kmap.centre] += 1
+    kernel_index.flags.writeable = False
+    return kernel_index
 
 
 def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables,
@@ -322,21 +344,18 @@ def build_grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables
     """
     mark = _arena().top
     uniq, sources, runs = _grouped(keys, padded.cells)
-    k = len(kmap.neighbours)
-    pairs, q, chunks, product, hist, order, rank = _kernel_tables(uniq, padded, tuple(kmap.neighbours),
-                                                                  pair_chunk_size)
-    kernel_index = np.arange(k, dtype=np.int64)
-    kernel_index[kernel_index >= kmap.centre] += 1
+    sizes = _pool_sizes(runs, len(pool.buckets))
+    neighbours = tuple(kmap.neighbours)
+    k = len(neighbours)
+    pairs, q, chunks, product, hist, order, _ = _kernel_tables(uniq, padded, neighbours, pair_chunk_size)
     feeds: dict[str, np.ndarray] = {kmap.pairs: pairs.reshape(-1, q),
-                                    kmap.chunk_offset: np.repeat(kernel_index, chunks)}
+                                    kmap.chunk_offset: np.repeat(_chunk_kernels(kmap), chunks)}
     start = 0
     for j in range(1, k + 1):
         n = int(hist[j]) * j
         feeds[kmap.buckets[j - 1]] = product[start: start + n].reshape(-1, j)
         start += n
-    feeds.update(_pool_tables(sources, runs, order, pool))
-    m = order.shape[0]
-    source_rows, coords = _arena().take((sources.shape[0],), np.int64), _arena().take((m, 4), np.int64)
-    _c.rows_and_coords(uniq, sources, sources.shape[0], runs, order, rank, m, _i64(padded.dims), source_rows, coords)
+    coords, source_rows, pool_feeds = _pool_tables(uniq, sources, runs, sizes, order, padded, pool)
+    feeds.update(pool_feeds)
     _arena().release(mark)  # the grid's temporaries
     return coords, source_rows, feeds

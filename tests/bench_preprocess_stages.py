@@ -15,7 +15,8 @@ ordering the feeds).
     python tests/bench_preprocess_stages.py [--config small|paper] [--repeats 20] [--compare oracle|compiled] [SCAN.bin]
 
 The compiled path's stages: its point pass computes the s-voxel keys with the features (counted
-under "crop + point features"); the column masks of a grid count as its lookup.
+under "crop + point features"); the column masks of a grid count as its lookup; its pooling kernel
+also writes the source → voxel rows and the coordinates (counted under "pool tables").
 """
 
 from __future__ import annotations
@@ -60,9 +61,9 @@ STAGES: dict[str, dict[str, list[str]]] = {
     # The compiled path's kernels: functions of its C extension, wrapped where the module calls them.
     "compiled": {
         "crop + point features": ["points_pass"],
-        "voxel keys, sort, unique": ["group", "coarse_keys", "rows_and_coords", "gather"],
+        "voxel keys, sort, unique": ["group", "coarse_keys", "gather"],
         "neighbour counts, lookups, reorder": ["columns", "count_order", "neighbours_merge"],
-        "kernel maps": ["column_pairs", "pad_chunks", "pair_tables"],
+        "kernel maps": ["column_pairs", "pair_tables"],
         "pool tables": ["pool_sizes", "pool"],
     },
 }
