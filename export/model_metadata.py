@@ -58,7 +58,9 @@ def evaluation_section(doc: dict[str, Any], source: str, checkpoint_sha256: str 
 
     Every entry that is a ``scan-eval`` result (it has ``num_scans`` and ``per_class``) becomes a set
     of ``EVALUATION_FIELDS``, or of the fields ``figures[set]`` lists (those that mean something for
-    that data); a file naming other weights (``weights_sha256``) is refused.
+    that data); an entry grouping such results (``{"synthetic_heldout": {"VLP-16": result, ...}}``,
+    one per sensor) gives one set per result, named ``group/name``. A file naming other weights
+    (``weights_sha256``) is refused.
     """
     named = doc.get("weights_sha256")
     if named is not None and named != checkpoint_sha256:
@@ -69,11 +71,25 @@ def evaluation_section(doc: dict[str, Any], source: str, checkpoint_sha256: str 
                                                for v in chosen.values()):
         raise ValueError(f"{source}: 'figures' must map a set name to a list of {', '.join(EVALUATION_FIELDS)}")
     sets = {name: {f: result[f] for f in chosen.get(name, EVALUATION_FIELDS) if f in result}
-            for name, result in doc.items()
-            if isinstance(result, dict) and "num_scans" in result and "per_class" in result}
+            for name, result in _results(doc)}
     if not sets:
         raise ValueError(f"{source}: holds no scan-eval result (an object of set name → scan-eval -o result)")
     return {"sets": sets, **{k: doc[k] for k in _EVALUATION_EXTRAS if k in doc}}
+
+
+def _is_result(entry: Any) -> bool:
+    return isinstance(entry, dict) and "num_scans" in entry and "per_class" in entry
+
+
+def _results(doc: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """(set name, scan-eval result) of the entries of ``doc`` that are results, or groups of them."""
+    out = []
+    for name, entry in doc.items():
+        if _is_result(entry):
+            out.append((name, entry))
+        elif isinstance(entry, dict) and entry and all(_is_result(v) for v in entry.values()):
+            out += [(f"{name}/{sub}", result) for sub, result in entry.items()]
+    return out
 
 
 def training_section(doc: dict[str, Any], source: str) -> dict[str, Any]:

@@ -51,6 +51,20 @@ def _eval_doc(sha: str | None) -> dict:
             "figures": {"other": ["num_scans", "miou"]}, "notes": {"other": "mIoU only"}}
 
 
+def test_grouped_results_become_one_set_each():
+    """A group of scan-eval results (one per sensor) gives a set per result, named group/name;
+    a group holding anything but results is not a set."""
+    doc = _eval_doc(None)
+    result = doc.pop("synthetic")
+    doc.pop("other")
+    doc["per_sensor"] = {"VLP-16": result, "OS1-64": dict(result, pq=0.25)}
+    doc["not_a_group"] = {"VLP-16": result, "label": "x"}
+    ev = evaluation_section(doc, "e.json", None)
+    assert sorted(ev["sets"]) == ["per_sensor/OS1-64", "per_sensor/VLP-16"]
+    assert ev["sets"]["per_sensor/OS1-64"]["pq"] == 0.25 and ev["sets"]["per_sensor/VLP-16"]["pq"] == 0.5
+    assert "per_class" not in ev["sets"]["per_sensor/VLP-16"]
+
+
 def test_a_model_file_with_the_old_config_key_loads_the_same(tmp_path, exported_small, tiny_scans):
     old = _with_old_config_key(exported_small.onnx_path, tmp_path / "old.onnx")
     assert "intensity_scale" in _meta(old)["config"]
