@@ -949,6 +949,59 @@ static PyObject *ground_height(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ----- the input summary: inputs.prepare_points' two passes in one -------------------------- */
+
+/* Over the n rows of float32 points (x, y, z, intensity at strides s0, s1): how many lie at
+ * exactly (0, 0, 0) (the no-return marker; -0.0 counts, NaN does not, as numpy's ==), and over the
+ * other rows how many intensities are finite, with their minimum and maximum (+inf / -inf when
+ * none is). Branch-free: the marker and finiteness tests select, they do not jump. */
+static void points_summary_impl(const char *base, Py_ssize_t n, Py_ssize_t s0, Py_ssize_t s1, int64_t *origin,
+                                int64_t *finite, float *lo, float *hi) {
+    int64_t no = 0, nf = 0;
+    float mn = INFINITY, mx = -INFINITY;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const char *r = base + i * s0;
+        float x = *(const float *)r, y = *(const float *)(r + s1), z = *(const float *)(r + 2 * s1);
+        float v = *(const float *)(r + 3 * s1);
+        uint32_t u;
+        memcpy(&u, &v, sizeof u);
+        int at0 = (x == 0.0f) & (y == 0.0f) & (z == 0.0f);
+        int ok = !at0 & ((u & 0x7f800000U) != 0x7f800000U);
+        no += at0;
+        nf += ok;
+        float a = ok ? v : INFINITY, b = ok ? v : -INFINITY;
+        mn = a < mn ? a : mn;
+        mx = b > mx ? b : mx;
+    }
+    *origin = no;
+    *finite = nf;
+    *lo = mn;
+    *hi = mx;
+}
+
+static PyObject *points_summary(PyObject *self, PyObject *args) {
+    PyObject *obj;
+    Py_buffer v;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "O", &obj)) return NULL;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_RECORDS_RO) != 0) return NULL;
+    PyObject *result = NULL;
+    const char *fmt = v.format ? v.format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    if (v.ndim != 2 || v.shape[1] < 4 || v.itemsize != 4 || strcmp(fmt, "f") != 0) {
+        PyErr_SetString(PyExc_ValueError, "points_summary: expected float32[N, >=4]");
+    } else {
+        int64_t origin, finite;
+        float lo, hi;
+        Py_BEGIN_ALLOW_THREADS
+        points_summary_impl(v.buf, v.shape[0], v.strides[0], v.strides[1], &origin, &finite, &lo, &hi);
+        Py_END_ALLOW_THREADS
+        result = Py_BuildValue("LLdd", (long long)origin, (long long)finite, (double)lo, (double)hi);
+    }
+    PyBuffer_Release(&v);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"radius_nearest", radius_nearest, METH_VARARGS,
      "radius_nearest(queries, candidates, itemsize, skip, radius, out): for each query (float64[Q, 3])\n"
@@ -982,6 +1035,10 @@ static PyMethodDef methods[] = {
      "ground_height(xyz, min_points, params) -> float | None: sensor_frame.ground_height_numpy on\n"
      "float32[N, >=3] points (any strides), params the float64 array of its constants\n"
      "(sensor_frame._GROUND_PARAMS); None where it gives None."},
+    {"points_summary", points_summary, METH_VARARGS,
+     "points_summary(points) -> (origin, finite, lo, hi): of float32[N, >=4] points (any strides), the\n"
+     "rows at exactly (0, 0, 0), and over the others the finite intensities (column 3), their minimum\n"
+     "and maximum (inf and -inf when there is none)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cleanup import compiled_kernels
 from .config import ScanConfig
 from .metadata import InputSpec
 from .preprocess import Prepared
@@ -105,8 +106,10 @@ class IntensityPolicy:
         if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"intensity_scale must be a positive finite number, got {self.scale!r}")
 
-    def apply(self, points: np.ndarray, name: str) -> tuple[np.ndarray, list[str]]:
-        """(points with the intensity the model gets, warnings). points: float32[N, >=4]."""
+    def apply(self, points: np.ndarray, name: str,
+              stats: tuple[int, float, float] | None = None) -> tuple[np.ndarray, list[str]]:
+        """(points with the intensity the model gets, warnings). points: float32[N, >=4]; stats: the
+        (count, min, max) of its finite intensities when known (see ``check``)."""
         if not self.config.use_intensity:
             return points, []  # pre-processing feeds the intensity-free model a constant itself
         if self.mode == "none":
@@ -116,7 +119,7 @@ class IntensityPolicy:
         if self.scale != 1.0:
             points = points.copy()
             points[:, 3] *= np.float32(self.scale)
-        problem = self.check(points[:, 3], name)
+        problem = self.check(points[:, 3], name, stats if self.scale == 1.0 else None)
         if problem is None:
             return points, []
         if self.strict:
@@ -124,14 +127,23 @@ class IntensityPolicy:
         logger.warning("%s", problem)
         return points, [InputWarning(problem, "intensity")]
 
-    def check(self, intensity: np.ndarray, name: str) -> str | None:
-        """None when the finite intensities lie in the declared range, else the message."""
+    def check(self, intensity: np.ndarray, name: str,
+              stats: tuple[int, float, float] | None = None) -> str | None:
+        """None when the finite intensities lie in the declared range, else the message.
+
+        stats: (count, min, max) of the finite values of ``intensity`` when already known (the
+        compiled input summary); the array is then read only to word a message.
+        """
         rng = self.spec.intensity_range
-        finite = intensity[np.isfinite(intensity)]
-        if rng is None or finite.size == 0:
+        if rng is None:
             return None
         lo, hi = rng
         tol = 1e-6 * max(1.0, abs(hi))
+        if stats is not None and (stats[0] == 0 or (stats[1] >= lo - tol and stats[2] <= hi + tol)):
+            return None
+        finite = intensity[np.isfinite(intensity)]
+        if finite.size == 0:
+            return None
         vmin, vmax = float(finite.min()), float(finite.max())
         if vmin >= lo - tol and vmax <= hi + tol:
             return None
@@ -214,16 +226,31 @@ def prepare_points(points: np.ndarray, policy: IntensityPolicy, *, name: str
                    ) -> tuple[np.ndarray, np.ndarray | None, list[str]]:
     """(points to pre-process, their rows in ``points`` or None for all, warnings).
 
-    Drops the no-return points (they get label 0) and applies the intensity policy.
+    Drops the no-return points (they get label 0) and applies the intensity policy. Where the
+    compiled kernels are built, one pass over the scan counts the no-return points and bounds the
+    intensities (``_postprocess_c.points_summary``); a scan with neither no-return points nor
+    intensities outside the range is then read only once, and the result is the same.
     """
-    origin = no_return_mask(points)
+    summary = _points_summary(points)
+    origin = no_return_mask(points) if summary is None or summary[0] else None
     rows = None
-    if origin.any():
+    if origin is not None and origin.any():
         rows = np.flatnonzero(~origin).astype(np.int64)
         points = points[rows]
         logger.debug("%s: %d no-return points at the origin get label 0", name, int(origin.sum()))
-    fed, warnings = policy.apply(points, name)
+    fed, warnings = policy.apply(points, name, None if summary is None else summary[1:])
     return fed, rows, warnings
+
+
+def _points_summary(points: np.ndarray) -> tuple[int, int, float, float] | None:
+    """(rows at (0, 0, 0), finite intensities of the other rows, their min, their max) of float32
+    [N, >=4] points in native byte order, by the compiled kernel; None without it or for another
+    array."""
+    kernels = compiled_kernels()
+    if (kernels is None or points.dtype != np.float32 or not points.dtype.isnative or points.ndim != 2
+            or points.shape[1] < 4):
+        return None
+    return kernels.points_summary(points)
 
 
 def _counts(prep: Prepared) -> tuple[int, list[int], int]:

@@ -19,6 +19,7 @@ height found.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -224,9 +225,10 @@ class SensorFrame:
         down[2, 3] = -h_model
         return cls(h_model, down @ base)
 
-    @property
+    @functools.cached_property
     def identity(self) -> bool:
-        return bool(np.allclose(self.model_from_sensor, np.eye(4), atol=0.0, rtol=0.0))
+        """Whether the transform is exactly the identity (asked three times a scan: computed once)."""
+        return bool(np.array_equal(self.model_from_sensor, np.eye(4)))
 
     def to_model(self, points: np.ndarray) -> np.ndarray:
         """points float32[N, >=4] in the user's sensor frame -> the same in the model's frame (a new
