@@ -192,10 +192,13 @@ static Grid make_grid(const double *lo, const double *hi, double radius, int64_t
  * rows of c, float32 or float64 [C, 3], `wide` for float64; lo, hi their bounding box) with
  * squared distance <= r2 (float64, ((dx*dx + dy*dy) + dz*dz)), the lowest row on ties, else -1.
  * The candidates are counting-sorted into a dense grid (make_grid); a query scans the cells its
- * radius box overlaps. The scratch memory is int32 and only what is used is touched: on these
- * sizes fresh pages cost more than the search. Returns 0, or -1 on memory failure. */
+ * radius box overlaps. With labels (qlab[Q] of the queries, clab by candidate row; NULL: none) a
+ * query only sees the candidates of its own label. The scratch memory is int32 and only what is
+ * used is touched: on these sizes fresh pages cost more than the search. Returns 0, or -1 on
+ * memory failure. */
 static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, const int32_t *rows, int64_t m,
-                       const double *lo, const double *hi, double radius, int64_t *out, Scratch *s) {
+                       const double *lo, const double *hi, double radius, const int64_t *qlab,
+                       const int64_t *clab, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || m == 0) return 0;
     int64_t limit = CELLS_PER_CANDIDATE * m + MIN_CELLS;
@@ -235,6 +238,7 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
                 int64_t row0 = (ix * g.dims[1] + iy) * g.dims[2];
                 for (int32_t j = start[row0 + a[2]]; j < start[row0 + b[2] + 1]; j++) {
                     int64_t r = order[j]; /* ascending within a cell, not across cells */
+                    if (qlab && clab[r] != qlab[i]) continue;
                     double dx = p[0] - coord(c, wide, r, 0), dy = p[1] - coord(c, wide, r, 1);
                     double dz = p[2] - coord(c, wide, r, 2);
                     double d2 = dx * dx + dy * dy;
@@ -260,7 +264,7 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
     if (!rows) return -1;
     double lo[3], hi[3];
     int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
-    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out, s);
+    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -298,12 +302,75 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
-/* The fed points (float32[F, ncol], x y z first) that are not one of the in-range rows, are
- * finite and lie within the radius of the box lo..hi (squared float64 gap ((gx*gx + gy*gy) +
- * gz*gz) <= radius**2) and have an in-range point (float32[M, 3], those strictly inside `skip` left
- * out) within the radius: their rows, ascending, into idx and the row of the nearest such point
- * (radius_nearest_impl) into near; *found says how many. Only what is written is touched. Returns
- * 0, -1 on memory failure, -2 when an in-range index lies outside 0..F-1. */
+/* For each dropped point (rows drop[D] of xyz, float32[N, 3]) the row of the nearest kept point
+ * (rows kept[K]) of the same class (label[N]) within the radius, the lowest row on ties, else -1,
+ * into out[D]: cleanup._join_targets' per-class radius searches as one search over one grid.
+ * Returns 0, -1 on memory failure, -2 when a row lies outside 0..N-1. */
+static int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
+                             Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
+    for (Py_ssize_t i = 0; i < nd; i++) {
+        out[i] = -1;
+        if (drop[i] < 0 || drop[i] >= n) return -2;
+    }
+    for (Py_ssize_t j = 0; j < nk; j++) {
+        if (kept[j] < 0 || kept[j] >= n) return -2;
+    }
+    if (nd == 0 || nk == 0) return 0;
+    double *q = scratch_get(s, sizeof(double) * 3 * nd, 0);
+    int64_t *qlab = scratch_get(s, sizeof(int64_t) * nd, 0);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * nk, 0);
+    if (!q || !qlab || !rows) return -1;
+    for (Py_ssize_t i = 0; i < nd; i++) {
+        for (int k = 0; k < 3; k++) q[3 * i + k] = (double)xyz[3 * drop[i] + k];
+        qlab[i] = label[drop[i]];
+    }
+    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (Py_ssize_t j = 0; j < nk; j++) {
+        rows[j] = (int32_t)kept[j];
+        for (int k = 0; k < 3; k++) { /* selects, not branches */
+            double v = (double)xyz[3 * kept[j] + k];
+            lo[k] = v < lo[k] ? v : lo[k];
+            hi[k] = v > hi[k] ? v : hi[k];
+        }
+    }
+    return search_rows(q, nd, xyz, 0, rows, nk, lo, hi, radius, qlab, label, out, s);
+}
+
+static PyObject *join_nearest(PyObject *self, PyObject *args) {
+    Py_buffer xyz, drop, kept, label, out;
+    double radius;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*dw*", &xyz, &drop, &kept, &label, &radius, &out)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = xyz.len / (Py_ssize_t)(3 * sizeof(float)), nd = drop.len / (Py_ssize_t)sizeof(int64_t);
+    Py_ssize_t nk = kept.len / (Py_ssize_t)sizeof(int64_t);
+    if (xyz.len != n * (Py_ssize_t)(3 * sizeof(float)) || n >= INT32_MAX ||
+        drop.len != nd * (Py_ssize_t)sizeof(int64_t) || kept.len != nk * (Py_ssize_t)sizeof(int64_t) ||
+        label.len != n * (Py_ssize_t)sizeof(int64_t) || out.len != drop.len) {
+        PyErr_SetString(PyExc_ValueError, "join_nearest: expected float32[N < 2^31, 3], int64[D], int64[K], "
+                        "int64[N], int64[D]");
+    } else if (!(radius >= 0.0) || !isfinite(radius)) {
+        PyErr_SetString(PyExc_ValueError, "join_nearest: the radius must be finite and >= 0");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = join_nearest_impl(xyz.buf, n, drop.buf, nd, kept.buf, nk, label.buf, radius, out.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "join_nearest: a row is out of bounds");
+        else result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&xyz);
+    PyBuffer_Release(&drop);
+    PyBuffer_Release(&kept);
+    PyBuffer_Release(&label);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 /* Appends fed row i to the queries (q, qrow at *nq) when it is finite and its squared float64 gap
  * to the box ((gx*gx + gy*gy) + gz*gz) is at most r2. */
 static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, const double *box, double r2, double *q,
@@ -1009,6 +1076,10 @@ static PyMethodDef methods[] = {
      "inside the box skip = float64[lo_x, lo_y, lo_z, hi_x, hi_y, hi_z] left out) within `radius`\n"
      "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out\n"
      "(int64[Q])."},
+    {"join_nearest", join_nearest, METH_VARARGS,
+     "join_nearest(xyz, drop, kept, label, radius, out): for each dropped row (int64[D]) of the points\n"
+     "(float32[N, 3]) the nearest kept row (int64[K]) of the same label (int64[N]) within `radius`\n"
+     "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out (int64[D])."},
     {"outside_nearest", outside_nearest, METH_VARARGS,
      "outside_nearest(fed, ncol, in_range, points, box, skip, radius, idx, near) -> K: the fed points\n"
      "(float32[F, ncol]) outside the in-range rows (int64[M]), finite, within `radius` of the box\n"

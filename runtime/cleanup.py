@@ -275,8 +275,19 @@ def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.n
 def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, drop_pts: np.ndarray,
                   kept_pts: np.ndarray, radius: float) -> np.ndarray:
     """int32[len(drop_pts)]: for each dropped point, the instance of the nearest kept point of the
-    same class within ``radius`` metres (3-D; the lowest index on ties), or 0."""
+    same class within ``radius`` metres (3-D; the lowest index on ties), or 0. One compiled search
+    over all classes when the extension is built (a class loop of small numpy calls costs about a
+    millisecond after the graph has run: cold caches), else one radius search per class."""
     target = np.zeros(drop_pts.shape[0], dtype=np.int32)
+    kernels = compiled_kernels()
+    if (kernels is not None and xyz.dtype == np.float32 and xyz.flags.c_contiguous and semantic.dtype == np.int64
+            and semantic.flags.c_contiguous):
+        near = np.empty(drop_pts.shape[0], dtype=np.int64)
+        kernels.join_nearest(xyz, np.ascontiguousarray(drop_pts, np.int64), np.ascontiguousarray(kept_pts, np.int64),
+                             semantic, float(radius), near)
+        found = near >= 0
+        target[found] = instance[near[found]]
+        return target
     drop_cls, kept_cls = semantic[drop_pts], semantic[kept_pts]
     for cls in np.unique(drop_cls):
         qi = np.flatnonzero(drop_cls == cls)

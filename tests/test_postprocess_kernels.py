@@ -2,7 +2,8 @@
 
 Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
 take through the id table, then the packing) for the assemble kernel; ``argmax + 1`` and
-``flatnonzero`` for the classes kernel; the numpy fallback of
+``flatnonzero`` for the classes kernel; a point-by-point search and the per-class numpy searches
+for the join of dropped points; the numpy fallback of
 ``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
 order and shuffled (the kernel's two ways of finding the rows outside them).
 """
@@ -104,3 +105,45 @@ def test_classes_and_thing_rows(monkeypatch):
     for bad in (19, -1):
         with pytest.raises(ValueError, match=r"semantic_argmax must lie in 0..18 .* got \[-?\d+, \d+\]"):
             _classes(np.r_[argmax, bad], np.arange(1, 9), 19)
+
+
+def _join_brute(xyz, semantic, instance, drop, kept, radius):
+    """Point by point: the instance of the nearest kept point of the same class within the radius
+    (float64 (dx² + dy²) + dz², the lowest row on ties: argmin's first), else 0."""
+    out = np.zeros(drop.size, dtype=np.int32)
+    p = xyz.astype(np.float64)
+    for i, d in enumerate(drop):
+        same = kept[semantic[kept] == semantic[d]]
+        if same.size == 0:
+            continue
+        e = p[same] - p[d]
+        d2 = (e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]) + e[:, 2] * e[:, 2]
+        j = int(np.argmin(d2))
+        if d2[j] <= radius * radius:
+            out[i] = instance[same[j]]
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_join_of_dropped_points_one_search_for_all_classes(monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    n = 1500
+    # A coarse lattice: many equal distances, so the lowest-row rule decides.
+    xyz = (rng.integers(-8, 8, (n, 3)) * 0.5).astype(np.float32) if seed == 0 else \
+        rng.normal(0, 3, (n, 3)).astype(np.float32)
+    semantic = rng.integers(1, 6, n).astype(np.int64)
+    instance = rng.integers(1, 40, n).astype(np.int32)
+    rows = rng.permutation(n)
+    drop, kept = np.sort(rows[:300]), np.sort(rows[300:700])
+    semantic[drop[:20]] = 9  # a class with no kept point
+    for radius in (0.0, 0.5, 2.0, 50.0):
+        got, want = _both_paths(monkeypatch, cleanup._join_targets, xyz, semantic, instance, drop, kept, radius)
+        assert got.dtype == want.dtype == np.int32
+        assert np.array_equal(got, want), radius
+        assert np.array_equal(got, _join_brute(xyz, semantic, instance, drop, kept, radius)), radius
+    empty = np.zeros(0, np.int64)
+    for d, k in ((empty, kept), (drop, empty)):
+        got, want = _both_paths(monkeypatch, cleanup._join_targets, xyz, semantic, instance, d, k, 2.0)
+        assert np.array_equal(got, want) and not got.any()
+    with pytest.raises(ValueError, match="out of bounds"):
+        cleanup.compiled_kernels().join_nearest(xyz, np.array([n]), kept, semantic, 2.0, np.empty(1, np.int64))
