@@ -1016,6 +1016,111 @@ static PyObject *ground_height(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ----- the centroid cells: postprocess._check_heatmap's grid checks and the max-pool NMS ------ */
+
+/* The linear cells ix * h + iy of the m (ix, iy) pairs (int64[M, 2]) into lin. Returns 0, 1
+ * when a pair lies off the w x h grid, 2 when a cell is listed twice (the caller words either
+ * error), -1 on memory failure. */
+static int bev_cells_impl(const int64_t *coords, Py_ssize_t m, int64_t w, int64_t h, int64_t *lin, Scratch *s) {
+    int off = 0;
+    for (Py_ssize_t i = 0; i < m; i++) { /* selects, not branches: SIMD lanes */
+        int64_t x = coords[2 * i], y = coords[2 * i + 1];
+        off |= (x < 0) | (x >= w) | (y < 0) | (y >= h);
+        lin[i] = x * h + y;
+    }
+    if (off) return 1;
+    unsigned char *seen = scratch_get(s, (size_t)(w * h), 1);
+    if (!seen) return -1;
+    int dup = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        dup |= seen[lin[i]];
+        seen[lin[i]] = 1;
+    }
+    return dup ? 2 : 0;
+}
+
+static PyObject *bev_cells(PyObject *self, PyObject *args) {
+    Py_buffer coords, lin;
+    Py_ssize_t w, h;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*nnw*", &coords, &w, &h, &lin)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
+    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || coords.len != 2 * lin.len || w < 1 || h < 1 ||
+        w > (1 << 20) || h > (1 << 20)) {
+        PyErr_SetString(PyExc_ValueError, "bev_cells: expected int64[M, 2], 1 <= w, h <= 2^20, int64[M]");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = bev_cells_impl(coords.buf, m, w, h, lin.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else result = PyLong_FromLong(rc);
+    }
+    PyBuffer_Release(&coords);
+    PyBuffer_Release(&lin);
+    return result;
+}
+
+/* The cells (heat float32[M] at the distinct linear cells lin, ix * h + iy, on the w x h grid)
+ * that no occupied cell of the kernel x kernel window centred on them exceeds, with a score above
+ * thr (float32 comparisons): their indices, ascending, into keep. Returns how many, -1 on memory
+ * failure. A cell equal to the window's maximum is kept, as numpy's heat >= pooled keeps it. */
+static Py_ssize_t nms_cells_impl(const float *heat, const int64_t *lin, Py_ssize_t m, int64_t w, int64_t h, int64_t r,
+                                 float thr, int64_t *keep, Scratch *s) {
+    float *grid = scratch_get(s, sizeof(float) * (size_t)(w * h), 0);
+    if (!grid) return -1;
+    for (int64_t c = 0; c < w * h; c++) grid[c] = -INFINITY;
+    for (Py_ssize_t i = 0; i < m; i++) grid[lin[i]] = heat[i];
+    Py_ssize_t k = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        float v = heat[i];
+        if (!(v > thr)) continue;
+        int64_t ix = lin[i] / h, iy = lin[i] - ix * h, greater = 0;
+        int64_t x0 = ix - r < 0 ? 0 : ix - r, x1 = ix + r >= w ? w - 1 : ix + r;
+        int64_t y0 = iy - r < 0 ? 0 : iy - r, y1 = iy + r >= h ? h - 1 : iy + r;
+        for (int64_t x = x0; x <= x1; x++) {
+            const float *row = grid + x * h;
+            for (int64_t y = y0; y <= y1; y++) greater |= row[y] > v;
+        }
+        keep[k] = i;
+        k += !greater;
+    }
+    return k;
+}
+
+static PyObject *nms_cells(PyObject *self, PyObject *args) {
+    Py_buffer heat, lin, keep;
+    Py_ssize_t w, h, kernel;
+    double thr;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*nnndw*", &heat, &lin, &w, &h, &kernel, &thr, &keep)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
+    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || heat.len != m * (Py_ssize_t)sizeof(float) ||
+        keep.len != lin.len || w < 1 || h < 1 || w > (1 << 20) || h > (1 << 20) || kernel < 1 || kernel % 2 == 0) {
+        PyErr_SetString(PyExc_ValueError, "nms_cells: expected float32[M], int64[M] cells of the w x h grid, an odd "
+                        "kernel, int64[M]");
+    } else {
+        Py_ssize_t k;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        k = nms_cells_impl(heat.buf, lin.buf, m, w, h, kernel / 2, (float)thr, keep.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (k < 0) PyErr_NoMemory();
+        else result = PyLong_FromSsize_t(k);
+    }
+    PyBuffer_Release(&heat);
+    PyBuffer_Release(&lin);
+    PyBuffer_Release(&keep);
+    return result;
+}
+
 /* ----- the input summary: inputs.prepare_points' two passes in one -------------------------- */
 
 /* Over the n rows of float32 points (x, y, z, intensity at strides s0, s1): how many lie at
@@ -1106,6 +1211,14 @@ static PyMethodDef methods[] = {
      "ground_height(xyz, min_points, params) -> float | None: sensor_frame.ground_height_numpy on\n"
      "float32[N, >=3] points (any strides), params the float64 array of its constants\n"
      "(sensor_frame._GROUND_PARAMS); None where it gives None."},
+    {"bev_cells", bev_cells, METH_VARARGS,
+     "bev_cells(coords, w, h, lin) -> status: the linear cells ix * h + iy of the (ix, iy) pairs\n"
+     "(int64[M, 2]) into lin (int64[M]); 0, or 1 when a pair lies off the w x h grid, 2 when a cell\n"
+     "is listed twice."},
+    {"nms_cells", nms_cells, METH_VARARGS,
+     "nms_cells(heat, lin, w, h, kernel, threshold, keep) -> K: the indices, ascending, of the cells\n"
+     "(float32[M] scores at the distinct int64[M] cells of the w x h grid) that no occupied cell of\n"
+     "the kernel x kernel window exceeds and whose score exceeds float32(threshold), into keep[:K]."},
     {"points_summary", points_summary, METH_VARARGS,
      "points_summary(points) -> (origin, finite, lo, hi): of float32[N, >=4] points (any strides), the\n"
      "rows at exactly (0, 0, 0), and over the others the finite intensities (column 3), their minimum\n"

@@ -1,11 +1,13 @@
-"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the nearest-centroid search,
-the classes from the graph's argmax and the per-point outputs run in the optional compiled kernels
-(``_postprocess_c``) when they are built, with the same results bit for bit.
+"""SCAN panoptic post-processing (paper, "Panoptic Inference") in numpy; the heatmap's cell checks and
+NMS, the nearest-centroid search, the classes from the graph's argmax and the per-point outputs run
+in the optional compiled kernels (``_postprocess_c``) when they are built, with the same results bit
+for bit.
 
 The graph gives per-point semantic logits and (x, y) offsets to the instance centroid, and one
 centroid score per occupied BEV cell. This module turns them into panoptic labels:
 
-1. ``find_centroids``: sparse kernel x kernel (3 x 3) max-pool NMS on the BEV heatmap; a cell
+1. ``find_centroids``: sparse kernel x kernel (3 x 3) max-pool NMS on the BEV heatmap (compiled:
+   each cell tested against its window's occupied cells, the same cells kept); a cell
    survives when its score is unchanged by the pooling (it equals the maximum over the occupied
    cells of its window) and exceeds the threshold; the top K survivors by score are the
    centroids.
@@ -63,6 +65,10 @@ _GRID_MAX_PAIRS = 1 << 20
 _GRID_MAX_WIDTH = 32
 # Beyond this many metres a float32 squared distance might overflow; the brute force takes over.
 _GRID_MAX_COORD = 1e15
+# The compiled NMS tests every cell of the window (the numpy path is separable): up to 9 x 9 cells,
+# on BEV grids of up to 2^26 cells (its dense score grid: 256 MiB at most).
+_COMPILED_MAX_KERNEL = 9
+_COMPILED_MAX_CELLS = 1 << 26
 
 
 @dataclass(frozen=True)
@@ -122,8 +128,13 @@ def _check_heatmap(heatmap: np.ndarray, bev_coords: np.ndarray,
     m = heat.shape[0]
     coords = check_array(bev_coords, "bev_coords", shape=(m, 2), kind="integer",
                          doc=f"ix, iy; M = len(heatmap) = {m}")
-    coords = coords.astype(np.int64, copy=False)
+    coords = np.ascontiguousarray(coords, dtype=np.int64)
     w, h = config.bev_shape
+    kernels = compiled_kernels()
+    if kernels is not None and m and w * h <= _COMPILED_MAX_CELLS:
+        lin = np.empty(m, dtype=np.int64)
+        if kernels.bev_cells(coords, w, h, lin) == 0:  # else the passes below word the error
+            return check_array(heat, "heatmap", finite=True), lin
     if coords.size:
         lo, hi = coords.min(axis=0), coords.max(axis=0)
         if lo.min() < 0 or hi[0] >= w or hi[1] >= h:
@@ -185,11 +196,17 @@ def _find_centroid_cells(heat: np.ndarray, lin: np.ndarray, config: ScanConfig, 
     w, h = config.bev_shape
     if heat.size == 0 or top_k == 0:
         return np.zeros(0, dtype=np.int64)
-    grid = np.full(w * h, -np.inf, dtype=np.float32)
-    grid[lin] = heat
-    pooled = _window_max(grid.reshape(w, h), kernel).reshape(-1)[lin]
-    # pooled >= heat always; equality is "unchanged by the pooling" (plateaus keep every cell).
-    keep = np.flatnonzero((heat >= pooled) & (heat > np.float32(threshold)))
+    kernels = compiled_kernels()
+    if kernels is not None and kernel <= _COMPILED_MAX_KERNEL and w * h <= _COMPILED_MAX_CELLS:
+        keep = np.empty(heat.shape[0], dtype=np.int64)
+        keep = keep[:kernels.nms_cells(np.ascontiguousarray(heat), lin, w, h, kernel, float(np.float32(threshold)),
+                                       keep)]
+    else:
+        grid = np.full(w * h, -np.inf, dtype=np.float32)
+        grid[lin] = heat
+        pooled = _window_max(grid.reshape(w, h), kernel).reshape(-1)[lin]
+        # pooled >= heat always; equality is "unchanged by the pooling" (plateaus keep every cell).
+        keep = np.flatnonzero((heat >= pooled) & (heat > np.float32(threshold)))
     # lexsort: last key is primary; -score is exact in float32, cell index breaks ties.
     order = keep[np.lexsort((lin[keep], -heat[keep]))]
     return order[:top_k]

@@ -16,7 +16,8 @@ from compiled_path import require_compiled_searches
 
 from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
-from scan.runtime.postprocess import _classes, scan_outputs
+from scan.runtime.config import ScanConfig
+from scan.runtime.postprocess import _classes, find_centroids, scan_outputs
 from scan.runtime.validate import _all_finite, check_array
 
 
@@ -147,3 +148,54 @@ def test_join_of_dropped_points_one_search_for_all_classes(monkeypatch, seed):
         assert np.array_equal(got, want) and not got.any()
     with pytest.raises(ValueError, match="out of bounds"):
         cleanup.compiled_kernels().join_nearest(xyz, np.array([n]), kept, semantic, 2.0, np.empty(1, np.int64))
+
+
+def _centroids_both(monkeypatch, heat, coords, config, **kw):
+    got = find_centroids(heat, coords, config, **kw)
+    monkeypatch.setattr(cleanup, "_compiled", None)
+    want = find_centroids(heat, coords, config, **kw)
+    monkeypatch.undo()
+    return got, want
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_centroid_cells_and_nms_match_numpy(monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    config = ScanConfig()
+    w, h = config.bev_shape
+    edges = np.r_[np.arange(40), w * h - 1 - np.arange(40), np.arange(0, w * h, h)]  # corners, edges
+    cells = rng.permutation(np.unique(np.r_[rng.choice(w * h, size=4000, replace=False), edges]))
+    m = cells.size
+    coords = np.stack([cells // h, cells % h], axis=1)
+    heat = rng.choice(np.float32([0.05, 0.1, 0.3, 0.5, 0.9]), m) if seed == 0 else rng.random(m, dtype=np.float32)
+    for kernel in (1, 3, 5, 9, 11):
+        for threshold in (0.1, 0.45):
+            (c1, s1), (c2, s2) = _centroids_both(monkeypatch, heat, coords, config, kernel=kernel,
+                                                 threshold=threshold, top_k=32767)
+            assert c1.tobytes() == c2.tobytes() and s1.tobytes() == s2.tobytes(), (kernel, threshold)
+            assert s1.size > 0
+    strided = np.repeat(heat, 2)[::2]
+    (c1, _), (c2, _) = _centroids_both(monkeypatch, strided, coords, config)
+    assert c1.tobytes() == c2.tobytes()
+
+
+def test_bad_heatmap_cells_give_the_same_errors(monkeypatch):
+    config = ScanConfig()
+    w, h = config.bev_shape
+    coords = np.array([[0, 0], [3, 4], [w - 1, h - 1]])
+    heat = np.float32([0.5, 0.6, 0.7])
+    cases = [(np.array([[0, 0], [3, h], [1, 1]]), heat, "must lie on the"),
+             (np.array([[0, 0], [-1, 4], [1, 1]]), heat, "must lie on the"),
+             (np.array([[0, 0], [3, 4], [3, 4]]), heat, "lists cell"),
+             (np.array([[0, 0], [3, 4], [3, 4]]), np.float32([0.5, np.nan, 0.7]), "NaN"),
+             (coords, np.float32([0.5, np.inf, 0.7]), "infinite")]
+    for c, hm, match in cases:
+        texts = []
+        for compiled in (True, False):
+            with monkeypatch.context() as mp:
+                if not compiled:
+                    mp.setattr(cleanup, "_compiled", None)
+                with pytest.raises(ValueError, match=match) as err:
+                    find_centroids(hm, c, config)
+            texts.append(str(err.value))
+        assert texts[0] == texts[1]
