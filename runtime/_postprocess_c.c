@@ -1131,6 +1131,31 @@ static void points_summary_impl(const char *base, Py_ssize_t n, Py_ssize_t s0, P
                                 int64_t *finite, float *lo, float *hi) {
     int64_t no = 0, nf = 0;
     float mn = INFINITY, mx = -INFINITY;
+    if (s1 == (Py_ssize_t)sizeof(float) && s0 == 4 * (Py_ssize_t)sizeof(float) && n < INT32_MAX) {
+        /* Packed x, y, z, intensity rows (a .bin scan): the intensity's bits as an int32 ordered as
+         * the floats are, so that the minimum and maximum are integer selects (SIMD lanes). */
+        const uint32_t *u = (const uint32_t *)base;
+        int32_t lo = INT32_MAX, hi = INT32_MIN, cnt0 = 0, cntf = 0;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            uint32_t x = u[4 * i] << 1, y = u[4 * i + 1] << 1, z = u[4 * i + 2] << 1, v = u[4 * i + 3];
+            int32_t at0 = (x | y | z) == 0; /* +0 or -0 on every axis */
+            int32_t ok = !at0 & ((v & 0x7f800000U) != 0x7f800000U);
+            int32_t key = (int32_t)(v ^ ((uint32_t)((int32_t)v >> 31) >> 1)); /* order of the floats */
+            cnt0 += at0;
+            cntf += ok;
+            int32_t a = ok ? key : INT32_MAX, b = ok ? key : INT32_MIN;
+            lo = a < lo ? a : lo;
+            hi = b > hi ? b : hi;
+        }
+        no = cnt0;
+        nf = cntf;
+        if (nf) {
+            uint32_t a = (uint32_t)(lo ^ (int32_t)((uint32_t)(lo >> 31) >> 1)), b = (uint32_t)(hi ^ (int32_t)((uint32_t)(hi >> 31) >> 1));
+            memcpy(&mn, &a, sizeof mn);
+            memcpy(&mx, &b, sizeof mx);
+        }
+        n = 0; /* done */
+    }
     for (Py_ssize_t i = 0; i < n; i++) {
         const char *r = base + i * s0;
         float x = *(const float *)r, y = *(const float *)(r + s1), z = *(const float *)(r + 2 * s1);
