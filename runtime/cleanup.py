@@ -302,7 +302,7 @@ def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, d
 
 def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, scores: np.ndarray, *,
                      min_points: int, min_score: float, join_radius: float, small_points: int = 0,
-                     small_min_score: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     small_min_score: float = 0.0, members: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Drop small and low-score instances.
 
     xyz: float32[N, 3] metres; semantic: int64[N] classes (one per instance); instance: int32[N],
@@ -311,12 +311,14 @@ def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
     ``min_score``, or it has fewer than ``small_points`` points and a score below
     ``small_min_score`` (a small instance must be a confident one). A point of a dropped instance
     joins the kept instance of the nearest point of its own class within ``join_radius`` metres
-    (0: never), else it gets instance 0.
+    (0: never), else it gets instance 0. members: int64, the rows where ``instance`` is not 0,
+    ascending, when the caller knows them (saves a pass over all N points).
 
     Returns (instance int32[N], renumbered 1..K'' in the kept instances' order; kept bool[K]).
     """
     k = scores.shape[0]
-    members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
+    if members is None:
+        members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
     ids = instance[members]
     counts = np.bincount(ids, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)

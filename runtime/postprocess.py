@@ -533,7 +533,7 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     instance, big = filter_instances(xyz, semantic, instance, scores, min_points=config.min_instance_points,
                                      min_score=config.instance_min_score, join_radius=config.instance_join_radius,
                                      small_points=config.small_instance_points,
-                                     small_min_score=config.small_instance_min_score)
+                                     small_min_score=config.small_instance_min_score, members=thing_idx)
     logger.debug("postprocess: %d points, %d thing points, %d of %d centroids kept, %d of them big enough",
                  xyz.shape[0], thing_idx.size, int(kept.sum()), sel.size, int(big.sum()))
     if given is None:
