@@ -214,6 +214,19 @@ def test_postprocess_paths_times_every_path_on_equal_labels(tiny_scans: list[np.
         assert {k: len(v) for k, v in t.items()} == {"post": 2, "ground": 2, "post_cpu": 2, "ground_cpu": 2}
 
 
+def test_predictor_stages_times_every_stage(tiny_scans: list[np.ndarray]) -> None:
+    """Three rounds on a small scan: every stage and the sum timed, the labels those of the Predictor."""
+    from predictor_stages import STAGES, time_stages
+
+    from scan.runtime.predictor import Predictor
+
+    times, labels = time_stages(tiny_scans[0], None, repeats=3)
+    assert set(times) == {*STAGES, "sum"}
+    assert all(len(t["cpu"]) == len(t["wall"]) == 3 for t in times.values())
+    np.testing.assert_allclose(times["sum"]["cpu"], np.sum([times[s]["cpu"] for s in STAGES], axis=0))
+    np.testing.assert_array_equal(labels, Predictor(None, threads=2)(tiny_scans[0]).labels)
+
+
 def test_drive_assoc_oracle_and_shuffled_ids() -> None:
     from drive_assoc import oracle_ids, shuffled_ids
 
