@@ -1026,7 +1026,7 @@ static int bev_cells_impl(const int64_t *coords, Py_ssize_t m, int64_t w, int64_
     for (Py_ssize_t i = 0; i < m; i++) { /* selects, not branches: SIMD lanes */
         int64_t x = coords[2 * i], y = coords[2 * i + 1];
         off |= (x < 0) | (x >= w) | (y < 0) | (y >= h);
-        lin[i] = x * h + y;
+        lin[i] = (int64_t)((uint64_t)x * (uint64_t)h + (uint64_t)y); /* wraps off the grid: unused then */
     }
     if (off) return 1;
     unsigned char *seen = scratch_get(s, (size_t)(w * h), 1);

@@ -186,6 +186,7 @@ def test_bad_heatmap_cells_give_the_same_errors(monkeypatch):
     heat = np.float32([0.5, 0.6, 0.7])
     cases = [(np.array([[0, 0], [3, h], [1, 1]]), heat, "must lie on the"),
              (np.array([[0, 0], [-1, 4], [1, 1]]), heat, "must lie on the"),
+             (np.array([[0, 0], [2 ** 62, 4], [1, -2 ** 63]]), heat, "must lie on the"),
              (np.array([[0, 0], [3, 4], [3, 4]]), heat, "lists cell"),
              (np.array([[0, 0], [3, 4], [3, 4]]), np.float32([0.5, np.nan, 0.7]), "NaN"),
              (coords, np.float32([0.5, np.inf, 0.7]), "infinite")]
