@@ -192,10 +192,13 @@ static Grid make_grid(const double *lo, const double *hi, double radius, int64_t
  * rows of c, float32 or float64 [C, 3], `wide` for float64; lo, hi their bounding box) with
  * squared distance <= r2 (float64, ((dx*dx + dy*dy) + dz*dz)), the lowest row on ties, else -1.
  * The candidates are counting-sorted into a dense grid (make_grid); a query scans the cells its
- * radius box overlaps. The scratch memory is int32 and only what is used is touched: on these
- * sizes fresh pages cost more than the search. Returns 0, or -1 on memory failure. */
+ * radius box overlaps. With labels (qlab[Q] of the queries, clab by candidate row; NULL: none) a
+ * query only sees the candidates of its own label. The scratch memory is int32 and only what is
+ * used is touched: on these sizes fresh pages cost more than the search. Returns 0, or -1 on
+ * memory failure. */
 static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, const int32_t *rows, int64_t m,
-                       const double *lo, const double *hi, double radius, int64_t *out, Scratch *s) {
+                       const double *lo, const double *hi, double radius, const int64_t *qlab,
+                       const int64_t *clab, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || m == 0) return 0;
     int64_t limit = CELLS_PER_CANDIDATE * m + MIN_CELLS;
@@ -235,6 +238,7 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
                 int64_t row0 = (ix * g.dims[1] + iy) * g.dims[2];
                 for (int32_t j = start[row0 + a[2]]; j < start[row0 + b[2] + 1]; j++) {
                     int64_t r = order[j]; /* ascending within a cell, not across cells */
+                    if (qlab && clab[r] != qlab[i]) continue;
                     double dx = p[0] - coord(c, wide, r, 0), dy = p[1] - coord(c, wide, r, 1);
                     double dz = p[2] - coord(c, wide, r, 2);
                     double d2 = dx * dx + dy * dy;
@@ -260,7 +264,7 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
     if (!rows) return -1;
     double lo[3], hi[3];
     int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
-    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, out, s);
+    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -298,12 +302,75 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
-/* The fed points (float32[F, ncol], x y z first) that are not one of the in-range rows, are
- * finite and lie within the radius of the box lo..hi (squared float64 gap ((gx*gx + gy*gy) +
- * gz*gz) <= radius**2) and have an in-range point (float32[M, 3], those strictly inside `skip` left
- * out) within the radius: their rows, ascending, into idx and the row of the nearest such point
- * (radius_nearest_impl) into near; *found says how many. Only what is written is touched. Returns
- * 0, -1 on memory failure, -2 when an in-range index lies outside 0..F-1. */
+/* For each dropped point (rows drop[D] of xyz, float32[N, 3]) the row of the nearest kept point
+ * (rows kept[K]) of the same class (label[N]) within the radius, the lowest row on ties, else -1,
+ * into out[D]: cleanup._join_targets' per-class radius searches as one search over one grid.
+ * Returns 0, -1 on memory failure, -2 when a row lies outside 0..N-1. */
+static int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
+                             Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
+    for (Py_ssize_t i = 0; i < nd; i++) {
+        out[i] = -1;
+        if (drop[i] < 0 || drop[i] >= n) return -2;
+    }
+    for (Py_ssize_t j = 0; j < nk; j++) {
+        if (kept[j] < 0 || kept[j] >= n) return -2;
+    }
+    if (nd == 0 || nk == 0) return 0;
+    double *q = scratch_get(s, sizeof(double) * 3 * nd, 0);
+    int64_t *qlab = scratch_get(s, sizeof(int64_t) * nd, 0);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * nk, 0);
+    if (!q || !qlab || !rows) return -1;
+    for (Py_ssize_t i = 0; i < nd; i++) {
+        for (int k = 0; k < 3; k++) q[3 * i + k] = (double)xyz[3 * drop[i] + k];
+        qlab[i] = label[drop[i]];
+    }
+    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (Py_ssize_t j = 0; j < nk; j++) {
+        rows[j] = (int32_t)kept[j];
+        for (int k = 0; k < 3; k++) { /* selects, not branches */
+            double v = (double)xyz[3 * kept[j] + k];
+            lo[k] = v < lo[k] ? v : lo[k];
+            hi[k] = v > hi[k] ? v : hi[k];
+        }
+    }
+    return search_rows(q, nd, xyz, 0, rows, nk, lo, hi, radius, qlab, label, out, s);
+}
+
+static PyObject *join_nearest(PyObject *self, PyObject *args) {
+    Py_buffer xyz, drop, kept, label, out;
+    double radius;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*dw*", &xyz, &drop, &kept, &label, &radius, &out)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = xyz.len / (Py_ssize_t)(3 * sizeof(float)), nd = drop.len / (Py_ssize_t)sizeof(int64_t);
+    Py_ssize_t nk = kept.len / (Py_ssize_t)sizeof(int64_t);
+    if (xyz.len != n * (Py_ssize_t)(3 * sizeof(float)) || n >= INT32_MAX ||
+        drop.len != nd * (Py_ssize_t)sizeof(int64_t) || kept.len != nk * (Py_ssize_t)sizeof(int64_t) ||
+        label.len != n * (Py_ssize_t)sizeof(int64_t) || out.len != drop.len) {
+        PyErr_SetString(PyExc_ValueError, "join_nearest: expected float32[N < 2^31, 3], int64[D], int64[K], "
+                        "int64[N], int64[D]");
+    } else if (!(radius >= 0.0) || !isfinite(radius)) {
+        PyErr_SetString(PyExc_ValueError, "join_nearest: the radius must be finite and >= 0");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = join_nearest_impl(xyz.buf, n, drop.buf, nd, kept.buf, nk, label.buf, radius, out.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "join_nearest: a row is out of bounds");
+        else result = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&xyz);
+    PyBuffer_Release(&drop);
+    PyBuffer_Release(&kept);
+    PyBuffer_Release(&label);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 /* Appends fed row i to the queries (q, qrow at *nq) when it is finite and its squared float64 gap
  * to the box ((gx*gx + gy*gy) + gz*gz) is at most r2. */
 static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, const double *box, double r2, double *q,
@@ -949,6 +1016,189 @@ static PyObject *ground_height(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ----- the centroid cells: postprocess._check_heatmap's grid checks and the max-pool NMS ------ */
+
+/* The linear cells ix * h + iy of the m (ix, iy) pairs (int64[M, 2]) into lin. Returns 0, 1
+ * when a pair lies off the w x h grid, 2 when a cell is listed twice (the caller words either
+ * error), -1 on memory failure. */
+static int bev_cells_impl(const int64_t *coords, Py_ssize_t m, int64_t w, int64_t h, int64_t *lin, Scratch *s) {
+    int off = 0;
+    for (Py_ssize_t i = 0; i < m; i++) { /* selects, not branches: SIMD lanes */
+        int64_t x = coords[2 * i], y = coords[2 * i + 1];
+        off |= (x < 0) | (x >= w) | (y < 0) | (y >= h);
+        lin[i] = (int64_t)((uint64_t)x * (uint64_t)h + (uint64_t)y); /* wraps off the grid: unused then */
+    }
+    if (off) return 1;
+    unsigned char *seen = scratch_get(s, (size_t)(w * h), 1);
+    if (!seen) return -1;
+    int dup = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        dup |= seen[lin[i]];
+        seen[lin[i]] = 1;
+    }
+    return dup ? 2 : 0;
+}
+
+static PyObject *bev_cells(PyObject *self, PyObject *args) {
+    Py_buffer coords, lin;
+    Py_ssize_t w, h;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*nnw*", &coords, &w, &h, &lin)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
+    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || coords.len != 2 * lin.len || w < 1 || h < 1 ||
+        w > (1 << 20) || h > (1 << 20)) {
+        PyErr_SetString(PyExc_ValueError, "bev_cells: expected int64[M, 2], 1 <= w, h <= 2^20, int64[M]");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = bev_cells_impl(coords.buf, m, w, h, lin.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else result = PyLong_FromLong(rc);
+    }
+    PyBuffer_Release(&coords);
+    PyBuffer_Release(&lin);
+    return result;
+}
+
+/* The cells (heat float32[M] at the distinct linear cells lin, ix * h + iy, on the w x h grid)
+ * that no occupied cell of the kernel x kernel window centred on them exceeds, with a score above
+ * thr (float32 comparisons): their indices, ascending, into keep. Returns how many, -1 on memory
+ * failure. A cell equal to the window's maximum is kept, as numpy's heat >= pooled keeps it. */
+static Py_ssize_t nms_cells_impl(const float *heat, const int64_t *lin, Py_ssize_t m, int64_t w, int64_t h, int64_t r,
+                                 float thr, int64_t *keep, Scratch *s) {
+    float *grid = scratch_get(s, sizeof(float) * (size_t)(w * h), 0);
+    if (!grid) return -1;
+    for (int64_t c = 0; c < w * h; c++) grid[c] = -INFINITY;
+    for (Py_ssize_t i = 0; i < m; i++) grid[lin[i]] = heat[i];
+    Py_ssize_t k = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        float v = heat[i];
+        if (!(v > thr)) continue;
+        int64_t ix = lin[i] / h, iy = lin[i] - ix * h, greater = 0;
+        int64_t x0 = ix - r < 0 ? 0 : ix - r, x1 = ix + r >= w ? w - 1 : ix + r;
+        int64_t y0 = iy - r < 0 ? 0 : iy - r, y1 = iy + r >= h ? h - 1 : iy + r;
+        for (int64_t x = x0; x <= x1; x++) {
+            const float *row = grid + x * h;
+            for (int64_t y = y0; y <= y1; y++) greater |= row[y] > v;
+        }
+        keep[k] = i;
+        k += !greater;
+    }
+    return k;
+}
+
+static PyObject *nms_cells(PyObject *self, PyObject *args) {
+    Py_buffer heat, lin, keep;
+    Py_ssize_t w, h, kernel;
+    double thr;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*nnndw*", &heat, &lin, &w, &h, &kernel, &thr, &keep)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
+    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || heat.len != m * (Py_ssize_t)sizeof(float) ||
+        keep.len != lin.len || w < 1 || h < 1 || w > (1 << 20) || h > (1 << 20) || kernel < 1 || kernel % 2 == 0) {
+        PyErr_SetString(PyExc_ValueError, "nms_cells: expected float32[M], int64[M] cells of the w x h grid, an odd "
+                        "kernel, int64[M]");
+    } else {
+        Py_ssize_t k;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        k = nms_cells_impl(heat.buf, lin.buf, m, w, h, kernel / 2, (float)thr, keep.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (k < 0) PyErr_NoMemory();
+        else result = PyLong_FromSsize_t(k);
+    }
+    PyBuffer_Release(&heat);
+    PyBuffer_Release(&lin);
+    PyBuffer_Release(&keep);
+    return result;
+}
+
+/* ----- the input summary: inputs.prepare_points' two passes in one -------------------------- */
+
+/* Over the n rows of float32 points (x, y, z, intensity at strides s0, s1): how many lie at
+ * exactly (0, 0, 0) (the no-return marker; -0.0 counts, NaN does not, as numpy's ==), and over the
+ * other rows how many intensities are finite, with their minimum and maximum (+inf / -inf when
+ * none is). Branch-free: the marker and finiteness tests select, they do not jump. */
+static void points_summary_impl(const char *base, Py_ssize_t n, Py_ssize_t s0, Py_ssize_t s1, int64_t *origin,
+                                int64_t *finite, float *lo, float *hi) {
+    int64_t no = 0, nf = 0;
+    float mn = INFINITY, mx = -INFINITY;
+    if (s1 == (Py_ssize_t)sizeof(float) && s0 == 4 * (Py_ssize_t)sizeof(float) && n < INT32_MAX) {
+        /* Packed x, y, z, intensity rows (a .bin scan): the intensity's bits as an int32 ordered as
+         * the floats are, so that the minimum and maximum are integer selects (SIMD lanes). */
+        const uint32_t *u = (const uint32_t *)base;
+        int32_t lo = INT32_MAX, hi = INT32_MIN, cnt0 = 0, cntf = 0;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            uint32_t x = u[4 * i] << 1, y = u[4 * i + 1] << 1, z = u[4 * i + 2] << 1, v = u[4 * i + 3];
+            int32_t at0 = (x | y | z) == 0; /* +0 or -0 on every axis */
+            int32_t ok = !at0 & ((v & 0x7f800000U) != 0x7f800000U);
+            int32_t key = (int32_t)(v ^ ((uint32_t)((int32_t)v >> 31) >> 1)); /* order of the floats */
+            cnt0 += at0;
+            cntf += ok;
+            int32_t a = ok ? key : INT32_MAX, b = ok ? key : INT32_MIN;
+            lo = a < lo ? a : lo;
+            hi = b > hi ? b : hi;
+        }
+        no = cnt0;
+        nf = cntf;
+        if (nf) {
+            uint32_t a = (uint32_t)(lo ^ (int32_t)((uint32_t)(lo >> 31) >> 1)), b = (uint32_t)(hi ^ (int32_t)((uint32_t)(hi >> 31) >> 1));
+            memcpy(&mn, &a, sizeof mn);
+            memcpy(&mx, &b, sizeof mx);
+        }
+        n = 0; /* done */
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const char *r = base + i * s0;
+        float x = *(const float *)r, y = *(const float *)(r + s1), z = *(const float *)(r + 2 * s1);
+        float v = *(const float *)(r + 3 * s1);
+        uint32_t u;
+        memcpy(&u, &v, sizeof u);
+        int at0 = (x == 0.0f) & (y == 0.0f) & (z == 0.0f);
+        int ok = !at0 & ((u & 0x7f800000U) != 0x7f800000U);
+        no += at0;
+        nf += ok;
+        float a = ok ? v : INFINITY, b = ok ? v : -INFINITY;
+        mn = a < mn ? a : mn;
+        mx = b > mx ? b : mx;
+    }
+    *origin = no;
+    *finite = nf;
+    *lo = mn;
+    *hi = mx;
+}
+
+static PyObject *points_summary(PyObject *self, PyObject *args) {
+    PyObject *obj;
+    Py_buffer v;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "O", &obj)) return NULL;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_RECORDS_RO) != 0) return NULL;
+    PyObject *result = NULL;
+    const char *fmt = v.format ? v.format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    if (v.ndim != 2 || v.shape[1] < 4 || v.itemsize != 4 || strcmp(fmt, "f") != 0) {
+        PyErr_SetString(PyExc_ValueError, "points_summary: expected float32[N, >=4]");
+    } else {
+        int64_t origin, finite;
+        float lo, hi;
+        Py_BEGIN_ALLOW_THREADS
+        points_summary_impl(v.buf, v.shape[0], v.strides[0], v.strides[1], &origin, &finite, &lo, &hi);
+        Py_END_ALLOW_THREADS
+        result = Py_BuildValue("LLdd", (long long)origin, (long long)finite, (double)lo, (double)hi);
+    }
+    PyBuffer_Release(&v);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"radius_nearest", radius_nearest, METH_VARARGS,
      "radius_nearest(queries, candidates, itemsize, skip, radius, out): for each query (float64[Q, 3])\n"
@@ -956,6 +1206,10 @@ static PyMethodDef methods[] = {
      "inside the box skip = float64[lo_x, lo_y, lo_z, hi_x, hi_y, hi_z] left out) within `radius`\n"
      "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out\n"
      "(int64[Q])."},
+    {"join_nearest", join_nearest, METH_VARARGS,
+     "join_nearest(xyz, drop, kept, label, radius, out): for each dropped row (int64[D]) of the points\n"
+     "(float32[N, 3]) the nearest kept row (int64[K]) of the same label (int64[N]) within `radius`\n"
+     "(squared float64 distance <= radius**2), the lowest row on ties, else -1, written to out (int64[D])."},
     {"outside_nearest", outside_nearest, METH_VARARGS,
      "outside_nearest(fed, ncol, in_range, points, box, skip, radius, idx, near) -> K: the fed points\n"
      "(float32[F, ncol]) outside the in-range rows (int64[M]), finite, within `radius` of the box\n"
@@ -982,6 +1236,18 @@ static PyMethodDef methods[] = {
      "ground_height(xyz, min_points, params) -> float | None: sensor_frame.ground_height_numpy on\n"
      "float32[N, >=3] points (any strides), params the float64 array of its constants\n"
      "(sensor_frame._GROUND_PARAMS); None where it gives None."},
+    {"bev_cells", bev_cells, METH_VARARGS,
+     "bev_cells(coords, w, h, lin) -> status: the linear cells ix * h + iy of the (ix, iy) pairs\n"
+     "(int64[M, 2]) into lin (int64[M]); 0, or 1 when a pair lies off the w x h grid, 2 when a cell\n"
+     "is listed twice."},
+    {"nms_cells", nms_cells, METH_VARARGS,
+     "nms_cells(heat, lin, w, h, kernel, threshold, keep) -> K: the indices, ascending, of the cells\n"
+     "(float32[M] scores at the distinct int64[M] cells of the w x h grid) that no occupied cell of\n"
+     "the kernel x kernel window exceeds and whose score exceeds float32(threshold), into keep[:K]."},
+    {"points_summary", points_summary, METH_VARARGS,
+     "points_summary(points) -> (origin, finite, lo, hi): of float32[N, >=4] points (any strides), the\n"
+     "rows at exactly (0, 0, 0), and over the others the finite intensities (column 3), their minimum\n"
+     "and maximum (inf and -inf when there is none)."},
     {NULL, NULL, 0, NULL},
 };
 

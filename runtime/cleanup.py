@@ -275,8 +275,19 @@ def _radius_nearest_numpy(q: np.ndarray, c: np.ndarray, radius: float, out: np.n
 def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, drop_pts: np.ndarray,
                   kept_pts: np.ndarray, radius: float) -> np.ndarray:
     """int32[len(drop_pts)]: for each dropped point, the instance of the nearest kept point of the
-    same class within ``radius`` metres (3-D; the lowest index on ties), or 0."""
+    same class within ``radius`` metres (3-D; the lowest index on ties), or 0. One compiled search
+    over all classes when the extension is built (a class loop of small numpy calls costs about a
+    millisecond after the graph has run: cold caches), else one radius search per class."""
     target = np.zeros(drop_pts.shape[0], dtype=np.int32)
+    kernels = compiled_kernels()
+    if (kernels is not None and xyz.dtype == np.float32 and xyz.flags.c_contiguous and semantic.dtype == np.int64
+            and semantic.flags.c_contiguous):
+        near = np.empty(drop_pts.shape[0], dtype=np.int64)
+        kernels.join_nearest(xyz, np.ascontiguousarray(drop_pts, np.int64), np.ascontiguousarray(kept_pts, np.int64),
+                             semantic, float(radius), near)
+        found = near >= 0
+        target[found] = instance[near[found]]
+        return target
     drop_cls, kept_cls = semantic[drop_pts], semantic[kept_pts]
     for cls in np.unique(drop_cls):
         qi = np.flatnonzero(drop_cls == cls)
@@ -291,7 +302,7 @@ def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, d
 
 def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, scores: np.ndarray, *,
                      min_points: int, min_score: float, join_radius: float, small_points: int = 0,
-                     small_min_score: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     small_min_score: float = 0.0, members: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Drop small and low-score instances.
 
     xyz: float32[N, 3] metres; semantic: int64[N] classes (one per instance); instance: int32[N],
@@ -300,12 +311,14 @@ def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
     ``min_score``, or it has fewer than ``small_points`` points and a score below
     ``small_min_score`` (a small instance must be a confident one). A point of a dropped instance
     joins the kept instance of the nearest point of its own class within ``join_radius`` metres
-    (0: never), else it gets instance 0.
+    (0: never), else it gets instance 0. members: int64, the rows where ``instance`` is not 0,
+    ascending, when the caller knows them (saves a pass over all N points).
 
     Returns (instance int32[N], renumbered 1..K'' in the kept instances' order; kept bool[K]).
     """
     k = scores.shape[0]
-    members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
+    if members is None:
+        members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
     ids = instance[members]
     counts = np.bincount(ids, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)

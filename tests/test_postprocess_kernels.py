@@ -2,7 +2,8 @@
 
 Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
 take through the id table, then the packing) for the assemble kernel; ``argmax + 1`` and
-``flatnonzero`` for the classes kernel; the numpy fallback of
+``flatnonzero`` for the classes kernel; a point-by-point search and the per-class numpy searches
+for the join of dropped points; the numpy fallback of
 ``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
 order and shuffled (the kernel's two ways of finding the rows outside them).
 """
@@ -15,7 +16,8 @@ from compiled_path import require_compiled_searches
 
 from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
-from scan.runtime.postprocess import _classes, scan_outputs
+from scan.runtime.config import ScanConfig
+from scan.runtime.postprocess import _classes, find_centroids, scan_outputs
 from scan.runtime.validate import _all_finite, check_array
 
 
@@ -104,3 +106,97 @@ def test_classes_and_thing_rows(monkeypatch):
     for bad in (19, -1):
         with pytest.raises(ValueError, match=r"semantic_argmax must lie in 0..18 .* got \[-?\d+, \d+\]"):
             _classes(np.r_[argmax, bad], np.arange(1, 9), 19)
+
+
+def _join_brute(xyz, semantic, instance, drop, kept, radius):
+    """Point by point: the instance of the nearest kept point of the same class within the radius
+    (float64 (dx² + dy²) + dz², the lowest row on ties: argmin's first), else 0."""
+    out = np.zeros(drop.size, dtype=np.int32)
+    p = xyz.astype(np.float64)
+    for i, d in enumerate(drop):
+        same = kept[semantic[kept] == semantic[d]]
+        if same.size == 0:
+            continue
+        e = p[same] - p[d]
+        d2 = (e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]) + e[:, 2] * e[:, 2]
+        j = int(np.argmin(d2))
+        if d2[j] <= radius * radius:
+            out[i] = instance[same[j]]
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_join_of_dropped_points_one_search_for_all_classes(monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    n = 1500
+    # A coarse lattice: many equal distances, so the lowest-row rule decides.
+    xyz = (rng.integers(-8, 8, (n, 3)) * 0.5).astype(np.float32) if seed == 0 else \
+        rng.normal(0, 3, (n, 3)).astype(np.float32)
+    semantic = rng.integers(1, 6, n).astype(np.int64)
+    instance = rng.integers(1, 40, n).astype(np.int32)
+    rows = rng.permutation(n)
+    drop, kept = np.sort(rows[:300]), np.sort(rows[300:700])
+    semantic[drop[:20]] = 9  # a class with no kept point
+    for radius in (0.0, 0.5, 2.0, 50.0):
+        got, want = _both_paths(monkeypatch, cleanup._join_targets, xyz, semantic, instance, drop, kept, radius)
+        assert got.dtype == want.dtype == np.int32
+        assert np.array_equal(got, want), radius
+        assert np.array_equal(got, _join_brute(xyz, semantic, instance, drop, kept, radius)), radius
+    empty = np.zeros(0, np.int64)
+    for d, k in ((empty, kept), (drop, empty)):
+        got, want = _both_paths(monkeypatch, cleanup._join_targets, xyz, semantic, instance, d, k, 2.0)
+        assert np.array_equal(got, want) and not got.any()
+    with pytest.raises(ValueError, match="out of bounds"):
+        cleanup.compiled_kernels().join_nearest(xyz, np.array([n]), kept, semantic, 2.0, np.empty(1, np.int64))
+
+
+def _centroids_both(monkeypatch, heat, coords, config, **kw):
+    got = find_centroids(heat, coords, config, **kw)
+    monkeypatch.setattr(cleanup, "_compiled", None)
+    want = find_centroids(heat, coords, config, **kw)
+    monkeypatch.undo()
+    return got, want
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_centroid_cells_and_nms_match_numpy(monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    config = ScanConfig()
+    w, h = config.bev_shape
+    edges = np.r_[np.arange(40), w * h - 1 - np.arange(40), np.arange(0, w * h, h)]  # corners, edges
+    cells = rng.permutation(np.unique(np.r_[rng.choice(w * h, size=4000, replace=False), edges]))
+    m = cells.size
+    coords = np.stack([cells // h, cells % h], axis=1)
+    heat = rng.choice(np.float32([0.05, 0.1, 0.3, 0.5, 0.9]), m) if seed == 0 else rng.random(m, dtype=np.float32)
+    for kernel in (1, 3, 5, 9, 11):
+        for threshold in (0.1, 0.45):
+            (c1, s1), (c2, s2) = _centroids_both(monkeypatch, heat, coords, config, kernel=kernel,
+                                                 threshold=threshold, top_k=32767)
+            assert c1.tobytes() == c2.tobytes() and s1.tobytes() == s2.tobytes(), (kernel, threshold)
+            assert s1.size > 0
+    strided = np.repeat(heat, 2)[::2]
+    (c1, _), (c2, _) = _centroids_both(monkeypatch, strided, coords, config)
+    assert c1.tobytes() == c2.tobytes()
+
+
+def test_bad_heatmap_cells_give_the_same_errors(monkeypatch):
+    config = ScanConfig()
+    w, h = config.bev_shape
+    coords = np.array([[0, 0], [3, 4], [w - 1, h - 1]])
+    heat = np.float32([0.5, 0.6, 0.7])
+    cases = [(np.array([[0, 0], [3, h], [1, 1]]), heat, "must lie on the"),
+             (np.array([[0, 0], [-1, 4], [1, 1]]), heat, "must lie on the"),
+             (np.array([[0, 0], [2 ** 62, 4], [1, -2 ** 63]]), heat, "must lie on the"),
+             (np.array([[0, 0], [3, 4], [3, 4]]), heat, "lists cell"),
+             (np.array([[0, 0], [3, 4], [3, 4]]), np.float32([0.5, np.nan, 0.7]), "NaN"),
+             (coords, np.float32([0.5, np.inf, 0.7]), "infinite")]
+    for c, hm, match in cases:
+        texts = []
+        for compiled in (True, False):
+            with monkeypatch.context() as mp:
+                if not compiled:
+                    mp.setattr(cleanup, "_compiled", None)
+                with pytest.raises(ValueError, match=match) as err:
+                    find_centroids(hm, c, config)
+            texts.append(str(err.value))
+        assert texts[0] == texts[1]
