@@ -1,0 +1,40 @@
+/* Shared by the translation units of scan.runtime._postprocess_c: the includes, the scratch
+ * arena (runtime/_postprocess_c.c) and the Python-level kernels of the other units. */
+#ifndef SCAN_POSTPROCESS_C_H
+#define SCAN_POSTPROCESS_C_H
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+#ifndef M_PI_2
+#define M_PI_2 1.57079632679489661923
+#endif
+
+/* Scratch memory of one kernel call (runtime/_postprocess_c.c says why and how). */
+#define SCRATCH_EXTRA 16
+typedef struct {
+    char *base;
+    size_t cap, used, need;
+    void *extra[SCRATCH_EXTRA];
+    int n_extra, owned;
+} Scratch;
+
+void scratch_begin(Scratch *s);
+void *scratch_get(Scratch *s, size_t n, int zero);
+void scratch_end(Scratch *s);
+
+/* runtime/postprocess_ground.c */
+PyObject *ground_height(PyObject *self, PyObject *args);
+/* runtime/postprocess_cells.c */
+PyObject *bev_cells(PyObject *self, PyObject *args);
+PyObject *nms_cells(PyObject *self, PyObject *args);
+PyObject *points_summary(PyObject *self, PyObject *args);
+
+#endif
