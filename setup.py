@@ -14,7 +14,8 @@ from setuptools import Extension, setup
 COMPILE_ARGS = ["-O3", "-ffp-contract=off", "-fno-trapping-math"]
 
 setup(ext_modules=[
-    Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c"], optional=True,
+    Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c", "runtime/preprocess_grid.c"],
+              depends=["runtime/preprocess_c.h"], optional=True,
               extra_compile_args=COMPILE_ARGS),
     Extension("scan.runtime._postprocess_c", optional=True, extra_compile_args=COMPILE_ARGS,
               sources=["runtime/_postprocess_c.c", "runtime/postprocess_ground.c", "runtime/postprocess_cells.c"],

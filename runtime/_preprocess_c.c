@@ -1,39 +1,22 @@
-/* Compiled pre-processing kernels: the loops of scan.runtime.preprocess_compiled.
+/* Compiled pre-processing: the entries of scan.runtime.preprocess_compiled.
  *
- * Every function takes C-contiguous buffers (numpy arrays through the buffer protocol, so no numpy
- * headers are needed to build this) and plain integers; outputs are allocated by the caller and
- * passed in, and a function whose output size depends on the data returns it (the caller allocates
- * the largest size and slices). Buffer sizes and item sizes are checked; the caller guarantees the
- * dtypes (int64 unless said otherwise) and the invariants of the grid (sorted unique keys, padded
- * cells). Each kernel is single-threaded and releases the GIL around its loops.
+ * Three entries: points_pass (the crop, the point features and the s-voxel keys of a scan) and,
+ * per grid, grid_plan then grid_fill. grid_plan groups the sources, looks the neighbours up and
+ * orders the voxels into a scratch buffer, and writes the grid's output layout (every table's
+ * place and shape in one block) into a small int64 array; the caller takes a block of that size
+ * and grid_fill writes every table of the grid into it. The kernels they run are in
+ * runtime/preprocess_grid.c.
+ *
+ * Every entry takes C-contiguous buffers (numpy arrays through the buffer protocol, so no numpy
+ * headers are needed to build this) and plain integers; buffer sizes and item sizes are checked,
+ * and so are the kernel parameters. Each entry is single-threaded and releases the GIL around its
+ * loops.
  *
  * Floating point: compiled with -ffp-contract=off (no fused multiply-add) and without -ffast-math,
  * so every float32 and float64 operation rounds as numpy's does, one by one (-fno-trapping-math
  * only lets floor run in SIMD lanes: it changes which FP exception flags are raised, no value).
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
-
-#include <float.h>
-#include <math.h>
-#include <stdint.h>
-#include <stdlib.h>
-#include <string.h>
-
-typedef int64_t i64;
-typedef uint64_t u64;
-typedef uint32_t u32;
-
-/* The hot loops are built twice on x86-64 with glibc: for AVX2 (8 float lanes, vroundps; popcnt,
- * which the baseline build calls a library routine for) and for any x86-64; the loader picks one
- * on the running CPU. */
-#if defined(__x86_64__) && defined(__GLIBC__) && defined(__GNUC__) && !defined(__clang__)
-#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
-#define POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
-#else
-#define POPCNT_CLONES
-#define VECTOR_CLONES
-#endif
+#include "preprocess_c.h"
 
 #define MAX_BUFFERS 24
 
@@ -166,7 +149,7 @@ static i64 points_loop(const float *p, i64 n, i64 c, const float *lo32, const fl
             }
             f[3] = use_intensity ? (t > 1 ? 1.0f : t) : 0.0f;
             const i64 sc = batch ? batch[kept[r]] : 0;
-            pbatch[first + r] = sc;
+            if (pbatch) pbatch[first + r] = sc;
             keys[first + r] = (i64)key[r] + sc * cells;
         }
     }
@@ -175,7 +158,7 @@ static i64 points_loop(const float *p, i64 n, i64 c, const float *lo32, const fl
 
 /* points_pass(points f32[N, C], N, C, lo f32[3], hi f32[3], lo f64[3], voxel f32[3], voxel f64[3],
  *             centre f32[3], half f32[3], intensity_unit, use_intensity, grid[3], dims[3],
- *             batch[N] or None, keep[N], feats f32[N, 7], xyz f32[N, 3], keys[N], point_batch[N]) -> M
+ *             batch[N] or None, keep[N], feats f32[N, 7], xyz f32[N, 3], keys[N], point_batch[N] or None) -> M
  * The rows of the points with finite values inside [lo, hi) (preprocess.crop) in keep[:M], and
  * the features (preprocess.point_features), s-voxel keys (voxel_hash.point_keys) and batch of
  * those points in the first M rows of the outputs, with the same float operations one by one. */
@@ -205,7 +188,11 @@ static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t n
     OUT(float, feats, 16, n * 7);
     OUT(float, xyz, 17, n * 3);
     OUT(i64, keys, 18, n);
-    OUT(i64, pbatch, 19, n);
+    i64 *pbatch = NULL; /* None for one scan: every point's batch is 0 */
+    if (args[19] != Py_None) {
+        pbatch = (i64 *)buffer(&b, args[19], sizeof(i64), n, 1, "point_batch");
+        if (!pbatch) goto fail;
+    }
     if (c < 4) {
         PyErr_SetString(PyExc_ValueError, "points_pass: points need at least 4 columns");
         goto fail;
@@ -218,639 +205,337 @@ static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t n
     RETURN_COUNT_OR_FAIL(m);
 }
 
-/* The bits needed for values below x (x >= 1): the smallest s with 2**s >= x. */
-static int bits_for(i64 x) {
-    int s = 0;
-    while (((i64)1 << s) < x) s++;
-    return s;
+/* ---- One grid: grid_plan, then grid_fill ---- */
+
+/* The offsets' parameters (preprocess_compiled._params): K, R, the merge's runs, then the arrays
+ * of Offsets in its order. Checked here so that no kernel reads or writes out of its tables. */
+static int parse_offsets(const i64 *p, i64 len, Offsets *off) {
+    if (len < 3) return 0;
+    const i64 k = p[0], nr = p[1], n_runs = p[2];
+    if (k < 0 || k > 32 || nr < 0 || nr > 64 || n_runs < 0 || n_runs > k || len != 3 + 4 * nr + 4 * k + 2 * n_runs)
+        return 0;
+    off->k = k;
+    off->nr = nr;
+    off->n_runs = n_runs;
+    const i64 *q = p + 3;
+    off->col_dx = q, q += nr;
+    off->col_dy = q, q += nr;
+    off->col_valid = q, q += nr;
+    off->col_first = q, q += nr;
+    off->run_of = q, q += k;
+    off->step_of = q, q += k;
+    off->delta = q, q += k;
+    off->run_first = q, q += n_runs;
+    off->run_len = q, q += n_runs;
+    off->kernel_index = q;
+    for (i64 r = 0; r < nr; r++)
+        if (off->col_dx[r] < -1 || off->col_dx[r] > 1 || off->col_dy[r] < -1 || off->col_dy[r] > 1 ||
+            off->col_valid[r] < 0 || off->col_valid[r] > 7 || off->col_first[r] < 0 ||
+            off->col_first[r] + __builtin_popcountll((u64)off->col_valid[r]) > k)
+            return 0;
+    for (i64 o = 0; o < k; o++)
+        if (off->run_of[o] < 0 || off->run_of[o] >= nr || off->step_of[o] < 0 || off->step_of[o] > 2) return 0;
+    for (i64 r = 0; r < n_runs; r++)
+        if (off->run_first[r] < 0 || off->run_len[r] < 1 || off->run_first[r] + off->run_len[r] > k) return 0;
+    return 1;
 }
 
-/* An LSD radix sort of the n packed items a[i] = key << shift | payload (keys in [0, cells)),
- * digits of at most 12 bits, histograms from one read; returns the sorted array (one of a, tmp) or
- * NULL when out of memory. */
-static i64 *radix_sort(i64 n, i64 cells, int shift, i64 *a, i64 *tmp) {
-    const int bits = cells > 1 ? bits_for(cells) : 1;
-    const int passes = (bits + 11) / 12, width = (bits + passes - 1) / passes;
-    const i64 mask = ((i64)1 << width) - 1, size = ((i64)1 << width) + 1;
-    i64 *count = calloc((size_t)(passes * size), sizeof(i64));
-    if (!count) return NULL;
-    for (i64 i = 0; i < n; i++) {
-        const i64 key = a[i] >> shift;
-        for (int q = 0; q < passes; q++) count[q * size + ((key >> (q * width)) & mask) + 1]++;
+#define PLAN_MAGIC 0x5343414e4752494cLL /* the header of a planned scratch */
+#define ALIGN(x) (((x) + 63) & ~(i64)63)
+
+/* A grid's plan, at the start of its scratch: the sizes, the places of the temporaries in the
+ * scratch and of the tables in the output block (bytes), and the small per-offset arrays. */
+typedef struct {
+    i64 magic, n, m, nc, columns, gy, buckets, n_pairs, q, chunk_rows, n_flat, n_p2v, need, total;
+    /* the scratch */
+    i64 uniq, sources, runs, keys, work, col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, line, win,
+        order, rank, last_of, rows, offs, sentinel, pointers, starts;
+    /* the output block */
+    i64 pairs, chunk_offset, product, flat, pool_rows, coords, source_rows, p2v;
+    i64 dims[3], by_count[32 * 33], hist[33], per_offset[32], sizes[62], base[32], chunk_ends[32];
+} Plan;
+
+/* Places the temporaries of the lookup and the order from p->work on, for m voxels (the column
+ * masks or the merge, by p->columns); returns the scratch's end. */
+static i64 work_layout(Plan *p, i64 m, const Offsets *off) {
+    i64 at = p->work;
+#define PLACE(field, bytes) (p->field = at, at += ALIGN(bytes))
+    if (p->columns) {
+        PLACE(col_start, 8 * (m + 1));
+        PLACE(col_mask, 8 * (m + 1));
+        PLACE(near, 4 * m * off->nr);
+        PLACE(bits_of, 4 * m);
+        PLACE(voxel_col, 4 * m);
+        PLACE(voxel_z, m);
+        PLACE(line, 8 * (m + 1));
+        PLACE(win, 4 * 3 * (p->gy + 2));
+    } else {
+        PLACE(rows, 4 * m * off->k);
+        PLACE(offs, m * off->k);
+        PLACE(sentinel, 8 * (m + 4));
+        PLACE(pointers, 8 * (off->k + 1)); /* the merge's pointers (R <= K), then pair_tables' cursors */
+        PLACE(starts, 8 * (m + 1));
     }
-    for (int q = 0; q < passes; q++) {
-        i64 *cq = count + q * size;
-        for (i64 d = 0; d < size - 1; d++) cq[d + 1] += cq[d];
-        const int digit_shift = shift + q * width;
-        for (i64 i = 0; i < n; i++) tmp[cq[(a[i] >> digit_shift) & mask]++] = a[i];
-        i64 *swap = a;
-        a = tmp;
-        tmp = swap;
-    }
-    free(count);
-    return a;
+    PLACE(counts, m);
+    PLACE(order, 8 * m);
+    PLACE(rank, 8 * m);
+    PLACE(last_of, 8 * m);
+#undef PLACE
+    return at;
 }
 
-/* group(keys[S], S, cells, uniq[S], sources[S + 3], runs[S], scratch[3 * S + 1]) -> M: sources
- * grouped by key (keys in [0, cells), (key, index) must fit in 62 bits), as voxel_hash.group_keys:
- * uniq[:M] the sorted unique keys, sources the indices by key and by index within a key, runs[:M]
- * sources per key. Runs of equal consecutive keys are sorted as one item (a stable sort keeps
- * their index order): consecutive points of a scan often share a voxel (60 % of the real sample's). */
-static PyObject *group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(7);
+/* Whether a grid of m voxels on lines of gz cells uses the column masks (else the merge). */
+static int use_columns(i64 m, i64 gz, i64 gy, i64 max_column_voxels) {
+    return gz >= 3 && gz <= 64 && gy >= 3 && m < max_column_voxels && m < INT32_MAX;
+}
+
+/* The scratch layout of n sources up to the work area, and the bytes the largest work takes. */
+static i64 scratch_layout(Plan *p, i64 n, i64 factor, i64 gz, i64 max_column_voxels, const Offsets *off) {
+    i64 at = ALIGN((i64)sizeof(Plan));
+    p->uniq = at, at += ALIGN(8 * n);
+    p->sources = at, at += ALIGN(8 * (n + 3));
+    p->runs = at, at += ALIGN(8 * n);
+    p->keys = at, at += factor ? ALIGN(8 * n) : 0;
+    p->work = at;
+    i64 need = at + ALIGN(8 * (3 * n + 1)); /* the grouping's */
+    for (int columns = 0; columns < 2; columns++) {
+        /* Both lookups where the voxels (at most n) might take either. */
+        if (columns ? !use_columns(0, gz, p->gy, max_column_voxels) : use_columns(n, gz, p->gy, max_column_voxels))
+            continue;
+        p->columns = columns;
+        const i64 end = work_layout(p, n, off);
+        need = end > need ? end : need;
+    }
+    return need;
+}
+
+/* The pair chunk size Q of n_pairs pairs over K offsets: preprocess.pair_chunk_size. */
+static i64 chunk_size(i64 n_pairs, i64 kk) {
+    i64 q = n_pairs / (4 * (kk > 1 ? kk : 1));
+    q = q < 16 ? 16 : q;
+    i64 p2 = 1;
+    while (p2 * 2 <= q) p2 *= 2;
+    return p2 < 1024 ? p2 : 1024;
+}
+
+/* The output block: every table's place (64-byte aligned), and the views' (byte offset, rows,
+ * columns or 0 for one axis) into layout[1:], the block's bytes into layout[0]. */
+static void output_layout(Plan *p, const Offsets *off, i64 *layout) {
+    const i64 kk = off->k, g = p->m;
+    i64 at = 0, *v = layout + 1;
+#define PLACE(field, bytes) (p->field = at, at += ALIGN(bytes))
+    PLACE(pairs, 8 * p->chunk_rows * p->q);
+    PLACE(chunk_offset, 8 * p->chunk_rows);
+    PLACE(product, 8 * p->n_pairs);
+    PLACE(flat, 8 * p->n_flat);
+    PLACE(pool_rows, 8 * g);
+    PLACE(coords, 32 * g);
+    PLACE(source_rows, 8 * p->n);
+    PLACE(p2v, 8 * p->n_p2v);
+#undef PLACE
+    p->total = layout[0] = at;
+#define VIEW(offset, rows, cols) (v[0] = (offset), v[1] = (rows), v[2] = (cols), v += 3)
+    VIEW(p->pairs, p->chunk_rows, p->q);
+    VIEW(p->chunk_offset, p->chunk_rows, 0);
+    for (i64 j = 1, start = 0; j <= kk; start += p->hist[j] * j, j++) VIEW(p->product + 8 * start, p->hist[j], j);
+    for (i64 b = 0, start = 0; b < p->buckets; start += p->sizes[b] << b, b++)
+        VIEW(p->flat + 8 * start, p->sizes[b], (i64)1 << b);
+    VIEW(p->pool_rows, g, 0);
+    VIEW(p->coords, g, 4);
+    VIEW(p->source_rows, p->n, 0);
+    VIEW(p->p2v, p->n_p2v, 0);
+#undef VIEW
+}
+
+/* The views of a grid's output block: pairs, chunk offsets, K buckets, the pooling buckets,
+ * the pooling order, the coordinates, the source rows and the points' rows. */
+static i64 view_count(const Offsets *off, i64 buckets) { return 2 + off->k + buckets + 4; }
+
+/* The checks and the arguments that grid_scratch, grid_plan and grid_fill share. */
+static int grid_args(const i64 *params, i64 params_len, Offsets *off, i64 buckets) {
+    if (!parse_offsets(params, params_len, off)) {
+        PyErr_SetString(PyExc_ValueError, "grid: the kernel offsets' parameters are inconsistent");
+        return 0;
+    }
+    if (buckets < 1 || buckets > 62) {
+        PyErr_SetString(PyExc_ValueError, "grid: pooling buckets must be in 1..62");
+        return 0;
+    }
+    return 1;
+}
+
+#define PARAMS(i)                                                                  \
+    Py_buffer *pv = &b.view[b.n];                                                  \
+    IN(i64, params, i, 0);                                                         \
+    Offsets off;                                                                   \
+    if (!grid_args(params, pv->len / 8, &off, buckets)) goto fail;
+
+/* grid_scratch(N, factor, dims[3], params, buckets, max_column_voxels) -> bytes of scratch that
+ * grid_plan needs for a grid of N sources. */
+static PyObject *grid_scratch(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(6);
+    INT(n, 0);
+    INT(factor, 1);
+    INT(buckets, 4);
+    INT(max_column_voxels, 5);
+    IN(i64, dims, 2, 3);
+    PARAMS(3);
+    Plan p = {.gy = dims[1]};
+    const i64 need = n < 0 ? 0 : scratch_layout(&p, n, factor, dims[2], max_column_voxels, &off);
+    RETURN_COUNT_OR_FAIL(need);
+}
+
+/* The work of grid_plan, without the GIL: 0, or -1 when out of memory. */
+static int plan_grid(Plan *p, const i64 *src, i64 factor, int flatten, i64 cells, i64 max_column_voxels,
+                     const Offsets *off, char *s) {
+    const i64 n = p->n, kk = off->k;
+    const i64 *keys = src;
+    if (factor) {
+        coarse_keys(src, n, factor, p->dims, flatten, (i64 *)(s + p->keys));
+        keys = (const i64 *)(s + p->keys);
+    }
+    i64 *uniq = (i64 *)(s + p->uniq), *runs = (i64 *)(s + p->runs);
+    const i64 m = group_sources(keys, n, cells, uniq, (i64 *)(s + p->sources), runs, (i64 *)(s + p->work));
+    if (m < 0) return -1;
+    p->m = m;
+    pool_sizes(runs, m, p->buckets, p->sizes);
+    p->columns = use_columns(m, p->dims[2], p->gy, max_column_voxels);
+    work_layout(p, m, off);
+    uint8_t *counts = (uint8_t *)(s + p->counts);
+    if (p->columns) {
+        p->nc = grid_columns(uniq, m, p->dims[2], p->gy, off, (i64 *)(s + p->col_start), (u64 *)(s + p->col_mask),
+                             (int32_t *)(s + p->near), (u32 *)(s + p->bits_of), counts, (int32_t *)(s + p->voxel_col),
+                             (uint8_t *)(s + p->voxel_z), p->by_count, (i64 *)(s + p->line), (int32_t *)(s + p->win));
+        for (i64 o = 0; o < kk; o++) {
+            p->per_offset[o] = 0;
+            for (i64 c = 0; c <= kk; c++) p->per_offset[o] += p->by_count[o * (kk + 1) + c];
+        }
+    } else {
+        p->nc = -1;
+        neighbours_merge(uniq, m, off, (int32_t *)(s + p->rows), (uint8_t *)(s + p->offs), counts, p->per_offset,
+                         (i64 *)(s + p->sentinel), (i64 *)(s + p->pointers));
+    }
+    count_order(counts, m, kk, (i64 *)(s + p->order), (i64 *)(s + p->rank), p->hist);
+    p->n_pairs = 0;
+    for (i64 o = 0; o < kk; o++) p->n_pairs += p->per_offset[o];
+    p->q = chunk_size(p->n_pairs, kk);
+    p->chunk_rows = 0;
+    for (i64 o = 0; o < kk; o++) {
+        p->base[o] = p->chunk_rows * p->q;
+        p->chunk_rows += (p->per_offset[o] + p->q - 1) / p->q;
+        p->chunk_ends[o] = p->chunk_rows * p->q;
+    }
+    p->n_flat = 0;
+    for (i64 bk = 0; bk < p->buckets; bk++) p->n_flat += p->sizes[bk] << bk;
+    return 0;
+}
+
+/* grid_plan(sources, N, factor, flatten, dims[3], cells, params, buckets, max_column_voxels, P,
+ *           scratch u8[grid_scratch(...)], layout[1 + 3 * views])
+ * The first half of a grid: its sources' keys (sources: keys[N] of cells in [0, cells) on the
+ * padded grid dims, or with factor >= 1 the (batch, x, y, z) coords[N, 4] of the finer grid's
+ * voxels, floored by factor, z dropped with flatten), the grouping, the pooling buckets' sizes,
+ * the neighbour lookup (column masks where the grid's lines have 3 to 64 cells and it has fewer
+ * than max_column_voxels voxels, else the merge), the count order and the pairs per offset, into
+ * scratch; then the output block's layout (output_layout) for grid_fill, with P rows of points'
+ * voxel rows (0: none). */
+static PyObject *grid_plan(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(12);
     INT(n, 1);
-    INT(cells, 2);
-    IN(i64, keys, 0, n);
-    OUT(i64, uniq, 3, n);
-    OUT(i64, sources, 4, n + 3);
-    OUT(i64, runs, 5, n);
-    OUT(i64, scratch, 6, 3 * n + 1);
-    i64 m = 0;
+    INT(factor, 2);
+    INT(flatten, 3);
+    INT(cells, 5);
+    INT(buckets, 7);
+    INT(max_column_voxels, 8);
+    INT(n_p2v, 9);
+    IN(i64, dims, 4, 3);
+    PARAMS(6);
+    IN(i64, sources, 0, factor ? 4 * n : n);
+    Plan p = {.magic = 0, .n = n, .gy = dims[1], .buckets = buckets, .n_p2v = n_p2v};
+    memcpy(p.dims, dims, sizeof(p.dims));
+    if (n < 0 || factor < 0 || n_p2v < 0 || cells < 1 || dims[0] < 1 || dims[1] < 1 || dims[2] < 1) {
+        PyErr_SetString(PyExc_ValueError, "grid_plan: sizes must be positive");
+        goto fail;
+    }
+    p.need = scratch_layout(&p, n, factor, dims[2], max_column_voxels, &off);
+    OUT(char, scratch, 10, p.need);
+    OUT(i64, layout, 11, 1 + 3 * view_count(&off, buckets));
     int failed = 0;
     Py_BEGIN_ALLOW_THREADS
-    /* The runs: run r is sources start[r] .. start[r + 1] - 1. The loops write before they test
-     * (no branch on the data: it would mispredict). */
-    i64 *start = scratch, *a = scratch + n + 1, n_runs = 0;
-    for (i64 i = 0; i < n; i++) {
-        start[n_runs] = i;
-        n_runs += !i || keys[i] != keys[i - 1];
-    }
-    start[n_runs] = n;
-    const int shift = bits_for(n_runs);
-    for (i64 r = 0; r < n_runs; r++) a[r] = (keys[start[r]] << shift) | r;
-    i64 *sorted = radix_sort(n_runs, cells, shift, a, a + n);
-    if (sorted) {
-        const i64 index_mask = ((i64)1 << shift) - 1;
-        i64 previous = -1, w = 0, run = 0;
-        for (i64 t = 0; t < n_runs; t++) {
-            const i64 k = sorted[t] >> shift, r = sorted[t] & index_mask, first = start[r];
-            const i64 len = start[r + 1] - first, fresh = k != previous;
-            if (fresh && m) runs[m - 1] = run;
-            run = fresh ? len : run + len;
-            m += fresh;
-            previous = k;
-            uniq[m - 1] = k;
-            /* Four sources at once (a run's sources are consecutive); a longer run writes on.
-             * Writes past the run are overwritten by the next runs (sources has 3 more items). */
-            for (int j = 0; j < 4; j++) sources[w + j] = first + j;
-            for (i64 j = 4; j < len; j++) sources[w + j] = first + j;
-            w += len;
-        }
-        if (m) runs[m - 1] = run;
-    } else {
-        failed = 1;
-    }
+    failed = plan_grid(&p, sources, factor, (int)flatten, cells, max_column_voxels, &off, scratch);
     Py_END_ALLOW_THREADS
-    release(&b);
-    if (failed) return PyErr_NoMemory();
-    return PyLong_FromLongLong(m);
-fail:
-    release(&b);
-    return NULL;
-}
-
-/* The count-bits loop of columns (see there), a column at a time: the masks of a column's
- * neighbour columns are read once for all its voxels. */
-VECTOR_CLONES
-static void column_counts_loop(const u64 *col_mask, i64 nc, const int32_t *near, i64 nr, const i64 *run_valid,
-                               const i64 *run_first, i64 kk, u32 *bits_of, uint8_t *counts, int32_t *voxel_col,
-                               uint8_t *voxel_z, i64 *by_count) {
-    /* The cells z - 1, z, z + 1 of a column, packed onto a run's offsets: entry [valid][cells]. */
-    u32 packed[8][8];
-    for (int valid = 0; valid < 8; valid++)
-        for (int cells = 0; cells < 8; cells++) {
-            u32 o = 0, bits = 0;
-            for (int d = 0; d < 3; d++)
-                if ((valid >> d) & 1) bits |= (u32)((cells >> d) & 1) << o++;
-            packed[valid][cells] = bits;
-        }
-    /* acc[c][o]: the pairs of offset o of voxels with c neighbours, one lane per offset (a fixed
-     * 32-lane loop that runs as SIMD, where a loop over the set bits mispredicts). */
-    static const u32 lane_bit[32] = {
-        1u << 0,  1u << 1,  1u << 2,  1u << 3,  1u << 4,  1u << 5,  1u << 6,  1u << 7,
-        1u << 8,  1u << 9,  1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15,
-        1u << 16, 1u << 17, 1u << 18, 1u << 19, 1u << 20, 1u << 21, 1u << 22, 1u << 23,
-        1u << 24, 1u << 25, 1u << 26, 1u << 27, 1u << 28, 1u << 29, 1u << 30, 1u << 31};
-    u32 acc[33][32]; /* M < 2**31 */
-    memset(acc, 0, sizeof(acc));
-    const u32 *pk[64];
-    u64 nm[64];
-    i64 v = 0;
-    for (i64 j = 0; j < nc; j++) {
-        for (i64 r = 0; r < nr; r++) {
-            nm[r] = col_mask[near[j * nr + r]];
-            pk[r] = packed[run_valid[r]];
-        }
-        for (u64 mask = col_mask[j]; mask; mask &= mask - 1, v++) {
-            const int z = __builtin_ctzll(mask), below = z - 1; /* a voxel's z is >= 1 (padding) */
-            u32 nb = 0;
-            for (i64 r = 0; r < nr; r++) nb |= pk[r][(nm[r] >> below) & 7u] << run_first[r];
-            const int n = __builtin_popcount(nb);
-            bits_of[v] = nb;
-            counts[v] = (uint8_t)n;
-            voxel_col[v] = (int32_t)j;
-            voxel_z[v] = (uint8_t)z;
-            u32 *a = acc[n];
-            for (int o = 0; o < 32; o++) a[o] += (nb & lane_bit[o]) ? 1u : 0u;
-        }
-    }
-    for (i64 o = 0; o < kk; o++)
-        for (i64 n = 0; n <= kk; n++) by_count[o * (kk + 1) + n] = acc[n][o];
-}
-
-/* The neighbour columns of the sorted lines line[:C] of a grid with GY lines per x step: for run r
- * the line run_dx[r] x steps and run_dy[r] lines away (each in -1..1), as near[j * R + r] (C for
- * none). The lines are swept an x step (a "row") at a time through a window of three rows, each
- * line's column or C (win: 3 * (GY + 2) items of scratch, a row's lines at 1 .. GY): every lookup
- * is in the window (in L1), where a merge of the sorted lines mispredicts its pointer steps. */
-static void neighbour_columns(const i64 *line, i64 nc, i64 gy, const i64 *run_dx, const i64 *run_dy, i64 nr,
-                              int32_t *win, int32_t *near) {
-    const i64 w = gy + 2;
-    /* slot_row[s]: the row whose lines the window's slot s ((row + 3) % 3) holds, from its columns
-     * slot_first[s] .. slot_end[s] - 1. */
-    i64 slot_row[3] = {-2, -2, -2}, slot_first[3] = {0, 0, 0}, slot_end[3] = {0, 0, 0}, base[64];
-    for (i64 i = 0; i < 3 * w; i++) win[i] = (int32_t)nc;
-    i64 first = 0, row = nc ? line[0] / gy : 0;
-    while (first < nc) {
-        /* This row's columns first .. end - 1; the next row's (if it is row + 1) end .. after - 1. */
-        i64 end = first, after;
-        while (end < nc && line[end] / gy == row) end++;
-        const i64 next = end < nc ? line[end] / gy : -1;
-        for (after = end; next == row + 1 && after < nc && line[after] / gy == next;) after++;
-        for (i64 x = row - 1; x <= row + 1; x++) {
-            const i64 sl = (x + 3) % 3;
-            if (slot_row[sl] == x) continue;
-            for (i64 c = slot_first[sl]; c < slot_end[sl]; c++) win[sl * w + 1 + line[c] - slot_row[sl] * gy] = (int32_t)nc;
-            /* Row - 1 not held yet has no columns (it would have been this row or the next before). */
-            slot_row[sl] = x;
-            slot_first[sl] = x == row ? first : end;
-            slot_end[sl] = x == row ? end : x == row + 1 ? after : end;
-            for (i64 c = slot_first[sl]; c < slot_end[sl]; c++) win[sl * w + 1 + line[c] - x * gy] = (int32_t)c;
-        }
-        for (i64 r = 0; r < nr; r++) base[r] = ((row + run_dx[r] + 3) % 3) * w + 1 + run_dy[r] - row * gy;
-        for (i64 j = first; j < end; j++)
-            for (i64 r = 0; r < nr; r++) near[j * nr + r] = win[base[r] + line[j]];
-        first = end;
-        row = next;
-    }
-}
-
-/* columns(keys[M], M, GZ, run_dxy[2 * R], R, run_valid[R], run_first[R], K, col_start[M + 1],
- *         col_mask u64[M + 1], near i32[M * R], bits_of u32[M], counts u8[M], voxel_col i32[M],
- *         voxel_z u8[M], by_count[K * (K + 1)], line[M + 1], GY, win i32[3 * (GY + 2)]) -> C
- * The z columns of sorted unique keys (a column is a (batch, x, y) line of 3 <= GZ <= 64 cells,
- * one bit each in col_mask; col_start its first voxel), their neighbour columns near[:C * R] (C
- * for a missing one; column C is empty; run r's column is run_dxy[r] x steps and run_dxy[R + r]
- * lines away, at most 64 runs, GY lines per x step), and then which offsets of each voxel
- * have a neighbour (bit o of bits_of for offset o, K <= 32), their count, the voxel's column and
- * z, and by_count[o, c]: the pairs of offset o whose output voxel has c neighbours. A run is the offsets of one neighbour column (run_valid: bit
- * d + 1 for each z step d, run_first: its first offset). line, win: scratch. */
-static PyObject *columns(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(19);
-    INT(m, 1);
-    INT(gz, 2);
-    INT(nr, 4);
-    INT(kk, 7);
-    INT(gy, 17);
-    IN(i64, keys, 0, m);
-    IN(i64, run_dxy, 3, 2 * nr);
-    IN(i64, run_valid, 5, nr);
-    IN(i64, run_first, 6, nr);
-    const i64 *run_dx = run_dxy, *run_dy = run_dxy + nr;
-    OUT(i64, col_start, 8, m + 1);
-    OUT(u64, col_mask, 9, m + 1);
-    OUT(int32_t, near, 10, m * nr);
-    OUT(u32, bits_of, 11, m);
-    OUT(uint8_t, counts, 12, m);
-    OUT(int32_t, voxel_col, 13, m);
-    OUT(uint8_t, voxel_z, 14, m);
-    OUT(i64, by_count, 15, kk * (kk + 1));
-    OUT(i64, line, 16, m + 1);
-    OUT(int32_t, win, 18, 3 * (gy + 2));
-    if (gz > 64 || gz < 3 || gy < 3 || kk > 32 || nr > 64 || m >= INT32_MAX) {
-        PyErr_SetString(PyExc_ValueError, "columns: GZ must be in 3..64 and GY at least 3, with at most 32 offsets, "
-                                          "64 runs and fewer than 2**31 - 1 voxels");
-        goto fail;
-    }
-    for (i64 r = 0; r < nr; r++)
-        if (run_dx[r] < -1 || run_dx[r] > 1 || run_dy[r] < -1 || run_dy[r] > 1) {
-            PyErr_SetString(PyExc_ValueError, "columns: neighbour columns must be within one step");
-            goto fail;
-        }
-    i64 nc = 0;
-    Py_BEGIN_ALLOW_THREADS
-    /* Without a branch on the data (a column holds 1 to 3 voxels, a branch would mispredict):
-     * the current column's start and mask are rewritten with every voxel. */
-    i64 previous = -1, start = 0;
-    u64 mask = 0;
-    for (i64 i = 0; i < m; i++) {
-        const i64 ck = keys[i] / gz, fresh = ck != previous;
-        nc += fresh;
-        start = fresh ? i : start;
-        mask = (fresh ? 0 : mask) | (u64)1 << (keys[i] - ck * gz);
-        line[nc - 1] = previous = ck;
-        col_start[nc - 1] = start;
-        col_mask[nc - 1] = mask;
-    }
-    col_start[nc] = m;
-    col_mask[nc] = 0;
-    neighbour_columns(line, nc, gy, run_dx, run_dy, nr, win, near);
-    column_counts_loop(col_mask, nc, near, nr, run_valid, run_first, kk, bits_of, counts, voxel_col, voxel_z,
-                       by_count);
-    Py_END_ALLOW_THREADS
-    RETURN_COUNT_OR_FAIL(nc);
-}
-
-/* count_order(counts u8[M], M, K, order[M], rank[M], hist[K + 1]): the contract's order from
- * neighbour counts in [0, K] (K < 256), a stable counting sort; rank is its inverse. */
-static PyObject *count_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
-    INT(m, 1);
-    INT(kk, 2);
-    IN(uint8_t, counts, 0, m);
-    OUT(i64, order, 3, m);
-    OUT(i64, rank, 4, m);
-    OUT(i64, hist, 5, kk + 1);
-    if (kk < 0 || kk > 255) {
-        PyErr_SetString(PyExc_ValueError, "count_order: K must be in 0..255");
-        goto fail;
-    }
-    i64 start[257];
-    Py_BEGIN_ALLOW_THREADS
-    memset(hist, 0, (size_t)(kk + 1) * sizeof(i64));
-    for (i64 i = 0; i < m; i++) hist[counts[i]]++;
-    start[0] = 0;
-    for (i64 j = 0; j <= kk; j++) start[j + 1] = start[j] + hist[j];
-    for (i64 i = 0; i < m; i++) {
-        const i64 r = start[counts[i]]++;
-        order[r] = i;
-        rank[i] = r;
-    }
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-POPCNT_CLONES
-static void column_pairs_loop(const i64 *col_start, const u64 *col_mask, const int32_t *near, i64 nr,
-                              const int32_t *voxel_col, const uint8_t *voxel_z, const u32 *bits_of, const uint8_t *counts,
-                              const i64 *rank, i64 m, const i64 *run_of, const i64 *step_of, i64 kk, i64 *cursor,
-                              const i64 *product_start, const i64 *row_start, i64 *pairs, i64 *product) {
-    for (i64 v = 0; v < m; v++) {
-        const i64 n = counts[v], below = (i64)voxel_z[v] - 1;
-        i64 w = product_start[n] + (rank[v] - row_start[n]) * n;
-        const int32_t *nb_cols = near + (i64)voxel_col[v] * nr;
-        for (u32 nb = bits_of[v]; nb; nb &= nb - 1) {
-            const int o = __builtin_ctz(nb);
-            const int32_t c = nb_cols[run_of[o]];
-            const i64 row = col_start[c] + __builtin_popcountll(col_mask[c] & (((u64)1 << (below + step_of[o])) - 1));
-            const i64 pos = cursor[o * (kk + 1) + n]++;
-            pairs[pos] = rank[row];
-            product[w++] = pos;
-        }
-    }
-}
-
-/* column_pairs(col_start[C + 1], col_mask u64[C + 1], near i32[C * R], C, R, voxel_col i32[M],
- *              voxel_z u8[M], bits_of u32[M], counts u8[M], rank[M], M, run_of[K], step_of[K], K,
- *              by_count[K * (K + 1)], hist[K + 1], base[K], per_offset[K], chunk_ends[K], pairs[P'],
- *              P', product[P], P)
- * The pairs (offset-major, by output row) and product rows (voxel-major in the new order, each
- * voxel's pairs by offset) from ``columns``' output, visiting the voxels in key order (their data
- * is read in sequence: in the new order, with the caches cold after the graph, it costs more).
- * run_of / step_of: each offset's run and z step + 1. Offset o's pairs fill pairs[base[o] ..
- * base[o] + per_offset[o]), those of output voxels with fewer neighbours first (by_count:
- * ``columns``', hist: ``count_order``'), and its last chunk, up to chunk_ends[o], is padded with its last pair
- * (the offsets' runs must not overlap: checked). K <= 32. */
-static PyObject *column_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(23);
-    INT(nc, 3);
-    INT(nr, 4);
-    INT(m, 10);
-    INT(kk, 13);
-    INT(n_pairs_rows, 20);
-    INT(n_product, 22);
-    IN(i64, col_start, 0, nc + 1);
-    IN(u64, col_mask, 1, nc + 1);
-    IN(int32_t, near, 2, nc * nr);
-    IN(int32_t, voxel_col, 5, m);
-    IN(uint8_t, voxel_z, 6, m);
-    IN(u32, bits_of, 7, m);
-    IN(uint8_t, counts, 8, m);
-    IN(i64, rank, 9, m);
-    IN(i64, run_of, 11, kk);
-    IN(i64, step_of, 12, kk);
-    IN(i64, by_count, 14, kk * (kk + 1));
-    IN(i64, hist, 15, kk + 1);
-    IN(i64, base, 16, kk);
-    IN(i64, per_offset, 17, kk);
-    IN(i64, chunk_ends, 18, kk);
-    OUT(i64, pairs, 19, n_pairs_rows);
-    OUT(i64, product, 21, n_product);
-    if (kk < 0 || kk > 32) {
-        PyErr_SetString(PyExc_ValueError, "column_pairs: at most 32 offsets");
-        goto fail;
-    }
-    /* cursor[o, c]: offset o's next flat pair row for output voxels with c neighbours; voxel v's
-     * product rows start at product_start[c] + (rank[v] - row_start[c]) * c. */
-    i64 cursor[32 * 33], product_start[34], row_start[34];
-    row_start[0] = product_start[0] = 0;
-    for (i64 n = 0; n <= kk; n++) {
-        row_start[n + 1] = row_start[n] + hist[n];
-        product_start[n + 1] = product_start[n] + hist[n] * n;
-    }
-    int bad = row_start[kk + 1] != m || product_start[kk + 1] > n_product;
-    for (i64 o = 0; o < kk; o++) {
-        i64 at = base[o];
-        for (i64 n = 0; n <= kk; n++) {
-            cursor[o * (kk + 1) + n] = at;
-            at += by_count[o * (kk + 1) + n];
-        }
-        bad |= at != base[o] + per_offset[o] || base[o] < (o ? chunk_ends[o - 1] : 0) || at > chunk_ends[o] ||
-               chunk_ends[o] > n_pairs_rows;
-    }
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "column_pairs: the chunks or the product table do not fit the counts");
-        goto fail;
-    }
-    Py_BEGIN_ALLOW_THREADS
-    column_pairs_loop(col_start, col_mask, near, nr, voxel_col, voxel_z, bits_of, counts, rank, m, run_of, step_of, kk,
-                      cursor, product_start, row_start, pairs, product);
-    for (i64 o = 0; o < kk; o++) {
-        const i64 end = base[o] + per_offset[o];
-        if (per_offset[o])
-            for (i64 j = end; j < chunk_ends[o]; j++) pairs[j] = pairs[end - 1];
-    }
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* neighbours_merge(keys[M], M, delta[K], K, run_first[R], run_len[R], R, rows i32[M * K],
- *                  offsets u8[M * K], counts[M], per_offset[K]) -> P
- * The neighbours of sorted unique keys, by a merge against themselves shifted by each offset's key
- * delta (ascending): rows[:P] / offsets[:P] the neighbour row and offset of each pair, voxel by
- * voxel; counts and per_offset the pairs per voxel and per offset. The offsets come in runs of
- * consecutive deltas, and each run's first key >= key + its first delta only moves forward. */
-static PyObject *neighbours_merge(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(11);
-    INT(m, 1);
-    INT(kk, 3);
-    INT(nr, 6);
-    IN(i64, keys, 0, m);
-    IN(i64, delta, 2, kk);
-    IN(i64, run_first, 4, nr);
-    IN(i64, run_len, 5, nr);
-    OUT(int32_t, rows, 7, m * kk);
-    OUT(uint8_t, offsets, 8, m * kk);
-    OUT(i64, counts, 9, m);
-    OUT(i64, per_offset, 10, kk);
-    /* A sentinel past the last key ends every search without a bounds test. */
-    i64 *sk = malloc((size_t)(m + 4) * sizeof(i64));
-    i64 *ptr = calloc((size_t)(nr ? nr : 1), sizeof(i64));
-    if (!sk || !ptr) {
-        free(sk);
-        free(ptr);
+    if (failed) {
         PyErr_NoMemory();
         goto fail;
     }
-    i64 w = 0;
-    Py_BEGIN_ALLOW_THREADS
-    memcpy(sk, keys, (size_t)m * sizeof(i64));
-    for (int j = 0; j < 4; j++) sk[m + j] = INT64_MAX;
-    memset(per_offset, 0, (size_t)kk * sizeof(i64));
-    for (i64 i = 0; i < m; i++) {
-        const i64 key = sk[i], w0 = w;
-        for (i64 r = 0; r < nr; r++) {
-            const i64 o = run_first[r], t = key + delta[o];
-            i64 p = ptr[r];
-            /* Two branch-free steps cover most moves; the loop takes the long ones. */
-            p += sk[p] < t;
-            p += sk[p] < t;
-            while (sk[p] < t) p++;
-            ptr[r] = p;
-            for (i64 j = 0; j < run_len[r]; j++) {
-                const i64 h = sk[p] == t + j;
-                rows[w] = (int32_t)p;
-                offsets[w] = (uint8_t)(o + j);
-                per_offset[o + j] += h;
-                w += h;
-                p += h;
-            }
-        }
-        counts[i] = w - w0;
-    }
-    Py_END_ALLOW_THREADS
-    free(sk);
-    free(ptr);
-    RETURN_COUNT_OR_FAIL(w);
-}
-
-/* pair_tables(rows i32[P], offsets u8[P], P, counts[M], order[M], rank[M], M, base[K],
- *             chunk_ends[K], K, pairs[P'], product[P])
- * Pairs (offset-major, by output row, each offset's last chunk padded with its last pair) and
- * product rows (voxel-major in the new order) from neighbours_merge's output. */
-static PyObject *pair_tables(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(12);
-    INT(np_, 2);
-    INT(m, 6);
-    INT(kk, 9);
-    IN(int32_t, rows, 0, np_);
-    IN(uint8_t, offsets, 1, np_);
-    IN(i64, counts, 3, m);
-    IN(i64, order, 4, m);
-    IN(i64, rank, 5, m);
-    IN(i64, base, 7, kk);
-    IN(i64, chunk_ends, 8, kk);
-    OUT(i64, pairs, 10, kk ? chunk_ends[kk - 1] : 0);
-    OUT(i64, product, 11, np_);
-    i64 *start = malloc((size_t)(m + 1) * sizeof(i64));
-    i64 *cur = malloc((size_t)(kk ? kk : 1) * sizeof(i64));
-    if (!start || !cur) {
-        free(start);
-        free(cur);
-        PyErr_NoMemory();
-        goto fail;
-    }
-    Py_BEGIN_ALLOW_THREADS
-    start[0] = 0;
-    for (i64 i = 0; i < m; i++) start[i + 1] = start[i] + counts[i];
-    memcpy(cur, base, (size_t)kk * sizeof(i64));
-    i64 w = 0;
-    for (i64 r = 0; r < m; r++) {
-        const i64 v = order[r];
-        for (i64 s = start[v]; s < start[v + 1]; s++) {
-            const i64 o = offsets[s], pos = cur[o]++;
-            pairs[pos] = rank[rows[s]];
-            product[w++] = pos;
-        }
-    }
-    for (i64 o = 0; o < kk; o++)
-        if (cur[o] > base[o])
-            for (i64 j = cur[o]; j < chunk_ends[o]; j++) pairs[j] = pairs[cur[o] - 1];
-    Py_END_ALLOW_THREADS
-    free(start);
-    free(cur);
+    output_layout(&p, &off, layout);
+    p.magic = PLAN_MAGIC;
+    memcpy(scratch, &p, sizeof(p));
     RETURN_NONE_OR_FAIL;
 }
 
-/* The pooling bucket of a destination with c >= 1 sources: ceil(log2 c) (the bit length of
- * c - 1), capped at buckets - 1. */
-static inline i64 bucket_of(i64 c, i64 buckets) {
-    const i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
-    return bk < buckets - 1 ? bk : buckets - 1;
+/* The work of grid_fill, without the GIL. */
+static void fill_grid(const Plan *p, const Offsets *off, char *s, char *out) {
+    const i64 kk = off->k, m = p->m;
+    const uint8_t *counts = (const uint8_t *)(s + p->counts);
+    const i64 *order = (const i64 *)(s + p->order), *rank = (const i64 *)(s + p->rank);
+    i64 *pairs = (i64 *)(out + p->pairs), *product = (i64 *)(out + p->product);
+    if (p->columns)
+        column_pairs((const i64 *)(s + p->col_start), (const u64 *)(s + p->col_mask), (const int32_t *)(s + p->near),
+                     (const int32_t *)(s + p->voxel_col), (const uint8_t *)(s + p->voxel_z),
+                     (const u32 *)(s + p->bits_of), counts, rank, m, off, p->by_count, p->hist, p->base, p->per_offset,
+                     p->chunk_ends, pairs, product);
+    else
+        pair_tables((const int32_t *)(s + p->rows), (const uint8_t *)(s + p->offs), counts, order, rank, m, kk,
+                    p->base, p->chunk_ends, pairs, product, (i64 *)(s + p->starts), (i64 *)(s + p->pointers));
+    i64 *chunk_offset = (i64 *)(out + p->chunk_offset);
+    for (i64 o = 0, r = 0; o < kk; o++)
+        for (i64 end = p->chunk_ends[o] / p->q; r < end; r++) chunk_offset[r] = off->kernel_index[o];
+    pool_tables((const i64 *)(s + p->sources), (const i64 *)(s + p->runs), m, order, p->sizes, p->buckets,
+                (i64 *)(out + p->flat), (i64 *)(out + p->pool_rows), (i64 *)(s + p->last_of),
+                (const i64 *)(s + p->uniq), p->dims, (i64 *)(out + p->source_rows), (i64 *)(out + p->coords));
 }
 
-/* pool_sizes(runs[G], G, buckets, sizes[buckets]): the destinations (groups, each with runs[g]
- * sources) per pooling bucket. */
-static PyObject *pool_sizes(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+/* grid_fill(scratch, params, out u8[layout[0]], finer_rows[P] or None)
+ * The second half of a grid planned into scratch by grid_plan (the same params): the pair
+ * chunks, the chunks' kernel indices, the bucket tables, the pooling tables and order, the
+ * coordinates and the source rows into out, at the places of the layout; and with finer_rows
+ * (the points' rows at the finer grid, each a source of this one) the points' rows here. */
+static PyObject *grid_fill(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     BEGIN_ARGS(4);
-    INT(g_n, 1);
-    INT(buckets, 2);
-    IN(i64, runs, 0, g_n);
-    OUT(i64, sizes, 3, buckets);
-    if (buckets < 1 || buckets > 62) {
-        PyErr_SetString(PyExc_ValueError, "pool_sizes: buckets must be in 1..62");
+    OUT(char, scratch, 0, (i64)sizeof(Plan));
+    Plan p;
+    memcpy(&p, scratch, sizeof(p));
+    const i64 buckets = p.buckets;
+    if (p.magic != PLAN_MAGIC || b.view[0].len < p.need) {
+        PyErr_SetString(PyExc_ValueError, "grid_fill: the scratch was not planned by grid_plan");
         goto fail;
     }
-    Py_BEGIN_ALLOW_THREADS
-    /* Four histograms, for four groups at a time: most groups share a bucket, and one histogram
-     * would make every count wait for the last. */
-    i64 part[4][62] = {{0}};
-    i64 g = 0;
-    for (; g + 4 <= g_n; g += 4)
-        for (int q = 0; q < 4; q++) part[q][bucket_of(runs[g + q], buckets)]++;
-    for (; g < g_n; g++) part[0][bucket_of(runs[g], buckets)]++;
-    for (i64 k = 0; k < buckets; k++) sizes[k] = part[0][k] + part[1][k] + part[2][k] + part[3][k];
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* gather(table[T], T, rows[N], N, out[N]): out[i] = table[rows[i]] (np.take), every row checked. */
-static PyObject *gather(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(5);
-    INT(t_n, 1);
-    INT(n, 3);
-    IN(i64, table, 0, t_n);
-    IN(i64, rows, 2, n);
-    OUT(i64, out, 4, n);
+    PARAMS(1);
+    OUT(char, out, 2, p.total);
+    const i64 *finer = NULL;
+    if (args[3] != Py_None) {
+        finer = (const i64 *)buffer(&b, args[3], sizeof(i64), p.n_p2v, 0, "finer_rows");
+        if (!finer) goto fail;
+    } else if (p.n_p2v) {
+        PyErr_SetString(PyExc_ValueError, "grid_fill: the plan has points' rows but no finer_rows were given");
+        goto fail;
+    }
     i64 bad = 0;
     Py_BEGIN_ALLOW_THREADS
-    for (i64 i = 0; i < n; i++) {
-        const u64 r = (u64)rows[i];
-        bad |= r >= (u64)t_n;
-        out[i] = table[r < (u64)t_n ? r : 0];
+    fill_grid(&p, &off, scratch, out);
+    const i64 *rows = (const i64 *)(out + p.source_rows);
+    i64 *p2v = (i64 *)(out + p.p2v);
+    for (i64 i = 0; i < p.n_p2v; i++) {
+        const u64 r = (u64)finer[i];
+        bad |= r >= (u64)p.n;
+        p2v[i] = rows[r < (u64)p.n ? r : 0];
     }
     Py_END_ALLOW_THREADS
     if (bad) {
-        PyErr_SetString(PyExc_IndexError, "gather: a row is out of the table's range");
+        PyErr_SetString(PyExc_IndexError, "grid_fill: a finer row is out of this grid's sources");
         goto fail;
     }
-    RETURN_NONE_OR_FAIL;
-}
-
-/* pool(sources[S], S, runs[G], G, order[G], sizes[B], B, flat[F], F, rows[G], last_of[G], keys[G],
- *      dims[3], source_rows[S], coords[G, 4])
- * preprocess.pool_tables, each source's voxel row and the voxels' coordinates in one loop over the
- * destinations (the groups in the new order: order), so each group's sources are read once for
- * both tables. flat holds the buckets' tables one after another (bucket b: sizes[b] rows of 2**b
- * sources, padded by repeating the last source), rows each destination's row in the
- * concatenation of the buckets, source_rows[s] the destination of source s, coords the
- * (batch, x, y, z) of each destination from its sorted key keys[order[d]] on the padded grid dims.
- * last_of: scratch. */
-static PyObject *pool(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(15);
-    INT(s_n, 1);
-    INT(g_n, 3);
-    INT(buckets, 6);
-    INT(f_n, 8);
-    IN(i64, sources, 0, s_n);
-    IN(i64, runs, 2, g_n);
-    IN(i64, order, 4, g_n);
-    IN(i64, sizes, 5, buckets);
-    OUT(i64, flat, 7, f_n);
-    OUT(i64, rows, 9, g_n);
-    OUT(i64, last_of, 10, g_n);
-    IN(i64, keys, 11, g_n);
-    IN(i64, dims, 12, 3);
-    OUT(i64, source_rows, 13, s_n);
-    OUT(i64, coords, 14, g_n * 4);
-    i64 need = 0;
-    for (i64 k = 0; k < buckets && k < 62; k++) need += sizes[k] << k;
-    if (buckets < 1 || buckets > 62 || need > f_n) {
-        PyErr_SetString(PyExc_ValueError, "pool: the flat table is smaller than the buckets need");
-        goto fail;
-    }
-    i64 first_row[62], first_flat[62];
-    Py_BEGIN_ALLOW_THREADS
-    i64 acc = 0;
-    for (i64 k = 0; k < g_n; k++) {
-        acc += runs[k];
-        last_of[k] = acc - 1;
-    }
-    first_row[0] = first_flat[0] = 0;
-    for (i64 k = 1; k < buckets; k++) {
-        first_row[k] = first_row[k - 1] + sizes[k - 1];
-        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
-    }
-    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    for (i64 d = 0; d < g_n; d++) {
-        const i64 gr = order[d], n = runs[gr], bk = bucket_of(n, buckets), last = last_of[gr], w = first_flat[bk];
-        rows[d] = first_row[bk]++;
-        if (bk == 0) {
-            flat[w] = sources[last];
-        } else {
-            const i64 before = last - n, width = (i64)1 << bk;
-            for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
-        }
-        first_flat[bk] = w + ((i64)1 << bk);
-        for (i64 t = last - n + 1; t <= last; t++) source_rows[sources[t]] = d;
-        const i64 key = keys[gr], column = key / gz, line = column / gy, scan = line / gx;
-        i64 *c = coords + d * 4;
-        c[3] = key - column * gz - 1;
-        c[2] = column - line * gy - 1;
-        c[1] = line - scan * gx - 1;
-        c[0] = scan;
-    }
-    Py_END_ALLOW_THREADS
-    RETURN_NONE_OR_FAIL;
-}
-
-/* Floor division of a by a positive b (Python's //). */
-static inline i64 floordiv(i64 a, i64 b) {
-    const i64 q = a / b;
-    return q - ((a % b != 0) & (a < 0));
-}
-
-/* coarse_keys(coords[M, 4], M, factor, dims[3], flatten, keys[M]): keys on the padded grid dims of
- * the coarse cells of (batch, x, y, z) coordinates floored by factor (z set to 0 with flatten). */
-static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
-    INT(m, 1);
-    INT(factor, 2);
-    INT(flatten, 4);
-    IN(i64, coords, 0, m * 4);
-    IN(i64, dims, 3, 3);
-    OUT(i64, keys, 5, m);
-    if (factor < 1) {
-        PyErr_SetString(PyExc_ValueError, "coarse_keys: factor must be >= 1");
-        goto fail;
-    }
-    Py_BEGIN_ALLOW_THREADS
-    const i64 gx = dims[0], gy = dims[1], gz = dims[2];
-    if ((factor & (factor - 1)) == 0) { /* a power of two: floor division is an arithmetic shift */
-        const int sh = __builtin_ctzll((u64)factor);
-        for (i64 i = 0; i < m; i++) {
-            const i64 *c = coords + i * 4;
-            const i64 zc = flatten ? 0 : c[3] >> sh;
-            keys[i] = ((c[0] * gx + (c[1] >> sh) + 1) * gy + (c[2] >> sh) + 1) * gz + zc + 1;
-        }
-    } else {
-        for (i64 i = 0; i < m; i++) {
-            const i64 *c = coords + i * 4;
-            const i64 zc = flatten ? 0 : floordiv(c[3], factor);
-            keys[i] = ((c[0] * gx + floordiv(c[1], factor) + 1) * gy + floordiv(c[2], factor) + 1) * gz + zc + 1;
-        }
-    }
-    Py_END_ALLOW_THREADS
     RETURN_NONE_OR_FAIL;
 }
 
@@ -858,26 +543,16 @@ static PyObject *coarse_keys(PyObject *self, PyObject *const *args, Py_ssize_t n
 static PyMethodDef methods[] = {
     FAST(points_pass, "points_pass(points, N, C, lo32, hi32, lo64, vs32, vs64, centre, half, scale, use_intensity, "
                       "grid, dims, batch, keep, feats, xyz, keys, point_batch) -> kept count"),
-    FAST(group, "group(keys, S, cells, uniq, sources, runs, scratch) -> unique keys"),
-    FAST(columns, "columns(keys, M, GZ, run_dxy, R, run_valid, run_first, K, col_start, col_mask, near, bits_of, "
-                  "counts, voxel_col, voxel_z, by_count, line, GY, win) -> columns"),
-    FAST(count_order, "count_order(counts, M, K, order, rank, hist)"),
-    FAST(column_pairs, "column_pairs(col_start, col_mask, near, C, R, voxel_col, voxel_z, bits_of, counts, rank, M, "
-                       "run_of, step_of, K, by_count, hist, base, per_offset, chunk_ends, pairs, P', product, P)"),
-    FAST(neighbours_merge, "neighbours_merge(keys, M, delta, K, run_first, run_len, R, rows, offsets, counts, "
-                           "per_offset) -> pairs"),
-    FAST(pair_tables, "pair_tables(rows, offsets, P, counts, order, rank, M, base, chunk_ends, K, pairs, product)"),
-    FAST(pool_sizes, "pool_sizes(runs, G, buckets, sizes)"),
-    FAST(gather, "gather(table, T, rows, N, out)"),
-    FAST(pool, "pool(sources, S, runs, G, order, sizes, B, flat, F, rows, last_of, keys, dims, source_rows, "
-               "coords)"),
-    FAST(coarse_keys, "coarse_keys(coords, M, factor, dims, flatten, keys)"),
+    FAST(grid_scratch, "grid_scratch(N, factor, dims, params, buckets, max_column_voxels) -> scratch bytes"),
+    FAST(grid_plan, "grid_plan(sources, N, factor, flatten, dims, cells, params, buckets, max_column_voxels, P, "
+                    "scratch, layout)"),
+    FAST(grid_fill, "grid_fill(scratch, params, out, finer_rows)"),
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_preprocess_c",
-    "Compiled pre-processing kernels (the loops of scan.runtime.preprocess_compiled).", -1, methods,
+    "Compiled pre-processing (the entries of scan.runtime.preprocess_compiled).", -1, methods,
 };
 
 PyMODINIT_FUNC PyInit__preprocess_c(void) { return PyModule_Create(&module); }

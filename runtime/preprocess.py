@@ -388,25 +388,37 @@ def _point_stage(points: np.ndarray, batch: np.ndarray | None, config: ScanConfi
     return keep, xyz, point_features(xyz, kept[:, 3], config), keys, point_batch, padded
 
 
-def _grid(keys: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables, fast: ModuleType | None) -> VoxelGrid:
-    """``build_grid`` by ``fast`` (the compiled module) or numpy."""
-    if fast is None:
-        return build_grid(keys, padded, kmap, pool)
-    return VoxelGrid(*fast.build_grid(keys, padded, kmap, pool, pair_chunk_size))
-
-
-def _coarse(coords: np.ndarray, factor: int, grid: tuple[int, int, int], finer: Grid, fast: ModuleType | None,
-            *, flatten: bool = False) -> tuple[np.ndarray, Grid]:
-    """Keys and padded grid of the coarse cells of int64[M, 4] voxels on the padded grid ``finer``
-    (the BEV cells with ``flatten``)."""
-    if fast is not None:
-        scans = finer.cells // (finer.dims[0] * finer.dims[1] * finer.dims[2])
-        return fast.coarse_keys(coords, factor, grid, scans, flatten=flatten)
+def _coarse(coords: np.ndarray, factor: int, grid: tuple[int, int, int], *, flatten: bool = False
+            ) -> tuple[np.ndarray, Grid]:
+    """Keys and padded grid of the coarse cells of int64[M, 4] voxels (the BEV cells with ``flatten``)."""
     if not flatten:
         return sparse_align(coords, factor, grid)
     flattened = coords.copy()
     flattened[:, 3] = 0
     return coord_keys(flattened, grid)
+
+
+def _numpy_grids(keys: np.ndarray, padded: Grid, config: ScanConfig
+                 ) -> tuple[list[np.ndarray], np.ndarray, dict[str, np.ndarray]]:
+    """Every grid of a scan from its points' s-voxel keys int64[N] on the padded s-grid ``padded``:
+    (voxel coords int64[Mk, 4] per scale, BEV cells int64[MB, 4], the grids' feeds)."""
+    scales, feeds = config.scales, {}
+    grids: list[VoxelGrid] = []
+    for k, sc in enumerate(scales):
+        if k == 0:
+            pool = points_pool(config)
+        else:
+            keys, padded = _coarse(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc))
+            pool = chain_pool(config, k)
+        grids.append(build_grid(keys, padded, kernel_map(k), pool))
+        feeds.update(grids[-1].feeds)
+        rows = grids[-1].source_rows
+        feeds[point_to_voxel(k)] = rows if k == 0 else np.take(rows, feeds[point_to_voxel(k - 1)])
+    last_grid = config.grid_shape(scales[-1])
+    keys, padded = _coarse(grids[-1].coords, 1, (last_grid[0], last_grid[1], 1), flatten=True)
+    bev = build_grid(keys, padded, kernel_map(BEV), bev_pool(config))
+    feeds.update(bev.feeds)
+    return [g.coords for g in grids], bev.coords, feeds
 
 
 def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | None = None,
@@ -429,32 +441,12 @@ def preprocess(points: np.ndarray, config: ScanConfig, *, batch: np.ndarray | No
     if fast is not None:
         fast.begin_scan()
     keep, xyz, features, keys, point_batch, padded = _point_stage(points, batch, config, fast)
-    feeds: dict[str, np.ndarray] = {"point_features": features}
-
-    scales = config.scales
-    grids: list[VoxelGrid] = []
-    for k, sc in enumerate(scales):
-        if k == 0:
-            pool = points_pool(config)
-        else:
-            keys, padded = _coarse(grids[-1].coords, sc // scales[k - 1], config.grid_shape(sc), padded, fast)
-            pool = chain_pool(config, k)
-        grids.append(_grid(keys, padded, kernel_map(k), pool, fast))
-        feeds.update(grids[-1].feeds)
-        if k == 0:
-            feeds[point_to_voxel(k)] = grids[-1].source_rows
-        else:
-            take = np.take if fast is None else fast.gather
-            feeds[point_to_voxel(k)] = take(grids[-1].source_rows, feeds[point_to_voxel(k - 1)])
-
-    last = grids[-1].coords
-    last_grid = config.grid_shape(scales[-1])
-    keys, padded = _coarse(last, 1, (last_grid[0], last_grid[1], 1), padded, fast, flatten=True)
-    bev = _grid(keys, padded, kernel_map(BEV), bev_pool(config), fast)
-    feeds.update(bev.feeds)
-    feeds["attn_coords"] = last[:, 1:].astype(np.float32)
+    grids = _numpy_grids if fast is None else fast.scan_grids
+    voxel_coords, bev_coords, feeds = grids(keys, padded, config)
+    feeds["point_features"] = features
+    feeds["attn_coords"] = voxel_coords[-1][:, 1:].astype(np.float32)
 
     # Feed dicts in contract order make ONNX feeding and debugging predictable.
     ordered = {n: np.ascontiguousarray(feeds[n]) for n in input_names(config)}
     return Prepared(feeds=ordered, in_range=keep, points_xyz=xyz, batch=point_batch,
-                    voxel_coords=[g.coords for g in grids], bev_coords=bev.coords[:, :3])
+                    voxel_coords=voxel_coords, bev_coords=bev_coords[:, :3])

@@ -19,8 +19,9 @@ from helpers import CONFIGS, PAPER, SMALL, assert_same, crowded_scan, face_point
 
 from scan.runtime import _preprocess_c, preprocess_compiled  # noqa: E402
 from scan.runtime.config import ScanConfig  # noqa: E402
-from scan.runtime.preprocess import Prepared, preprocess, resolve_backend, sparse_align  # noqa: E402
-from scan.runtime.voxel_hash import group_keys  # noqa: E402
+from scan.runtime.contract import kernel_map, points_pool  # noqa: E402
+from scan.runtime.preprocess import Prepared, build_grid, preprocess, resolve_backend, sparse_align  # noqa: E402
+from scan.runtime.voxel_hash import coord_keys, padded_grid  # noqa: E402
 
 
 def check(points: np.ndarray, config: ScanConfig, batch: np.ndarray | None = None) -> Prepared:
@@ -100,17 +101,37 @@ def test_batches_match_numpy(small_scans: list[np.ndarray], lookup: str) -> None
     check(np.concatenate([small_scans[0], far]), SMALL, np.repeat([0, 4], [len(small_scans[0]), 3]))
 
 
-def test_grouping_matches_numpy_with_duplicates_and_wide_keys() -> None:
-    """The radix sort groups like ``group_keys`` (sources by key, in index order within a key),
-    also for keys too wide to pack with their index (the sorting fallback)."""
+def check_grid(keys: np.ndarray, padded, *, coords: np.ndarray | None = None, factor: int = 0) -> None:
+    """One s-grid (kernel map 0, the points' pooling) of ``keys`` int64[S] on ``padded``: the
+    compiled ``build_grid`` (from ``coords`` int64[S, 4] floored by ``factor`` where given) gives
+    numpy's coordinates, source rows and feeds, bit for bit."""
+    kmap, pool = kernel_map(0), points_pool(SMALL)
+    want = build_grid(keys, padded, kmap, pool)
+    preprocess_compiled.begin_scan()
+    source = keys if coords is None else coords
+    got_coords, got_rows, got_feeds, _ = preprocess_compiled.build_grid(source, padded, kmap, pool, factor=factor)
+    assert got_coords.tobytes() == want.coords.tobytes() and got_rows.tobytes() == want.source_rows.tobytes()
+    assert list(got_feeds) == [kmap.pairs, kmap.chunk_offset, *kmap.buckets, *pool.buckets, pool.order]
+    for name, w in want.feeds.items():
+        g = got_feeds[name]
+        assert (g.dtype, g.shape) == (w.dtype, w.shape) and g.tobytes() == w.tobytes(), name
+
+
+def test_grouping_matches_numpy_with_duplicates_and_wide_keys(lookup: str) -> None:
+    """The radix sort groups like ``group_keys`` (sources by key, in index order within a key):
+    many duplicates, runs of equal consecutive keys (1 to 9, as consecutive points of a scan in one
+    voxel), one voxel, and keys too wide to pack with their source index (scans of a batch up to
+    2**50: the sort through the run indices)."""
     rng = np.random.default_rng(2)
-    for cells, n in ((7, 50), (1 << 20, 5000), (1 << 40, 3000), (1 << 61, 100)):
-        keys = rng.integers(0, cells, n) if cells > 1000 else rng.integers(0, cells, n)
-        keys[: n // 3] = keys[n // 3: 2 * (n // 3)]  # many duplicates
-        want = group_keys(keys, cells)
-        got = preprocess_compiled._grouped(keys, cells)
-        for g, w in zip(got, (want.keys, want.sources, want.runs)):
-            assert g.dtype == w.dtype and np.array_equal(g, w)
+    grid = (12, 10, 8)
+    for scans, n in ((1, 1), (1, 50), (3, 5000), (2**50, 3000)):
+        coords = np.stack([rng.integers(0, scans, n), *(rng.integers(0, g, n) for g in grid)], axis=1)
+        coords[: n // 3] = coords[n // 3: 2 * (n // 3)]  # many duplicates
+        coords = np.repeat(coords, rng.integers(1, 10, n), axis=0)  # runs of equal keys
+        keys, padded = coord_keys(coords, grid)
+        assert (padded.cells.bit_length() + len(keys).bit_length() > 62) == (scans > 2**30)
+        check_grid(keys, padded)
+    check_grid(np.full(17, coord_keys(np.array([[0, 3, 4, 5]]), grid)[0][0]), padded_grid(grid, 1))
 
 
 def test_column_window_edges_match_numpy(lookup: str) -> None:
@@ -136,19 +157,6 @@ def test_column_window_edges_match_numpy(lookup: str) -> None:
     check(batch, box, ids)
 
 
-def test_grouping_of_runs_of_equal_keys() -> None:
-    """Consecutive equal keys (runs of 1 to 9, as consecutive points of a scan in one voxel), the
-    same key in separate runs, and a single run."""
-    rng = np.random.default_rng(4)
-    for n in (1, 7, 3000):
-        keys = np.repeat(rng.integers(0, 50, n), rng.integers(1, 10, n))
-        for k in (keys, np.full(17, 5, np.int64)):
-            want = group_keys(k, 64)
-            got = preprocess_compiled._grouped(k, 64)
-            for g, w in zip(got, (want.keys, want.sources, want.runs)):
-                assert np.array_equal(g, w)
-
-
 def test_coarse_keys_match_numpy() -> None:
     """Coarse keys by a shift (factors that are powers of two) and by division (others)."""
     rng = np.random.default_rng(8)
@@ -156,9 +164,8 @@ def test_coarse_keys_match_numpy() -> None:
     coords[:3, 1:] = 0
     for factor in (1, 2, 3, 4, 5):
         grid = tuple(int(g) for g in -(-np.array([40, 40, 40]) // factor))
-        want, want_grid = sparse_align(coords, factor, grid)
-        got, got_grid = preprocess_compiled.coarse_keys(coords, factor, grid, int(coords[:, 0].max()) + 1)
-        assert np.array_equal(got, want) and got_grid == want_grid
+        keys, padded = sparse_align(coords, factor, grid)
+        check_grid(keys, padded, coords=coords, factor=factor)
 
 
 def test_backend_names() -> None:
@@ -199,48 +206,54 @@ def test_fields_kept_in_results_are_not_in_the_scans_block(small_scans: list[np.
         assert not np.may_share_memory(field, block)
 
 
-def test_kernels_refuse_short_or_mistyped_buffers() -> None:
+def test_grid_entries_refuse_bad_buffers_and_plans() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
-    contiguous: a clear error naming it, never a write out of bounds."""
-    keys = np.array([5, 3, 5, 9], np.int64)
-    out = [np.empty(4, np.int64), np.empty(7, np.int64), np.empty(4, np.int64), np.empty(13, np.int64)]
-    assert _preprocess_c.group(keys, 4, 16, *out) == 3 and out[0][:3].tolist() == [3, 5, 9]
-    with pytest.raises(ValueError, match="uniq: needs 4 items"):
-        _preprocess_c.group(keys, 4, 16, np.empty(3, np.int64), *out[1:])
-    with pytest.raises(ValueError, match="keys: needs 4 items of 8 bytes"):
-        _preprocess_c.group(keys.astype(np.int32), 4, 16, *out)
+    contiguous, inconsistent kernel parameters, a scratch that no plan wrote, and rows of the finer
+    grid out of range: a clear error naming it, never a write out of bounds."""
+    kmap, pool = kernel_map(0), points_pool(SMALL)
+    keys, padded = coord_keys(np.array([[0, 1, 1, 1], [0, 1, 1, 2], [0, 3, 2, 1]]), (8, 8, 8))
+    params, dims = preprocess_compiled._kernel_params(kmap, padded.dims)
+    buckets, big = len(pool.buckets), preprocess_compiled.MAX_COLUMN_VOXELS
+    need = _preprocess_c.grid_scratch(3, 0, dims, params, buckets, big)
+    layout = np.empty(1 + 3 * (2 + len(kmap.buckets) + buckets + 4), np.int64)
+
+    def plan(k=keys, n=3, scratch=None, lay=layout, par=params, factor=0, p2v=0):
+        scratch = np.empty(need, np.uint8) if scratch is None else scratch
+        _preprocess_c.grid_plan(k, n, factor, 0, dims, padded.cells, par, buckets, big, p2v, scratch, lay)
+        return scratch
+
+    with pytest.raises(ValueError, match="sources: needs 3 items of 8 bytes"):
+        plan(k=keys.astype(np.int32))
+    with pytest.raises(ValueError, match="sources: needs 12 items"):
+        plan(factor=2)  # coordinates: four per source
+    with pytest.raises(ValueError, match="scratch: needs"):
+        plan(scratch=np.empty(need - 1, np.uint8))
+    with pytest.raises(ValueError, match="layout: needs"):
+        plan(lay=layout[:-1])
     with pytest.raises(ValueError, match="not C-contiguous"):
-        _preprocess_c.group(keys[::2], 2, 16, *out)
-    frozen = np.empty(4, np.int64)
+        plan(k=np.repeat(keys, 2)[::2])
+    frozen = layout.copy()
     frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
-        _preprocess_c.group(keys, 4, 16, frozen, *out[1:])
-    with pytest.raises(ValueError, match="scratch: needs 13 items"):
-        _preprocess_c.group(keys, 4, 16, *out[:3], np.empty(12, np.int64))
-    with pytest.raises(TypeError, match="takes 7 arguments"):
-        _preprocess_c.group(keys, 4, 16)
-    table = np.arange(5, dtype=np.int64)
-    with pytest.raises(IndexError, match="out of the table's range"):
-        preprocess_compiled.gather(table, np.array([0, 4, 5], np.int64))
-    with pytest.raises(IndexError, match="out of the table's range"):
-        preprocess_compiled.gather(table, np.array([-1], np.int64))
-    assert preprocess_compiled.gather(table, np.array([4, 0], np.int64)).tolist() == [4, 0]
-
-
-
-def test_pair_kernel_refuses_chunks_that_do_not_fit_the_counts(small_scans: list[np.ndarray],
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    """``column_pairs`` checks the chunk layout it is given against the counts before it writes a pair:
-    the last offset's chunks moved one row back (onto the previous offset's) are an error, never a
-    silent overlap or a write out of bounds."""
-    chunks = preprocess_compiled._chunks
-
-    def shifted(per_offset, n_pairs, k, pair_chunk_size):
-        q, per, ends = chunks(per_offset, n_pairs, k, pair_chunk_size)
-        ends = ends.copy()
-        ends[-1] -= 1
-        return q, per, ends
-
-    monkeypatch.setattr(preprocess_compiled, "_chunks", shifted)
-    with pytest.raises(ValueError, match="column_pairs: the chunks or the product table do not fit the counts"):
-        preprocess(small_scans[0], SMALL, backend="compiled")
+        plan(lay=frozen)
+    bad = params.copy()
+    bad[0] = 33  # more offsets than the masks hold
+    with pytest.raises(ValueError, match="parameters are inconsistent"):
+        plan(par=bad)
+    with pytest.raises(TypeError, match="takes 12 arguments"):
+        _preprocess_c.grid_plan(keys, 3)
+    with pytest.raises(ValueError, match="not planned by grid_plan"):
+        _preprocess_c.grid_fill(np.zeros(need, np.uint8), params, np.empty(1 << 16, np.uint8), None)
+    scratch = plan()
+    with pytest.raises(ValueError, match="out: needs"):
+        _preprocess_c.grid_fill(scratch, params, np.empty(int(layout[0]) - 1, np.uint8), None)
+    scratch = plan(p2v=2)
+    out = np.empty(int(layout[0]), np.uint8)
+    with pytest.raises(ValueError, match="no finer_rows were given"):
+        _preprocess_c.grid_fill(scratch, params, out, None)
+    with pytest.raises(IndexError, match="out of this grid's sources"):
+        _preprocess_c.grid_fill(scratch, params, out, np.array([0, 3], np.int64))
+    _preprocess_c.grid_fill(scratch, params, out, np.array([2, 0], np.int64))
+    p2v = np.ndarray((2,), np.int64, out, int(layout[-3]))
+    source_rows = np.ndarray((3,), np.int64, out, int(layout[-6]))
+    assert p2v.tolist() == [source_rows[2], source_rows[0]]
