@@ -1,11 +1,11 @@
 /* Compiled pre-processing: the entries of scan.runtime.preprocess_compiled.
  *
- * Three entries: points_pass (the crop, the point features and the s-voxel keys of a scan) and,
- * per grid, grid_plan then grid_fill. grid_plan groups the sources, looks the neighbours up and
- * orders the voxels into a scratch buffer, and writes the grid's output layout (every table's
- * place and shape in one block) into a small int64 array; the caller takes a block of that size
- * and grid_fill writes every table of the grid into it. The kernels they run are in
- * runtime/preprocess_grid.c.
+ * points_pass takes a scan's points (the crop, the point features and the s-voxel keys); then each
+ * grid is three calls. grid_group groups the sources into a buffer the caller sized (grid_scratch)
+ * and says how much work memory the lookup needs; grid_plan looks the neighbours up and orders the
+ * voxels into that memory and writes the grid's output layout (every table's place and shape in
+ * one block) into a small int64 array; the caller takes a block of that size and grid_fill writes
+ * every table of the grid into it. The kernels they run are in runtime/preprocess_grid.c.
  *
  * Every entry takes C-contiguous buffers (numpy arrays through the buffer protocol, so no numpy
  * headers are needed to build this) and plain integers; buffer sizes and item sizes are checked,
@@ -205,7 +205,7 @@ static PyObject *points_pass(PyObject *self, PyObject *const *args, Py_ssize_t n
     RETURN_COUNT_OR_FAIL(m);
 }
 
-/* ---- One grid: grid_plan, then grid_fill ---- */
+/* ---- One grid: grid_group, grid_plan, grid_fill ---- */
 
 /* The offsets' parameters (preprocess_compiled._params): K, R, the merge's runs, then the arrays
  * of Offsets in its order. Checked here so that no kernel reads or writes out of its tables. */
@@ -240,74 +240,101 @@ static int parse_offsets(const i64 *p, i64 len, Offsets *off) {
     return 1;
 }
 
-#define PLAN_MAGIC 0x5343414e4752494cLL /* the header of a planned scratch */
+/* Whether a grid's lines (gz cells, gy lines per x step) fit the column masks. */
+static int gz_ok(i64 gz, i64 gy) { return gz >= 3 && gz <= 64 && gy >= 3; }
+
+/* Magic numbers at the head of a grid's groups buffer: grouped by grid_group, planned by grid_plan. */
+#define GROUPED 0x5343414e47525031LL
+#define PLANNED 0x5343414e47525032LL
 #define ALIGN(x) (((x) + 63) & ~(i64)63)
 
-/* A grid's plan, at the start of its scratch: the sizes, the places of the temporaries in the
- * scratch and of the tables in the output block (bytes), and the small per-offset arrays. */
+/* A grid's plan, at the head of its groups buffer: the sizes, the places (bytes) of the arrays in
+ * the three buffers (the groups, the grouping's work, the lookup's work) and of the tables in the
+ * output block, and the small per-offset arrays. */
 typedef struct {
-    i64 magic, n, m, nc, columns, gy, buckets, n_pairs, q, chunk_rows, n_flat, n_p2v, need, total;
-    /* the scratch */
-    i64 uniq, sources, runs, keys, work, col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, line, win,
-        order, rank, last_of, rows, offs, sentinel, pointers, starts;
-    /* the output block */
-    i64 pairs, chunk_offset, product, flat, pool_rows, coords, source_rows, p2v;
+    i64 magic, n, m, nc, columns, gy, k, nr, n_runs, buckets, n_pairs, q, chunk_rows, n_flat, n_p2v, total;
+    i64 groups_need, sort_need, work_need;
+    i64 uniq, sources, runs;                                                  /* the groups */
+    i64 keys, sort;                                                           /* the grouping's work */
+    i64 col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, line, /* the lookup's work */
+        win, order, rank, last_of, rows, offs, sentinel, pointers, starts;
+    i64 pairs, chunk_offset, product, flat, pool_rows, coords, source_rows, p2v; /* the output block */
     i64 dims[3], by_count[32 * 33], hist[33], per_offset[32], sizes[62], base[32], chunk_ends[32];
 } Plan;
 
-/* Places the temporaries of the lookup and the order from p->work on, for m voxels (the column
- * masks or the merge, by p->columns); returns the scratch's end. */
-static i64 work_layout(Plan *p, i64 m, const Offsets *off) {
-    i64 at = p->work;
 #define PLACE(field, bytes) (p->field = at, at += ALIGN(bytes))
+
+/* The groups buffer (this header, then the groups of n sources) and the grouping's work buffer
+ * (the coarse keys, then the sort's). */
+static void group_layout(Plan *p, i64 n, i64 factor) {
+    i64 at = ALIGN((i64)sizeof(Plan));
+    PLACE(uniq, 8 * n);
+    PLACE(sources, 8 * (n + 3));
+    PLACE(runs, 8 * n);
+    p->groups_need = at;
+    at = 0;
+    PLACE(keys, factor ? 8 * n : 0);
+    PLACE(sort, 8 * (3 * n + 1));
+    p->sort_need = at;
+}
+
+/* The lookup's work buffer for m voxels (the column masks or the merge, by p->columns). */
+static void work_layout(Plan *p, i64 m) {
+    i64 at = 0;
     if (p->columns) {
         PLACE(col_start, 8 * (m + 1));
         PLACE(col_mask, 8 * (m + 1));
-        PLACE(near, 4 * m * off->nr);
+        PLACE(near, 4 * m * p->nr);
         PLACE(bits_of, 4 * m);
         PLACE(voxel_col, 4 * m);
         PLACE(voxel_z, m);
         PLACE(line, 8 * (m + 1));
         PLACE(win, 4 * 3 * (p->gy + 2));
     } else {
-        PLACE(rows, 4 * m * off->k);
-        PLACE(offs, m * off->k);
+        PLACE(rows, 4 * m * p->k);
+        PLACE(offs, m * p->k);
         PLACE(sentinel, 8 * (m + 4));
-        PLACE(pointers, 8 * (off->k + 1)); /* the merge's pointers (R <= K), then pair_tables' cursors */
+        PLACE(pointers, 8 * (p->k + 1)); /* the merge's pointers (R <= K), then pair_tables' cursors */
         PLACE(starts, 8 * (m + 1));
     }
     PLACE(counts, m);
     PLACE(order, 8 * m);
     PLACE(rank, 8 * m);
     PLACE(last_of, 8 * m);
+    p->work_need = at;
+}
+
+/* The output block: every table's place (64-byte aligned), and the views' (byte offset, rows,
+ * columns or 0 for one axis) into layout[1:], the block's bytes into layout[0]. */
+static void output_layout(Plan *p, i64 *layout) {
+    const i64 g = p->m;
+    i64 at = 0, *v = layout + 1;
+    PLACE(pairs, 8 * p->chunk_rows * p->q);
+    PLACE(chunk_offset, 8 * p->chunk_rows);
+    PLACE(product, 8 * p->n_pairs);
+    PLACE(flat, 8 * p->n_flat);
+    PLACE(pool_rows, 8 * g);
+    PLACE(coords, 32 * g);
+    PLACE(source_rows, 8 * p->n);
+    PLACE(p2v, 8 * p->n_p2v);
+    p->total = layout[0] = at;
+#define VIEW(offset, rows, cols) (v[0] = (offset), v[1] = (rows), v[2] = (cols), v += 3)
+    VIEW(p->pairs, p->chunk_rows, p->q);
+    VIEW(p->chunk_offset, p->chunk_rows, 0);
+    for (i64 j = 1, start = 0; j <= p->k; start += p->hist[j] * j, j++) VIEW(p->product + 8 * start, p->hist[j], j);
+    for (i64 b = 0, start = 0; b < p->buckets; start += p->sizes[b] << b, b++)
+        VIEW(p->flat + 8 * start, p->sizes[b], (i64)1 << b);
+    VIEW(p->pool_rows, g, 0);
+    VIEW(p->coords, g, 4);
+    VIEW(p->source_rows, p->n, 0);
+    VIEW(p->p2v, p->n_p2v, 0);
+#undef VIEW
+}
 #undef PLACE
-    return at;
-}
 
-/* Whether a grid of m voxels on lines of gz cells uses the column masks (else the merge). */
-static int use_columns(i64 m, i64 gz, i64 gy, i64 max_column_voxels) {
-    return gz >= 3 && gz <= 64 && gy >= 3 && m < max_column_voxels && m < INT32_MAX;
-}
-
-/* The scratch layout of n sources up to the work area, and the bytes the largest work takes. */
-static i64 scratch_layout(Plan *p, i64 n, i64 factor, i64 gz, i64 max_column_voxels, const Offsets *off) {
-    i64 at = ALIGN((i64)sizeof(Plan));
-    p->uniq = at, at += ALIGN(8 * n);
-    p->sources = at, at += ALIGN(8 * (n + 3));
-    p->runs = at, at += ALIGN(8 * n);
-    p->keys = at, at += factor ? ALIGN(8 * n) : 0;
-    p->work = at;
-    i64 need = at + ALIGN(8 * (3 * n + 1)); /* the grouping's */
-    for (int columns = 0; columns < 2; columns++) {
-        /* Both lookups where the voxels (at most n) might take either. */
-        if (columns ? !use_columns(0, gz, p->gy, max_column_voxels) : use_columns(n, gz, p->gy, max_column_voxels))
-            continue;
-        p->columns = columns;
-        const i64 end = work_layout(p, n, off);
-        need = end > need ? end : need;
-    }
-    return need;
-}
+/* The views of a grid's output block: pairs, chunk offsets, K buckets, the pooling buckets,
+ * the pooling order, the coordinates, the source rows and the points' rows. */
+static i64 view_count(const Plan *p) { return 2 + p->k + p->buckets + 4; }
 
 /* The pair chunk size Q of n_pairs pairs over K offsets: preprocess.pair_chunk_size. */
 static i64 chunk_size(i64 n_pairs, i64 kk) {
@@ -318,104 +345,138 @@ static i64 chunk_size(i64 n_pairs, i64 kk) {
     return p2 < 1024 ? p2 : 1024;
 }
 
-/* The output block: every table's place (64-byte aligned), and the views' (byte offset, rows,
- * columns or 0 for one axis) into layout[1:], the block's bytes into layout[0]. */
-static void output_layout(Plan *p, const Offsets *off, i64 *layout) {
-    const i64 kk = off->k, g = p->m;
-    i64 at = 0, *v = layout + 1;
-#define PLACE(field, bytes) (p->field = at, at += ALIGN(bytes))
-    PLACE(pairs, 8 * p->chunk_rows * p->q);
-    PLACE(chunk_offset, 8 * p->chunk_rows);
-    PLACE(product, 8 * p->n_pairs);
-    PLACE(flat, 8 * p->n_flat);
-    PLACE(pool_rows, 8 * g);
-    PLACE(coords, 32 * g);
-    PLACE(source_rows, 8 * p->n);
-    PLACE(p2v, 8 * p->n_p2v);
-#undef PLACE
-    p->total = layout[0] = at;
-#define VIEW(offset, rows, cols) (v[0] = (offset), v[1] = (rows), v[2] = (cols), v += 3)
-    VIEW(p->pairs, p->chunk_rows, p->q);
-    VIEW(p->chunk_offset, p->chunk_rows, 0);
-    for (i64 j = 1, start = 0; j <= kk; start += p->hist[j] * j, j++) VIEW(p->product + 8 * start, p->hist[j], j);
-    for (i64 b = 0, start = 0; b < p->buckets; start += p->sizes[b] << b, b++)
-        VIEW(p->flat + 8 * start, p->sizes[b], (i64)1 << b);
-    VIEW(p->pool_rows, g, 0);
-    VIEW(p->coords, g, 4);
-    VIEW(p->source_rows, p->n, 0);
-    VIEW(p->p2v, p->n_p2v, 0);
-#undef VIEW
-}
-
-/* The views of a grid's output block: pairs, chunk offsets, K buckets, the pooling buckets,
- * the pooling order, the coordinates, the source rows and the points' rows. */
-static i64 view_count(const Offsets *off, i64 buckets) { return 2 + off->k + buckets + 4; }
-
-/* The checks and the arguments that grid_scratch, grid_plan and grid_fill share. */
-static int grid_args(const i64 *params, i64 params_len, Offsets *off, i64 buckets) {
-    if (!parse_offsets(params, params_len, off)) {
+/* The kernel parameters (checked) into off, and whether they are the ones the grid was grouped
+ * with (a plan's buffers are sized by them). */
+static int grid_params(PyObject *obj, Buffers *b, Offsets *off, const Plan *p) {
+    Py_buffer *v = &b->view[b->n];
+    const i64 *params = (const i64 *)buffer(b, obj, sizeof(i64), 0, 0, "params");
+    if (!params) return 0;
+    if (!parse_offsets(params, v->len / 8, off) || (p && (off->k != p->k || off->nr != p->nr))) {
         PyErr_SetString(PyExc_ValueError, "grid: the kernel offsets' parameters are inconsistent");
-        return 0;
-    }
-    if (buckets < 1 || buckets > 62) {
-        PyErr_SetString(PyExc_ValueError, "grid: pooling buckets must be in 1..62");
         return 0;
     }
     return 1;
 }
 
-#define PARAMS(i)                                                                  \
-    Py_buffer *pv = &b.view[b.n];                                                  \
-    IN(i64, params, i, 0);                                                         \
-    Offsets off;                                                                   \
-    if (!grid_args(params, pv->len / 8, &off, buckets)) goto fail;
+/* The plan at the head of a groups buffer, if its magic is ``magic`` and the buffers hold what
+ * it says; NULL with an error set otherwise. */
+static Plan *held_plan(Buffers *b, PyObject *groups, PyObject *work, i64 magic, char **groups_buf, char **work_buf) {
+    *groups_buf = buffer(b, groups, 1, (i64)sizeof(Plan), 1, "groups");
+    if (!*groups_buf) return NULL;
+    Plan *p = (Plan *)*groups_buf;
+    if (p->magic != magic || b->view[b->n - 1].len < p->groups_need) {
+        PyErr_SetString(PyExc_ValueError, magic == GROUPED ? "grid: the groups were not written by grid_group"
+                                                           : "grid: the groups were not planned by grid_plan");
+        return NULL;
+    }
+    *work_buf = buffer(b, work, 1, p->work_need, 1, "work");
+    return *work_buf ? p : NULL;
+}
 
-/* grid_scratch(N, factor, dims[3], params, buckets, max_column_voxels) -> bytes of scratch that
- * grid_plan needs for a grid of N sources. */
+/* grid_scratch(N, factor) -> (bytes of the groups buffer, bytes of the grouping's work buffer)
+ * that grid_group needs for N sources (factor >= 1: they are coordinates). */
 static PyObject *grid_scratch(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(6);
+    BEGIN_ARGS(2);
     INT(n, 0);
     INT(factor, 1);
-    INT(buckets, 4);
-    INT(max_column_voxels, 5);
-    IN(i64, dims, 2, 3);
-    PARAMS(3);
-    Plan p = {.gy = dims[1]};
-    const i64 need = n < 0 ? 0 : scratch_layout(&p, n, factor, dims[2], max_column_voxels, &off);
+    if (n < 0) {
+        PyErr_SetString(PyExc_ValueError, "grid_scratch: N must be >= 0");
+        goto fail;
+    }
+    Plan p;
+    group_layout(&p, n, factor);
+    release(&b);
+    return Py_BuildValue("(LL)", (long long)p.groups_need, (long long)p.sort_need);
+fail:
+    release(&b);
+    return NULL;
+}
+
+/* grid_group(sources, N, factor, flatten, dims[3], cells, params, buckets, max_column_voxels,
+ *            groups u8[grid_scratch()[0]], sort u8[grid_scratch()[1]]) -> bytes of grid_plan's work
+ * The first step of a grid: its sources' keys (sources: keys[N] of cells in [0, cells) on the
+ * padded grid dims, or with factor >= 1 the (batch, x, y, z) coords[N, 4] of the finer grid's
+ * voxels, floored by factor, z dropped with flatten), grouped into the groups buffer (sort: the
+ * sort's scratch, free again on return), the pooling buckets' sizes, and which lookup the grid
+ * takes: the column masks where its lines have 3 to 64 cells and it has fewer than
+ * max_column_voxels voxels, else the merge. */
+static PyObject *grid_group(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    BEGIN_ARGS(11);
+    INT(n, 1);
+    INT(factor, 2);
+    INT(flatten, 3);
+    INT(cells, 5);
+    INT(buckets, 7);
+    INT(max_column_voxels, 8);
+    IN(i64, dims, 4, 3);
+    IN(i64, sources, 0, factor ? 4 * n : n);
+    Offsets off;
+    if (!grid_params(args[6], &b, &off, NULL)) goto fail;
+    if (n < 0 || factor < 0 || cells < 1 || dims[0] < 1 || dims[1] < 1 || dims[2] < 1 || buckets < 1 ||
+        buckets > 62) {
+        PyErr_SetString(PyExc_ValueError, "grid_group: sizes must be positive, with 1 to 62 pooling buckets");
+        goto fail;
+    }
+    Plan *p = calloc(1, sizeof(Plan));
+    if (!p) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    *p = (Plan){.n = n, .gy = dims[1], .k = off.k, .nr = off.nr, .n_runs = off.n_runs, .buckets = buckets,
+                .dims = {dims[0], dims[1], dims[2]}};
+    group_layout(p, n, factor);
+    char *groups = buffer(&b, args[9], 1, p->groups_need, 1, "groups"), *sort = NULL;
+    if (groups) sort = buffer(&b, args[10], 1, p->sort_need, 1, "sort");
+    if (!sort) {
+        free(p);
+        goto fail;
+    }
+    i64 m = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const i64 *keys = sources;
+    if (factor) {
+        coarse_keys(sources, n, factor, p->dims, (int)flatten, (i64 *)(sort + p->keys));
+        keys = (const i64 *)(sort + p->keys);
+    }
+    i64 *runs = (i64 *)(groups + p->runs);
+    m = group_sources(keys, n, cells, (i64 *)(groups + p->uniq), (i64 *)(groups + p->sources), runs,
+                      (i64 *)(sort + p->sort));
+    if (m >= 0) pool_sizes(runs, m, buckets, p->sizes);
+    Py_END_ALLOW_THREADS
+    if (m < 0) {
+        free(p);
+        PyErr_NoMemory();
+        goto fail;
+    }
+    p->m = m;
+    p->columns = gz_ok(p->dims[2], p->gy) && m < max_column_voxels && m < INT32_MAX;
+    work_layout(p, m);
+    p->magic = GROUPED;
+    memcpy(groups, p, sizeof(Plan));
+    const i64 need = p->work_need;
+    free(p);
     RETURN_COUNT_OR_FAIL(need);
 }
 
-/* The work of grid_plan, without the GIL: 0, or -1 when out of memory. */
-static int plan_grid(Plan *p, const i64 *src, i64 factor, int flatten, i64 cells, i64 max_column_voxels,
-                     const Offsets *off, char *s) {
-    const i64 n = p->n, kk = off->k;
-    const i64 *keys = src;
-    if (factor) {
-        coarse_keys(src, n, factor, p->dims, flatten, (i64 *)(s + p->keys));
-        keys = (const i64 *)(s + p->keys);
-    }
-    i64 *uniq = (i64 *)(s + p->uniq), *runs = (i64 *)(s + p->runs);
-    const i64 m = group_sources(keys, n, cells, uniq, (i64 *)(s + p->sources), runs, (i64 *)(s + p->work));
-    if (m < 0) return -1;
-    p->m = m;
-    pool_sizes(runs, m, p->buckets, p->sizes);
-    p->columns = use_columns(m, p->dims[2], p->gy, max_column_voxels);
-    work_layout(p, m, off);
-    uint8_t *counts = (uint8_t *)(s + p->counts);
+/* The work of grid_plan, without the GIL. */
+static void plan_grid(Plan *p, const Offsets *off, char *g, char *w) {
+    const i64 m = p->m, kk = off->k;
+    const i64 *uniq = (const i64 *)(g + p->uniq);
+    uint8_t *counts = (uint8_t *)(w + p->counts);
     if (p->columns) {
-        p->nc = grid_columns(uniq, m, p->dims[2], p->gy, off, (i64 *)(s + p->col_start), (u64 *)(s + p->col_mask),
-                             (int32_t *)(s + p->near), (u32 *)(s + p->bits_of), counts, (int32_t *)(s + p->voxel_col),
-                             (uint8_t *)(s + p->voxel_z), p->by_count, (i64 *)(s + p->line), (int32_t *)(s + p->win));
+        p->nc = grid_columns(uniq, m, p->dims[2], p->gy, off, (i64 *)(w + p->col_start), (u64 *)(w + p->col_mask),
+                             (int32_t *)(w + p->near), (u32 *)(w + p->bits_of), counts, (int32_t *)(w + p->voxel_col),
+                             (uint8_t *)(w + p->voxel_z), p->by_count, (i64 *)(w + p->line), (int32_t *)(w + p->win));
         for (i64 o = 0; o < kk; o++) {
             p->per_offset[o] = 0;
             for (i64 c = 0; c <= kk; c++) p->per_offset[o] += p->by_count[o * (kk + 1) + c];
         }
     } else {
         p->nc = -1;
-        neighbours_merge(uniq, m, off, (int32_t *)(s + p->rows), (uint8_t *)(s + p->offs), counts, p->per_offset,
-                         (i64 *)(s + p->sentinel), (i64 *)(s + p->pointers));
+        neighbours_merge(uniq, m, off, (int32_t *)(w + p->rows), (uint8_t *)(w + p->offs), counts, p->per_offset,
+                         (i64 *)(w + p->sentinel), (i64 *)(w + p->pointers));
     }
-    count_order(counts, m, kk, (i64 *)(s + p->order), (i64 *)(s + p->rank), p->hist);
+    count_order(counts, m, kk, (i64 *)(w + p->order), (i64 *)(w + p->rank), p->hist);
     p->n_pairs = 0;
     for (i64 o = 0; o < kk; o++) p->n_pairs += p->per_offset[o];
     p->q = chunk_size(p->n_pairs, kk);
@@ -427,109 +488,86 @@ static int plan_grid(Plan *p, const i64 *src, i64 factor, int flatten, i64 cells
     }
     p->n_flat = 0;
     for (i64 bk = 0; bk < p->buckets; bk++) p->n_flat += p->sizes[bk] << bk;
-    return 0;
 }
 
-/* grid_plan(sources, N, factor, flatten, dims[3], cells, params, buckets, max_column_voxels, P,
- *           scratch u8[grid_scratch(...)], layout[1 + 3 * views])
- * The first half of a grid: its sources' keys (sources: keys[N] of cells in [0, cells) on the
- * padded grid dims, or with factor >= 1 the (batch, x, y, z) coords[N, 4] of the finer grid's
- * voxels, floored by factor, z dropped with flatten), the grouping, the pooling buckets' sizes,
- * the neighbour lookup (column masks where the grid's lines have 3 to 64 cells and it has fewer
- * than max_column_voxels voxels, else the merge), the count order and the pairs per offset, into
- * scratch; then the output block's layout (output_layout) for grid_fill, with P rows of points'
- * voxel rows (0: none). */
+/* grid_plan(groups, params, P, work u8[grid_group(...)], layout[1 + 3 * views])
+ * The second step of a grid grouped by grid_group (the same params): the neighbour lookup, the
+ * count order and the pairs per offset into work, then the output block's layout (output_layout)
+ * for grid_fill, with P rows of points' voxel rows (0: none). */
 static PyObject *grid_plan(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(12);
-    INT(n, 1);
-    INT(factor, 2);
-    INT(flatten, 3);
-    INT(cells, 5);
-    INT(buckets, 7);
-    INT(max_column_voxels, 8);
-    INT(n_p2v, 9);
-    IN(i64, dims, 4, 3);
-    PARAMS(6);
-    IN(i64, sources, 0, factor ? 4 * n : n);
-    Plan p = {.magic = 0, .n = n, .gy = dims[1], .buckets = buckets, .n_p2v = n_p2v};
-    memcpy(p.dims, dims, sizeof(p.dims));
-    if (n < 0 || factor < 0 || n_p2v < 0 || cells < 1 || dims[0] < 1 || dims[1] < 1 || dims[2] < 1) {
-        PyErr_SetString(PyExc_ValueError, "grid_plan: sizes must be positive");
+    BEGIN_ARGS(5);
+    INT(n_p2v, 2);
+    char *g, *w;
+    Plan *p = held_plan(&b, args[0], args[3], GROUPED, &g, &w);
+    if (!p) goto fail;
+    Offsets off;
+    if (!grid_params(args[1], &b, &off, p)) goto fail;
+    OUT(i64, layout, 4, 1 + 3 * view_count(p));
+    if (n_p2v < 0) {
+        PyErr_SetString(PyExc_ValueError, "grid_plan: P must be >= 0");
         goto fail;
     }
-    p.need = scratch_layout(&p, n, factor, dims[2], max_column_voxels, &off);
-    OUT(char, scratch, 10, p.need);
-    OUT(i64, layout, 11, 1 + 3 * view_count(&off, buckets));
-    int failed = 0;
+    p->n_p2v = n_p2v;
     Py_BEGIN_ALLOW_THREADS
-    failed = plan_grid(&p, sources, factor, (int)flatten, cells, max_column_voxels, &off, scratch);
+    plan_grid(p, &off, g, w);
     Py_END_ALLOW_THREADS
-    if (failed) {
-        PyErr_NoMemory();
-        goto fail;
-    }
-    output_layout(&p, &off, layout);
-    p.magic = PLAN_MAGIC;
-    memcpy(scratch, &p, sizeof(p));
+    output_layout(p, layout);
+    p->magic = PLANNED;
     RETURN_NONE_OR_FAIL;
 }
 
 /* The work of grid_fill, without the GIL. */
-static void fill_grid(const Plan *p, const Offsets *off, char *s, char *out) {
+static void fill_grid(const Plan *p, const Offsets *off, const char *g, char *w, char *out) {
     const i64 kk = off->k, m = p->m;
-    const uint8_t *counts = (const uint8_t *)(s + p->counts);
-    const i64 *order = (const i64 *)(s + p->order), *rank = (const i64 *)(s + p->rank);
+    const uint8_t *counts = (const uint8_t *)(w + p->counts);
+    const i64 *order = (const i64 *)(w + p->order), *rank = (const i64 *)(w + p->rank);
     i64 *pairs = (i64 *)(out + p->pairs), *product = (i64 *)(out + p->product);
     if (p->columns)
-        column_pairs((const i64 *)(s + p->col_start), (const u64 *)(s + p->col_mask), (const int32_t *)(s + p->near),
-                     (const int32_t *)(s + p->voxel_col), (const uint8_t *)(s + p->voxel_z),
-                     (const u32 *)(s + p->bits_of), counts, rank, m, off, p->by_count, p->hist, p->base, p->per_offset,
+        column_pairs((const i64 *)(w + p->col_start), (const u64 *)(w + p->col_mask), (const int32_t *)(w + p->near),
+                     (const int32_t *)(w + p->voxel_col), (const uint8_t *)(w + p->voxel_z),
+                     (const u32 *)(w + p->bits_of), counts, rank, m, off, p->by_count, p->hist, p->base, p->per_offset,
                      p->chunk_ends, pairs, product);
     else
-        pair_tables((const int32_t *)(s + p->rows), (const uint8_t *)(s + p->offs), counts, order, rank, m, kk,
-                    p->base, p->chunk_ends, pairs, product, (i64 *)(s + p->starts), (i64 *)(s + p->pointers));
+        pair_tables((const int32_t *)(w + p->rows), (const uint8_t *)(w + p->offs), counts, order, rank, m, kk,
+                    p->base, p->chunk_ends, pairs, product, (i64 *)(w + p->starts), (i64 *)(w + p->pointers));
     i64 *chunk_offset = (i64 *)(out + p->chunk_offset);
     for (i64 o = 0, r = 0; o < kk; o++)
         for (i64 end = p->chunk_ends[o] / p->q; r < end; r++) chunk_offset[r] = off->kernel_index[o];
-    pool_tables((const i64 *)(s + p->sources), (const i64 *)(s + p->runs), m, order, p->sizes, p->buckets,
-                (i64 *)(out + p->flat), (i64 *)(out + p->pool_rows), (i64 *)(s + p->last_of),
-                (const i64 *)(s + p->uniq), p->dims, (i64 *)(out + p->source_rows), (i64 *)(out + p->coords));
+    pool_tables((const i64 *)(g + p->sources), (const i64 *)(g + p->runs), m, order, p->sizes, p->buckets,
+                (i64 *)(out + p->flat), (i64 *)(out + p->pool_rows), (i64 *)(w + p->last_of),
+                (const i64 *)(g + p->uniq), p->dims, (i64 *)(out + p->source_rows), (i64 *)(out + p->coords));
 }
 
-/* grid_fill(scratch, params, out u8[layout[0]], finer_rows[P] or None)
- * The second half of a grid planned into scratch by grid_plan (the same params): the pair
- * chunks, the chunks' kernel indices, the bucket tables, the pooling tables and order, the
- * coordinates and the source rows into out, at the places of the layout; and with finer_rows
- * (the points' rows at the finer grid, each a source of this one) the points' rows here. */
+/* grid_fill(groups, work, params, out u8[layout[0]], finer_rows[P] or None)
+ * The last step of a grid planned by grid_plan (the same params and buffers): the pair chunks,
+ * the chunks' kernel indices, the bucket tables, the pooling tables and order, the coordinates
+ * and the source rows into out, at the places of the layout; and with finer_rows (the points'
+ * rows at the finer grid, each a source of this one) the points' rows here. */
 static PyObject *grid_fill(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    BEGIN_ARGS(4);
-    OUT(char, scratch, 0, (i64)sizeof(Plan));
-    Plan p;
-    memcpy(&p, scratch, sizeof(p));
-    const i64 buckets = p.buckets;
-    if (p.magic != PLAN_MAGIC || b.view[0].len < p.need) {
-        PyErr_SetString(PyExc_ValueError, "grid_fill: the scratch was not planned by grid_plan");
-        goto fail;
-    }
-    PARAMS(1);
-    OUT(char, out, 2, p.total);
+    BEGIN_ARGS(5);
+    char *g, *w;
+    const Plan *p = held_plan(&b, args[0], args[1], PLANNED, &g, &w);
+    if (!p) goto fail;
+    Offsets off;
+    if (!grid_params(args[2], &b, &off, p)) goto fail;
+    OUT(char, out, 3, p->total);
     const i64 *finer = NULL;
-    if (args[3] != Py_None) {
-        finer = (const i64 *)buffer(&b, args[3], sizeof(i64), p.n_p2v, 0, "finer_rows");
+    if (args[4] != Py_None) {
+        finer = (const i64 *)buffer(&b, args[4], sizeof(i64), p->n_p2v, 0, "finer_rows");
         if (!finer) goto fail;
-    } else if (p.n_p2v) {
+    } else if (p->n_p2v) {
         PyErr_SetString(PyExc_ValueError, "grid_fill: the plan has points' rows but no finer_rows were given");
         goto fail;
     }
     i64 bad = 0;
     Py_BEGIN_ALLOW_THREADS
-    fill_grid(&p, &off, scratch, out);
-    const i64 *rows = (const i64 *)(out + p.source_rows);
-    i64 *p2v = (i64 *)(out + p.p2v);
-    for (i64 i = 0; i < p.n_p2v; i++) {
+    fill_grid(p, &off, g, w, out);
+    const i64 *rows = (const i64 *)(out + p->source_rows);
+    i64 *p2v = (i64 *)(out + p->p2v);
+    for (i64 i = 0; i < p->n_p2v; i++) {
         const u64 r = (u64)finer[i];
-        bad |= r >= (u64)p.n;
-        p2v[i] = rows[r < (u64)p.n ? r : 0];
+        bad |= r >= (u64)p->n;
+        p2v[i] = rows[r < (u64)p->n ? r : 0];
     }
     Py_END_ALLOW_THREADS
     if (bad) {
@@ -543,10 +581,11 @@ static PyObject *grid_fill(PyObject *self, PyObject *const *args, Py_ssize_t nar
 static PyMethodDef methods[] = {
     FAST(points_pass, "points_pass(points, N, C, lo32, hi32, lo64, vs32, vs64, centre, half, scale, use_intensity, "
                       "grid, dims, batch, keep, feats, xyz, keys, point_batch) -> kept count"),
-    FAST(grid_scratch, "grid_scratch(N, factor, dims, params, buckets, max_column_voxels) -> scratch bytes"),
-    FAST(grid_plan, "grid_plan(sources, N, factor, flatten, dims, cells, params, buckets, max_column_voxels, P, "
-                    "scratch, layout)"),
-    FAST(grid_fill, "grid_fill(scratch, params, out, finer_rows)"),
+    FAST(grid_scratch, "grid_scratch(N, factor) -> (groups bytes, sort bytes)"),
+    FAST(grid_group, "grid_group(sources, N, factor, flatten, dims, cells, params, buckets, max_column_voxels, "
+                     "groups, sort) -> work bytes"),
+    FAST(grid_plan, "grid_plan(groups, params, P, work, layout)"),
+    FAST(grid_fill, "grid_fill(groups, work, params, out, finer_rows)"),
     {NULL, NULL, 0, NULL},
 };
 

@@ -5,10 +5,10 @@ The loops are a C extension, ``scan.runtime._preprocess_c`` (``runtime/_preproce
 without one the install goes on and the numpy path runs. The numpy path stays the reference: the
 tests run this module against it on the whole oracle corpus.
 
-A scan is one call for its points (``point_pass``: crop, features, s-voxel keys) and two per grid
-(``build_grid``): ``grid_plan`` groups the sources, looks their neighbours up and orders the voxels
-into scratch memory, and returns the layout of every table of the grid in one block (sizes
-computed in C); ``grid_fill`` writes them all there, and Python takes one view per table.
+A scan is one call for its points (``point_pass``: crop, features, s-voxel keys) and three per
+grid (``build_grid``): ``grid_group`` groups the sources, ``grid_plan`` looks their neighbours up
+and orders the voxels, and returns the layout of every table of the grid in one block (every
+size computed in C), ``grid_fill`` writes them all there; Python takes one view per table.
 Per grid (``docs/preprocessing.md`` has the design and the figures):
 
 1. a stable LSD radix sort of the sources by key (the same grouping as ``voxel_hash.group_keys``),
@@ -218,15 +218,18 @@ def build_grid(sources: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTab
     arena, n = _arena(), sources.shape[0]
     params, dims = _kernel_params(kmap, padded.dims)
     names = _view_names(kmap, pool)
-    buckets, mark = len(pool.buckets), arena.top
-    scratch = arena.temp((_c.grid_scratch(n, factor, dims, params, buckets, MAX_COLUMN_VOXELS),), np.uint8)
-    layout = np.empty(1 + 3 * (len(names) + 3), np.int64)
-    _c.grid_plan(sources, n, factor, int(flatten), dims, padded.cells, params, buckets, MAX_COLUMN_VOXELS,
-                 0 if finer_rows is None else finer_rows.shape[0], scratch, layout)
+    mark = arena.top
+    groups_bytes, sort_bytes = _c.grid_scratch(n, factor)
+    groups, grouped = arena.temp((groups_bytes,), np.uint8), arena.top
+    work_bytes = _c.grid_group(sources, n, factor, int(flatten), dims, padded.cells, params, len(pool.buckets),
+                               MAX_COLUMN_VOXELS, groups, arena.temp((sort_bytes,), np.uint8))
+    arena.release(grouped)  # the sort's scratch: the lookup's work takes its place
+    work, layout = arena.temp((work_bytes,), np.uint8), np.empty(1 + 3 * (len(names) + 3), np.int64)
+    _c.grid_plan(groups, params, 0 if finer_rows is None else finer_rows.shape[0], work, layout)
     lay = layout.tolist()
     out = arena.take((lay[0],), np.uint8)
-    _c.grid_fill(scratch, params, out, finer_rows)
-    arena.release(mark)  # the scratch
+    _c.grid_fill(groups, work, params, out, finer_rows)
+    arena.release(mark)
     views = [np.ndarray((rows, cols) if cols else (rows,), np.int64, out, at)
              for at, rows, cols in zip(lay[1::3], lay[2::3], lay[3::3])]
     return views[-3], views[-2], dict(zip(names, views)), views[-1]

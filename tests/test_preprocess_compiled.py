@@ -208,52 +208,63 @@ def test_fields_kept_in_results_are_not_in_the_scans_block(small_scans: list[np.
 
 def test_grid_entries_refuse_bad_buffers_and_plans() -> None:
     """A buffer shorter than its sizes say, of another item size, read-only where written, or not
-    contiguous, inconsistent kernel parameters, a scratch that no plan wrote, and rows of the finer
-    grid out of range: a clear error naming it, never a write out of bounds."""
+    contiguous, inconsistent kernel parameters, buffers that no earlier step wrote, and rows of the
+    finer grid out of range: a clear error naming it, never a write out of bounds."""
     kmap, pool = kernel_map(0), points_pool(SMALL)
     keys, padded = coord_keys(np.array([[0, 1, 1, 1], [0, 1, 1, 2], [0, 3, 2, 1]]), (8, 8, 8))
     params, dims = preprocess_compiled._kernel_params(kmap, padded.dims)
     buckets, big = len(pool.buckets), preprocess_compiled.MAX_COLUMN_VOXELS
-    need = _preprocess_c.grid_scratch(3, 0, dims, params, buckets, big)
+    groups_bytes, sort_bytes = _preprocess_c.grid_scratch(3, 0)
     layout = np.empty(1 + 3 * (2 + len(kmap.buckets) + buckets + 4), np.int64)
 
-    def plan(k=keys, n=3, scratch=None, lay=layout, par=params, factor=0, p2v=0):
-        scratch = np.empty(need, np.uint8) if scratch is None else scratch
-        _preprocess_c.grid_plan(k, n, factor, 0, dims, padded.cells, par, buckets, big, p2v, scratch, lay)
-        return scratch
+    def group(k=keys, groups=None, sort=None, par=params, factor=0):
+        groups = np.empty(groups_bytes, np.uint8) if groups is None else groups
+        sort = np.empty(sort_bytes, np.uint8) if sort is None else sort
+        work = _preprocess_c.grid_group(k, 3, factor, 0, dims, padded.cells, par, buckets, big, groups, sort)
+        return groups, np.empty(work, np.uint8)
 
     with pytest.raises(ValueError, match="sources: needs 3 items of 8 bytes"):
-        plan(k=keys.astype(np.int32))
+        group(k=keys.astype(np.int32))
     with pytest.raises(ValueError, match="sources: needs 12 items"):
-        plan(factor=2)  # coordinates: four per source
-    with pytest.raises(ValueError, match="scratch: needs"):
-        plan(scratch=np.empty(need - 1, np.uint8))
-    with pytest.raises(ValueError, match="layout: needs"):
-        plan(lay=layout[:-1])
+        group(factor=2)  # coordinates: four per source
+    with pytest.raises(ValueError, match="groups: needs"):
+        group(groups=np.empty(groups_bytes - 1, np.uint8))
+    with pytest.raises(ValueError, match="sort: needs"):
+        group(sort=np.empty(sort_bytes - 1, np.uint8))
     with pytest.raises(ValueError, match="not C-contiguous"):
-        plan(k=np.repeat(keys, 2)[::2])
-    frozen = layout.copy()
+        group(k=np.repeat(keys, 2)[::2])
+    frozen = np.empty(groups_bytes, np.uint8)
     frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
-        plan(lay=frozen)
+        group(groups=frozen)
     bad = params.copy()
     bad[0] = 33  # more offsets than the masks hold
     with pytest.raises(ValueError, match="parameters are inconsistent"):
-        plan(par=bad)
-    with pytest.raises(TypeError, match="takes 12 arguments"):
-        _preprocess_c.grid_plan(keys, 3)
-    with pytest.raises(ValueError, match="not planned by grid_plan"):
-        _preprocess_c.grid_fill(np.zeros(need, np.uint8), params, np.empty(1 << 16, np.uint8), None)
-    scratch = plan()
+        group(par=bad)
+    with pytest.raises(TypeError, match="takes 11 arguments"):
+        _preprocess_c.grid_group(keys, 3)
+    groups, work = group()
+    out = np.empty(1 << 16, np.uint8)
+    with pytest.raises(ValueError, match="groups were not planned"):
+        _preprocess_c.grid_fill(groups, work, params, out, None)
+    with pytest.raises(ValueError, match="groups were not written by grid_group"):
+        _preprocess_c.grid_plan(np.zeros(groups_bytes, np.uint8), params, 0, work, layout)
+    with pytest.raises(ValueError, match="work: needs"):
+        _preprocess_c.grid_plan(groups, params, 0, work[:-1], layout)
+    with pytest.raises(ValueError, match="layout: needs"):
+        _preprocess_c.grid_plan(groups, params, 0, work, layout[:-1])
+    with pytest.raises(ValueError, match="parameters are inconsistent"):  # not the ones it was grouped with
+        _preprocess_c.grid_plan(groups, preprocess_compiled._kernel_params(kernel_map("bev"), padded.dims)[0], 0,
+                                work, layout)
+    _preprocess_c.grid_plan(groups, params, 2, work, layout)
     with pytest.raises(ValueError, match="out: needs"):
-        _preprocess_c.grid_fill(scratch, params, np.empty(int(layout[0]) - 1, np.uint8), None)
-    scratch = plan(p2v=2)
+        _preprocess_c.grid_fill(groups, work, params, np.empty(int(layout[0]) - 1, np.uint8), None)
     out = np.empty(int(layout[0]), np.uint8)
     with pytest.raises(ValueError, match="no finer_rows were given"):
-        _preprocess_c.grid_fill(scratch, params, out, None)
+        _preprocess_c.grid_fill(groups, work, params, out, None)
     with pytest.raises(IndexError, match="out of this grid's sources"):
-        _preprocess_c.grid_fill(scratch, params, out, np.array([0, 3], np.int64))
-    _preprocess_c.grid_fill(scratch, params, out, np.array([2, 0], np.int64))
+        _preprocess_c.grid_fill(groups, work, params, out, np.array([0, 3], np.int64))
+    _preprocess_c.grid_fill(groups, work, params, out, np.array([2, 0], np.int64))
     p2v = np.ndarray((2,), np.int64, out, int(layout[-3]))
     source_rows = np.ndarray((3,), np.int64, out, int(layout[-6]))
     assert p2v.tolist() == [source_rows[2], source_rows[0]]
