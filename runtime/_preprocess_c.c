@@ -440,8 +440,7 @@ static PyObject *grid_group(PyObject *self, PyObject *const *args, Py_ssize_t na
     }
     i64 *runs = (i64 *)(groups + p->runs);
     m = group_sources(keys, n, cells, (i64 *)(groups + p->uniq), (i64 *)(groups + p->sources), runs,
-                      (i64 *)(sort + p->sort));
-    if (m >= 0) pool_sizes(runs, m, buckets, p->sizes);
+                      (i64 *)(sort + p->sort), buckets, p->sizes);
     Py_END_ALLOW_THREADS
     if (m < 0) {
         free(p);

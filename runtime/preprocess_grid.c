@@ -51,9 +51,17 @@ static i64 *radix_sort_wide(i64 n, i64 cells, const i64 *keys, const i64 *start,
     return a;
 }
 
+/* The pooling bucket of a destination with c >= 1 sources: ceil(log2 c) (the bit length of
+ * c - 1), capped at buckets - 1. */
+static inline i64 bucket_of(i64 c, i64 buckets) {
+    const i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
+    return bk < buckets - 1 ? bk : buckets - 1;
+}
+
 /* Runs of equal consecutive keys are sorted as one item (a stable sort keeps their index order):
  * consecutive points of a scan often share a voxel (60 % of the real sample's). */
-i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *work) {
+i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *work, i64 buckets,
+                  i64 *sizes) {
     /* The runs: run r is sources start[r] .. start[r + 1] - 1. The loops write before they test
      * (no branch on the data: it would mispredict). */
     i64 *start = work, *a = work + n + 1, n_runs = 0, m = 0;
@@ -68,10 +76,14 @@ i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i6
     i64 *sorted = wide ? radix_sort_wide(n_runs, cells, keys, start, a, a + n) : radix_sort(n_runs, cells, shift, a, a + n);
     if (!sorted) return -1;
     i64 previous = -1, w = 0, run = 0;
+    memset(sizes, 0, (size_t)buckets * sizeof(i64));
     for (i64 t = 0; t < n_runs; t++) {
         const i64 r = sorted[t] & index_mask, first = start[r], k = wide ? keys[first] : sorted[t] >> shift;
         const i64 len = start[r + 1] - first, fresh = k != previous;
-        if (fresh && m) runs[m - 1] = run;
+        if (fresh && m) {
+            runs[m - 1] = run;
+            sizes[bucket_of(run, buckets)]++;
+        }
         run = fresh ? len : run + len;
         m += fresh;
         previous = k;
@@ -82,7 +94,10 @@ i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i6
         for (i64 j = 4; j < len; j++) sources[w + j] = first + j;
         w += len;
     }
-    if (m) runs[m - 1] = run;
+    if (m) {
+        runs[m - 1] = run;
+        sizes[bucket_of(run, buckets)]++;
+    }
     return m;
 }
 
@@ -331,26 +346,6 @@ void pair_tables(const int32_t *rows, const uint8_t *offsets, const uint8_t *cou
     for (i64 o = 0; o < kk; o++)
         if (cursor[o] > base[o])
             for (i64 j = cursor[o]; j < chunk_ends[o]; j++) pairs[j] = pairs[cursor[o] - 1];
-}
-
-/* The pooling bucket of a destination with c >= 1 sources: ceil(log2 c) (the bit length of
- * c - 1), capped at buckets - 1. */
-static inline i64 bucket_of(i64 c, i64 buckets) {
-    const i64 bk = c > 1 ? 64 - __builtin_clzll((u64)(c - 1)) : 0;
-    return bk < buckets - 1 ? bk : buckets - 1;
-}
-
-/* The destinations (groups, each with runs[g] sources) per pooling bucket, sizes[buckets]
- * (buckets <= 62), counted right after the grouping while the runs are in cache. */
-void pool_sizes(const i64 *runs, i64 g_n, i64 buckets, i64 *sizes) {
-    /* Four histograms, for four groups at a time: most groups share a bucket, and one histogram
-     * would make every count wait for the last. */
-    i64 part[4][62] = {{0}};
-    i64 g = 0;
-    for (; g + 4 <= g_n; g += 4)
-        for (int q = 0; q < 4; q++) part[q][bucket_of(runs[g + q], buckets)]++;
-    for (; g < g_n; g++) part[0][bucket_of(runs[g], buckets)]++;
-    for (i64 k = 0; k < buckets; k++) sizes[k] = part[0][k] + part[1][k] + part[2][k] + part[3][k];
 }
 
 /* preprocess.pool_tables, each source's voxel row and the voxels' coordinates in one loop over the
