@@ -36,6 +36,7 @@ import functools
 import math
 import sys
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -126,6 +127,19 @@ def _i64(values) -> np.ndarray:
     return np.ascontiguousarray(values, np.int64)
 
 
+@functools.lru_cache(maxsize=16)
+def _point_constants(config: ScanConfig) -> tuple[tuple, tuple[int, int, int]]:
+    """``points_pass``' arguments from ``config`` (the range and voxel size in float32 and float64,
+    the range's centre and half size, the intensity unit and switch, the grid and its padded dims),
+    and the s-grid's shape."""
+    lo32, hi32 = np.asarray(config.range_min, np.float32), np.asarray(config.range_max, np.float32)
+    grid = config.grid_shape(1)
+    return (lo32, hi32, np.asarray(config.range_min, np.float64), np.asarray(config.voxel_size, np.float32),
+            np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
+            float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
+            _i64(padded_grid(grid, 1).dims)), grid
+
+
 def point_pass(points: np.ndarray, batch: np.ndarray | None,
                config: ScanConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, Grid]:
     """Crop, features and s-voxel keys of checked float32[N, C] points (``batch``: int64[N] or None).
@@ -135,20 +149,15 @@ def point_pass(points: np.ndarray, batch: np.ndarray | None,
     """
     points = np.ascontiguousarray(points, np.float32)
     n, c = points.shape
-    lo32, hi32 = np.asarray(config.range_min, np.float32), np.asarray(config.range_max, np.float32)
-    vs32 = np.asarray(config.voxel_size, np.float32)
-    grid = config.grid_shape(1)
-    dims = padded_grid(grid, 1).dims
+    constants, grid = _point_constants(config)
     # Outputs for every point, the kept ones first (their first rows are returned). Only the
     # features are a feed: the kept rows, coordinates and batch go into results that callers may
     # keep (``PanopticResult``), which must not hold on to the scan's block.
     feats = _arena().take((n, 7), np.float32)
     keep, xyz, keys = np.empty(n, np.int64), np.empty((n, 3), np.float32), np.empty(n, np.int64)
     pbatch = None if batch is None else np.empty(n, np.int64)
-    m = _c.points_pass(points, n, c, lo32, hi32, np.asarray(config.range_min, np.float64), vs32,
-                       np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
-                       float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
-                       _i64(dims), None if batch is None else _i64(batch), keep, feats, xyz, keys, pbatch)
+    m = _c.points_pass(points, n, c, *constants, None if batch is None else _i64(batch), keep, feats, xyz, keys,
+                       pbatch)
     keep, feats, xyz, keys = keep[:m], feats[:m], xyz[:m], keys[:m]
     if pbatch is None:  # one scan: zeros that cost nothing until they are read
         return keep, xyz, feats, keys, np.zeros(m, np.int64), padded_grid(grid, 1)
@@ -189,19 +198,42 @@ def _params(offsets: tuple[tuple[int, ...], ...], kernel_index: tuple[int, ...],
     return params
 
 
+@dataclass(frozen=True)
+class _GridSpec:
+    """What a grid's three calls need that does not depend on the scan (``_spec``)."""
+
+    params: np.ndarray  # ``_params``
+    dims: np.ndarray  # the padded grid's dims, int64[3]
+    cells_per_scan: int
+    names: tuple[str, ...]  # the feed names of the layout's views (``grid_plan``), the last three left out
+    buckets: int
+    factor: int
+    flatten: int
+
+
 @functools.lru_cache(maxsize=64)
-def _kernel_params(kmap: KernelMap, dims: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """(``_params`` of ``kmap``'s neighbour offsets on the padded ``dims``, the dims as int64[3])."""
+def _spec(kmap: KernelMap, pool: PoolTables, dims: tuple[int, int, int], factor: int, flatten: bool) -> _GridSpec:
+    """The static part of a grid with kernel map ``kmap`` and pooling tables ``pool`` on a padded
+    grid of ``dims``, its sources floored by ``factor`` (0: they are keys)."""
     kernel_index = tuple(i for i in range(len(kmap.offsets)) if i != kmap.centre)
     dims64 = np.array(dims, np.int64)
     dims64.flags.writeable = False
-    return _params(tuple(kmap.neighbours), kernel_index, dims), dims64
+    return _GridSpec(_params(tuple(kmap.neighbours), kernel_index, dims), dims64, math.prod(dims),
+                     (kmap.pairs, kmap.chunk_offset, *kmap.buckets, *pool.buckets, pool.order), len(pool.buckets),
+                     factor, int(flatten))
 
 
-@functools.lru_cache(maxsize=64)
-def _view_names(kmap: KernelMap, pool: PoolTables) -> tuple[str, ...]:
-    """The feed names of a grid's views, in the order of ``grid_plan``'s layout."""
-    return (kmap.pairs, kmap.chunk_offset, *kmap.buckets, *pool.buckets, pool.order)
+@functools.lru_cache(maxsize=16)
+def _scan_specs(config: ScanConfig) -> tuple[_GridSpec, ...]:
+    """The grids of a scan of ``config``: its scales, then the BEV grid."""
+    scales, specs = config.scales, []
+    for k, sc in enumerate(scales):
+        pool = chain_pool(config, k) if k else points_pool(config)
+        dims = padded_grid(config.grid_shape(sc), 1).dims
+        specs.append(_spec(kernel_map(k), pool, dims, sc // scales[k - 1] if k else 0, False))
+    gx, gy, _ = config.grid_shape(scales[-1])
+    specs.append(_spec(kernel_map(BEV), bev_pool(config), padded_grid((gx, gy, 1), 1).dims, 1, True))
+    return tuple(specs)
 
 
 def build_grid(sources: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTables, *, factor: int = 0,
@@ -215,16 +247,20 @@ def build_grid(sources: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTab
     ``flatten``: the BEV cells). finer_rows: int64[P] each point's row at the finer grid, whose
     rows here are the last output (empty without it).
     """
-    arena, n = _arena(), sources.shape[0]
-    params, dims = _kernel_params(kmap, padded.dims)
-    names = _view_names(kmap, pool)
+    return _grid(sources, _spec(kmap, pool, padded.dims, factor, flatten), padded.cells, finer_rows)
+
+
+def _grid(sources: np.ndarray, spec: _GridSpec, cells: int, finer_rows: np.ndarray | None
+          ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """``build_grid`` of a grid of ``spec`` with ``cells`` cells over its scans."""
+    arena, n, params = _arena(), sources.shape[0], spec.params
     mark = arena.top
-    groups_bytes, sort_bytes = _c.grid_scratch(n, factor)
+    groups_bytes, sort_bytes = _c.grid_scratch(n, spec.factor)
     groups, grouped = arena.temp((groups_bytes,), np.uint8), arena.top
-    work_bytes = _c.grid_group(sources, n, factor, int(flatten), dims, padded.cells, params, len(pool.buckets),
+    work_bytes = _c.grid_group(sources, n, spec.factor, spec.flatten, spec.dims, cells, params, spec.buckets,
                                MAX_COLUMN_VOXELS, groups, arena.temp((sort_bytes,), np.uint8))
     arena.release(grouped)  # the sort's scratch: the lookup's work takes its place
-    work, layout = arena.temp((work_bytes,), np.uint8), np.empty(1 + 3 * (len(names) + 3), np.int64)
+    work, layout = arena.temp((work_bytes,), np.uint8), np.empty(1 + 3 * (len(spec.names) + 3), np.int64)
     _c.grid_plan(groups, params, 0 if finer_rows is None else finer_rows.shape[0], work, layout)
     lay = layout.tolist()
     out = arena.take((lay[0],), np.uint8)
@@ -232,7 +268,7 @@ def build_grid(sources: np.ndarray, padded: Grid, kmap: KernelMap, pool: PoolTab
     arena.release(mark)
     views = [np.ndarray((rows, cols) if cols else (rows,), np.int64, out, at)
              for at, rows, cols in zip(lay[1::3], lay[2::3], lay[3::3])]
-    return views[-3], views[-2], dict(zip(names, views)), views[-1]
+    return views[-3], views[-2], dict(zip(spec.names, views)), views[-1]
 
 
 def scan_grids(keys: np.ndarray, padded: Grid, config: ScanConfig
@@ -241,23 +277,18 @@ def scan_grids(keys: np.ndarray, padded: Grid, config: ScanConfig
     (voxel coords int64[Mk, 4] per scale, BEV cells int64[MB, 4], the grids' feeds), as the numpy
     path's ``preprocess._numpy_grids``. A coarse grid takes its scans from the finer grid (every grid
     holds a voxel of every scan that kept a point), so no pass over the batch column is needed."""
-    scales, feeds, voxel_coords = config.scales, {}, []
-    sources, factor, rows = keys, 0, None
-    for k, sc in enumerate(scales):
-        if k:
-            scans = padded.cells // math.prod(padded.dims) if sources.shape[0] else 1
-            padded, factor = padded_grid(config.grid_shape(sc), scans), sc // scales[k - 1]
-        pool = chain_pool(config, k) if k else points_pool(config)
-        coords, source_rows, grid_feeds, p2v = build_grid(sources, padded, kernel_map(k), pool, factor=factor,
-                                                          finer_rows=rows)
+    *specs, bev_spec = _scan_specs(config)
+    scans = padded.cells // specs[0].cells_per_scan
+    feeds, voxel_coords, sources, rows = {}, [], keys, None
+    for k, spec in enumerate(specs):
+        scans = scans if sources.shape[0] else 1
+        coords, source_rows, grid_feeds, p2v = _grid(sources, spec, scans * spec.cells_per_scan, rows)
         feeds.update(grid_feeds)
         rows = p2v if k else source_rows
         feeds[point_to_voxel(k)] = rows
         voxel_coords.append(coords)
         sources = coords
-    gx, gy, _ = config.grid_shape(scales[-1])
-    scans = padded.cells // math.prod(padded.dims) if sources.shape[0] else 1
-    bev, _, bev_feeds, _ = build_grid(sources, padded_grid((gx, gy, 1), scans), kernel_map(BEV), bev_pool(config),
-                                      factor=1, flatten=True)
+    scans = scans if sources.shape[0] else 1
+    bev, _, bev_feeds, _ = _grid(sources, bev_spec, scans * bev_spec.cells_per_scan, None)
     feeds.update(bev_feeds)
     return voxel_coords, bev, feeds

@@ -212,7 +212,8 @@ def test_grid_entries_refuse_bad_buffers_and_plans() -> None:
     finer grid out of range: a clear error naming it, never a write out of bounds."""
     kmap, pool = kernel_map(0), points_pool(SMALL)
     keys, padded = coord_keys(np.array([[0, 1, 1, 1], [0, 1, 1, 2], [0, 3, 2, 1]]), (8, 8, 8))
-    params, dims = preprocess_compiled._kernel_params(kmap, padded.dims)
+    spec = preprocess_compiled._spec(kmap, pool, padded.dims, 0, False)
+    params, dims = spec.params, spec.dims
     buckets, big = len(pool.buckets), preprocess_compiled.MAX_COLUMN_VOXELS
     groups_bytes, sort_bytes = _preprocess_c.grid_scratch(3, 0)
     layout = np.empty(1 + 3 * (2 + len(kmap.buckets) + buckets + 4), np.int64)
@@ -254,8 +255,8 @@ def test_grid_entries_refuse_bad_buffers_and_plans() -> None:
     with pytest.raises(ValueError, match="layout: needs"):
         _preprocess_c.grid_plan(groups, params, 0, work, layout[:-1])
     with pytest.raises(ValueError, match="parameters are inconsistent"):  # not the ones it was grouped with
-        _preprocess_c.grid_plan(groups, preprocess_compiled._kernel_params(kernel_map("bev"), padded.dims)[0], 0,
-                                work, layout)
+        bev = preprocess_compiled._spec(kernel_map("bev"), pool, padded.dims, 0, False)
+        _preprocess_c.grid_plan(groups, bev.params, 0, work, layout)
     _preprocess_c.grid_plan(groups, params, 2, work, layout)
     with pytest.raises(ValueError, match="out: needs"):
         _preprocess_c.grid_fill(groups, work, params, np.empty(int(layout[0]) - 1, np.uint8), None)
