@@ -252,9 +252,9 @@ static int gz_ok(i64 gz, i64 gy) { return gz >= 3 && gz <= 64 && gy >= 3; }
  * the three buffers (the groups, the grouping's work, the lookup's work) and of the tables in the
  * output block, and the small per-offset arrays. */
 typedef struct {
-    i64 magic, n, m, nc, columns, gy, k, nr, n_runs, buckets, n_pairs, q, chunk_rows, n_flat, n_p2v, total;
+    i64 magic, n, m, nc, columns, gy, k, nr, n_runs, buckets, n_pairs, q, chunk_rows, n_flat, n_p2v, total, source_runs;
     i64 groups_need, sort_need, work_need;
-    i64 uniq, sources, runs;                                                  /* the groups */
+    i64 uniq, sources, runs, run_start, run_group;                             /* the groups */
     i64 keys, sort;                                                           /* the grouping's work */
     i64 col_start, col_mask, near, bits_of, counts, voxel_col, voxel_z, line, /* the lookup's work */
         win, order, rank, last_of, rows, offs, sentinel, pointers, starts;
@@ -271,10 +271,12 @@ static void group_layout(Plan *p, i64 n, i64 factor) {
     PLACE(uniq, 8 * n);
     PLACE(sources, 8 * (n + 3));
     PLACE(runs, 8 * n);
+    PLACE(run_start, 8 * (n + 1));
+    PLACE(run_group, 8 * n);
     p->groups_need = at;
     at = 0;
     PLACE(keys, factor ? 8 * n : 0);
-    PLACE(sort, 8 * (3 * n + 1));
+    PLACE(sort, 8 * 2 * n);
     p->sort_need = at;
 }
 
@@ -440,6 +442,7 @@ static PyObject *grid_group(PyObject *self, PyObject *const *args, Py_ssize_t na
     }
     i64 *runs = (i64 *)(groups + p->runs);
     m = group_sources(keys, n, cells, (i64 *)(groups + p->uniq), (i64 *)(groups + p->sources), runs,
+                      (i64 *)(groups + p->run_start), (i64 *)(groups + p->run_group), &p->source_runs,
                       (i64 *)(sort + p->sort), buckets, p->sizes);
     Py_END_ALLOW_THREADS
     if (m < 0) {
@@ -534,7 +537,9 @@ static void fill_grid(const Plan *p, const Offsets *off, const char *g, char *w,
         for (i64 end = p->chunk_ends[o] / p->q; r < end; r++) chunk_offset[r] = off->kernel_index[o];
     pool_tables((const i64 *)(g + p->sources), (const i64 *)(g + p->runs), m, order, p->sizes, p->buckets,
                 (i64 *)(out + p->flat), (i64 *)(out + p->pool_rows), (i64 *)(w + p->last_of),
-                (const i64 *)(g + p->uniq), p->dims, (i64 *)(out + p->source_rows), (i64 *)(out + p->coords));
+                (const i64 *)(g + p->uniq), p->dims, (i64 *)(out + p->coords));
+    source_rows_by_run((const i64 *)(g + p->run_start), (const i64 *)(g + p->run_group), p->source_runs, rank,
+                       (i64 *)(out + p->source_rows));
 }
 
 /* grid_fill(groups, work, params, out u8[layout[0]], finer_rows[P] or None)

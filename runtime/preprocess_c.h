@@ -37,10 +37,11 @@ static inline int bits_for(i64 x) {
 
 /* Sources grouped by key (keys in [0, cells)), as voxel_hash.group_keys: uniq[:M] the sorted unique
  * keys, sources[S (+3 written)] the indices by key and by index within a key, runs[:M] sources per
- * key, and sizes[buckets] the groups per pooling bucket (1 to 62 buckets); work: 3 * S + 1 items.
- * Returns M, or -1 when out of memory. */
-i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *work, i64 buckets,
-                  i64 *sizes);
+ * key, and sizes[buckets] the groups per pooling bucket (1 to 62 buckets); the runs of equal
+ * consecutive keys (run r: sources start[r] .. start[r + 1] - 1, *n_runs of them, S + 1 items)
+ * and the group of each (run_group[S]); work: 2 * S items. Returns M, or -1 when out of memory. */
+i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *start, i64 *run_group,
+                  i64 *n_runs, i64 *work, i64 buckets, i64 *sizes);
 
 /* The offsets of one kernel, grouped for the two neighbour lookups (preprocess_compiled._params). */
 typedef struct {
@@ -68,7 +69,8 @@ void pair_tables(const int32_t *rows, const uint8_t *offsets, const uint8_t *cou
                  i64 *start, i64 *cursor);
 void count_order(const uint8_t *counts, i64 m, i64 kk, i64 *order, i64 *rank, i64 *hist);
 void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order, const i64 *sizes, i64 buckets,
-                 i64 *flat, i64 *rows, i64 *last_of, const i64 *keys, const i64 *dims, i64 *source_rows, i64 *coords);
+                 i64 *flat, i64 *rows, i64 *last_of, const i64 *keys, const i64 *dims, i64 *coords);
+void source_rows_by_run(const i64 *start, const i64 *run_group, i64 n_runs, const i64 *rank, i64 *source_rows);
 void coarse_keys(const i64 *coords, i64 m, i64 factor, const i64 *dims, int flatten, i64 *keys);
 
 #endif

@@ -60,11 +60,11 @@ static inline i64 bucket_of(i64 c, i64 buckets) {
 
 /* Runs of equal consecutive keys are sorted as one item (a stable sort keeps their index order):
  * consecutive points of a scan often share a voxel (60 % of the real sample's). */
-i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *work, i64 buckets,
-                  i64 *sizes) {
+i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i64 *runs, i64 *start, i64 *run_group,
+                  i64 *n_runs_out, i64 *work, i64 buckets, i64 *sizes) {
     /* The runs: run r is sources start[r] .. start[r + 1] - 1. The loops write before they test
      * (no branch on the data: it would mispredict). */
-    i64 *start = work, *a = work + n + 1, n_runs = 0, m = 0;
+    i64 *a = work, n_runs = 0, m = 0;
     for (i64 i = 0; i < n; i++) {
         start[n_runs] = i;
         n_runs += !i || keys[i] != keys[i - 1];
@@ -88,6 +88,7 @@ i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i6
         m += fresh;
         previous = k;
         uniq[m - 1] = k;
+        run_group[r] = m - 1;
         /* Four sources at once (a run's sources are consecutive); a longer run writes on.
          * Writes past the run are overwritten by the next runs (sources has 3 more items). */
         for (int j = 0; j < 4; j++) sources[w + j] = first + j;
@@ -98,6 +99,7 @@ i64 group_sources(const i64 *keys, i64 n, i64 cells, i64 *uniq, i64 *sources, i6
         runs[m - 1] = run;
         sizes[bucket_of(run, buckets)]++;
     }
+    *n_runs_out = n_runs;
     return m;
 }
 
@@ -348,15 +350,13 @@ void pair_tables(const int32_t *rows, const uint8_t *offsets, const uint8_t *cou
             for (i64 j = cursor[o]; j < chunk_ends[o]; j++) pairs[j] = pairs[cursor[o] - 1];
 }
 
-/* preprocess.pool_tables, each source's voxel row and the voxels' coordinates in one loop over the
- * destinations (the groups in the new order: order), so each group's sources are read once for
- * both tables. flat holds the buckets' tables one after another (bucket b: sizes[b] rows of 2**b
- * sources, padded by repeating the last source), rows each destination's row in the
- * concatenation of the buckets, source_rows[s] the destination of source s, coords the
- * (batch, x, y, z) of each destination from its sorted key keys[order[d]] on the padded grid dims.
- * last_of[G]: scratch. */
+/* preprocess.pool_tables and the voxels' coordinates in one loop over the destinations (the
+ * groups in the new order: order). flat holds the buckets' tables one after another (bucket b:
+ * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
+ * row in the concatenation of the buckets, coords the (batch, x, y, z) of each destination from
+ * its sorted key keys[order[d]] on the padded grid dims. last_of[G]: scratch. */
 void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order, const i64 *sizes, i64 buckets,
-                 i64 *flat, i64 *rows, i64 *last_of, const i64 *keys, const i64 *dims, i64 *source_rows, i64 *coords) {
+                 i64 *flat, i64 *rows, i64 *last_of, const i64 *keys, const i64 *dims, i64 *coords) {
     i64 first_row[62], first_flat[62], acc = 0;
     for (i64 k = 0; k < g_n; k++) {
         acc += runs[k];
@@ -378,13 +378,23 @@ void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order,
             for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
         }
         first_flat[bk] = w + ((i64)1 << bk);
-        for (i64 t = last - n + 1; t <= last; t++) source_rows[sources[t]] = d;
         const i64 key = keys[gr], column = key / gz, line = column / gy, scan = line / gx;
         i64 *c = coords + d * 4;
         c[3] = key - column * gz - 1;
         c[2] = column - line * gy - 1;
         c[1] = line - scan * gx - 1;
         c[0] = scan;
+    }
+}
+
+/* The voxel row of every source, source_rows[S], by the runs of equal consecutive keys in source
+ * order (run r: sources start[r] .. start[r + 1] - 1, in group run_group[r], whose row is
+ * rank[run_group[r]]): the writes are sequential, where a loop over the groups writes each run
+ * wherever its sources lie. */
+void source_rows_by_run(const i64 *start, const i64 *run_group, i64 n_runs, const i64 *rank, i64 *source_rows) {
+    for (i64 r = 0; r < n_runs; r++) {
+        const i64 row = rank[run_group[r]];
+        for (i64 i = start[r]; i < start[r + 1]; i++) source_rows[i] = row;
     }
 }
 
