@@ -317,14 +317,14 @@ static void output_layout(Plan *p, i64 *layout) {
     PLACE(flat, 8 * p->n_flat);
     PLACE(pool_rows, 8 * g);
     PLACE(coords, 32 * g);
-    PLACE(source_rows, 8 * p->n);
+    PLACE(source_rows, 8 * (p->n + ROW_SLACK));
     PLACE(p2v, 8 * p->n_p2v);
     p->total = layout[0] = at;
 #define VIEW(offset, rows, cols) (v[0] = (offset), v[1] = (rows), v[2] = (cols), v += 3)
     VIEW(p->pairs, p->chunk_rows, p->q);
     VIEW(p->chunk_offset, p->chunk_rows, 0);
     for (i64 j = 1, start = 0; j <= p->k; start += p->hist[j] * j, j++) VIEW(p->product + 8 * start, p->hist[j], j);
-    for (i64 b = 0, start = 0; b < p->buckets; start += p->sizes[b] << b, b++)
+    for (i64 b = 0, start = 0; b < p->buckets; start += (p->sizes[b] << b) + ROW_SLACK, b++)
         VIEW(p->flat + 8 * start, p->sizes[b], (i64)1 << b);
     VIEW(p->pool_rows, g, 0);
     VIEW(p->coords, g, 4);
@@ -489,7 +489,7 @@ static void plan_grid(Plan *p, const Offsets *off, char *g, char *w) {
         p->chunk_ends[o] = p->chunk_rows * p->q;
     }
     p->n_flat = 0;
-    for (i64 bk = 0; bk < p->buckets; bk++) p->n_flat += p->sizes[bk] << bk;
+    for (i64 bk = 0; bk < p->buckets; bk++) p->n_flat += (p->sizes[bk] << bk) + ROW_SLACK;
 }
 
 /* grid_plan(groups, params, P, work u8[grid_group(...)], layout[1 + 3 * views])

@@ -35,6 +35,11 @@ static inline int bits_for(i64 x) {
     return s;
 }
 
+/* Items a loop that writes four at a time may write past a table's end (the layout leaves them
+ * after the pooling buckets' tables and the source rows): it writes before it tests, so that the
+ * short rows of most destinations take no mispredicted branch. */
+#define ROW_SLACK 3
+
 /* Sources grouped by key (keys in [0, cells)), as voxel_hash.group_keys: uniq[:M] the sorted unique
  * keys, sources[S (+3 written)] the indices by key and by index within a key, runs[:M] sources per
  * key, and sizes[buckets] the groups per pooling bucket (1 to 62 buckets); the runs of equal

@@ -354,7 +354,8 @@ void pair_tables(const int32_t *rows, const uint8_t *offsets, const uint8_t *cou
  * groups in the new order: order). flat holds the buckets' tables one after another (bucket b:
  * sizes[b] rows of 2**b sources, padded by repeating the last source), rows each destination's
  * row in the concatenation of the buckets, coords the (batch, x, y, z) of each destination from
- * its sorted key keys[order[d]] on the padded grid dims. last_of[G]: scratch. */
+ * its sorted key keys[order[d]] on the padded grid dims. Each bucket's table is followed by
+ * ROW_SLACK items. last_of[G]: scratch. */
 void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order, const i64 *sizes, i64 buckets,
                  i64 *flat, i64 *rows, i64 *last_of, const i64 *keys, const i64 *dims, i64 *coords) {
     i64 first_row[62], first_flat[62], acc = 0;
@@ -365,18 +366,15 @@ void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order,
     first_row[0] = first_flat[0] = 0;
     for (i64 k = 1; k < buckets; k++) {
         first_row[k] = first_row[k - 1] + sizes[k - 1];
-        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1));
+        first_flat[k] = first_flat[k - 1] + (sizes[k - 1] << (k - 1)) + ROW_SLACK;
     }
     const i64 gx = dims[0], gy = dims[1], gz = dims[2];
     for (i64 d = 0; d < g_n; d++) {
         const i64 gr = order[d], n = runs[gr], bk = bucket_of(n, buckets), last = last_of[gr], w = first_flat[bk];
         rows[d] = first_row[bk]++;
-        if (bk == 0) {
-            flat[w] = sources[last];
-        } else {
-            const i64 before = last - n, width = (i64)1 << bk;
-            for (i64 t = 1; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
-        }
+        const i64 before = last - n, width = (i64)1 << bk;
+        for (i64 t = 1; t <= 4; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
+        for (i64 t = 5; t <= width; t++) flat[w + t - 1] = sources[before + t < last ? before + t : last];
         first_flat[bk] = w + ((i64)1 << bk);
         const i64 key = keys[gr], column = key / gz, line = column / gy, scan = line / gx;
         i64 *c = coords + d * 4;
@@ -390,11 +388,12 @@ void pool_tables(const i64 *sources, const i64 *runs, i64 g_n, const i64 *order,
 /* The voxel row of every source, source_rows[S], by the runs of equal consecutive keys in source
  * order (run r: sources start[r] .. start[r + 1] - 1, in group run_group[r], whose row is
  * rank[run_group[r]]): the writes are sequential, where a loop over the groups writes each run
- * wherever its sources lie. */
+ * wherever its sources lie. source_rows has ROW_SLACK items more. */
 void source_rows_by_run(const i64 *start, const i64 *run_group, i64 n_runs, const i64 *rank, i64 *source_rows) {
     for (i64 r = 0; r < n_runs; r++) {
-        const i64 row = rank[run_group[r]];
-        for (i64 i = start[r]; i < start[r + 1]; i++) source_rows[i] = row;
+        const i64 row = rank[run_group[r]], first = start[r];
+        for (int j = 0; j < 4; j++) source_rows[first + j] = row;
+        for (i64 i = first + 4; i < start[r + 1]; i++) source_rows[i] = row;
     }
 }
 
