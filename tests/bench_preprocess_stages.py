@@ -14,9 +14,11 @@ ordering the feeds).
 
     python tests/bench_preprocess_stages.py [--config small|paper] [--repeats 20] [--compare oracle|compiled] [SCAN.bin]
 
-The compiled path's stages: its point pass computes the s-voxel keys with the features (counted
-under "crop + point features"); the column masks of a grid count as its lookup; its pooling kernel
-also writes the source → voxel rows and the coordinates (counted under "pool tables").
+The compiled path's stages are its C entries: its point pass computes the s-voxel keys with the
+features (counted under "crop + point features"); ``grid_group`` (the coarse keys, the grouping and
+the pooling buckets' sizes) counts as "voxel keys", ``grid_plan`` (the column masks, the counts
+and the order) as the lookup, and ``grid_fill`` writes the kernel maps, the pooling tables, the
+source → voxel rows and the coordinates (all counted under "kernel maps").
 """
 
 from __future__ import annotations
@@ -61,10 +63,10 @@ STAGES: dict[str, dict[str, list[str]]] = {
     # The compiled path's kernels: functions of its C extension, wrapped where the module calls them.
     "compiled": {
         "crop + point features": ["points_pass"],
-        "voxel keys, sort, unique": ["group", "coarse_keys", "gather"],
-        "neighbour counts, lookups, reorder": ["columns", "count_order", "neighbours_merge"],
-        "kernel maps": ["column_pairs", "pair_tables"],
-        "pool tables": ["pool_sizes", "pool"],
+        "voxel keys, sort, unique": ["grid_scratch", "grid_group"],
+        "neighbour counts, lookups, reorder": ["grid_plan"],
+        "kernel maps": ["grid_fill"],
+        "pool tables": [],
     },
 }
 
@@ -139,8 +141,8 @@ def main() -> None:
     print(f"| stage | {header[0]} | {header[1]} | {header[0].split()[0]} / {header[1]} |\n|---|---|---|---|")
     for stage in [*STAGES["before"], "rest", "total"]:
         b, a = np.array(rows[first][stage]), np.array(rows[second][stage])
-        print(f"| {stage} | {np.median(b):.1f} ({b.min():.1f}) | {np.median(a):.1f} ({a.min():.1f}) "
-              f"| {np.median(b) / np.median(a):.2f}× |")
+        ratio = f"{np.median(b) / np.median(a):.2f}×" if np.median(a) else "—"  # a stage the other counts elsewhere
+        print(f"| {stage} | {np.median(b):.1f} ({b.min():.1f}) | {np.median(a):.1f} ({a.min():.1f}) | {ratio} |")
 
 
 if __name__ == "__main__":
