@@ -19,7 +19,8 @@ Per grid (``docs/preprocessing.md`` has the design and the figures):
    the counts is the contract's order;
 3. one pass in key order that writes the pair chunks and the bucket tables, each pair's place
    read off cursors per (offset, count), and pads the chunks;
-4. one loop over the destinations for the pooling tables, the source rows and the coordinates.
+4. one loop over the destinations for the pooling tables and the coordinates; the source rows
+   written by the runs of equal keys, in source order.
 
 A grid whose columns are taller than 64 cells, or with ``MAX_COLUMN_VOXELS`` voxels or more,
 uses a merge of the sorted keys instead. A scan's feeds are views into a per-thread block that
@@ -134,10 +135,14 @@ def _point_constants(config: ScanConfig) -> tuple[tuple, tuple[int, int, int]]:
     and the s-grid's shape."""
     lo32, hi32 = np.asarray(config.range_min, np.float32), np.asarray(config.range_max, np.float32)
     grid = config.grid_shape(1)
-    return (lo32, hi32, np.asarray(config.range_min, np.float64), np.asarray(config.voxel_size, np.float32),
-            np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
-            float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
-            _i64(padded_grid(grid, 1).dims)), grid
+    constants = (lo32, hi32, np.asarray(config.range_min, np.float64), np.asarray(config.voxel_size, np.float32),
+                 np.asarray(config.voxel_size, np.float64), (lo32 + hi32) / 2, (hi32 - lo32) / 2,
+                 float(np.float32(config.intensity_unit)), int(bool(config.use_intensity)), _i64(grid),
+                 _i64(padded_grid(grid, 1).dims))
+    for c in constants:
+        if isinstance(c, np.ndarray):
+            c.flags.writeable = False  # shared by every call
+    return constants, grid
 
 
 def point_pass(points: np.ndarray, batch: np.ndarray | None,
