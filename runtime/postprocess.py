@@ -36,7 +36,7 @@ import numpy as np
 
 from .cleanup import compiled_kernels, filter_instances
 from .config import MAX_INSTANCE_ID, ScanConfig, check_top_k
-from .validate import check_array
+from .validate import all_finite, check_array
 
 __all__ = [
     "MAX_INSTANCE_ID",
@@ -379,18 +379,34 @@ def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarr
 
 
 def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np.ndarray,
-                         config: ScanConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                         config: ScanConfig, probability: object = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Validated float32 xyz [N, 3], logits [N, C] (finite), offsets [N, 2], and the int64 thing
-    learning ids of ``config``; ValueError naming the shapes otherwise."""
+    learning ids of ``config``; ValueError naming the shapes otherwise. ``probability``: the graph's
+    (contract v3) when given; a finite one spares the logits' finiteness test (``_vouches``)."""
     xyz = _float32(points_xyz, "points_xyz", ("N", 3))
     n, c = xyz.shape[0], config.num_classes
     logits = _float32(semantic_logits, "semantic_logits", (n, c),
-                      doc="N from points_xyz, C = config.num_classes", finite=True)
+                      doc="N from points_xyz, C = config.num_classes")
+    if not _vouches(probability, n):
+        check_array(logits, "semantic_logits", finite=True)
     offs = _float32(offsets, "offsets", (n, 2), doc="N from points_xyz")
     things = np.asarray(config.thing_classes, dtype=np.int64)
     if things.size and (things.min() < 1 or things.max() > c):
         raise ValueError(f"config.thing_classes {tuple(config.thing_classes)} must lie in 1..{c}")
     return xyz, logits, offs, things
+
+
+def _vouches(probability: object, n: int) -> bool:
+    """Whether the graph's probability (float32[N], contract v3: the largest softmax value of each
+    point's logits) is finite, which vouches for the logits it came from: a NaN or +inf logit makes
+    every softmax value of its point NaN, so their maximum is not finite
+    (``tests/test_postprocess_finite.py`` runs onnxruntime's Softmax and ReduceMax on such rows).
+    A -inf logit leaves the probability finite and the argmax and probability right (the class
+    can never win); the rows whose logits are read are tested where they are read."""
+    if not (isinstance(probability, np.ndarray) and probability.dtype == np.float32 and probability.shape == (n,)):
+        return False
+    return not probability.size or bool(all_finite(probability))
 
 
 def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int, c: int,
@@ -510,7 +526,9 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     top_k = _resolve_top_k(top_k, config)
     threshold = _resolve_threshold(threshold, config)
     kernel = _resolve_kernel(kernel, config)
-    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config)
+    given_both = semantic_argmax is not None
+    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config,
+                                                     semantic_probability if given_both else None)
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
@@ -542,7 +560,10 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
         # Only a thing point whose class the vote changed needs another class's probability.
         changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
         confidence = given[2].copy()
-        confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
+        changed_logits = np.take(logits, changed, axis=0)
+        if changed_logits.size and not all_finite(changed_logits):
+            check_array(logits, "semantic_logits", finite=True)  # words the error for all of them
+        confidence[changed] = class_confidence(changed_logits, np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[big],
                           scores=scores[big], confidence=confidence)
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .cleanup import compiled_kernels
 
-__all__ = ["check_array", "check_points"]
+__all__ = ["all_finite", "check_array", "check_points"]
 
 #: The float dtypes the compiled finiteness test reads (native byte order).
 _NATIVE_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
@@ -54,13 +54,13 @@ def check_array(a: object, name: str, *, ndim: int | None = None, shape: Sequenc
     if arr.dtype.kind not in kinds:
         article = "an" if kind[0] in "aeiou" else "a"
         raise ValueError(f"{name}: expected {article} {kind} array, got dtype {arr.dtype}")
-    if finite and arr.dtype.kind == "f" and arr.size and not _all_finite(arr):
+    if finite and arr.dtype.kind == "f" and arr.size and not all_finite(arr):
         bad = int(np.count_nonzero(~np.isfinite(arr)))
         raise ValueError(f"{name}: {bad} of {arr.size} values are NaN or infinite")
     return arr
 
 
-def _all_finite(arr: np.ndarray) -> bool:
+def all_finite(arr: np.ndarray) -> bool:
     """Whether every value of the float array is finite. A contiguous float32 or float64 array goes
     to the compiled test of the exponent bits (``_postprocess_c.all_finite``, about twice as fast
     as a sum) when it is built. Otherwise: a NaN or an infinity makes the sum NaN or infinite, so

@@ -18,7 +18,7 @@ from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
 from scan.runtime.config import ScanConfig
 from scan.runtime.postprocess import _classes, find_centroids, scan_outputs
-from scan.runtime.validate import _all_finite, check_array
+from scan.runtime.validate import all_finite, check_array
 
 
 @pytest.fixture(autouse=True)
@@ -31,17 +31,17 @@ def test_finiteness_test_finds_every_bad_value(dtype):
     info = np.finfo(dtype)
     for n in (0, 1, 4095, 4096, 4097, 10000):
         a = np.linspace(-1.0, 1.0, n, dtype=dtype) * info.max
-        assert _all_finite(a)
+        assert all_finite(a)
         for bad in (np.nan, np.inf, -np.inf, -np.nan):
             for pos in {0, n // 2, n - 1} if n else ():
                 b = a.copy()
                 b[pos] = bad
-                assert not _all_finite(b) and not _all_finite(b.reshape(1, -1)), (n, bad, pos)
+                assert not all_finite(b) and not all_finite(b.reshape(1, -1)), (n, bad, pos)
     edge = np.array([info.max, -info.max, info.tiny, info.tiny / 4, -0.0, 0.0], dtype=dtype)  # largest, subnormal
-    assert _all_finite(edge)
+    assert all_finite(edge)
     with pytest.raises(ValueError, match="1 of 6 values are NaN or infinite"):
         check_array(np.r_[edge[:5], np.inf].astype(dtype), "x", finite=True)
-    assert _all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
+    assert all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
 
 
 def _both_paths(monkeypatch, fn, *args):
