@@ -14,6 +14,9 @@
  * point it selects on the way (ring, sector, height bin, band) is numpy's.
  */
 #include "postprocess_c.h"
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 /* Scratch memory of one kernel call. Fresh pages cost a fault each (microseconds on a virtual
  * machine), more than the searches on these sizes, and the allocator hands freshly mapped pages to
@@ -101,12 +104,69 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
            cell_of(g, 2, coord(c, wide, i, 2));
 }
 
+/* The rows of the float32 candidates (f[3 * nc]) not strictly inside the box b[0:3] .. b[3:6]
+ * into rows, ascending; returns how many. A NaN coordinate fails every test, so its row is kept.
+ * With SSE2, four candidates (twelve floats: three vectors whose lanes cycle x, y, z) are tested
+ * at once, and their kept rows are written by one store from a table of the 16 masks; rows needs
+ * room for nc + 3. */
+#if defined(__SSE2__)
+static int64_t outside_box_rows(const float *f, int64_t nc, const float *b, int32_t *rows) {
+    static int32_t pick[16][4];
+    static int pick_ready;
+    if (!pick_ready) { /* mask -> the lanes it keeps, packed to the front (the same table every time) */
+        for (int mask = 0; mask < 16; mask++) {
+            int n = 0;
+            for (int lane = 0; lane < 4; lane++) {
+                if (mask >> lane & 1) pick[mask][n++] = lane;
+            }
+            while (n < 4) pick[mask][n++] = 0;
+        }
+        pick_ready = 1;
+    }
+    __m128 lo[3], hi[3];
+    for (int v = 0; v < 3; v++) { /* lane l of vector v holds coordinate (4 v + l) % 3 */
+        lo[v] = _mm_setr_ps(b[(4 * v) % 3], b[(4 * v + 1) % 3], b[(4 * v + 2) % 3], b[(4 * v + 3) % 3]);
+        hi[v] = _mm_setr_ps(b[3 + (4 * v) % 3], b[3 + (4 * v + 1) % 3], b[3 + (4 * v + 2) % 3],
+                            b[3 + (4 * v + 3) % 3]);
+    }
+    int64_t m = 0, i = 0;
+    for (; i + 4 <= nc; i += 4) {
+        unsigned w = 0;
+        for (int v = 0; v < 3; v++) {
+            __m128 x = _mm_loadu_ps(f + 3 * i + 4 * v);
+            __m128 in = _mm_and_ps(_mm_cmpgt_ps(x, lo[v]), _mm_cmplt_ps(x, hi[v]));
+            w |= (unsigned)_mm_movemask_ps(in) << (4 * v);
+        }
+        unsigned t = w & w >> 1 & w >> 2; /* bit 3 p: all three coordinates of candidate p inside */
+        unsigned inside = (t & 1) | (t >> 2 & 2) | (t >> 4 & 4) | (t >> 6 & 8), keep = ~inside & 15;
+        __m128i r = _mm_add_epi32(_mm_set1_epi32((int32_t)i), _mm_loadu_si128((const __m128i *)pick[keep]));
+        _mm_storeu_si128((__m128i *)(rows + m), r);
+        m += (keep & 1) + (keep >> 1 & 1) + (keep >> 2 & 1) + (keep >> 3);
+    }
+    for (; i < nc; i++) {
+        const float *w = f + 3 * i;
+        rows[m] = (int32_t)i;
+        m += !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
+    }
+    return m;
+}
+#else
+static int64_t outside_box_rows(const float *f, int64_t nc, const float *b, int32_t *rows) {
+    int64_t m = 0;
+    for (int64_t i = 0; i < nc; i++) {
+        const float *w = f + 3 * i;
+        rows[m] = (int32_t)i;
+        m += !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
+    }
+    return m;
+}
+#endif
+
 /* The rows of the candidates not strictly inside the box skip[0:3] .. skip[3:6], ascending, into
- * rows (room for nc); their bounding box into lo, hi. Returns how many, or -1 on memory failure.
- * Branch-free: whether a candidate is kept is unpredictable; float32 candidates are tested in one
- * pass (no stores to depend on) and gathered in a second. */
+ * rows (room for nc + 3); their bounding box into lo, hi. Returns how many. Branch-free: whether
+ * a candidate is kept is unpredictable. */
 static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
-                         double *hi, Scratch *s) {
+                         double *hi) {
     int64_t m = 0;
     if (wide) {
         const double *d = c;
@@ -118,31 +178,21 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
             m += !inside;
         }
     } else {
-        const float *f = c;
         float b[6];
         for (int k = 0; k < 6; k++) b[k] = (float)skip[k]; /* exact: the caller gives float32 values */
-        unsigned char *keep = scratch_get(s, (size_t)nc + 1, 0);
-        if (!keep) return -1;
-        for (int64_t i = 0; i < nc; i++) {
-            const float *w = f + 3 * i;
-            keep[i] = !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
-        }
-        for (int64_t i = 0; i < nc; i++) {
-            rows[m] = (int32_t)i;
-            m += keep[i];
-        }
+        m = outside_box_rows(c, nc, b, rows);
     }
-    for (int k = 0; k < 3; k++) {
-        lo[k] = INFINITY;
-        hi[k] = -INFINITY;
+    double l0 = INFINITY, l1 = INFINITY, l2 = INFINITY, h0 = -INFINITY, h1 = -INFINITY, h2 = -INFINITY;
+    for (int64_t j = 0; j < m; j++) { /* selects, not branches; NaN left out */
+        double x = coord(c, wide, rows[j], 0), y = coord(c, wide, rows[j], 1), z = coord(c, wide, rows[j], 2);
+        l0 = x < l0 ? x : l0;
+        h0 = x > h0 ? x : h0;
+        l1 = y < l1 ? y : l1;
+        h1 = y > h1 ? y : h1;
+        l2 = z < l2 ? z : l2;
+        h2 = z > h2 ? z : h2;
     }
-    for (int64_t j = 0; j < m; j++) {
-        for (int k = 0; k < 3; k++) { /* selects, not branches */
-            double v = coord(c, wide, rows[j], k);
-            lo[k] = v < lo[k] ? v : lo[k];
-            hi[k] = v > hi[k] ? v : hi[k];
-        }
-    }
+    lo[0] = l0, lo[1] = l1, lo[2] = l2, hi[0] = h0, hi[1] = h1, hi[2] = h2;
     return m;
 }
 
@@ -188,18 +238,19 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
     if (limit > INT32_MAX - 1) limit = INT32_MAX - 1; /* cell indices are int32 */
     Grid g = make_grid(lo, hi, radius, limit);
     int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
-    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 1), 1);
+    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 2), 1);
     int32_t *cell = scratch_get(s, sizeof(int32_t) * m, 0);
     int32_t *order = scratch_get(s, sizeof(int32_t) * m, 0);
     if (!start || !cell || !order) return -1;
+    /* Counts at start[cell + 2], their running sum from there: start[cell + 1] is then the cell's
+     * first slot, and the fill moves it to the next cell's first, so start[cell] .. start[cell + 1]
+     * ends as the cell's slots. */
     for (int64_t j = 0; j < m; j++) {
         cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
-        start[cell[j] + 1]++;
+        start[cell[j] + 2]++;
     }
-    for (int64_t k = 0; k < ncells; k++) start[k + 1] += start[k];
-    for (int64_t j = 0; j < m; j++) order[start[cell[j]]++] = rows[j]; /* ascending within a cell */
-    for (int64_t k = ncells; k > 0; k--) start[k] = start[k - 1];     /* back to each cell's first */
-    start[0] = 0;
+    for (int64_t k = 2; k <= ncells; k++) start[k] += start[k - 1];
+    for (int64_t j = 0; j < m; j++) order[start[cell[j] + 1]++] = rows[j]; /* ascending within a cell */
     double r2 = radius * radius, unit = g.inv > 0.0 ? 1.0 / g.inv : 0.0;
     for (Py_ssize_t i = 0; i < nq; i++) {
         const double *p = q + 3 * i;
@@ -243,11 +294,11 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
                                const double *skip, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || nc == 0) return 0;
-    int32_t *rows = scratch_get(s, sizeof(int32_t) * nc, 0);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * (nc + 3), 0);
     if (!rows) return -1;
     double lo[3], hi[3];
-    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
-    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
+    return search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -382,9 +433,23 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
                                 double radius, int64_t *idx, int64_t *near, Py_ssize_t *found, Scratch *s) {
     *found = 0;
-    int ascending = 1;
-    for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
-    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the check below names it */
+    /* Ascending from 0 up: every row and every step minus one has a clear sign bit (no step can
+     * overflow when no row has it set). An or and two subtractions per row, in SIMD lanes. */
+    uint64_t bits = m ? (uint64_t)in_range[0] : 0;
+    Py_ssize_t j = 1;
+#if defined(__SSE2__)
+    __m128i acc = _mm_setzero_si128(), one = _mm_set1_epi64x(1);
+    for (; j + 2 <= m; j += 2) {
+        __m128i a = _mm_loadu_si128((const __m128i *)(in_range + j));
+        __m128i b = _mm_loadu_si128((const __m128i *)(in_range + j - 1));
+        acc = _mm_or_si128(acc, _mm_or_si128(a, _mm_sub_epi64(_mm_sub_epi64(a, b), one)));
+    }
+    uint64_t lanes[2];
+    _mm_storeu_si128((__m128i *)lanes, acc);
+    bits |= lanes[0] | lanes[1];
+#endif
+    for (; j < m; j++) bits |= (uint64_t)in_range[j] | ((uint64_t)in_range[j] - (uint64_t)in_range[j - 1] - 1);
+    int ascending = !(bits >> 63) && !(m && in_range[m - 1] >= nf); /* else the check below names it */
     if (!ascending) {
         for (Py_ssize_t j = 0; j < m; j++) {
             if (in_range[j] < 0 || in_range[j] >= nf) return -2;
