@@ -275,6 +275,45 @@ def test_radius_nearest_skips_the_inside_box_and_odd_inputs(backend: str) -> Non
         cleanup.radius_nearest(q, c, float("nan"))
 
 
+@pytest.mark.parametrize("n", [0, 1, 3, 4, 5, 7, 8, 13])
+def test_radius_nearest_skip_box_edges(backend: str, n: int) -> None:
+    """Candidates on the skip box's faces, just inside and outside, in every lane of a group of
+    four and in the tail after the last full group."""
+    rng = np.random.default_rng(n)
+    lo, hi = np.full(3, -1.0, np.float32), np.full(3, 1.0, np.float32)
+    edge = np.float32([-1.0, np.nextafter(np.float32(-1), np.float32(0)), 1.0,
+                       np.nextafter(np.float32(1), np.float32(0)), 0.0, 1.5])
+    c = rng.choice(edge, (n, 3)).astype(np.float32)
+    q = rng.uniform(-2.5, 2.5, (40, 3))
+    rows = np.flatnonzero(~np.all((c > lo) & (c < hi), axis=1))
+    want = brute_radius_nearest(q, c[rows], 1.2) if rows.size else np.full(q.shape[0], -1)
+    want[want >= 0] = rows[want[want >= 0]]
+    np.testing.assert_array_equal(cleanup.radius_nearest(q, c, 1.2, skip=(lo, hi)), want)
+
+
+def test_outside_nearest_in_range_rows_in_any_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ascending in-range rows take the gap walk, any others the table of fed rows: the same answer."""
+    require_compiled_searches()
+    pts, prep, _ = synthetic_case(3, CFG)
+    lo, hi = np.asarray(CFG.range_min), np.asarray(CFG.range_max)
+    want = cleanup.outside_nearest(pts, prep.in_range, prep.points_xyz, lo, hi, 1.0)
+    assert want[0].size > 20
+    perm = np.random.default_rng(0).permutation(prep.in_range.shape[0])
+    got = cleanup.outside_nearest(pts, prep.in_range[perm], prep.points_xyz[perm], lo, hi, 1.0)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(perm[got[1]], want[1])
+    for i in range(1, 6):  # one step out of order (or repeated), at each end and between
+        rows = prep.in_range.copy()
+        rows[[i, -i]] = rows[[-i, i]] if i % 2 else rows[[i - 1, -i - 1]]
+        with monkeypatch.context() as m:
+            m.setattr(cleanup, "_compiled", None)
+            expect = cleanup.outside_nearest(pts, rows, prep.points_xyz, lo, hi, 1.0)
+        for g, w in zip(cleanup.outside_nearest(pts, rows, prep.points_xyz, lo, hi, 1.0), expect):
+            np.testing.assert_array_equal(g, w)
+    with pytest.raises(ValueError, match="out of bounds"):
+        cleanup.outside_nearest(pts, np.array([-1, 2 ** 62]), prep.points_xyz[:2], lo, hi, 1.0)
+
+
 def test_outside_nearest_matches_the_numpy_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """The compiled fill (one pass over the scan) against the numpy one, with NaN and inf points."""
     if not cleanup.compiled_available():
