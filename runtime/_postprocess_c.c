@@ -539,13 +539,46 @@ static PyObject *outside_nearest(PyObject *self, PyObject *args) {
 
 /* For each point (qx[i], qy[i]) the index of the nearest of the k centroids (cx, cy) by float32
  * squared distance (dx*dx + dy*dy), the lowest index on ties: numpy's blocked brute force and its
- * argmin, operation for operation. */
+ * argmin, operation for operation. With SSE2 four centroids at a time: each lane keeps its first
+ * minimum, and of the lanes' minima the smallest, then the lowest index, is the first minimum of
+ * all (a lane that saw only infinities keeps index 0, numpy's argmin of a row of infinities). */
 static void nearest_centroid_impl(const float *qx, const float *qy, Py_ssize_t n, const float *cx, const float *cy,
                                   Py_ssize_t k, int64_t *out) {
+    Py_ssize_t k4 = 0;
+#if defined(__SSE2__)
+    k4 = k & ~(Py_ssize_t)3;
+#endif
     for (Py_ssize_t i = 0; i < n; i++) {
         float x = qx[i], y = qy[i], best = INFINITY;
-        int64_t arg = 0; /* numpy's argmin of a row of infinities (overflowed squares) is 0 too */
-        for (Py_ssize_t j = 0; j < k; j++) {
+        int64_t arg = 0;
+#if defined(__SSE2__)
+        if (k4) {
+            __m128 vx = _mm_set1_ps(x), vy = _mm_set1_ps(y), vbest = _mm_set1_ps(INFINITY);
+            __m128i varg = _mm_setzero_si128(), idx = _mm_setr_epi32(0, 1, 2, 3), four = _mm_set1_epi32(4);
+            for (Py_ssize_t j = 0; j < k4; j += 4) {
+                __m128 dx = _mm_sub_ps(vx, _mm_loadu_ps(cx + j)), dy = _mm_sub_ps(vy, _mm_loadu_ps(cy + j));
+                __m128 d = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
+                __m128 lt = _mm_cmplt_ps(d, vbest);
+                vbest = _mm_or_ps(_mm_and_ps(lt, d), _mm_andnot_ps(lt, vbest));
+                __m128i lti = _mm_castps_si128(lt);
+                varg = _mm_or_si128(_mm_and_si128(lti, idx), _mm_andnot_si128(lti, varg));
+                idx = _mm_add_epi32(idx, four);
+            }
+            float lb[4];
+            int32_t la[4];
+            _mm_storeu_ps(lb, vbest);
+            _mm_storeu_si128((__m128i *)la, varg);
+            best = lb[0];
+            arg = la[0];
+            for (int l = 1; l < 4; l++) {
+                if (lb[l] < best || (lb[l] == best && la[l] < arg)) {
+                    best = lb[l];
+                    arg = la[l];
+                }
+            }
+        }
+#endif
+        for (Py_ssize_t j = k4; j < k; j++) {
             float dx = x - cx[j], dy = y - cy[j];
             float d = dx * dx;
             d = d + dy * dy;
@@ -565,8 +598,9 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
     PyObject *result = NULL;
     Py_ssize_t n = qx.len / (Py_ssize_t)sizeof(float), k = cx.len / (Py_ssize_t)sizeof(float);
     if (qx.len != n * (Py_ssize_t)sizeof(float) || qy.len != qx.len || cx.len != k * (Py_ssize_t)sizeof(float) ||
-        cy.len != cx.len || k == 0 || out.len != n * (Py_ssize_t)sizeof(int64_t)) {
-        PyErr_SetString(PyExc_ValueError, "nearest_centroid: expected float32[P] twice, float32[K >= 1] twice, int64[P]");
+        cy.len != cx.len || k == 0 || k >= INT32_MAX || out.len != n * (Py_ssize_t)sizeof(int64_t)) {
+        PyErr_SetString(PyExc_ValueError, "nearest_centroid: expected float32[P] twice, float32[1 <= K < 2^31] twice, "
+                        "int64[P]");
     } else {
         Py_BEGIN_ALLOW_THREADS
         nearest_centroid_impl(qx.buf, qy.buf, n, cx.buf, cy.buf, k, out.buf);

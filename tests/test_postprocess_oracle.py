@@ -337,8 +337,11 @@ def test_outside_nearest_matches_the_numpy_path(monkeypatch: pytest.MonkeyPatch)
 
 def test_nearest_centroid_is_the_brute_force(backend: str) -> None:
     rng = np.random.default_rng(3)
-    for k, p, scale in ((2, 50, 1.0), (40, 3000, 1.0), (300, 2000, 1.0), (5, 10, 1e20)):
-        c = (np.round(rng.uniform(-20, 20, (k, 2))) * scale).astype(np.float32)
+    for k, p, scale in ((2, 50, 1.0), (40, 3000, 1.0), (300, 2000, 1.0), (5, 10, 1e20), (7, 500, 1.0),
+                        (13, 800, 1.0), (9, 30, 1e20), (-6, 400, 1.0)):
+        c = (np.round(rng.uniform(-20, 20, (abs(k), 2))) * scale).astype(np.float32)
+        if k < 0:  # each centroid three times: equal distances in different lanes of a group of four
+            c = np.repeat(c, 3, axis=0)
         q = (np.round(rng.uniform(-25, 25, (p, 2)) * 2) / 2 * scale).astype(np.float32)  # ties, overflow
         with np.errstate(over="ignore"):  # the squares of the 1e20 case overflow to inf: index 0
             got = pp._nearest_centroid(q[:, 0].copy(), q[:, 1].copy(), c)
