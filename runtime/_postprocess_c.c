@@ -653,15 +653,67 @@ static PyObject *classes(PyObject *self, PyObject *args) {
     return result;
 }
 
-/* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
- * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j])
- * and confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every
- * other point 0; id(s) is lut[s] (nl entries) or, without a table (nl == 0), s itself. Returns 0,
- * -1 when an index lies outside 0..n-1, -2 when a class lies outside the table. */
+/* The per-point outputs of a scan of n points: label words (uint32), classes and instances
+ * (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j]) and
+ * confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every other
+ * point 0; id(s) is lut[s] (nl entries) or, without a table (nl == 0), s itself. One pass over
+ * all outputs where the kept and the fill points ascend (assemble_ascending), else one pass per
+ * output. Returns 0, -1 when an index lies outside 0..n-1, -2 when a class lies outside the table. */
+/* Points a .. b-1 of the outputs: 0, but the fill points among them (from fill[*k] on, ascending)
+ * take their class. Returns 0, or -1 where the fill is not ascending, leaves the outputs or holds
+ * a class outside the table (assemble_impl's general path then says which). */
+static int assemble_gap(Py_ssize_t a, Py_ssize_t b, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
+                        Py_ssize_t *next, const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out,
+                        int64_t *inst_out, float *conf_out) {
+    for (Py_ssize_t i = a; i < b; i++) {
+        labels[i] = 0;
+        sem_out[i] = inst_out[i] = 0;
+        conf_out[i] = 0.0f;
+    }
+    for (; *next < k && fill[*next] < b; ++*next) {
+        int64_t t = fill[*next], s = fill_cls[*next];
+        if (t < a || (nl && (s < 0 || s >= nl))) return -1;
+        uint32_t w = (uint32_t)(nl ? lut[s] : s);
+        labels[t] = w;
+        sem_out[t] = w & 0xFFFF;
+        inst_out[t] = w >> 16;
+    }
+    return 0;
+}
+
+/* assemble_impl where the kept and the fill points ascend (the predictor's): each output written
+ * once, in order. Returns 0, or -1 where they do not (or an index or class is out of bounds). */
+static int assemble_ascending(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
+                              const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls,
+                              Py_ssize_t k, const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out,
+                              int64_t *inst_out, float *conf_out) {
+    Py_ssize_t done = 0, next = 0; /* points 0 .. done-1 written; fill[next] the next fill point */
+    for (Py_ssize_t j = 0; j < m; j++) {
+        int64_t t = kept[j], s = semantic[j];
+        if (t < done || t >= n || (nl && (s < 0 || s >= nl))) return -1;
+        if (t > done && assemble_gap(done, t, fill, fill_cls, k, &next, lut, nl, labels, sem_out, inst_out, conf_out)) {
+            return -1;
+        }
+        if (next < k && fill[next] == t) return -1; /* a point both kept and filled */
+        uint32_t w = (uint32_t)instance[j] << 16 | (uint32_t)(nl ? lut[s] : s);
+        labels[t] = w;
+        sem_out[t] = w & 0xFFFF;
+        inst_out[t] = w >> 16;
+        conf_out[t] = conf[j];
+        done = t + 1;
+    }
+    if (assemble_gap(done, n, fill, fill_cls, k, &next, lut, nl, labels, sem_out, inst_out, conf_out)) return -1;
+    return next == k ? 0 : -1;
+}
+
 static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
                          const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
                          const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out, int64_t *inst_out,
                          float *conf_out) {
+    if (assemble_ascending(n, kept, semantic, instance, conf, m, fill, fill_cls, k, lut, nl, labels, sem_out, inst_out,
+                           conf_out) == 0) {
+        return 0;
+    }
     memset(labels, 0, sizeof(uint32_t) * n);
     memset(conf_out, 0, sizeof(float) * n);
     for (Py_ssize_t j = 0; j < m; j++) {

@@ -70,8 +70,26 @@ def test_assemble_with_and_without_the_id_table(monkeypatch):
     assert np.array_equal(labels[kept] & 0xFFFF, KITTI_LEARNING_INV_LUT[sem])
     assert np.array_equal(labels[fill], KITTI_LEARNING_INV_LUT[fill_cls])
     assert not labels[rows[3400:]].any()
+    # Ascending kept and fill points (the predictor's: one pass), fill points at both ends, none kept or filled.
+    order = np.argsort(fill)
+    ends = np.setdiff1d(np.arange(n), kept)[[0, -1]]
+    for k_rows, f_rows, f_cls in ((kept, fill[order], fill_cls[order]), (kept, ends, fill_cls[:2]),
+                                  (kept[:0], fill[order], fill_cls[order]), (kept, fill[:0], fill_cls[:0])):
+        args = (n, k_rows, sem[:k_rows.size], inst[:k_rows.size], conf[:k_rows.size], f_rows, f_cls)
+        for lut in (None, KITTI_LEARNING_INV_LUT):
+            got, want = _both_paths(monkeypatch, scan_outputs, *args, lut)
+            for g, w in zip(got, want):
+                assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+    # A fill point among the kept ones, or repeated: the general path (the later write wins), both alike.
+    for f_rows in (np.r_[kept[5], fill[order][1:]], np.r_[fill[order][:3], fill[order][2:]]):
+        got, want = _both_paths(monkeypatch, scan_outputs, n, kept, sem, inst, conf, f_rows,
+                                np.resize(fill_cls, f_rows.size), None)
+        for g, w in zip(got, want):
+            assert g.tobytes() == w.tobytes()
     with pytest.raises(ValueError, match="outside the id table"):
         scan_outputs(n, kept, np.full(kept.size, 20), inst, conf, fill, fill_cls, KITTI_LEARNING_INV_LUT)
+    with pytest.raises(ValueError, match="outside the id table"):
+        scan_outputs(n, kept, sem, inst, conf, np.sort(fill), np.full(fill.size, 20), KITTI_LEARNING_INV_LUT)
     with pytest.raises(ValueError, match="out of bounds"):
         scan_outputs(n, np.r_[kept[:-1], n], sem, inst, conf, fill, fill_cls)
 
