@@ -379,22 +379,25 @@ def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarr
 
 
 def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np.ndarray,
-                         config: ScanConfig, probability: object = None
+                         config: ScanConfig, vouched: bool = False
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Validated float32 xyz [N, 3], logits [N, C] (finite), offsets [N, 2], and the int64 thing
-    learning ids of ``config``; ValueError naming the shapes otherwise. ``probability``: the graph's
-    (contract v3) when given; a finite one spares the logits' finiteness test (``_vouches``)."""
+    """Validated float32 xyz [N, 3], logits [N, C] (finite unless ``vouched``: the graph's own
+    finite probability vouches for them, ``_vouches``), offsets [N, 2], and the int64 thing
+    learning ids of ``config``; ValueError naming the shapes otherwise."""
     xyz = _float32(points_xyz, "points_xyz", ("N", 3))
     n, c = xyz.shape[0], config.num_classes
     logits = _float32(semantic_logits, "semantic_logits", (n, c),
-                      doc="N from points_xyz, C = config.num_classes")
-    if not _vouches(probability, n):
-        check_array(logits, "semantic_logits", finite=True)
+                      doc="N from points_xyz, C = config.num_classes", finite=not vouched)
     offs = _float32(offsets, "offsets", (n, 2), doc="N from points_xyz")
     things = np.asarray(config.thing_classes, dtype=np.int64)
     if things.size and (things.min() < 1 or things.max() > c):
         raise ValueError(f"config.thing_classes {tuple(config.thing_classes)} must lie in 1..{c}")
     return xyz, logits, offs, things
+
+
+def _rows(a: object) -> int:
+    """The first dimension of an array (-1 for anything else): how many points ``points_xyz`` gives."""
+    return a.shape[0] if isinstance(a, np.ndarray) and a.ndim else -1
 
 
 def _vouches(probability: object, n: int) -> bool:
@@ -410,10 +413,11 @@ def _vouches(probability: object, n: int) -> bool:
 
 
 def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int, c: int,
-                         things: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                         things: np.ndarray, finite: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The graph's argmax (0..C-1) and float32[N] probability, validated, as (semantic int64[N] =
     argmax + 1, int64[P] thing rows (``_classes``), probability); None when neither is given.
-    ValueError when only one is, or on a bad shape, index or probability."""
+    ValueError when only one is, or on a bad shape, index or probability. ``finite``: the
+    probability is known to be finite (``_vouches`` said so)."""
     if argmax is None and probability is None:
         return None
     if argmax is None or probability is None:
@@ -421,7 +425,7 @@ def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | No
     am = check_array(argmax, "semantic_argmax", shape=(n,), kind="integer",
                      doc="N from points_xyz").astype(np.int64, copy=False)
     semantic, thing_idx = _classes(am, things, c)
-    prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=True)
+    prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=not finite)
     return semantic, thing_idx, prob
 
 
@@ -526,13 +530,12 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
     top_k = _resolve_top_k(top_k, config)
     threshold = _resolve_threshold(threshold, config)
     kernel = _resolve_kernel(kernel, config)
-    given_both = semantic_argmax is not None
-    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config,
-                                                     semantic_probability if given_both else None)
+    vouched = semantic_argmax is not None and _vouches(semantic_probability, _rows(points_xyz))
+    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config, vouched)
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
-    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things)
+    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things, vouched)
     if given is None:
         semantic, thing_idx = _classes(np.argmax(logits, axis=1), things, c)
     else:
