@@ -615,6 +615,93 @@ static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* postprocess._assign_instances in one call: each thing row t (rows[P] of xyz float32[N, 3] and
+ * offs float32[N, 2]) shifted by its offset (float32 adds) goes to the nearest of the k centroids
+ * (nearest_centroid_impl); the centroids that get a point are kept (kept[K], 0 or 1) and numbered
+ * 1.. in their order, instance[t] (int32[N], 0 elsewhere) takes that number, and every thing row
+ * takes its centroid's most frequent class (semantic int64[N], classes 1..nl-1 at the thing rows;
+ * the lower class on equal votes), in place. Returns 0, -1 on memory failure, -2 when a row or
+ * class is out of bounds, -3 when a shifted position is not finite (nothing is written then). */
+static int group_impl(const float *xyz, const float *offs, Py_ssize_t n, const int64_t *rows, Py_ssize_t p,
+                      const float *cx, const float *cy, Py_ssize_t k, int64_t *semantic, Py_ssize_t nl,
+                      int32_t *instance, unsigned char *kept, Scratch *s) {
+    float *qx = scratch_get(s, sizeof(float) * p, 0), *qy = scratch_get(s, sizeof(float) * p, 0);
+    int64_t *assign = scratch_get(s, sizeof(int64_t) * p, 0);
+    int64_t *votes = scratch_get(s, sizeof(int64_t) * (size_t)k * nl, 1);
+    int32_t *new_id = scratch_get(s, sizeof(int32_t) * k, 1);
+    if (!qx || !qy || !assign || !votes || !new_id) return -1;
+    uint32_t bad = 0;
+    for (Py_ssize_t i = 0; i < p; i++) {
+        int64_t t = rows[i];
+        if (t < 0 || t >= n || semantic[t] < 1 || semantic[t] >= nl) return -2;
+        qx[i] = xyz[3 * t] + offs[2 * t];
+        qy[i] = xyz[3 * t + 1] + offs[2 * t + 1];
+        uint32_t ux, uy;
+        memcpy(&ux, qx + i, 4);
+        memcpy(&uy, qy + i, 4);
+        bad |= ((ux & 0x7f800000U) == 0x7f800000U) | ((uy & 0x7f800000U) == 0x7f800000U);
+    }
+    if (bad) return -3;
+    nearest_centroid_impl(qx, qy, p, cx, cy, k, assign);
+    for (Py_ssize_t i = 0; i < p; i++) {
+        new_id[assign[i]] = 1;
+        votes[assign[i] * nl + semantic[rows[i]]]++;
+    }
+    int32_t next = 0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        kept[j] = (unsigned char)new_id[j];
+        next += new_id[j];
+        new_id[j] = next;
+        const int64_t *v = votes + j * nl; /* the first maximum: the lower class */
+        Py_ssize_t best = 0;
+        for (Py_ssize_t c = 1; c < nl; c++) best = v[c] > v[best] ? c : best;
+        votes[j * nl] = best; /* slot 0 (never a class) keeps the majority */
+    }
+    memset(instance, 0, sizeof(int32_t) * n);
+    for (Py_ssize_t i = 0; i < p; i++) {
+        instance[rows[i]] = new_id[assign[i]];
+        semantic[rows[i]] = votes[assign[i] * nl];
+    }
+    return 0;
+}
+
+static PyObject *group(PyObject *self, PyObject *args) {
+    Py_buffer xyz, offs, rows, cx, cy, sem, inst, kept;
+    Py_ssize_t nl;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*nw*w*w*", &xyz, &offs, &rows, &cx, &cy, &nl, &sem, &inst, &kept)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t n = sem.len / 8, p = rows.len / 8, k = cx.len / 4;
+    if (sem.len != n * 8 || xyz.len != n * 12 || offs.len != n * 8 || rows.len != p * 8 || cx.len != k * 4 ||
+        cy.len != cx.len || k == 0 || k >= INT32_MAX || inst.len != n * 4 || kept.len != k || nl < 2 ||
+        nl > (1 << 16)) {
+        PyErr_SetString(PyExc_ValueError, "group: expected float32[N, 3], float32[N, 2], int64[P], float32[K >= 1] "
+                        "twice, 2 <= L <= 65536 classes + 1, int64[N], int32[N], uint8[K]");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = group_impl(xyz.buf, offs.buf, n, rows.buf, p, cx.buf, cy.buf, k, sem.buf, nl, inst.buf, kept.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "group: a row or a class is out of bounds");
+        else result = PyLong_FromLong(rc);
+    }
+    PyBuffer_Release(&xyz);
+    PyBuffer_Release(&offs);
+    PyBuffer_Release(&rows);
+    PyBuffer_Release(&cx);
+    PyBuffer_Release(&cy);
+    PyBuffer_Release(&sem);
+    PyBuffer_Release(&inst);
+    PyBuffer_Release(&kept);
+    return result;
+}
+
 /* semantic[i] = argmax[i] + 1 and the rows i whose class is a thing (is_thing[argmax[i] + 1], a
  * table of nl bytes: argmax in 0..nl-2) into things, ascending; returns how many, or -1 when an
  * argmax lies outside 0..nl-2. One pass, branch-free. */
@@ -831,6 +918,10 @@ static PyMethodDef methods[] = {
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
+    {"group", group, METH_VARARGS,
+     "group(xyz, offs, rows, cx, cy, L, semantic, instance, kept) -> 0, or -3 when a shifted position is not\n"
+     "finite: the thing rows (int64[P]) shifted by their offsets to the nearest centroid, the kept centroids\n"
+     "numbered, instance (int32[N]) and the majority class (semantic int64[N], classes 1..L-1) written."},
     {"classes", classes, METH_VARARGS,
      "classes(argmax, is_thing, semantic, things) -> P: semantic = argmax + 1 (int64[N], written) and\n"
      "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N]);\n"

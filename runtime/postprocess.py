@@ -472,8 +472,19 @@ def _assign_instances(xyz: np.ndarray, offs: np.ndarray, semantic: np.ndarray, t
     xyz float32[N, 3], offs float32[N, 2] metres; semantic int64[N] learning ids, updated in place
     at ``thing_idx`` (int64[P]); centroids float32[K, 2] metres, K >= 1, best first.
     Returns (instance int32[N]: 1..K' in centroid order, 0 elsewhere; kept bool[K], centroids
-    that got at least one point).
+    that got at least one point). One compiled call (``_postprocess_c.group``, the same arithmetic)
+    when the extension is built and P x K is moderate.
     """
+    kernels = compiled_kernels()
+    k = centroids.shape[0]
+    if (kernels is not None and thing_idx.size * k <= _COMPILED_MAX_PAIRS and xyz.flags.c_contiguous
+            and offs.flags.c_contiguous and semantic.dtype == np.int64 and semantic.flags.c_contiguous):
+        instance, kept = np.empty(xyz.shape[0], np.int32), np.empty(k, np.uint8)
+        cx, cy = (np.ascontiguousarray(centroids[:, j]) for j in (0, 1))
+        if kernels.group(xyz, offs, np.ascontiguousarray(thing_idx, np.int64), cx, cy, num_classes + 1, semantic,
+                         instance, kept) == 0:
+            return instance, kept.view(bool)
+        raise ValueError("points_xyz or offsets contain NaN or infinite values at thing points")
     pts = np.take(xyz, thing_idx, axis=0)  # take: faster than fancy indexing of rows
     off = np.take(offs, thing_idx, axis=0)
     qx = pts[:, 0] + off[:, 0]
@@ -481,7 +492,6 @@ def _assign_instances(xyz: np.ndarray, offs: np.ndarray, semantic: np.ndarray, t
     if not (np.isfinite(qx).all() and np.isfinite(qy).all()):
         raise ValueError("points_xyz or offsets contain NaN or infinite values at thing points")
     assign = _nearest_centroid(qx, qy, centroids)
-    k = centroids.shape[0]
     kept = np.bincount(assign, minlength=k) > 0
     new_id = np.cumsum(kept).astype(np.int32)  # consecutive ids, in score order, for kept rows
     instance = np.zeros(xyz.shape[0], dtype=np.int32)

@@ -2,7 +2,8 @@
 
 Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
 take through the id table, then the packing) for the assemble kernel; ``argmax + 1`` and
-``flatnonzero`` for the classes kernel; a point-by-point search and the per-class numpy searches
+``flatnonzero`` for the classes kernel; the numpy grouping (shift, nearest centroid, majority
+vote) for the grouping kernel; a point-by-point search and the per-class numpy searches
 for the join of dropped points; the numpy fallback of
 ``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
 order and shuffled (the kernel's two ways of finding the rows outside them).
@@ -17,7 +18,7 @@ from compiled_path import require_compiled_searches
 from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
 from scan.runtime.config import ScanConfig
-from scan.runtime.postprocess import _classes, find_centroids, scan_outputs
+from scan.runtime.postprocess import _assign_instances, _classes, find_centroids, scan_outputs
 from scan.runtime.validate import all_finite, check_array
 
 
@@ -112,6 +113,35 @@ def test_out_of_range_fill_with_ascending_and_shuffled_rows(monkeypatch):
     assert filled > 1000  # the wider radii reach many outside points
     with pytest.raises(ValueError, match="out of bounds"):
         cleanup.outside_nearest(fed, np.r_[inside, fed.shape[0]], fed[np.r_[inside, 0], :3], lo, hi, 1.0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_grouping_matches_numpy(monkeypatch, seed):
+    """Lattice points and offsets (equal distances), few classes (equal votes), unused centroids."""
+    rng = np.random.default_rng(seed)
+    n, k, c = 3000, int(rng.integers(1, 40)), 19
+    xyz = (rng.integers(-40, 40, (n, 3)) * 0.5).astype(np.float32)
+    offs = (rng.integers(-4, 5, (n, 2)) * 0.5).astype(np.float32)
+    centroids = (rng.integers(-40, 40, (k, 2)) * 0.5).astype(np.float32)
+    semantic = rng.integers(1, 4 if seed % 2 else c + 1, n).astype(np.int64)
+    things = np.sort(rng.choice(n, int(rng.integers(0, n)), replace=False)).astype(np.int64)
+    sem_c, sem_n = semantic.copy(), semantic.copy()
+    got = _assign_instances(xyz, offs, sem_c, things, centroids, c)
+    monkeypatch.setattr(cleanup, "_compiled", None)
+    want = _assign_instances(xyz, offs, sem_n, things, centroids, c)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and np.array_equal(g, w)
+    assert np.array_equal(sem_c, sem_n)
+    monkeypatch.undo()
+    bad = offs.copy()
+    bad[things[:1], 1] = np.nan
+    for _ in range(2):  # compiled, then numpy: the same error, nothing written
+        before = sem_c.copy()
+        if things.size:
+            with pytest.raises(ValueError, match="offsets contain NaN or infinite values at thing points"):
+                _assign_instances(xyz, bad, sem_c, things, centroids, c)
+            assert np.array_equal(sem_c, before)
+        monkeypatch.setattr(cleanup, "_compiled", None)
 
 
 def test_classes_and_thing_rows(monkeypatch):
