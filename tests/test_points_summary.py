@@ -59,6 +59,21 @@ def test_summary_matches_a_loop(seed):
     assert kernels.points_summary(pts) == brute_summary(pts)
 
 
+def test_summary_of_signed_intensities_in_every_lane():
+    """Negative, signed-zero and extreme intensities at every row of a group of four and in the tail."""
+    require_compiled_searches()
+    kernels = cleanup.compiled_kernels()
+    rng = np.random.default_rng(9)
+    edge = np.float32([-5.5, -0.0, 0.0, 3.25, -np.finfo(np.float32).max, np.finfo(np.float32).max,
+                       -np.finfo(np.float32).tiny, np.inf, np.nan])
+    for n in range(1, 14):
+        for _ in range(6):
+            pts = rng.uniform(-40, 40, (n, 4)).astype(np.float32)
+            pts[:, 3] = rng.choice(edge, n)
+            pts[rng.random(n) < 0.2, :3] = 0.0
+            assert kernels.points_summary(pts) == brute_summary(pts), pts
+
+
 def both_paths(points: np.ndarray, policy: IntensityPolicy, monkeypatch) -> list[tuple]:
     """prepare_points on the compiled path, then on the numpy path."""
     out = [prepare_points(points, policy, name="scan.bin")]
