@@ -5,8 +5,10 @@
 Each round runs what ``Predictor.__call__`` runs, in its order: ``check_points``,
 ``sensor_frame.to_model``, ``prepare_points`` (no-return points, the intensity check), the ground
 check, ``preprocess()`` and the graph (not timed: they run between the scans, so that every stage
-meets the caches as it does in the ``Predictor``), and ``labels_from_outputs`` (the
-post-processing). Prints min and median milliseconds of each stage and of their sum, as thread CPU
+meets the caches as it does in the ``Predictor``), the budget and visibility checks around
+``preprocess()`` ("budget"), and ``labels_from_outputs`` (the post-processing). The
+``Predictor``'s "preprocess" timing is ``preprocess()`` plus the stages from ``to_model`` to
+"budget". Prints min and median milliseconds of each stage and of their sum, as thread CPU
 time (what a loaded machine inflates least) and wall time, the peak RSS and a checksum of the
 labels. Run it on two commits in turn to compare them.
 """
@@ -22,13 +24,19 @@ from typing import Any, Callable
 import numpy as np
 
 from scan.export.bench_timing import machine_info
-from scan.runtime.inputs import prepare_points
+from scan.runtime.inputs import check_budget, precheck_budget, prepare_points, visibility_problem
 from scan.runtime.io import read_bin
 from scan.runtime.predictor import Predictor, labels_from_outputs
 from scan.runtime.preprocess import preprocess
 from scan.runtime.validate import check_points
 
-STAGES = ("check_points", "to_model", "prepare_points", "ground", "postprocess")
+STAGES = ("check_points", "to_model", "prepare_points", "ground", "budget", "postprocess")
+
+
+def checks_after(prep: Any, fed: np.ndarray, p: Predictor) -> None:
+    """The ``Predictor``'s checks after ``preprocess()``: the voxel and point budget, visibility."""
+    check_budget(prep, name="scan", max_voxels=p.max_voxels, max_points=p.max_points)
+    visibility_problem(fed, int(prep.in_range.shape[0]), p.config, name="scan")
 
 
 def time_stages(points: np.ndarray, model: str | None, repeats: int, spin: bool = True
@@ -51,7 +59,13 @@ def time_stages(points: np.ndarray, model: str | None, repeats: int, spin: bool 
         m = timed("to_model", p.sensor_frame.to_model, q)
         fed, rows, _ = timed("prepare_points", prepare_points, m, p.policy, name="scan")
         timed("ground", p.sensor_frame.check_ground, m[:, :3], "scan")
+        c0, t0 = time.thread_time(), time.perf_counter()
+        precheck_budget(fed, p.config, name="scan", max_voxels=p.max_voxels)
+        c1, t1 = time.thread_time(), time.perf_counter()
         prep = preprocess(fed, p.config, backend=p.pre_processing)
+        timed("budget", checks_after, prep, fed, p)
+        times["budget"]["cpu"][-1] += (c1 - c0) * 1e3
+        times["budget"]["wall"][-1] += (t1 - t0) * 1e3
         outputs = p.run_graph(prep.feeds)
         labels = timed("postprocess", labels_from_outputs, m.shape[0], prep, outputs, p.config, rows, fed,
                        dataset=p.dataset).labels

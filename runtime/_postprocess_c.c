@@ -405,6 +405,102 @@ static PyObject *join_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* cleanup.filter_instances in one call. instance int32[N] holds 1..k at the member rows (int64[P],
+ * ascending) and 0 elsewhere, scores float32[k] the centroid scores. An instance is kept when it
+ * has a point, at least min_points of them and a score >= min_score, and at least small_points
+ * points or a score >= small_min; kept[k] (0 or 1) says which. Unless every instance is kept
+ * (returns 1, nothing written), out (int32[N]) gets 0 everywhere but the members of kept
+ * instances, renumbered 1.. in their order, and a member of a dropped one the new number of the
+ * nearest kept member of its class (semantic int64[N]) within join_radius (join_nearest_impl; a
+ * radius <= 0 joins none). Returns 0 or 1, -1 on memory failure, -2 when a row or id is out of
+ * bounds. */
+static int filter_impl(const float *xyz, Py_ssize_t n, const int64_t *semantic, const int32_t *instance,
+                       const float *scores, Py_ssize_t k, const int64_t *members, Py_ssize_t p, int64_t min_points,
+                       float min_score, int64_t small_points, float small_min, double join_radius, int32_t *out,
+                       unsigned char *kept, Scratch *s) {
+    int64_t *counts = scratch_get(s, sizeof(int64_t) * (k + 1), 1);
+    int32_t *new_id = scratch_get(s, sizeof(int32_t) * (k + 1), 0);
+    if (!counts || !new_id) return -1;
+    for (Py_ssize_t i = 0; i < p; i++) {
+        if (members[i] < 0 || members[i] >= n || instance[members[i]] < 1 || instance[members[i]] > k) return -2;
+        counts[instance[members[i]]]++;
+    }
+    int all = 1;
+    int32_t next = 0;
+    new_id[0] = 0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        int64_t c = counts[j + 1];
+        float sc = scores[j];
+        int keep = (c >= min_points) & (sc >= min_score) & (c > 0) & ((c >= small_points) | (sc >= small_min));
+        kept[j] = (unsigned char)keep;
+        all &= keep;
+        next += keep;
+        new_id[j + 1] = keep ? next : 0;
+    }
+    if (all) return 1;
+    memset(out, 0, sizeof(int32_t) * n);
+    Py_ssize_t nd = 0, nk = 0;
+    for (Py_ssize_t i = 0; i < p; i++) {
+        int32_t id = new_id[instance[members[i]]];
+        out[members[i]] = id;
+        nd += id == 0;
+    }
+    nk = p - nd;
+    if (!(join_radius > 0.0) || nd == 0 || nk == 0) return 0;
+    int64_t *drop = scratch_get(s, sizeof(int64_t) * nd, 0), *keep = scratch_get(s, sizeof(int64_t) * nk, 0);
+    int64_t *near = scratch_get(s, sizeof(int64_t) * nd, 0);
+    if (!drop || !keep || !near) return -1;
+    Py_ssize_t a = 0, b = 0;
+    for (Py_ssize_t i = 0; i < p; i++) {
+        if (out[members[i]]) keep[b++] = members[i];
+        else drop[a++] = members[i];
+    }
+    int rc = join_nearest_impl(xyz, n, drop, nd, keep, nk, semantic, join_radius, near, s);
+    if (rc) return rc;
+    for (Py_ssize_t i = 0; i < nd; i++) { /* the targets are kept members: no drop row is read after it is written */
+        if (near[i] >= 0) out[drop[i]] = out[near[i]];
+    }
+    return 0;
+}
+
+static PyObject *filter(PyObject *self, PyObject *args) {
+    Py_buffer xyz, sem, inst, scores, members, out, kept;
+    long long min_points, small_points;
+    float min_score, small_min;
+    double radius;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*LfLfdw*w*", &xyz, &sem, &inst, &scores, &members, &min_points, &min_score,
+                          &small_points, &small_min, &radius, &out, &kept)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t n = sem.len / 8, k = scores.len / 4, p = members.len / 8;
+    if (sem.len != n * 8 || xyz.len != n * 12 || inst.len != n * 4 || scores.len != k * 4 || members.len != p * 8 ||
+        out.len != inst.len || kept.len != k || n >= INT32_MAX || k >= INT32_MAX || !isfinite(radius)) {
+        PyErr_SetString(PyExc_ValueError, "filter: expected float32[N < 2^31, 3], int64[N], int32[N], float32[K], "
+                        "int64[P], a finite radius, then int32[N], uint8[K]");
+    } else {
+        int rc;
+        Scratch s;
+        scratch_begin(&s);
+        Py_BEGIN_ALLOW_THREADS
+        rc = filter_impl(xyz.buf, n, sem.buf, inst.buf, scores.buf, k, members.buf, p, min_points, min_score,
+                         small_points, small_min, radius, out.buf, kept.buf, &s);
+        Py_END_ALLOW_THREADS
+        scratch_end(&s);
+        if (rc == -1) PyErr_NoMemory();
+        else result = PyLong_FromLong(rc); /* -2: the caller's numpy code says what is wrong */
+    }
+    PyBuffer_Release(&xyz);
+    PyBuffer_Release(&sem);
+    PyBuffer_Release(&inst);
+    PyBuffer_Release(&scores);
+    PyBuffer_Release(&members);
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&kept);
+    return result;
+}
+
 /* Appends fed row i to the queries (q, qrow at *nq) when it is finite and its squared float64 gap
  * to the box ((gx*gx + gy*gy) + gz*gz) is at most r2. */
 static inline void add_query(const float *fed, Py_ssize_t ncol, Py_ssize_t i, const double *box, double r2, double *q,
@@ -918,6 +1014,10 @@ static PyMethodDef methods[] = {
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
+    {"filter", filter, METH_VARARGS,
+     "filter(xyz, semantic, instance, scores, members, min_points, min_score, small_points, small_min_score,\n"
+     "join_radius, out, kept) -> 1 when every instance is kept (nothing written), 0 when out holds the result,\n"
+     "-2 when a member row or instance id is out of bounds: cleanup.filter_instances."},
     {"group", group, METH_VARARGS,
      "group(xyz, offs, rows, cx, cy, L, semantic, instance, kept) -> 0, or -3 when a shifted position is not\n"
      "finite: the thing rows (int64[P]) shifted by their offsets to the nearest centroid, the kept centroids\n"

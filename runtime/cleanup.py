@@ -300,6 +300,24 @@ def _join_targets(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, d
     return target
 
 
+def _filter_compiled(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, scores: np.ndarray,
+                     members: np.ndarray, min_points: int, min_score: float, join_radius: float, small_points: int,
+                     small_min_score: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """``filter_instances`` in one compiled call (``_postprocess_c.filter``: the same tests, in float32
+    for the scores, and the same join) where the extension is built and the arrays suit it; None
+    otherwise, and for members or ids out of bounds (the numpy code then says what is wrong)."""
+    kernels = compiled_kernels()
+    if (kernels is None or not math.isfinite(join_radius) or xyz.dtype != np.float32 or xyz.shape[1:] != (3,)
+            or not xyz.flags.c_contiguous or semantic.dtype != np.int64 or not semantic.flags.c_contiguous
+            or instance.dtype != np.int32 or not instance.flags.c_contiguous or scores.dtype != np.float32):
+        return None
+    out, kept = np.empty_like(instance), np.empty(scores.shape[0], np.uint8)
+    rc = kernels.filter(xyz, semantic, instance, np.ascontiguousarray(scores), np.ascontiguousarray(members, np.int64),
+                        int(min_points), float(np.float32(min_score)), int(small_points),
+                        float(np.float32(small_min_score)), float(join_radius), out, kept)
+    return None if rc < 0 else (instance if rc == 1 else out, kept.view(bool))
+
+
 def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray, scores: np.ndarray, *,
                      min_points: int, min_score: float, join_radius: float, small_points: int = 0,
                      small_min_score: float = 0.0, members: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -319,6 +337,10 @@ def filter_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.ndarray
     k = scores.shape[0]
     if members is None:
         members = np.flatnonzero(instance)  # the few points of some instance: the rest stay 0
+    done = _filter_compiled(xyz, semantic, instance, scores, members, min_points, min_score, join_radius,
+                            small_points, small_min_score)
+    if done is not None:
+        return done
     ids = instance[members]
     counts = np.bincount(ids, minlength=k + 1)[1:]
     kept = (counts >= min_points) & (scores >= np.float32(min_score)) & (counts > 0)
