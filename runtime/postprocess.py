@@ -128,13 +128,13 @@ def _check_heatmap(heatmap: np.ndarray, bev_coords: np.ndarray,
     m = heat.shape[0]
     coords = check_array(bev_coords, "bev_coords", shape=(m, 2), kind="integer",
                          doc=f"ix, iy; M = len(heatmap) = {m}")
-    coords = np.ascontiguousarray(coords, dtype=np.int64)
     w, h = config.bev_shape
     kernels = compiled_kernels()
-    if kernels is not None and m and w * h <= _COMPILED_MAX_CELLS:
+    if kernels is not None and m and w * h <= _COMPILED_MAX_CELLS and coords.dtype == np.int64:
         lin = np.empty(m, dtype=np.int64)
-        if kernels.bev_cells(coords, w, h, lin) == 0:  # else the passes below word the error
+        if kernels.bev_cells(coords, w, h, lin) == 0:  # any strides; else the passes below word the error
             return check_array(heat, "heatmap", finite=True), lin
+    coords = np.ascontiguousarray(coords, dtype=np.int64)
     if coords.size:
         lo, hi = coords.min(axis=0), coords.max(axis=0)
         if lo.min() < 0 or hi[0] >= w or hi[1] >= h:

@@ -7,13 +7,16 @@
 
 /* ----- the centroid cells: postprocess._check_heatmap's grid checks and the max-pool NMS ------ */
 
-/* The linear cells ix * h + iy of the m (ix, iy) pairs (int64[M, 2]) into lin. Returns 0, 1
- * when a pair lies off the w x h grid, 2 when a cell is listed twice (the caller words either
- * error), -1 on memory failure. */
-static int bev_cells_impl(const int64_t *coords, Py_ssize_t m, int64_t w, int64_t h, int64_t *lin, Scratch *s) {
+/* The linear cells ix * h + iy of the m (ix, iy) pairs (int64 [M, 2] at strides s0, s1 bytes: a
+ * column slice is read in place) into lin. Returns 0, 1 when a pair lies off the w x h grid, 2
+ * when a cell is listed twice (the caller words either error), -1 on memory failure. */
+static int bev_cells_impl(const char *coords, Py_ssize_t s0, Py_ssize_t s1, Py_ssize_t m, int64_t w, int64_t h,
+                          int64_t *lin, Scratch *s) {
     int off = 0;
-    for (Py_ssize_t i = 0; i < m; i++) { /* selects, not branches: SIMD lanes */
-        int64_t x = coords[2 * i], y = coords[2 * i + 1];
+    for (Py_ssize_t i = 0; i < m; i++) { /* selects, not branches */
+        int64_t x, y;
+        memcpy(&x, coords + i * s0, sizeof x);
+        memcpy(&y, coords + i * s0 + s1, sizeof y);
         off |= (x < 0) | (x >= w) | (y < 0) | (y >= h);
         lin[i] = (int64_t)((uint64_t)x * (uint64_t)h + (uint64_t)y); /* wraps off the grid: unused then */
     }
@@ -29,21 +32,29 @@ static int bev_cells_impl(const int64_t *coords, Py_ssize_t m, int64_t w, int64_
 }
 
 PyObject *bev_cells(PyObject *self, PyObject *args) {
+    PyObject *obj;
     Py_buffer coords, lin;
     Py_ssize_t w, h;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*nnw*", &coords, &w, &h, &lin)) return NULL;
+    if (!PyArg_ParseTuple(args, "Onnw*", &obj, &w, &h, &lin)) return NULL;
+    if (PyObject_GetBuffer(obj, &coords, PyBUF_RECORDS_RO) != 0) {
+        PyBuffer_Release(&lin);
+        return NULL;
+    }
     PyObject *result = NULL;
+    const char *fmt = coords.format ? coords.format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
     Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
-    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || coords.len != 2 * lin.len || w < 1 || h < 1 ||
-        w > (1 << 20) || h > (1 << 20)) {
-        PyErr_SetString(PyExc_ValueError, "bev_cells: expected int64[M, 2], 1 <= w, h <= 2^20, int64[M]");
+    if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || coords.ndim != 2 || coords.shape[0] != m ||
+        coords.shape[1] != 2 || coords.itemsize != 8 || (strcmp(fmt, "q") != 0 && strcmp(fmt, "l") != 0) || w < 1 ||
+        h < 1 || w > (1 << 20) || h > (1 << 20)) {
+        PyErr_SetString(PyExc_ValueError, "bev_cells: expected int64[M, 2] (any strides), 1 <= w, h <= 2^20, int64[M]");
     } else {
         int rc;
         Scratch s;
         scratch_begin(&s);
         Py_BEGIN_ALLOW_THREADS
-        rc = bev_cells_impl(coords.buf, m, w, h, lin.buf, &s);
+        rc = bev_cells_impl(coords.buf, coords.strides[0], coords.strides[1], m, w, h, lin.buf, &s);
         Py_END_ALLOW_THREADS
         scratch_end(&s);
         if (rc == -1) PyErr_NoMemory();

@@ -225,6 +225,10 @@ def test_centroid_cells_and_nms_match_numpy(monkeypatch, seed):
     strided = np.repeat(heat, 2)[::2]
     (c1, _), (c2, _) = _centroids_both(monkeypatch, strided, coords, config)
     assert c1.tobytes() == c2.tobytes()
+    # The cells as a column slice of the pre-processing's (batch, ix, iy) rows, read in place.
+    sliced = np.concatenate([np.zeros((m, 1), np.int64), coords], axis=1)[:, 1:]
+    (c3, s3), (c4, s4) = _centroids_both(monkeypatch, heat, sliced, config)
+    assert c3.tobytes() == c4.tobytes() == _centroids_both(monkeypatch, heat, coords, config)[0][0].tobytes()
 
 
 def test_bad_heatmap_cells_give_the_same_errors(monkeypatch):
