@@ -111,18 +111,9 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
  * room for nc + 3. */
 #if defined(__SSE2__)
 static int64_t outside_box_rows(const float *f, int64_t nc, const float *b, int32_t *rows) {
-    static int32_t pick[16][4];
-    static int pick_ready;
-    if (!pick_ready) { /* mask -> the lanes it keeps, packed to the front (the same table every time) */
-        for (int mask = 0; mask < 16; mask++) {
-            int n = 0;
-            for (int lane = 0; lane < 4; lane++) {
-                if (mask >> lane & 1) pick[mask][n++] = lane;
-            }
-            while (n < 4) pick[mask][n++] = 0;
-        }
-        pick_ready = 1;
-    }
+    static const int32_t pick[16][4] = { /* mask -> the lanes it keeps, packed to the front */
+        {0, 0, 0, 0}, {0, 0, 0, 0}, {1, 0, 0, 0}, {0, 1, 0, 0}, {2, 0, 0, 0}, {0, 2, 0, 0}, {1, 2, 0, 0}, {0, 1, 2, 0},
+        {3, 0, 0, 0}, {0, 3, 0, 0}, {1, 3, 0, 0}, {0, 1, 3, 0}, {2, 3, 0, 0}, {0, 2, 3, 0}, {1, 2, 3, 0}, {0, 1, 2, 3}};
     __m128 lo[3], hi[3];
     for (int v = 0; v < 3; v++) { /* lane l of vector v holds coordinate (4 v + l) % 3 */
         lo[v] = _mm_setr_ps(b[(4 * v) % 3], b[(4 * v + 1) % 3], b[(4 * v + 2) % 3], b[(4 * v + 3) % 3]);
