@@ -17,6 +17,7 @@ setup(ext_modules=[
     Extension("scan.runtime._preprocess_c", sources=["runtime/_preprocess_c.c"], optional=True,
               extra_compile_args=COMPILE_ARGS),
     Extension("scan.runtime._postprocess_c", optional=True, extra_compile_args=COMPILE_ARGS,
-              sources=["runtime/_postprocess_c.c", "runtime/postprocess_ground.c", "runtime/postprocess_cells.c"],
+              sources=["runtime/_postprocess_c.c", "runtime/postprocess_ground.c", "runtime/postprocess_cells.c",
+                       "runtime/postprocess_instances.c"],
               depends=["runtime/postprocess_c.h"]),
 ])

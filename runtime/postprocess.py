@@ -535,7 +535,9 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
 
     Raises ValueError, giving the shapes, when the shapes disagree or C != config.num_classes, and
     on NaN or infinite logits, probabilities, heatmap scores, or positions and offsets of thing
-    points.
+    points. With the graph's argmax and probability, the probability vouches for the logits: a NaN
+    or +inf logit makes it NaN (the same error), while a -inf one beside finite ones is a class that
+    cannot win and is an error only where the logits are read.
     """
     top_k = _resolve_top_k(top_k, config)
     threshold = _resolve_threshold(threshold, config)

@@ -30,6 +30,16 @@ void scratch_begin(Scratch *s);
 void *scratch_get(Scratch *s, size_t n, int zero);
 void scratch_end(Scratch *s);
 
+/* runtime/_postprocess_c.c: the nearest kept point of the same class within a radius, for each
+ * dropped point (0, -1 on memory failure, -2 for a row out of bounds) */
+int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
+                      Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s);
+/* runtime/postprocess_instances.c */
+PyObject *classes_kernel(PyObject *self, PyObject *args);
+PyObject *nearest_centroid_kernel(PyObject *self, PyObject *args);
+PyObject *group_kernel(PyObject *self, PyObject *args);
+PyObject *filter_kernel(PyObject *self, PyObject *args);
+PyObject *assemble_kernel(PyObject *self, PyObject *args);
 /* runtime/postprocess_ground.c */
 PyObject *ground_height(PyObject *self, PyObject *args);
 /* runtime/postprocess_cells.c */

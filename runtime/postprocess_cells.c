@@ -123,6 +123,50 @@ PyObject *nms_cells(PyObject *self, PyObject *args) {
 
 /* ----- the input summary: inputs.prepare_points' two passes in one -------------------------- */
 
+#if defined(__SSE2__)
+/* points_summary_impl's packed rows four at a time: into *lo, *hi (the intensity keys' extremes),
+ * *cnt0 and *cntf (the counts), from their values so far; returns how many rows it took. */
+static Py_ssize_t summary_sse2(const uint32_t *u, Py_ssize_t n, int32_t *lo, int32_t *hi, int32_t *cnt0,
+                               int32_t *cntf) {
+    /* Four rows at a time, transposed into x, y, z and intensity lanes: the same tests and
+     * selects per lane (SSE2 has no 32-bit min or max: a compare and a select), then the lanes'
+     * counts, minimum and maximum. */
+    __m128i vlo = _mm_set1_epi32(INT32_MAX), vhi = _mm_set1_epi32(INT32_MIN), v0 = _mm_setzero_si128();
+    __m128i vf = _mm_setzero_si128(), expo = _mm_set1_epi32(0x7f800000), zero = _mm_setzero_si128();
+    Py_ssize_t i = 0;
+    for (; i + 4 <= n; i += 4) {
+        __m128 r0 = _mm_loadu_ps((const float *)(u + 4 * i)), r1 = _mm_loadu_ps((const float *)(u + 4 * i + 4));
+        __m128 r2 = _mm_loadu_ps((const float *)(u + 4 * i + 8)), r3 = _mm_loadu_ps((const float *)(u + 4 * i + 12));
+        _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+        __m128i x = _mm_castps_si128(r0), y = _mm_castps_si128(r1), z = _mm_castps_si128(r2);
+        __m128i v = _mm_castps_si128(r3);
+        __m128i at0 = _mm_cmpeq_epi32(_mm_slli_epi32(_mm_or_si128(_mm_or_si128(x, y), z), 1), zero);
+        __m128i ok = _mm_andnot_si128(_mm_or_si128(at0, _mm_cmpeq_epi32(_mm_and_si128(v, expo), expo)),
+                                      _mm_set1_epi32(-1));
+        __m128i key = _mm_xor_si128(v, _mm_srli_epi32(_mm_srai_epi32(v, 31), 1));
+        v0 = _mm_sub_epi32(v0, at0);
+        vf = _mm_sub_epi32(vf, ok);
+        __m128i a = _mm_or_si128(_mm_and_si128(ok, key), _mm_andnot_si128(ok, _mm_set1_epi32(INT32_MAX)));
+        __m128i b = _mm_or_si128(_mm_and_si128(ok, key), _mm_andnot_si128(ok, _mm_set1_epi32(INT32_MIN)));
+        __m128i lt = _mm_cmplt_epi32(a, vlo), gt = _mm_cmpgt_epi32(b, vhi);
+        vlo = _mm_or_si128(_mm_and_si128(lt, a), _mm_andnot_si128(lt, vlo));
+        vhi = _mm_or_si128(_mm_and_si128(gt, b), _mm_andnot_si128(gt, vhi));
+    }
+    int32_t l[4], h[4], c0[4], cf[4];
+    _mm_storeu_si128((__m128i *)l, vlo);
+    _mm_storeu_si128((__m128i *)h, vhi);
+    _mm_storeu_si128((__m128i *)c0, v0);
+    _mm_storeu_si128((__m128i *)cf, vf);
+    for (int k = 0; k < 4; k++) {
+        *lo = l[k] < *lo ? l[k] : *lo;
+        *hi = h[k] > *hi ? h[k] : *hi;
+        *cnt0 += c0[k];
+        *cntf += cf[k];
+    }
+    return i;
+}
+#endif
+
 /* Over the n rows of float32 points (x, y, z, intensity at strides s0, s1): how many lie at
  * exactly (0, 0, 0) (the no-return marker; -0.0 counts, NaN does not, as numpy's ==), and over the
  * other rows how many intensities are finite, with their minimum and maximum (+inf / -inf when
@@ -138,40 +182,7 @@ static void points_summary_impl(const char *base, Py_ssize_t n, Py_ssize_t s0, P
         int32_t lo = INT32_MAX, hi = INT32_MIN, cnt0 = 0, cntf = 0;
         Py_ssize_t i = 0;
 #if defined(__SSE2__)
-        /* Four rows at a time, transposed into x, y, z and intensity lanes: the same tests and
-         * selects per lane (SSE2 has no 32-bit min or max: a compare and a select), then the lanes'
-         * counts, minimum and maximum. */
-        __m128i vlo = _mm_set1_epi32(INT32_MAX), vhi = _mm_set1_epi32(INT32_MIN), v0 = _mm_setzero_si128();
-        __m128i vf = _mm_setzero_si128(), expo = _mm_set1_epi32(0x7f800000), zero = _mm_setzero_si128();
-        for (; i + 4 <= n; i += 4) {
-            __m128 r0 = _mm_loadu_ps((const float *)(u + 4 * i)), r1 = _mm_loadu_ps((const float *)(u + 4 * i + 4));
-            __m128 r2 = _mm_loadu_ps((const float *)(u + 4 * i + 8)), r3 = _mm_loadu_ps((const float *)(u + 4 * i + 12));
-            _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
-            __m128i x = _mm_castps_si128(r0), y = _mm_castps_si128(r1), z = _mm_castps_si128(r2);
-            __m128i v = _mm_castps_si128(r3);
-            __m128i at0 = _mm_cmpeq_epi32(_mm_slli_epi32(_mm_or_si128(_mm_or_si128(x, y), z), 1), zero);
-            __m128i ok = _mm_andnot_si128(_mm_or_si128(at0, _mm_cmpeq_epi32(_mm_and_si128(v, expo), expo)),
-                                          _mm_set1_epi32(-1));
-            __m128i key = _mm_xor_si128(v, _mm_srli_epi32(_mm_srai_epi32(v, 31), 1));
-            v0 = _mm_sub_epi32(v0, at0);
-            vf = _mm_sub_epi32(vf, ok);
-            __m128i a = _mm_or_si128(_mm_and_si128(ok, key), _mm_andnot_si128(ok, _mm_set1_epi32(INT32_MAX)));
-            __m128i b = _mm_or_si128(_mm_and_si128(ok, key), _mm_andnot_si128(ok, _mm_set1_epi32(INT32_MIN)));
-            __m128i lt = _mm_cmplt_epi32(a, vlo), gt = _mm_cmpgt_epi32(b, vhi);
-            vlo = _mm_or_si128(_mm_and_si128(lt, a), _mm_andnot_si128(lt, vlo));
-            vhi = _mm_or_si128(_mm_and_si128(gt, b), _mm_andnot_si128(gt, vhi));
-        }
-        int32_t l[4], h[4], c0[4], cf[4];
-        _mm_storeu_si128((__m128i *)l, vlo);
-        _mm_storeu_si128((__m128i *)h, vhi);
-        _mm_storeu_si128((__m128i *)c0, v0);
-        _mm_storeu_si128((__m128i *)cf, vf);
-        for (int k = 0; k < 4; k++) {
-            lo = l[k] < lo ? l[k] : lo;
-            hi = h[k] > hi ? h[k] : hi;
-            cnt0 += c0[k];
-            cntf += cf[k];
-        }
+        i = summary_sse2(u, n, &lo, &hi, &cnt0, &cntf);
 #endif
         for (; i < n; i++) {
             uint32_t x = u[4 * i] << 1, y = u[4 * i + 1] << 1, z = u[4 * i + 2] << 1, v = u[4 * i + 3];
