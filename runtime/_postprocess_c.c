@@ -105,6 +105,33 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
            cell_of(g, 2, coord(c, wide, i, 2));
 }
 
+/* cell_index of the candidates rows[0..m) into cell. With SSE2 two at a time in float64 lanes:
+ * the clamp as max(v, 0) (a NaN gives 0) and min(v, dims - 1), then truncation, which is cell_of's
+ * value for every input; the linear cell from exact float64 products (cells < 2^31). */
+static void grid_cells(const Grid *g, const void *c, int wide, const int32_t *rows, int64_t m, int32_t *cell) {
+    int64_t j = 0;
+#if defined(__SSE2__)
+    __m128d zero = _mm_setzero_pd(), inv = _mm_set1_pd(g->inv), org[3], top[3];
+    for (int k = 0; k < 3; k++) {
+        org[k] = _mm_set1_pd(g->origin[k]);
+        top[k] = _mm_set1_pd((double)(g->dims[k] - 1));
+    }
+    __m128d d1 = _mm_set1_pd((double)g->dims[1]), d2 = _mm_set1_pd((double)g->dims[2]);
+    for (; j + 2 <= m; j += 2) {
+        __m128d t[3];
+        for (int k = 0; k < 3; k++) {
+            __m128d x = _mm_set_pd(coord(c, wide, rows[j + 1], k), coord(c, wide, rows[j], k));
+            __m128d v = _mm_min_pd(_mm_max_pd(_mm_mul_pd(_mm_sub_pd(x, org[k]), inv), zero), top[k]);
+            t[k] = _mm_cvtepi32_pd(_mm_cvttpd_epi32(v));
+        }
+        __m128i lin = _mm_cvttpd_epi32(_mm_add_pd(_mm_mul_pd(_mm_add_pd(_mm_mul_pd(t[0], d1), t[1]), d2), t[2]));
+        cell[j] = _mm_cvtsi128_si32(lin);
+        cell[j + 1] = _mm_cvtsi128_si32(_mm_shuffle_epi32(lin, 1));
+    }
+#endif
+    for (; j < m; j++) cell[j] = (int32_t)cell_index(g, c, wide, rows[j]);
+}
+
 /* The rows of the float32 candidates (f[3 * nc]) not strictly inside the box b[0:3] .. b[3:6]
  * into rows, ascending; returns how many. A NaN coordinate fails every test, so its row is kept.
  * With SSE2, four candidates (twelve floats: three vectors whose lanes cycle x, y, z) are tested
@@ -237,10 +264,8 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
     /* Counts at start[cell + 2], their running sum from there: start[cell + 1] is then the cell's
      * first slot, and the fill moves it to the next cell's first, so start[cell] .. start[cell + 1]
      * ends as the cell's slots. */
-    for (int64_t j = 0; j < m; j++) {
-        cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
-        start[cell[j] + 2]++;
-    }
+    grid_cells(&g, c, wide, rows, m, cell);
+    for (int64_t j = 0; j < m; j++) start[cell[j] + 2]++;
     for (int64_t k = 2; k <= ncells; k++) start[k] += start[k - 1];
     for (int64_t j = 0; j < m; j++) order[start[cell[j] + 1]++] = rows[j]; /* ascending within a cell */
     double r2 = radius * radius, unit = g.inv > 0.0 ? 1.0 / g.inv : 0.0;
