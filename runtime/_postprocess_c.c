@@ -358,7 +358,7 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
  * into out[D]: cleanup._join_targets' per-class radius searches as one search over one grid.
  * Returns 0, -1 on memory failure, -2 when a row lies outside 0..N-1. */
 int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
-                             Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
+                      Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nd; i++) {
         out[i] = -1;
         if (drop[i] < 0 || drop[i] >= n) return -2;
