@@ -18,6 +18,7 @@ setup(ext_modules=[
               depends=["runtime/preprocess_c.h"], optional=True,
               extra_compile_args=COMPILE_ARGS),
     Extension("scan.runtime._postprocess_c", optional=True, extra_compile_args=COMPILE_ARGS,
-              sources=["runtime/_postprocess_c.c", "runtime/postprocess_ground.c", "runtime/postprocess_cells.c"],
+              sources=["runtime/_postprocess_c.c", "runtime/postprocess_ground.c", "runtime/postprocess_cells.c",
+                       "runtime/postprocess_instances.c"],
               depends=["runtime/postprocess_c.h"]),
 ])

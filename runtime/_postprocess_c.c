@@ -1,6 +1,7 @@
 /* Compiled kernels of the post-processing searches and the ground check (scan.runtime._postprocess_c):
  * the module, its scratch arena and the searches here, the ground check in postprocess_ground.c,
- * the centroid cells and the input summary in postprocess_cells.c (declarations: postprocess_c.h).
+ * the centroid cells and the input summary in postprocess_cells.c, the classes, grouping, filter
+ * and per-point outputs in postprocess_instances.c (declarations: postprocess_c.h).
  *
  * Built by setuptools as an optional extension; the numpy code in runtime/cleanup.py,
  * runtime/postprocess.py and runtime/sensor_frame.py is the reference and the fallback. Arrays
@@ -14,6 +15,9 @@
  * point it selects on the way (ring, sector, height bin, band) is numpy's.
  */
 #include "postprocess_c.h"
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 /* Scratch memory of one kernel call. Fresh pages cost a fault each (microseconds on a virtual
  * machine), more than the searches on these sizes, and the allocator hands freshly mapped pages to
@@ -101,12 +105,87 @@ static inline int64_t cell_index(const Grid *g, const void *c, int wide, int64_t
            cell_of(g, 2, coord(c, wide, i, 2));
 }
 
+/* cell_index of the candidates rows[0..m) into cell. With SSE2 two at a time in float64 lanes:
+ * the clamp as max(v, 0) (a NaN gives 0) and min(v, dims - 1), then truncation, which is cell_of's
+ * value for every input; the linear cell from exact float64 products (cells < 2^31). */
+static void grid_cells(const Grid *g, const void *c, int wide, const int32_t *rows, int64_t m, int32_t *cell) {
+    int64_t j = 0;
+#if defined(__SSE2__)
+    __m128d zero = _mm_setzero_pd(), inv = _mm_set1_pd(g->inv), org[3], top[3];
+    for (int k = 0; k < 3; k++) {
+        org[k] = _mm_set1_pd(g->origin[k]);
+        top[k] = _mm_set1_pd((double)(g->dims[k] - 1));
+    }
+    __m128d d1 = _mm_set1_pd((double)g->dims[1]), d2 = _mm_set1_pd((double)g->dims[2]);
+    for (; j + 2 <= m; j += 2) {
+        __m128d t[3];
+        for (int k = 0; k < 3; k++) {
+            __m128d x = _mm_set_pd(coord(c, wide, rows[j + 1], k), coord(c, wide, rows[j], k));
+            __m128d v = _mm_min_pd(_mm_max_pd(_mm_mul_pd(_mm_sub_pd(x, org[k]), inv), zero), top[k]);
+            t[k] = _mm_cvtepi32_pd(_mm_cvttpd_epi32(v));
+        }
+        __m128i lin = _mm_cvttpd_epi32(_mm_add_pd(_mm_mul_pd(_mm_add_pd(_mm_mul_pd(t[0], d1), t[1]), d2), t[2]));
+        cell[j] = _mm_cvtsi128_si32(lin);
+        cell[j + 1] = _mm_cvtsi128_si32(_mm_shuffle_epi32(lin, 1));
+    }
+#endif
+    for (; j < m; j++) cell[j] = (int32_t)cell_index(g, c, wide, rows[j]);
+}
+
+/* The rows of the float32 candidates (f[3 * nc]) not strictly inside the box b[0:3] .. b[3:6]
+ * into rows, ascending; returns how many. A NaN coordinate fails every test, so its row is kept.
+ * With SSE2, four candidates (twelve floats: three vectors whose lanes cycle x, y, z) are tested
+ * at once, and their kept rows are written by one store from a table of the 16 masks; rows needs
+ * room for nc + 3. */
+#if defined(__SSE2__)
+static int64_t outside_box_rows(const float *f, int64_t nc, const float *b, int32_t *rows) {
+    static const int32_t pick[16][4] = { /* mask -> the lanes it keeps, packed to the front */
+        {0, 0, 0, 0}, {0, 0, 0, 0}, {1, 0, 0, 0}, {0, 1, 0, 0}, {2, 0, 0, 0}, {0, 2, 0, 0}, {1, 2, 0, 0}, {0, 1, 2, 0},
+        {3, 0, 0, 0}, {0, 3, 0, 0}, {1, 3, 0, 0}, {0, 1, 3, 0}, {2, 3, 0, 0}, {0, 2, 3, 0}, {1, 2, 3, 0}, {0, 1, 2, 3}};
+    __m128 lo[3], hi[3];
+    for (int v = 0; v < 3; v++) { /* lane l of vector v holds coordinate (4 v + l) % 3 */
+        lo[v] = _mm_setr_ps(b[(4 * v) % 3], b[(4 * v + 1) % 3], b[(4 * v + 2) % 3], b[(4 * v + 3) % 3]);
+        hi[v] = _mm_setr_ps(b[3 + (4 * v) % 3], b[3 + (4 * v + 1) % 3], b[3 + (4 * v + 2) % 3],
+                            b[3 + (4 * v + 3) % 3]);
+    }
+    int64_t m = 0, i = 0;
+    for (; i + 4 <= nc; i += 4) {
+        unsigned w = 0;
+        for (int v = 0; v < 3; v++) {
+            __m128 x = _mm_loadu_ps(f + 3 * i + 4 * v);
+            __m128 in = _mm_and_ps(_mm_cmpgt_ps(x, lo[v]), _mm_cmplt_ps(x, hi[v]));
+            w |= (unsigned)_mm_movemask_ps(in) << (4 * v);
+        }
+        unsigned t = w & w >> 1 & w >> 2; /* bit 3 p: all three coordinates of candidate p inside */
+        unsigned inside = (t & 1) | (t >> 2 & 2) | (t >> 4 & 4) | (t >> 6 & 8), keep = ~inside & 15;
+        __m128i r = _mm_add_epi32(_mm_set1_epi32((int32_t)i), _mm_loadu_si128((const __m128i *)pick[keep]));
+        _mm_storeu_si128((__m128i *)(rows + m), r);
+        m += (keep & 1) + (keep >> 1 & 1) + (keep >> 2 & 1) + (keep >> 3);
+    }
+    for (; i < nc; i++) {
+        const float *w = f + 3 * i;
+        rows[m] = (int32_t)i;
+        m += !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
+    }
+    return m;
+}
+#else
+static int64_t outside_box_rows(const float *f, int64_t nc, const float *b, int32_t *rows) {
+    int64_t m = 0;
+    for (int64_t i = 0; i < nc; i++) {
+        const float *w = f + 3 * i;
+        rows[m] = (int32_t)i;
+        m += !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
+    }
+    return m;
+}
+#endif
+
 /* The rows of the candidates not strictly inside the box skip[0:3] .. skip[3:6], ascending, into
- * rows (room for nc); their bounding box into lo, hi. Returns how many, or -1 on memory failure.
- * Branch-free: whether a candidate is kept is unpredictable; float32 candidates are tested in one
- * pass (no stores to depend on) and gathered in a second. */
+ * rows (room for nc + 3); their bounding box into lo, hi. Returns how many. Branch-free: whether
+ * a candidate is kept is unpredictable. */
 static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip, int32_t *rows, double *lo,
-                         double *hi, Scratch *s) {
+                         double *hi) {
     int64_t m = 0;
     if (wide) {
         const double *d = c;
@@ -118,31 +197,21 @@ static int64_t kept_rows(const void *c, int wide, int64_t nc, const double *skip
             m += !inside;
         }
     } else {
-        const float *f = c;
         float b[6];
         for (int k = 0; k < 6; k++) b[k] = (float)skip[k]; /* exact: the caller gives float32 values */
-        unsigned char *keep = scratch_get(s, (size_t)nc + 1, 0);
-        if (!keep) return -1;
-        for (int64_t i = 0; i < nc; i++) {
-            const float *w = f + 3 * i;
-            keep[i] = !((w[0] > b[0]) & (w[0] < b[3]) & (w[1] > b[1]) & (w[1] < b[4]) & (w[2] > b[2]) & (w[2] < b[5]));
-        }
-        for (int64_t i = 0; i < nc; i++) {
-            rows[m] = (int32_t)i;
-            m += keep[i];
-        }
+        m = outside_box_rows(c, nc, b, rows);
     }
-    for (int k = 0; k < 3; k++) {
-        lo[k] = INFINITY;
-        hi[k] = -INFINITY;
+    double l0 = INFINITY, l1 = INFINITY, l2 = INFINITY, h0 = -INFINITY, h1 = -INFINITY, h2 = -INFINITY;
+    for (int64_t j = 0; j < m; j++) { /* selects, not branches; NaN left out */
+        double x = coord(c, wide, rows[j], 0), y = coord(c, wide, rows[j], 1), z = coord(c, wide, rows[j], 2);
+        l0 = x < l0 ? x : l0;
+        h0 = x > h0 ? x : h0;
+        l1 = y < l1 ? y : l1;
+        h1 = y > h1 ? y : h1;
+        l2 = z < l2 ? z : l2;
+        h2 = z > h2 ? z : h2;
     }
-    for (int64_t j = 0; j < m; j++) {
-        for (int k = 0; k < 3; k++) { /* selects, not branches */
-            double v = coord(c, wide, rows[j], k);
-            lo[k] = v < lo[k] ? v : lo[k];
-            hi[k] = v > hi[k] ? v : hi[k];
-        }
-    }
+    lo[0] = l0, lo[1] = l1, lo[2] = l2, hi[0] = h0, hi[1] = h1, hi[2] = h2;
     return m;
 }
 
@@ -188,18 +257,17 @@ static int search_rows(const double *q, Py_ssize_t nq, const void *c, int wide, 
     if (limit > INT32_MAX - 1) limit = INT32_MAX - 1; /* cell indices are int32 */
     Grid g = make_grid(lo, hi, radius, limit);
     int64_t ncells = g.dims[0] * g.dims[1] * g.dims[2];
-    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 1), 1);
+    int32_t *start = scratch_get(s, sizeof(int32_t) * ((size_t)ncells + 2), 1);
     int32_t *cell = scratch_get(s, sizeof(int32_t) * m, 0);
     int32_t *order = scratch_get(s, sizeof(int32_t) * m, 0);
     if (!start || !cell || !order) return -1;
-    for (int64_t j = 0; j < m; j++) {
-        cell[j] = (int32_t)cell_index(&g, c, wide, rows[j]);
-        start[cell[j] + 1]++;
-    }
-    for (int64_t k = 0; k < ncells; k++) start[k + 1] += start[k];
-    for (int64_t j = 0; j < m; j++) order[start[cell[j]]++] = rows[j]; /* ascending within a cell */
-    for (int64_t k = ncells; k > 0; k--) start[k] = start[k - 1];     /* back to each cell's first */
-    start[0] = 0;
+    /* Counts at start[cell + 2], their running sum from there: start[cell + 1] is then the cell's
+     * first slot, and the fill moves it to the next cell's first, so start[cell] .. start[cell + 1]
+     * ends as the cell's slots. */
+    grid_cells(&g, c, wide, rows, m, cell);
+    for (int64_t j = 0; j < m; j++) start[cell[j] + 2]++;
+    for (int64_t k = 2; k <= ncells; k++) start[k] += start[k - 1];
+    for (int64_t j = 0; j < m; j++) order[start[cell[j] + 1]++] = rows[j]; /* ascending within a cell */
     double r2 = radius * radius, unit = g.inv > 0.0 ? 1.0 / g.inv : 0.0;
     for (Py_ssize_t i = 0; i < nq; i++) {
         const double *p = q + 3 * i;
@@ -243,11 +311,11 @@ static int radius_nearest_impl(const double *q, Py_ssize_t nq, const void *c, in
                                const double *skip, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nq; i++) out[i] = -1;
     if (nq == 0 || nc == 0) return 0;
-    int32_t *rows = scratch_get(s, sizeof(int32_t) * nc, 0);
+    int32_t *rows = scratch_get(s, sizeof(int32_t) * (nc + 3), 0);
     if (!rows) return -1;
     double lo[3], hi[3];
-    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi, s);
-    return m < 0 ? -1 : search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
+    int64_t m = kept_rows(c, wide, nc, skip, rows, lo, hi);
+    return search_rows(q, nq, c, wide, rows, m, lo, hi, radius, NULL, NULL, out, s);
 }
 
 static PyObject *radius_nearest(PyObject *self, PyObject *args) {
@@ -289,8 +357,8 @@ static PyObject *radius_nearest(PyObject *self, PyObject *args) {
  * (rows kept[K]) of the same class (label[N]) within the radius, the lowest row on ties, else -1,
  * into out[D]: cleanup._join_targets' per-class radius searches as one search over one grid.
  * Returns 0, -1 on memory failure, -2 when a row lies outside 0..N-1. */
-static int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
-                             Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
+int join_nearest_impl(const float *xyz, Py_ssize_t n, const int64_t *drop, Py_ssize_t nd, const int64_t *kept,
+                      Py_ssize_t nk, const int64_t *label, double radius, int64_t *out, Scratch *s) {
     for (Py_ssize_t i = 0; i < nd; i++) {
         out[i] = -1;
         if (drop[i] < 0 || drop[i] >= n) return -2;
@@ -382,9 +450,23 @@ static int outside_nearest_impl(const float *fed, Py_ssize_t nf, Py_ssize_t ncol
                                 Py_ssize_t m, const float *points, const double *box, const double *skip,
                                 double radius, int64_t *idx, int64_t *near, Py_ssize_t *found, Scratch *s) {
     *found = 0;
-    int ascending = 1;
-    for (Py_ssize_t j = 1; j < m; j++) ascending &= in_range[j] > in_range[j - 1]; /* SIMD lanes */
-    if (m && (in_range[0] < 0 || in_range[m - 1] >= nf)) ascending = 0; /* the check below names it */
+    /* Ascending from 0 up: every row and every step minus one has a clear sign bit (no step can
+     * overflow when no row has it set). An or and two subtractions per row, in SIMD lanes. */
+    uint64_t bits = m ? (uint64_t)in_range[0] : 0;
+    Py_ssize_t j = 1;
+#if defined(__SSE2__)
+    __m128i acc = _mm_setzero_si128(), one = _mm_set1_epi64x(1);
+    for (; j + 2 <= m; j += 2) {
+        __m128i a = _mm_loadu_si128((const __m128i *)(in_range + j));
+        __m128i b = _mm_loadu_si128((const __m128i *)(in_range + j - 1));
+        acc = _mm_or_si128(acc, _mm_or_si128(a, _mm_sub_epi64(_mm_sub_epi64(a, b), one)));
+    }
+    uint64_t lanes[2];
+    _mm_storeu_si128((__m128i *)lanes, acc);
+    bits |= lanes[0] | lanes[1];
+#endif
+    for (; j < m; j++) bits |= (uint64_t)in_range[j] | ((uint64_t)in_range[j] - (uint64_t)in_range[j - 1] - 1);
+    int ascending = !(bits >> 63) && !(m && in_range[m - 1] >= nf); /* else the check below names it */
     if (!ascending) {
         for (Py_ssize_t j = 0; j < m; j++) {
             if (in_range[j] < 0 || in_range[j] >= nf) return -2;
@@ -472,147 +554,6 @@ static PyObject *outside_nearest(PyObject *self, PyObject *args) {
     return result;
 }
 
-/* For each point (qx[i], qy[i]) the index of the nearest of the k centroids (cx, cy) by float32
- * squared distance (dx*dx + dy*dy), the lowest index on ties: numpy's blocked brute force and its
- * argmin, operation for operation. */
-static void nearest_centroid_impl(const float *qx, const float *qy, Py_ssize_t n, const float *cx, const float *cy,
-                                  Py_ssize_t k, int64_t *out) {
-    for (Py_ssize_t i = 0; i < n; i++) {
-        float x = qx[i], y = qy[i], best = INFINITY;
-        int64_t arg = 0; /* numpy's argmin of a row of infinities (overflowed squares) is 0 too */
-        for (Py_ssize_t j = 0; j < k; j++) {
-            float dx = x - cx[j], dy = y - cy[j];
-            float d = dx * dx;
-            d = d + dy * dy;
-            if (d < best) {
-                best = d;
-                arg = j;
-            }
-        }
-        out[i] = arg;
-    }
-}
-
-static PyObject *nearest_centroid(PyObject *self, PyObject *args) {
-    Py_buffer qx, qy, cx, cy, out;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*w*", &qx, &qy, &cx, &cy, &out)) return NULL;
-    PyObject *result = NULL;
-    Py_ssize_t n = qx.len / (Py_ssize_t)sizeof(float), k = cx.len / (Py_ssize_t)sizeof(float);
-    if (qx.len != n * (Py_ssize_t)sizeof(float) || qy.len != qx.len || cx.len != k * (Py_ssize_t)sizeof(float) ||
-        cy.len != cx.len || k == 0 || out.len != n * (Py_ssize_t)sizeof(int64_t)) {
-        PyErr_SetString(PyExc_ValueError, "nearest_centroid: expected float32[P] twice, float32[K >= 1] twice, int64[P]");
-    } else {
-        Py_BEGIN_ALLOW_THREADS
-        nearest_centroid_impl(qx.buf, qy.buf, n, cx.buf, cy.buf, k, out.buf);
-        Py_END_ALLOW_THREADS
-        result = Py_NewRef(Py_None);
-    }
-    PyBuffer_Release(&qx);
-    PyBuffer_Release(&qy);
-    PyBuffer_Release(&cx);
-    PyBuffer_Release(&cy);
-    PyBuffer_Release(&out);
-    return result;
-}
-
-/* semantic[i] = argmax[i] + 1 and the rows i whose class is a thing (is_thing[argmax[i] + 1], a
- * table of nl bytes: argmax in 0..nl-2) into things, ascending; returns how many, or -1 when an
- * argmax lies outside 0..nl-2. One pass, branch-free. */
-static Py_ssize_t classes_impl(const int64_t *argmax, Py_ssize_t n, const unsigned char *is_thing, Py_ssize_t nl,
-                               int64_t *semantic, int64_t *things) {
-    Py_ssize_t p = 0;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        int64_t s = argmax[i] + 1;
-        if (s < 1 || s >= nl) return -1;
-        semantic[i] = s;
-        things[p] = i;
-        p += is_thing[s] != 0;
-    }
-    return p;
-}
-
-static PyObject *classes(PyObject *self, PyObject *args) {
-    Py_buffer am, lut, sem, th;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*w*w*", &am, &lut, &sem, &th)) return NULL;
-    PyObject *result = NULL;
-    Py_ssize_t n = am.len / 8;
-    if (am.len != n * 8 || sem.len != am.len || th.len != am.len) {
-        PyErr_SetString(PyExc_ValueError, "classes: expected int64[N], uint8[L], int64[N] twice");
-    } else {
-        Py_ssize_t p;
-        Py_BEGIN_ALLOW_THREADS
-        p = classes_impl(am.buf, n, lut.buf, lut.len, sem.buf, th.buf);
-        Py_END_ALLOW_THREADS
-        result = PyLong_FromSsize_t(p);
-    }
-    PyBuffer_Release(&am);
-    PyBuffer_Release(&lut);
-    PyBuffer_Release(&sem);
-    PyBuffer_Release(&th);
-    return result;
-}
-
-/* The per-point outputs of a scan of n points in one pass each: label words (uint32), classes and
- * instances (int64), confidences (float32); point kept[j] gets instance[j] << 16 | id(semantic[j])
- * and confidence[j], point fill[k] the class id(fill_cls[k]) (instance 0, confidence 0), every
- * other point 0; id(s) is lut[s] (nl entries) or, without a table (nl == 0), s itself. Returns 0,
- * -1 when an index lies outside 0..n-1, -2 when a class lies outside the table. */
-static int assemble_impl(Py_ssize_t n, const int64_t *kept, const int64_t *semantic, const int32_t *instance,
-                         const float *conf, Py_ssize_t m, const int64_t *fill, const int64_t *fill_cls, Py_ssize_t k,
-                         const int64_t *lut, Py_ssize_t nl, uint32_t *labels, int64_t *sem_out, int64_t *inst_out,
-                         float *conf_out) {
-    memset(labels, 0, sizeof(uint32_t) * n);
-    memset(conf_out, 0, sizeof(float) * n);
-    for (Py_ssize_t j = 0; j < m; j++) {
-        int64_t s = semantic[j];
-        if (kept[j] < 0 || kept[j] >= n) return -1;
-        if (nl && (s < 0 || s >= nl)) return -2;
-        labels[kept[j]] = (uint32_t)instance[j] << 16 | (uint32_t)(nl ? lut[s] : s);
-        conf_out[kept[j]] = conf[j];
-    }
-    for (Py_ssize_t j = 0; j < k; j++) {
-        int64_t s = fill_cls[j];
-        if (fill[j] < 0 || fill[j] >= n) return -1;
-        if (nl && (s < 0 || s >= nl)) return -2;
-        labels[fill[j]] = (uint32_t)(nl ? lut[s] : s);
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        sem_out[i] = labels[i] & 0xFFFF;
-        inst_out[i] = labels[i] >> 16;
-    }
-    return 0;
-}
-
-static PyObject *assemble(PyObject *self, PyObject *args) {
-    Py_buffer b[11];
-    (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7],
-                          &b[8], &b[9], &b[10])) {
-        return NULL;
-    }
-    PyObject *result = NULL;
-    Py_ssize_t m = b[0].len / 8, k = b[4].len / 8, nl = b[6].len / 8, n = b[7].len / 4;
-    if (b[0].len != m * 8 || b[1].len != m * 8 || b[2].len != m * 4 || b[3].len != m * 4 || b[4].len != k * 8 ||
-        b[5].len != k * 8 || b[6].len != nl * 8 || b[7].len != n * 4 || b[8].len != n * 8 || b[9].len != n * 8 ||
-        b[10].len != n * 4) {
-        PyErr_SetString(PyExc_ValueError, "assemble: expected int64[M], int64[M], int32[M], float32[M], int64[K] "
-                        "twice, int64[L], then uint32[N], int64[N] twice, float32[N]");
-    } else {
-        int rc;
-        Py_BEGIN_ALLOW_THREADS
-        rc = assemble_impl(n, b[0].buf, b[1].buf, b[2].buf, b[3].buf, m, b[4].buf, b[5].buf, k, b[6].buf, nl, b[7].buf,
-                           b[8].buf, b[9].buf, b[10].buf);
-        Py_END_ALLOW_THREADS
-        if (rc == -1) PyErr_SetString(PyExc_ValueError, "assemble: a point index is out of bounds");
-        else if (rc == -2) PyErr_SetString(PyExc_ValueError, "assemble: a class lies outside the id table");
-        else result = Py_NewRef(Py_None);
-    }
-    for (int i = 0; i < 11; i++) PyBuffer_Release(&b[i]);
-    return result;
-}
-
 /* Whether none of the n floats (float32, or float64 when wide) at p is NaN or infinite: no
  * exponent field is all ones. One more unit in the exponent field carries an all-ones field, and
  * only that, into the sign bit, so the test is an and, an add and an or per value (SIMD lanes),
@@ -670,17 +611,25 @@ static PyMethodDef methods[] = {
      "(float32[F, ncol]) outside the in-range rows (int64[M]), finite, within `radius` of the box\n"
      "(float64[6]: lo, hi) and of an in-range point (float32[M, 3], those strictly inside `skip` left\n"
      "out): their rows into idx[:K] (int64[F]), ascending, and the nearest in-range rows into near[:K]."},
-    {"assemble", assemble, METH_VARARGS,
+    {"assemble", assemble_kernel, METH_VARARGS,
      "assemble(kept, semantic, instance, confidence, fill, fill_cls, lut, labels, sem_out, inst_out, conf_out):\n"
      "the per-point outputs of a scan (uint32, int64, int64, float32 [N], written) from its in-range\n"
      "points (int64 rows, int64 classes, int32 instances, float32 confidences [M]) and the filled\n"
      "out-of-range points (int64 rows and classes [K]), the classes written as lut[class] (int64[L];\n"
      "L = 0: as they are); every other point gets 0."},
-    {"nearest_centroid", nearest_centroid, METH_VARARGS,
+    {"nearest_centroid", nearest_centroid_kernel, METH_VARARGS,
      "nearest_centroid(qx, qy, cx, cy, out): for each point (float32[P] x and y) the index of the\n"
      "nearest centroid (float32[K] x and y, K >= 1) by float32 squared distance, the lowest on ties,\n"
      "written to out (int64[P])."},
-    {"classes", classes, METH_VARARGS,
+    {"filter", filter_kernel, METH_VARARGS,
+     "filter(xyz, semantic, instance, scores, members, min_points, min_score, small_points, small_min_score,\n"
+     "join_radius, out, kept) -> 1 when every instance is kept (nothing written), 0 when out holds the result,\n"
+     "-2 when a member row or instance id is out of bounds: cleanup.filter_instances."},
+    {"group", group_kernel, METH_VARARGS,
+     "group(xyz, offs, rows, cx, cy, L, semantic, instance, kept) -> 0, or -3 when a shifted position is not\n"
+     "finite: the thing rows (int64[P]) shifted by their offsets to the nearest centroid, the kept centroids\n"
+     "numbered, instance (int32[N]) and the majority class (semantic int64[N], classes 1..L-1) written."},
+    {"classes", classes_kernel, METH_VARARGS,
      "classes(argmax, is_thing, semantic, things) -> P: semantic = argmax + 1 (int64[N], written) and\n"
      "the rows whose class is a thing (is_thing: uint8[L] by class) into things[:P] (int64[N]);\n"
      "-1 when an argmax lies outside 0..L-2."},

@@ -36,7 +36,7 @@ import numpy as np
 
 from .cleanup import compiled_kernels, filter_instances
 from .config import MAX_INSTANCE_ID, ScanConfig, check_top_k
-from .validate import check_array
+from .validate import all_finite, check_array
 
 __all__ = [
     "MAX_INSTANCE_ID",
@@ -128,13 +128,13 @@ def _check_heatmap(heatmap: np.ndarray, bev_coords: np.ndarray,
     m = heat.shape[0]
     coords = check_array(bev_coords, "bev_coords", shape=(m, 2), kind="integer",
                          doc=f"ix, iy; M = len(heatmap) = {m}")
-    coords = np.ascontiguousarray(coords, dtype=np.int64)
     w, h = config.bev_shape
     kernels = compiled_kernels()
-    if kernels is not None and m and w * h <= _COMPILED_MAX_CELLS:
+    if kernels is not None and m and w * h <= _COMPILED_MAX_CELLS and coords.dtype == np.int64:
         lin = np.empty(m, dtype=np.int64)
-        if kernels.bev_cells(coords, w, h, lin) == 0:  # else the passes below word the error
+        if kernels.bev_cells(coords, w, h, lin) == 0:  # any strides; else the passes below word the error
             return check_array(heat, "heatmap", finite=True), lin
+    coords = np.ascontiguousarray(coords, dtype=np.int64)
     if coords.size:
         lo, hi = coords.min(axis=0), coords.max(axis=0)
         if lo.min() < 0 or hi[0] >= w or hi[1] >= h:
@@ -379,13 +379,15 @@ def _nearest_centroid(qx: np.ndarray, qy: np.ndarray, c: np.ndarray) -> np.ndarr
 
 
 def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np.ndarray,
-                         config: ScanConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Validated float32 xyz [N, 3], logits [N, C] (finite), offsets [N, 2], and the int64 thing
+                         config: ScanConfig, vouched: bool = False
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Validated float32 xyz [N, 3], logits [N, C] (finite unless ``vouched``: the graph's own
+    finite probability vouches for them, ``_vouches``), offsets [N, 2], and the int64 thing
     learning ids of ``config``; ValueError naming the shapes otherwise."""
     xyz = _float32(points_xyz, "points_xyz", ("N", 3))
     n, c = xyz.shape[0], config.num_classes
     logits = _float32(semantic_logits, "semantic_logits", (n, c),
-                      doc="N from points_xyz, C = config.num_classes", finite=True)
+                      doc="N from points_xyz, C = config.num_classes", finite=not vouched)
     offs = _float32(offsets, "offsets", (n, 2), doc="N from points_xyz")
     things = np.asarray(config.thing_classes, dtype=np.int64)
     if things.size and (things.min() < 1 or things.max() > c):
@@ -393,11 +395,29 @@ def _check_point_outputs(points_xyz: np.ndarray, semantic_logits: np.ndarray, of
     return xyz, logits, offs, things
 
 
+def _rows(a: object) -> int:
+    """The first dimension of an array (-1 for anything else): how many points ``points_xyz`` gives."""
+    return a.shape[0] if isinstance(a, np.ndarray) and a.ndim else -1
+
+
+def _vouches(probability: object, n: int) -> bool:
+    """Whether the graph's probability (float32[N], contract v3: the largest softmax value of each
+    point's logits) is finite, which vouches for the logits it came from: a NaN or +inf logit makes
+    every softmax value of its point NaN, so their maximum is not finite
+    (``tests/test_postprocess_finite.py`` runs onnxruntime's Softmax and ReduceMax on such rows).
+    A -inf logit leaves the probability finite and the argmax and probability right (the class
+    can never win); the rows whose logits are read are tested where they are read."""
+    if not (isinstance(probability, np.ndarray) and probability.dtype == np.float32 and probability.shape == (n,)):
+        return False
+    return not probability.size or bool(all_finite(probability))
+
+
 def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | None, n: int, c: int,
-                         things: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                         things: np.ndarray, finite: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The graph's argmax (0..C-1) and float32[N] probability, validated, as (semantic int64[N] =
     argmax + 1, int64[P] thing rows (``_classes``), probability); None when neither is given.
-    ValueError when only one is, or on a bad shape, index or probability."""
+    ValueError when only one is, or on a bad shape, index or probability. ``finite``: the
+    probability is known to be finite (``_vouches`` said so)."""
     if argmax is None and probability is None:
         return None
     if argmax is None or probability is None:
@@ -405,7 +425,7 @@ def _check_class_outputs(argmax: np.ndarray | None, probability: np.ndarray | No
     am = check_array(argmax, "semantic_argmax", shape=(n,), kind="integer",
                      doc="N from points_xyz").astype(np.int64, copy=False)
     semantic, thing_idx = _classes(am, things, c)
-    prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=True)
+    prob = _float32(probability, "semantic_probability", (n,), doc="N from points_xyz", finite=not finite)
     return semantic, thing_idx, prob
 
 
@@ -452,8 +472,19 @@ def _assign_instances(xyz: np.ndarray, offs: np.ndarray, semantic: np.ndarray, t
     xyz float32[N, 3], offs float32[N, 2] metres; semantic int64[N] learning ids, updated in place
     at ``thing_idx`` (int64[P]); centroids float32[K, 2] metres, K >= 1, best first.
     Returns (instance int32[N]: 1..K' in centroid order, 0 elsewhere; kept bool[K], centroids
-    that got at least one point).
+    that got at least one point). One compiled call (``_postprocess_c.group``, the same arithmetic)
+    when the extension is built and P x K is moderate.
     """
+    kernels = compiled_kernels()
+    k = centroids.shape[0]
+    if (kernels is not None and thing_idx.size * k <= _COMPILED_MAX_PAIRS and xyz.flags.c_contiguous
+            and offs.flags.c_contiguous and semantic.dtype == np.int64 and semantic.flags.c_contiguous):
+        instance, kept = np.empty(xyz.shape[0], np.int32), np.empty(k, np.uint8)
+        cx, cy = (np.ascontiguousarray(centroids[:, j]) for j in (0, 1))
+        if kernels.group(xyz, offs, np.ascontiguousarray(thing_idx, np.int64), cx, cy, num_classes + 1, semantic,
+                         instance, kept) == 0:
+            return instance, kept.view(bool)
+        raise ValueError("points_xyz or offsets contain NaN or infinite values at thing points")
     pts = np.take(xyz, thing_idx, axis=0)  # take: faster than fancy indexing of rows
     off = np.take(offs, thing_idx, axis=0)
     qx = pts[:, 0] + off[:, 0]
@@ -461,7 +492,6 @@ def _assign_instances(xyz: np.ndarray, offs: np.ndarray, semantic: np.ndarray, t
     if not (np.isfinite(qx).all() and np.isfinite(qy).all()):
         raise ValueError("points_xyz or offsets contain NaN or infinite values at thing points")
     assign = _nearest_centroid(qx, qy, centroids)
-    k = centroids.shape[0]
     kept = np.bincount(assign, minlength=k) > 0
     new_id = np.cumsum(kept).astype(np.int32)  # consecutive ids, in score order, for kept rows
     instance = np.zeros(xyz.shape[0], dtype=np.int32)
@@ -505,16 +535,19 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
 
     Raises ValueError, giving the shapes, when the shapes disagree or C != config.num_classes, and
     on NaN or infinite logits, probabilities, heatmap scores, or positions and offsets of thing
-    points.
+    points. With the graph's argmax and probability, the probability vouches for the logits: a NaN
+    or +inf logit makes it NaN (the same error), while a -inf one beside finite ones is a class that
+    cannot win and is an error only where the logits are read.
     """
     top_k = _resolve_top_k(top_k, config)
     threshold = _resolve_threshold(threshold, config)
     kernel = _resolve_kernel(kernel, config)
-    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config)
+    vouched = semantic_argmax is not None and _vouches(semantic_probability, _rows(points_xyz))
+    xyz, logits, offs, things = _check_point_outputs(points_xyz, semantic_logits, offsets, config, vouched)
     heat, lin = _check_heatmap(heatmap, bev_coords, config)
 
     c = config.num_classes
-    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things)
+    given = _check_class_outputs(semantic_argmax, semantic_probability, xyz.shape[0], c, things, vouched)
     if given is None:
         semantic, thing_idx = _classes(np.argmax(logits, axis=1), things, c)
     else:
@@ -542,7 +575,10 @@ def postprocess(points_xyz: np.ndarray, semantic_logits: np.ndarray, offsets: np
         # Only a thing point whose class the vote changed needs another class's probability.
         changed = thing_idx[np.take(semantic, thing_idx) != before_vote]
         confidence = given[2].copy()
-        confidence[changed] = class_confidence(np.take(logits, changed, axis=0), np.take(semantic, changed))
+        changed_logits = np.take(logits, changed, axis=0)
+        if changed_logits.size and not all_finite(changed_logits):
+            check_array(logits, "semantic_logits", finite=True)  # words the error for all of them
+        confidence[changed] = class_confidence(changed_logits, np.take(semantic, changed))
     return PanopticOutput(semantic=semantic, instance=instance, centroids=centroids[big],
                           scores=scores[big], confidence=confidence)
 

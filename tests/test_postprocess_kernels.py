@@ -2,7 +2,8 @@
 
 Oracles: numpy's ``isfinite`` for the finiteness test; the numpy fallback of ``scan_outputs`` (a
 take through the id table, then the packing) for the assemble kernel; ``argmax + 1`` and
-``flatnonzero`` for the classes kernel; a point-by-point search and the per-class numpy searches
+``flatnonzero`` for the classes kernel; the numpy grouping (shift, nearest centroid, majority
+vote) for the grouping kernel; a point-by-point search and the per-class numpy searches
 for the join of dropped points; the numpy fallback of
 ``outside_nearest`` (the shell search) for the out-of-range fill, with the in-range rows in scan
 order and shuffled (the kernel's two ways of finding the rows outside them).
@@ -17,8 +18,8 @@ from compiled_path import require_compiled_searches
 from scan.runtime import cleanup
 from scan.runtime.labels import KITTI_LEARNING_INV_LUT
 from scan.runtime.config import ScanConfig
-from scan.runtime.postprocess import _classes, find_centroids, scan_outputs
-from scan.runtime.validate import _all_finite, check_array
+from scan.runtime.postprocess import _assign_instances, _classes, find_centroids, scan_outputs
+from scan.runtime.validate import all_finite, check_array
 
 
 @pytest.fixture(autouse=True)
@@ -31,17 +32,17 @@ def test_finiteness_test_finds_every_bad_value(dtype):
     info = np.finfo(dtype)
     for n in (0, 1, 4095, 4096, 4097, 10000):
         a = np.linspace(-1.0, 1.0, n, dtype=dtype) * info.max
-        assert _all_finite(a)
+        assert all_finite(a)
         for bad in (np.nan, np.inf, -np.inf, -np.nan):
             for pos in {0, n // 2, n - 1} if n else ():
                 b = a.copy()
                 b[pos] = bad
-                assert not _all_finite(b) and not _all_finite(b.reshape(1, -1)), (n, bad, pos)
+                assert not all_finite(b) and not all_finite(b.reshape(1, -1)), (n, bad, pos)
     edge = np.array([info.max, -info.max, info.tiny, info.tiny / 4, -0.0, 0.0], dtype=dtype)  # largest, subnormal
-    assert _all_finite(edge)
+    assert all_finite(edge)
     with pytest.raises(ValueError, match="1 of 6 values are NaN or infinite"):
         check_array(np.r_[edge[:5], np.inf].astype(dtype), "x", finite=True)
-    assert _all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
+    assert all_finite(np.ones((4, 6), dtype)[:, ::2])  # not contiguous: the numpy test
 
 
 def _both_paths(monkeypatch, fn, *args):
@@ -70,8 +71,26 @@ def test_assemble_with_and_without_the_id_table(monkeypatch):
     assert np.array_equal(labels[kept] & 0xFFFF, KITTI_LEARNING_INV_LUT[sem])
     assert np.array_equal(labels[fill], KITTI_LEARNING_INV_LUT[fill_cls])
     assert not labels[rows[3400:]].any()
+    # Ascending kept and fill points (the predictor's: one pass), fill points at both ends, none kept or filled.
+    order = np.argsort(fill)
+    ends = np.setdiff1d(np.arange(n), kept)[[0, -1]]
+    for k_rows, f_rows, f_cls in ((kept, fill[order], fill_cls[order]), (kept, ends, fill_cls[:2]),
+                                  (kept[:0], fill[order], fill_cls[order]), (kept, fill[:0], fill_cls[:0])):
+        args = (n, k_rows, sem[:k_rows.size], inst[:k_rows.size], conf[:k_rows.size], f_rows, f_cls)
+        for lut in (None, KITTI_LEARNING_INV_LUT):
+            got, want = _both_paths(monkeypatch, scan_outputs, *args, lut)
+            for g, w in zip(got, want):
+                assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+    # A fill point among the kept ones, or repeated: the general path (the later write wins), both alike.
+    for f_rows in (np.r_[kept[5], fill[order][1:]], np.r_[fill[order][:3], fill[order][2:]]):
+        got, want = _both_paths(monkeypatch, scan_outputs, n, kept, sem, inst, conf, f_rows,
+                                np.resize(fill_cls, f_rows.size), None)
+        for g, w in zip(got, want):
+            assert g.tobytes() == w.tobytes()
     with pytest.raises(ValueError, match="outside the id table"):
         scan_outputs(n, kept, np.full(kept.size, 20), inst, conf, fill, fill_cls, KITTI_LEARNING_INV_LUT)
+    with pytest.raises(ValueError, match="outside the id table"):
+        scan_outputs(n, kept, sem, inst, conf, np.sort(fill), np.full(fill.size, 20), KITTI_LEARNING_INV_LUT)
     with pytest.raises(ValueError, match="out of bounds"):
         scan_outputs(n, np.r_[kept[:-1], n], sem, inst, conf, fill, fill_cls)
 
@@ -94,6 +113,35 @@ def test_out_of_range_fill_with_ascending_and_shuffled_rows(monkeypatch):
     assert filled > 1000  # the wider radii reach many outside points
     with pytest.raises(ValueError, match="out of bounds"):
         cleanup.outside_nearest(fed, np.r_[inside, fed.shape[0]], fed[np.r_[inside, 0], :3], lo, hi, 1.0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_grouping_matches_numpy(monkeypatch, seed):
+    """Lattice points and offsets (equal distances), few classes (equal votes), unused centroids."""
+    rng = np.random.default_rng(seed)
+    n, k, c = 3000, int(rng.integers(1, 40)), 19
+    xyz = (rng.integers(-40, 40, (n, 3)) * 0.5).astype(np.float32)
+    offs = (rng.integers(-4, 5, (n, 2)) * 0.5).astype(np.float32)
+    centroids = (rng.integers(-40, 40, (k, 2)) * 0.5).astype(np.float32)
+    semantic = rng.integers(1, 4 if seed % 2 else c + 1, n).astype(np.int64)
+    things = np.sort(rng.choice(n, int(rng.integers(0, n)), replace=False)).astype(np.int64)
+    sem_c, sem_n = semantic.copy(), semantic.copy()
+    got = _assign_instances(xyz, offs, sem_c, things, centroids, c)
+    monkeypatch.setattr(cleanup, "_compiled", None)
+    want = _assign_instances(xyz, offs, sem_n, things, centroids, c)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and np.array_equal(g, w)
+    assert np.array_equal(sem_c, sem_n)
+    monkeypatch.undo()
+    bad = offs.copy()
+    bad[things[:1], 1] = np.nan
+    for _ in range(2):  # compiled, then numpy: the same error, nothing written
+        before = sem_c.copy()
+        if things.size:
+            with pytest.raises(ValueError, match="offsets contain NaN or infinite values at thing points"):
+                _assign_instances(xyz, bad, sem_c, things, centroids, c)
+            assert np.array_equal(sem_c, before)
+        monkeypatch.setattr(cleanup, "_compiled", None)
 
 
 def test_classes_and_thing_rows(monkeypatch):
@@ -177,6 +225,10 @@ def test_centroid_cells_and_nms_match_numpy(monkeypatch, seed):
     strided = np.repeat(heat, 2)[::2]
     (c1, _), (c2, _) = _centroids_both(monkeypatch, strided, coords, config)
     assert c1.tobytes() == c2.tobytes()
+    # The cells as a column slice of the pre-processing's (batch, ix, iy) rows, read in place.
+    sliced = np.concatenate([np.zeros((m, 1), np.int64), coords], axis=1)[:, 1:]
+    (c3, s3), (c4, s4) = _centroids_both(monkeypatch, heat, sliced, config)
+    assert c3.tobytes() == c4.tobytes() == _centroids_both(monkeypatch, heat, coords, config)[0][0].tobytes()
 
 
 def test_bad_heatmap_cells_give_the_same_errors(monkeypatch):
