@@ -43,6 +43,13 @@ PyObject *assemble_kernel(PyObject *self, PyObject *args);
 /* runtime/postprocess_ground.c */
 PyObject *ground_height(PyObject *self, PyObject *args);
 /* runtime/postprocess_cells.c */
+/* A buffer's struct format without its byte-order prefix ("B" when it gives none), so that a
+ * native int64 reads "q" or "l" and a float32 "f" whichever prefix numpy wrote. */
+static inline const char *native_format(const Py_buffer *b) {
+    const char *fmt = b->format ? b->format : "B";
+    return (*fmt == '<' || *fmt == '=' || *fmt == '@') ? fmt + 1 : fmt;
+}
+
 PyObject *bev_cells(PyObject *self, PyObject *args);
 PyObject *nms_cells(PyObject *self, PyObject *args);
 PyObject *points_summary(PyObject *self, PyObject *args);

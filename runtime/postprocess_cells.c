@@ -42,8 +42,7 @@ PyObject *bev_cells(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *result = NULL;
-    const char *fmt = coords.format ? coords.format : "B";
-    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    const char *fmt = native_format(&coords);
     Py_ssize_t m = lin.len / (Py_ssize_t)sizeof(int64_t);
     if (lin.len != m * (Py_ssize_t)sizeof(int64_t) || coords.ndim != 2 || coords.shape[0] != m ||
         coords.shape[1] != 2 || coords.itemsize != 8 || (strcmp(fmt, "q") != 0 && strcmp(fmt, "l") != 0) || w < 1 ||
@@ -231,8 +230,7 @@ PyObject *points_summary(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "O", &obj)) return NULL;
     if (PyObject_GetBuffer(obj, &v, PyBUF_RECORDS_RO) != 0) return NULL;
     PyObject *result = NULL;
-    const char *fmt = v.format ? v.format : "B";
-    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    const char *fmt = native_format(&v);
     if (v.ndim != 2 || v.shape[1] < 4 || v.itemsize != 4 || strcmp(fmt, "f") != 0) {
         PyErr_SetString(PyExc_ValueError, "points_summary: expected float32[N, >=4]");
     } else {

@@ -313,8 +313,7 @@ PyObject *ground_height(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *result = NULL;
-    const char *fmt = v.format ? v.format : "B";
-    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    const char *fmt = native_format(&v);
     if (v.ndim != 2 || v.shape[1] < 3 || v.itemsize != 4 || strcmp(fmt, "f") != 0 || min_points < 1) {
         PyErr_SetString(PyExc_ValueError, "ground_height: expected float32[N, >=3] and min_points >= 1");
     } else if (params.len % (Py_ssize_t)sizeof(double) != 0 ||
